@@ -1,0 +1,132 @@
+"""The ``gcjax`` command line: argument parsing and printing only; the work lives in the library."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+
+__all__ = ["main"]
+
+
+class _UsageError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit status 2, no usage dump
+        raise _UsageError(f"{self.prog}: {message}")
+
+
+def _positive_float(name):
+    def parse(text):
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number, got {text!r}") from None
+        if not (math.isfinite(value) and value > 0):
+            raise argparse.ArgumentTypeError(f"{name} must be positive and finite, got {text!r}")
+        return value
+    return parse
+
+
+def _json_default(value):
+    import numpy as np
+
+    array = np.asarray(value)
+    return array.item() if array.ndim == 0 else array.tolist()
+
+
+def _emit(result: dict, as_json: bool, table_title: str):
+    if as_json:
+        print(json.dumps(result, default=_json_default))
+        return
+    print(table_title)
+    for key, value in result.items():
+        if isinstance(value, float):
+            print(f"  {key:<22s} {value:.6g}")
+        elif not isinstance(value, (list, tuple)):
+            print(f"  {key:<22s} {value}")
+
+
+def _law(args):
+    from ._contact import ContactLaw
+
+    return ContactLaw(kind=args.law)
+
+
+def _cmd_contact(args):
+    from ._contact import check_law_validity, contact_parameters
+    from ._materials import material
+
+    mat1 = material(args.material)
+    mat2 = material(args.material2) if args.material2 else mat1
+    radius2 = args.radius2 if args.radius2 else args.radius
+    params = contact_parameters(mat1, mat2, args.radius, radius2)
+    check_law_validity(params, what=f"contact {mat1.name}-{mat2.name}")
+    keys = ("effective_modulus", "effective_radius", "yield_stress", "delta_y", "force_y", "delta_p",
+            "force_p", "stiffness", "alpha", "beta", "c1", "c2")
+    result = {key: float(getattr(params, key)) for key in keys}
+    _emit(result, args.json, f"contact {mat1.name} - {mat2.name} (SI units: Pa, m, N, N/m)")
+    if args.plot:
+        from ._plot import plot_contact_curve
+
+        plot_contact_curve(params, args.plot, title=f"{mat1.name} - {mat2.name}")
+        if not args.json:
+            print(f"  figure written to {args.plot}")
+
+
+def _cmd_collide(args):
+    from ._collision import collide
+
+    result = collide(args.material, args.material2, velocity=args.velocity, law=_law(args), wall=args.wall,
+                     radius1=args.radius, radius2=args.radius2)
+    out = {"restitution": float(result.restitution), "contact_time": float(result.contact_time),
+           "peak_force": float(result.peak_force), "max_overlap": float(result.max_overlap)}
+    other = "rigid flat" if args.wall else (args.material2 or args.material)
+    _emit(out, args.json, f"collision {args.material} - {other} at {args.velocity} m/s ({args.law} law; s, N, m)")
+
+
+def _parser():
+    parser = _Parser(prog="gcjax", description="Impacts on elastic-plastic granular crystals (SI units).")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("contact", help="per-contact parameters of the Burgoyne-Daraio law")
+    p.add_argument("material", help="ss440c, ss302, al2017 or brass260 (case-insensitive)")
+    p.add_argument("material2", nargs="?", default=None, help="second material (default: the first)")
+    p.add_argument("--radius", type=_positive_float("--radius"), default=3.175e-3, help="m (default 3.175e-3)")
+    p.add_argument("--radius2", type=_positive_float("--radius2"), default=None, help="m (default: --radius)")
+    p.add_argument("--plot", metavar="FILE.png", help="write the force-displacement curve (seed Fig. 1a)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(run=_cmd_contact)
+
+    p = sub.add_parser("collide", help="head-on collision of two spheres or of a sphere on a flat")
+    p.add_argument("material")
+    p.add_argument("material2", nargs="?", default=None)
+    p.add_argument("--velocity", type=_positive_float("--velocity"), required=True,
+                   help="relative approach speed, m/s")
+    p.add_argument("--law", choices=("plastic", "hertz"), default="plastic")
+    p.add_argument("--wall", action="store_true", help="sphere of MATERIAL on a fixed rigid flat")
+    p.add_argument("--radius", type=_positive_float("--radius"), default=3.175e-3)
+    p.add_argument("--radius2", type=_positive_float("--radius2"), default=None)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(run=_cmd_collide)
+    return parser
+
+
+def main(argv=None) -> int:
+    try:
+        args = _parser().parse_args(argv)
+        args.run(args)
+    except _UsageError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    except (ValueError, KeyError, FileNotFoundError) as error:
+        print(f"gcjax: error: {error}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,56 @@
+"""The gcjax command line: JSON keys and values, readable output, one-line errors with exit status 2."""
+
+import json
+
+import pytest
+
+from gcjax import contact_parameters, material
+from gcjax.cli import main
+
+
+def run(capsys, *argv):
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_contact_json_matches_library(capsys):
+    code, out, _ = run(capsys, "contact", "SS440C", "al2017", "--json")
+    assert code == 0
+    data = json.loads(out)
+    p = contact_parameters(material("ss440c"), material("al2017"), 3.175e-3, 3.175e-3)
+    keys = ["effective_modulus", "effective_radius", "yield_stress", "delta_y", "force_y", "delta_p", "force_p",
+            "stiffness", "alpha", "beta", "c1", "c2"]
+    assert sorted(data) == sorted(keys)
+    for key in keys:
+        assert data[key] == pytest.approx(float(getattr(p, key)), rel=1e-15)
+    assert data["stiffness"] == pytest.approx(1.1558e7, rel=1e-4)
+
+
+def test_contact_table_and_plot(capsys, tmp_path):
+    path = tmp_path / "curve.png"
+    code, out, _ = run(capsys, "contact", "ss302", "--plot", str(path))
+    assert code == 0 and "force_p" in out and path.stat().st_size > 10_000
+
+
+def test_collide_json(capsys):
+    code, out, _ = run(capsys, "collide", "ss302", "--velocity", "1", "--law", "hertz", "--json")
+    data = json.loads(out)
+    assert code == 0 and sorted(data) == ["contact_time", "max_overlap", "peak_force", "restitution"]
+    assert data["contact_time"] == pytest.approx(19.488e-6, rel=1e-4)
+    assert data["peak_force"] == pytest.approx(99.47, rel=1e-3)
+    code, out, _ = run(capsys, "collide", "ss440c", "--velocity", "10", "--wall", "--json")
+    assert code == 0 and 0 < json.loads(out)["restitution"] < 1
+
+
+@pytest.mark.parametrize("argv,word", [
+    (["collide", "steel", "--velocity", "1"], "unknown material"),
+    (["collide", "ss302", "--velocity", "-2"], "--velocity"),
+    (["collide", "ss302"], "--velocity"),
+    (["contact", "ss302", "--radius", "0"], "--radius"),
+    (["nonsense"], "invalid choice"),
+])
+def test_bad_arguments_one_line_exit_2(capsys, argv, word):
+    code, out, err = run(capsys, *argv)
+    assert code == 2
+    assert out == "" and err.count("\n") == 1 and word in err and "Traceback" not in err
