@@ -1,0 +1,152 @@
+"""Crystal builders (1D chain, 2D hexagonal, 3D HCP) and the static contact (bond) list.
+
+Geometry conventions (SI, metres): the drive axis is z and layers are numbered from the top
+(layer 0 at z = 0, layer k at z = -k h). Close-packed rows (2D) and planes (3D) are normal to z, as
+in the seed (Fig. 1c) and in the Manjunath scaling (PHYSICS.md section 4):
+
+* chain: spacing h = 2R, one contact to the next layer at theta = 0 (n_c = 1);
+* hexagonal (x-z plane): rows of ``width`` spheres, spacing 2R along x, row spacing h = sqrt(3) R,
+  odd rows shifted by R; n_c = 2 contacts to the next row at theta = 30 deg;
+* HCP: triangular layers in x-y (rows along x, spacing 2R, row pitch sqrt(3) R), ABAB stacking
+  with B shifted by (R, R/sqrt(3)); h = 2R sqrt(2/3), n_c = 3 at cos(theta) = sqrt(2/3).
+
+Periodic sides use jax-md ``space.periodic`` (an orthorhombic cell), and the bond list comes from
+jax-md's neighbour search on the initial configuration. Each bond stores its reference vector d0
+from particle i to j *including the periodic image shift*, so the rollout never wraps positions.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import warnings
+
+import numpy as np
+
+__all__ = ["Lattice", "chain", "hexagonal", "hcp", "find_bonds"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Lattice:
+    """Reference geometry of a crystal (numpy arrays, SI units)."""
+
+    kind: str  # "chain" | "hexagonal" | "hcp"
+    positions: np.ndarray  # (N, 3) reference centres, m
+    radius: np.ndarray  # (N,) m
+    layer: np.ndarray  # (N,) layer index from the top (0 = impacted layer)
+    periodic: tuple[bool, bool, bool]  # periodic axes (x, y, z)
+    box: np.ndarray  # (3,) periodic cell lengths, m (meaningful on periodic axes)
+    layer_spacing: float  # h, m
+    contacts_to_next_layer: int  # n_c
+    cos_theta: float  # cos of the angle of those contacts to the drive axis
+    in_layer_contacts: int  # in-layer coordination of a particle away from lateral free edges
+
+    @property
+    def n_particles(self) -> int:
+        return len(self.radius)
+
+    @property
+    def n_layers(self) -> int:
+        return int(self.layer.max()) + 1
+
+    @property
+    def geometry_factor(self) -> float:
+        """A = sqrt(n_c) cos^2(theta): V_nD / V_1D (seed Eqs. (1)-(2), PHYSICS.md section 4)."""
+        return math.sqrt(self.contacts_to_next_layer) * self.cos_theta ** 2
+
+    def expected_coordination(self) -> np.ndarray:
+        """Bonds per particle implied by the lattice with all lateral sides periodic."""
+        top, bottom = self.layer == 0, self.layer == self.n_layers - 1
+        z = self.in_layer_contacts + 2 * self.contacts_to_next_layer * np.ones(self.n_particles, int)
+        return z - self.contacts_to_next_layer * (top.astype(int) + bottom.astype(int))
+
+
+def _check_count(name, value, minimum):
+    if int(value) != value or value < minimum:
+        raise ValueError(f"{name}: got {value!r}; it must be an integer >= {minimum}")
+
+
+def _check_radius(radius):
+    if not (math.isfinite(radius) and radius > 0):
+        raise ValueError(f"radius: got {radius!r}; it must be a positive sphere radius in m")
+
+
+def chain(layers: int, *, radius: float = 3.175e-3) -> Lattice:
+    """A vertical 1D chain of ``layers`` touching spheres along z."""
+    _check_count("layers", layers, 1)
+    _check_radius(radius)
+    z = -2.0 * radius * np.arange(layers)
+    positions = np.stack([np.zeros(layers), np.zeros(layers), z], axis=1)
+    return Lattice("chain", positions, np.full(layers, radius), np.arange(layers), (False, False, False),
+                   np.zeros(3), 2.0 * radius, 1, 1.0, 0)
+
+
+def hexagonal(layers: int, width: int, *, radius: float = 3.175e-3, periodic: bool = True) -> Lattice:
+    """A 2D hexagonal crystal in the x-z plane: ``layers`` rows of ``width`` spheres, periodic along x."""
+    _check_count("layers", layers, 1)
+    _check_count("width", width, 3 if periodic else 1)
+    _check_radius(radius)
+    h = math.sqrt(3.0) * radius
+    k, i = np.meshgrid(np.arange(layers), np.arange(width), indexing="ij")
+    x = 2.0 * radius * i + radius * (k % 2)
+    positions = np.stack([x.ravel(), np.zeros(x.size), (-h * k).ravel()], axis=1)
+    box = np.array([2.0 * radius * width, 0.0, 0.0])
+    return Lattice("hexagonal", positions, np.full(x.size, radius), k.ravel(), (periodic, False, False), box, h, 2,
+                   math.cos(math.pi / 6), 2)
+
+
+def hcp(layers: int, nx: int, ny: int, *, radius: float = 3.175e-3, periodic: bool = True) -> Lattice:
+    """A 3D HCP crystal: ``layers`` close-packed planes normal to z, each ``nx`` x ``ny`` spheres
+    (rows along x, ``ny`` rows along y), in a periodic orthorhombic cell 2R nx by sqrt(3) R ny
+    (``ny`` even when periodic)."""
+    _check_count("layers", layers, 1)
+    _check_count("nx", nx, 3 if periodic else 1)
+    _check_count("ny", ny, 4 if periodic else 1)
+    _check_radius(radius)
+    if periodic and ny % 2:
+        raise ValueError(f"ny: got {ny}; a periodic HCP cell needs an even number of rows")
+    pitch, h = math.sqrt(3.0) * radius, 2.0 * radius * math.sqrt(2.0 / 3.0)
+    k, j, i = np.meshgrid(np.arange(layers), np.arange(ny), np.arange(nx), indexing="ij")
+    b = k % 2  # B layers shifted by (R, R / sqrt(3))
+    x = 2.0 * radius * i + radius * (j % 2) + radius * b
+    y = pitch * j + radius / math.sqrt(3.0) * b
+    positions = np.stack([x.ravel(), y.ravel(), (-h * k).ravel()], axis=1)
+    box = np.array([2.0 * radius * nx, pitch * ny, 0.0])
+    return Lattice("hcp", positions, np.full(x.size, radius), k.ravel(), (periodic, periodic, False), box, h, 3,
+                   math.sqrt(2.0 / 3.0), 6)
+
+
+def find_bonds(positions, radius, periodic, box, *, margin: float = 1e-3):
+    """Contact candidates with jax-md neighbour search: pairs (i < j) whose reference gap
+    |d0| - (R_i + R_j) is at most ``margin`` (R_i + R_j). Returns (i, j, d0) with d0 = X_j - X_i
+    under the minimum-image convention of the periodic axes (image shift included)."""
+    import jax.numpy as jnp
+    from jax_md import partition, space  # jax-md is imported only here: it is slow to import
+
+    positions = np.asarray(positions, dtype=np.float64)
+    radius = np.asarray(radius, dtype=np.float64)
+    n = len(radius)
+    cutoff = 2.0 * radius.max() * (1.0 + margin) * (1.0 + 1e-9)
+    lo, hi = positions.min(axis=0), positions.max(axis=0)
+    side = np.where(periodic, box, hi - lo + 4.0 * cutoff)  # free axes: a cell too wide to wrap across
+    for axis in range(3):
+        if periodic[axis] and box[axis] <= 2.0 * cutoff:
+            raise ValueError(f"periodic cell: side {axis} is {box[axis]:.4g} m, at most twice the contact "
+                             f"cutoff {cutoff:.4g} m; use more particles across the periodic width")
+    shifted = np.where(periodic, np.mod(positions - lo, side), positions - lo + 2.0 * cutoff)
+    displacement, _ = space.periodic(jnp.asarray(side))
+    neighbor_fn = partition.neighbor_list(displacement, jnp.asarray(side), cutoff,
+                                          format=partition.NeighborListFormat.OrderedSparse,
+                                          disable_cell_list=n < 4096 or np.any(side < 3.0 * cutoff))
+    with warnings.catch_warnings():  # jax-md's own int64 -> int32 scatter inside the allocation
+        warnings.simplefilter("ignore", FutureWarning)
+        idx = np.asarray(neighbor_fn.allocate(jnp.asarray(shifted)).idx)
+    i, j = idx[0], idx[1]
+    keep = (i < n) & (j < n)
+    i, j = i[keep], j[keep]
+    d0 = np.asarray(space.map_bond(displacement)(jnp.asarray(shifted[j]), jnp.asarray(shifted[i])))
+    gap = np.linalg.norm(d0, axis=1) - (radius[i] + radius[j])
+    close = gap <= margin * (radius[i] + radius[j])
+    i, j, d0 = i[close], j[close], d0[close]
+    order = np.lexsort((j, i))
+    return i[order].astype(np.int32), j[order].astype(np.int32), d0[order]

@@ -1,0 +1,513 @@
+"""The jit-compiled RK4 rollout of a scene in ``lax.scan``, with on-the-fly observers.
+
+Design (DESIGN.md): particles are integrated in displacement form u = x - X0 against fixed reference
+positions, over a static bond list whose reference vectors d0 include the periodic image shift. The
+overlap of bond (i, j) is written without cancellation::
+
+    delta = -(|d0| - R_i - R_j) - (2 d0 . du + du . du) / (|d0| + |d0 + du|),   du = u_j - u_i
+
+Within one RK4 step every stage uses the plastic history from the start of the step; at the start
+of each step the history takes the current overlaps (delta_max <- max(delta_max, delta)). Errors
+are values inside the loop: the first non-finite state or overlap beyond the law's range freezes the
+state and is carried out as (step, code, index), raised at the boundary as :class:`SimulationError`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._contact import (ContactLaw, ContactParameters, contact_force, contact_parameters, dissipated_energy,
+                       stored_energy, update_history)
+from ._integrate import rk4_step
+from ._materials import Material, sphere_mass
+from ._scene import Scene, flat_contacts
+
+__all__ = ["Observe", "Observables", "Frames", "SimulationResult", "SimulationError", "make_rollout", "simulate",
+           "stability_limit", "default_time_step", "RK4_STABILITY", "DEFAULT_SAFETY", "MAX_OVERLAP_RATIO"]
+
+RK4_STABILITY = 2.0 * math.sqrt(2.0)  # classic RK4 is stable on the imaginary axis for |omega dt| <= 2 sqrt 2
+DEFAULT_SAFETY = 20.0  # default dt = stability limit / 20
+MAX_OVERLAP_RATIO = 0.5  # a pair overlap beyond 0.5 r* is outside the contact law's range: the run stops
+
+ERROR_CODES = {1: "non-finite state", 2: "overlap beyond the contact law's range (delta > 0.5 r*)",
+               3: "sphere-flat overlap beyond the contact law's range (2 delta_w > 0.5 r*)"}
+
+
+@dataclasses.dataclass(frozen=True)
+class Observe:
+    """What to record on the fly (static: what is off is compiled out).
+
+    Attributes:
+      arrival_fraction: record per-particle arrival times, the first time the speed along the drive axis
+        reaches this fraction of the particle's own peak (the seed uses 0.005), linearly interpolated.
+        This costs a second pass: pass 1 finds the peaks, pass 2 the crossings (same compiled loop).
+      peak_speed / peak_force: per-particle maxima over the run (speed along the drive axis, m/s; largest
+        contact force on the particle, N).
+      flat_force: the compressive contact force on each flat at every step, N.
+      energy: kinetic, stored elastic and plastically dissipated energy and the work done by loads, J,
+        at every step (their balance closes: kinetic + elastic + dissipated - work = constant).
+      frames_every: store displacement, velocity and summed contact force of every particle every k steps.
+    """
+
+    arrival_fraction: float | None = None
+    peak_speed: bool = True
+    peak_force: bool = True
+    flat_force: bool = True
+    energy: bool = False
+    frames_every: int = 0
+
+
+class Frames(NamedTuple):
+    step: jnp.ndarray  # (F,) step index of each frame
+    displacement: jnp.ndarray  # (F, N, 3) m
+    velocity: jnp.ndarray  # (F, N, 3) m/s
+    contact_force: jnp.ndarray  # (F, N) sum of the contact-force magnitudes on each particle, N
+
+
+class Observables(NamedTuple):
+    peak_speed: jnp.ndarray | None  # (N,)
+    arrival_time: jnp.ndarray | None  # (N,) s, NaN where never reached
+    peak_force: jnp.ndarray | None  # (N,)
+    flat_force: jnp.ndarray | None  # (T, n_flats)
+    energy: jnp.ndarray | None  # (T, 4): kinetic, elastic, dissipated, work of loads
+    frames: Frames | None
+    displacement: jnp.ndarray  # (N, 3) final
+    velocity: jnp.ndarray  # (N, 3) final
+    flat_displacement: jnp.ndarray  # (n_flats,) final
+    flat_velocity: jnp.ndarray  # (n_flats,) final
+    history: tuple  # final (delta_max, force_max) of bonds and of sphere-flat contacts (pair units)
+    error: jnp.ndarray  # (3,) int: step (-1 if none), code, index
+
+
+class SimulationError(RuntimeError):
+    """A rollout stopped early; ``result`` holds everything computed up to ``step``."""
+
+    def __init__(self, message, *, step, code, index, result):
+        super().__init__(message)
+        self.step, self.code, self.index, self.result = step, code, index, result
+
+
+@dataclasses.dataclass(frozen=True)
+class SimulationResult:
+    observables: Observables
+    dt: float
+    steps: int
+    scene: Scene
+
+    @property
+    def times(self) -> np.ndarray:
+        """Times t_n = n dt (s) of the per-step records."""
+        return np.arange(self.steps) * self.dt
+
+
+class _State(NamedTuple):
+    displacement: jnp.ndarray
+    velocity: jnp.ndarray
+    flat_displacement: jnp.ndarray
+    flat_velocity: jnp.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class _Static:
+    law: ContactLaw
+    observe: Observe
+    steps: int
+    block: int
+    checkpoint: bool
+    n_particles: int
+    n_bonds: int
+    n_walls: int
+    n_flats: int
+    n_loads: int
+    rate_dependent: bool
+
+
+def _neighbour_table(n, i, j):
+    """(N, Z) bond indices (padded with B) and signs (+1 for j, -1 for i, 0 pad): gathers, not scatters."""
+    owner = np.concatenate([i, j])
+    bond = np.concatenate([np.arange(len(i)), np.arange(len(i))])
+    sign = np.concatenate([-np.ones(len(i)), np.ones(len(i))])
+    order = np.argsort(owner, kind="stable")
+    owner, bond, sign = owner[order], bond[order], sign[order]
+    counts = np.bincount(owner, minlength=n)
+    width = max(int(counts.max(initial=0)), 1)
+    slot = np.arange(len(owner)) - np.repeat(np.cumsum(counts) - counts, counts)
+    table = np.full((n, width), len(i), dtype=np.int32)
+    signs = np.zeros((n, width))
+    table[owner, slot] = bond
+    signs[owner, slot] = sign
+    return table, signs
+
+
+def _gather_material(mat: Material, index) -> Material:
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x)[index], mat)
+
+
+def _prepare(scene: Scene, steps, dt, observe, dtype, checkpoint):
+    lat = scene.lattice
+    i, j, d0 = scene.bonds
+    wall_particle, wall_flat, wall_gap = flat_contacts(scene)
+    table, signs = _neighbour_table(lat.n_particles, i, j)
+    f = lambda x: jnp.asarray(x, dtype=dtype)  # noqa: E731
+    n_flats = len(scene.flats)
+    loads = scene.loads
+    load_force = np.zeros((len(loads), lat.n_particles, 3))
+    for k, load in enumerate(loads):
+        load_force[k, np.asarray(load.particles)] = np.asarray(load.force, float)
+    arrays = dict(
+        radius=f(lat.radius), bond_i=jnp.asarray(i), bond_j=jnp.asarray(j), d0=f(d0),
+        d0_norm=f(np.linalg.norm(d0, axis=1)), gap0=f(np.linalg.norm(d0, axis=1) - lat.radius[i] - lat.radius[j]),
+        table=jnp.asarray(table), signs=f(signs),
+        wall_particle=jnp.asarray(wall_particle), wall_flat=jnp.asarray(wall_flat), wall_gap=f(wall_gap),
+        wall_normal=f(np.array([scene.flats[k].normal for k in wall_flat], float)),
+        flat_inverse_mass=f(np.array([0.0 if not fl.moving else 1.0 / fl.mass for fl in scene.flats])),
+        flat_mass=f(np.array([fl.mass if fl.moving else 0.0 for fl in scene.flats])),
+        flat_velocity=f(np.array([fl.velocity if fl.moving else 0.0 for fl in scene.flats])),
+        velocity=f(np.zeros((lat.n_particles, 3)) if scene.velocity is None else scene.velocity),
+        load_force=f(load_force),
+        load_start=jnp.asarray([int(math.ceil(ld.start / dt - 1e-9)) for ld in loads], dtype=jnp.int32),
+        load_stop=jnp.asarray([int(math.ceil((ld.start + ld.duration) / dt - 1e-9)) for ld in loads],
+                              dtype=jnp.int32),
+        axis=f(np.asarray(scene.drive_axis, float) / np.linalg.norm(scene.drive_axis)),
+        dt=f(dt),
+    )
+    if checkpoint not in ("none", "sqrt"):
+        raise ValueError(f"checkpoint: got {checkpoint!r}; use 'none' or 'sqrt'")
+    if observe.frames_every:
+        block = int(observe.frames_every)
+    elif checkpoint == "sqrt":
+        block = max(1, int(math.ceil(math.sqrt(steps))))
+    else:
+        block = steps
+    static = _Static(scene.law, observe, steps, block, checkpoint == "sqrt", lat.n_particles, len(i),
+                     len(wall_particle), n_flats, len(loads), scene.law.rate_dependent)
+    return static, arrays
+
+
+def _parameters(static: _Static, arrays, mat: Material):
+    """Bond and sphere-flat parameters gathered from per-particle materials (differentiable)."""
+    radius = arrays["radius"]
+    i, j = arrays["bond_i"], arrays["bond_j"]
+    constants = static.law.constants
+    bond = contact_parameters(_gather_material(mat, i), _gather_material(mat, j), radius[i], radius[j],
+                              constants=constants)
+    p = arrays["wall_particle"]
+    wall_mat = _gather_material(mat, p)
+    wall = contact_parameters(wall_mat, wall_mat, radius[p], radius[p], constants=constants)
+    mass = sphere_mass(jnp.asarray(mat.density), radius)
+    return bond, wall, mass
+
+
+def _kinematics(arrays, state: _State, need_rate: bool):
+    """Bond overlaps (B,), unit normals i -> j (B, 3), approach speeds; sphere-flat overlaps (W,)."""
+    u, v = state.displacement, state.velocity
+    i, j, d0 = arrays["bond_i"], arrays["bond_j"], arrays["d0"]
+    du = u[j] - u[i]
+    d = d0 + du
+    dist = jnp.sqrt(jnp.sum(d * d, axis=-1))
+    stretch = (2.0 * jnp.sum(d0 * du, axis=-1) + jnp.sum(du * du, axis=-1)) / (arrays["d0_norm"] + dist)
+    delta = -arrays["gap0"] - stretch
+    normal = d / dist[:, None]
+    p, k, s = arrays["wall_particle"], arrays["wall_flat"], arrays["wall_normal"]
+    wall_delta = -arrays["wall_gap"] - s * (u[p, 2] - state.flat_displacement[k])
+    rate = wall_rate = None
+    if need_rate:
+        rate = -jnp.sum((v[j] - v[i]) * normal, axis=-1)
+        wall_rate = -s * (v[p, 2] - state.flat_velocity[k])
+    return delta, normal, rate, wall_delta, wall_rate
+
+
+def _forces(static, arrays, params, state, history, n, kin):
+    """Accelerations (the state derivative) and the contact forces of bonds and sphere-flat contacts."""
+    bond, wall, mass = params
+    law = static.law
+    delta, normal, rate, wall_delta, wall_rate = kin
+    bond_force = contact_force(delta, history[0], history[1], bond, law, approach_speed=rate)
+    force = jnp.zeros_like(state.displacement)
+    if static.n_bonds:
+        vectors = jnp.concatenate([bond_force[:, None] * normal, jnp.zeros((1, 3), normal.dtype)])
+        force = jnp.sum(arrays["signs"][:, :, None] * vectors[arrays["table"]], axis=1)
+    flat_force = jnp.zeros(static.n_flats, force.dtype)
+    wall_force = jnp.zeros(0, force.dtype)
+    if static.n_walls:
+        wall_rate2 = None if wall_rate is None else 2.0 * wall_rate
+        wall_force = contact_force(2.0 * wall_delta, history[2], history[3], wall, law, approach_speed=wall_rate2)
+        s = arrays["wall_normal"]
+        force = force.at[arrays["wall_particle"], 2].add(s * wall_force)
+        flat_force = jax.ops.segment_sum(wall_force, arrays["wall_flat"], num_segments=static.n_flats)
+        flat_push = jax.ops.segment_sum(-s * wall_force, arrays["wall_flat"], num_segments=static.n_flats)
+    if static.n_loads:
+        active = (n >= arrays["load_start"]) & (n < arrays["load_stop"])
+        force = force + jnp.tensordot(active.astype(force.dtype), arrays["load_force"], axes=1)
+    acceleration = force / mass[:, None]
+    flat_acceleration = (flat_push * arrays["flat_inverse_mass"] if static.n_walls
+                         else jnp.zeros(static.n_flats, force.dtype))
+    derivative = _State(state.velocity, acceleration, state.flat_velocity, flat_acceleration)
+    return derivative, (bond_force, wall_force, flat_force, force)
+
+
+def _energies(static, arrays, params, state, history, kin, work):
+    bond, wall, mass = params
+    delta, wall_delta = kin[0], kin[3]
+    guard = static.law.energy_guard
+    kinetic = 0.5 * jnp.sum(mass * jnp.sum(state.velocity ** 2, axis=-1))
+    kinetic = kinetic + 0.5 * jnp.sum(arrays["flat_mass"] * state.flat_velocity ** 2)
+    if static.law.kind == "hertz":
+        elastic = jnp.sum(0.4 * bond.hertz_coefficient * jnp.maximum(delta, 0.0) ** 2.5)
+        elastic = elastic + jnp.sum(0.2 * wall.hertz_coefficient * jnp.maximum(2.0 * wall_delta, 0.0) ** 2.5)
+        dissipated = jnp.zeros((), elastic.dtype)
+    else:
+        elastic = jnp.sum(stored_energy(delta, history[0], history[1], bond, energy_guard=guard))
+        elastic = elastic + 0.5 * jnp.sum(stored_energy(2.0 * wall_delta, history[2], history[3], wall,
+                                                        energy_guard=guard))
+        dissipated = jnp.sum(dissipated_energy(history[0], history[1], bond, energy_guard=guard))
+        dissipated = dissipated + 0.5 * jnp.sum(dissipated_energy(history[2], history[3], wall, energy_guard=guard))
+    return jnp.stack([kinetic, elastic, dissipated, work])
+
+
+def _pass(static: _Static, arrays, mat: Material, thresholds):
+    """One rollout over ``static.steps`` steps; ``thresholds`` (N,) for arrival crossings or None."""
+    params = _parameters(static, arrays, mat)
+    bond_params, wall_params, mass = params
+    law, obs = static.law, static.observe
+    dtype = arrays["d0"].dtype
+    dt = arrays["dt"]
+    n_part = static.n_particles
+    zeros_b, zeros_w = jnp.zeros(static.n_bonds, dtype), jnp.zeros(static.n_walls, dtype)
+    history0 = (zeros_b, zeros_b, zeros_w, zeros_w)
+    limit_b = MAX_OVERLAP_RATIO * bond_params.effective_radius
+    limit_w = MAX_OVERLAP_RATIO * wall_params.effective_radius
+    state0 = _State(jnp.zeros((n_part, 3), dtype), arrays["velocity"], jnp.zeros(static.n_flats, dtype),
+                    arrays["flat_velocity"])
+    recorders0 = dict(
+        peak_speed=jnp.full(n_part, -jnp.inf, dtype) if (obs.peak_speed or thresholds is not None) else None,
+        peak_force=jnp.zeros(n_part, dtype) if obs.peak_force else None,
+        arrival=jnp.full(n_part, jnp.nan, dtype) if thresholds is not None else None,
+        previous_speed=jnp.zeros(n_part, dtype) if thresholds is not None else None,
+        work=jnp.zeros((), dtype),
+    )
+    error0 = jnp.array([-1, 0, -1], dtype=jnp.int32)
+
+    def step(carry, n):
+        state, history, rec, error = carry
+        kin = _kinematics(arrays, state, static.rate_dependent)
+        if law.has_history:
+            bond_hist = update_history(kin[0], history[0], history[1], bond_params, law, approach_speed=kin[2])
+            wall_rate = None if kin[4] is None else 2.0 * kin[4]
+            wall_hist = update_history(2.0 * kin[3], history[2], history[3], wall_params, law,
+                                       approach_speed=wall_rate)
+            history = (*bond_hist, *wall_hist)
+        k1, (bond_force, wall_force, flat_force, _) = _forces(static, arrays, params, state, history, n, kin)
+
+        outputs = {}
+        rec = dict(rec)
+        speed = jnp.sum(state.velocity * arrays["axis"], axis=-1)
+        if rec["peak_speed"] is not None:
+            rec["peak_speed"] = jnp.maximum(rec["peak_speed"], speed)
+        if thresholds is not None:
+            crossed = jnp.isnan(rec["arrival"]) & (speed >= thresholds)
+            rise = speed - rec["previous_speed"]
+            fraction = jnp.where(rise > 0, (speed - thresholds) / jnp.where(rise > 0, rise, 1.0), 0.0)
+            t_cross = jnp.maximum((n - jnp.clip(fraction, 0.0, 1.0)) * dt, 0.0)
+            rec["arrival"] = jnp.where(crossed, t_cross, rec["arrival"])
+            rec["previous_speed"] = speed
+        if rec["peak_force"] is not None:
+            per_particle = jnp.max(jnp.concatenate([bond_force, jnp.zeros(1, dtype)])[arrays["table"]], axis=1)
+            if static.n_walls:
+                per_particle = per_particle.at[arrays["wall_particle"]].max(wall_force)
+            rec["peak_force"] = jnp.maximum(rec["peak_force"], per_particle)
+        if obs.flat_force and static.n_flats:
+            outputs["flat_force"] = flat_force
+        if obs.energy:
+            outputs["energy"] = _energies(static, arrays, params, state, history, kin, rec["work"])
+
+        def derivative(s):
+            return _forces(static, arrays, params, s, history, n,
+                           _kinematics(arrays, s, static.rate_dependent))[0]
+
+        new_state, _ = rk4_step(derivative, state, dt, k1=k1)
+        if static.n_loads:
+            active = (n >= arrays["load_start"]) & (n < arrays["load_stop"])
+            load = jnp.tensordot(active.astype(dtype), arrays["load_force"], axes=1)
+            rec["work"] = rec["work"] + jnp.sum(load * (new_state.displacement - state.displacement))
+
+        finite = jnp.all(jnp.isfinite(new_state.displacement) & jnp.isfinite(new_state.velocity), axis=-1)
+        flats_finite = jnp.all(jnp.isfinite(new_state.flat_displacement) & jnp.isfinite(new_state.flat_velocity))
+        over_b = kin[0] > limit_b
+        over_w = 2.0 * kin[3] > limit_w
+        bad_state = ~jnp.all(finite) | ~flats_finite
+        bad_overlap = jnp.any(over_b) | jnp.any(over_w)
+        wall_index = arrays["wall_particle"][jnp.argmax(over_w)] if static.n_walls else 0
+        index = jnp.where(bad_state, jnp.argmax(~finite),
+                          jnp.where(jnp.any(over_b), jnp.argmax(over_b), wall_index))
+        fresh = (error[1] == 0) & (bad_state | bad_overlap)
+        code = jnp.where(bad_state, 1, jnp.where(jnp.any(over_b), 2, 3))
+        error = jnp.where(fresh, jnp.stack([n + 1, code, index]).astype(jnp.int32), error)
+        stopped = error[1] != 0
+        new_state = jax.tree_util.tree_map(lambda a, b: jnp.where(stopped, a, b), state, new_state)
+        return (new_state, history, rec, error), outputs
+
+    def block(carry, first):
+        carry, outputs = jax.lax.scan(step, carry, first + jnp.arange(static.block, dtype=jnp.int32))
+        frame = None
+        if obs.frames_every:
+            state, history = carry[0], carry[1]
+            kin = _kinematics(arrays, state, static.rate_dependent)
+            _, (bond_force, *_rest) = _forces(static, arrays, params, state, history, first + static.block, kin)
+            summed = jnp.sum(jnp.concatenate([bond_force, jnp.zeros(1, dtype)])[arrays["table"]], axis=1)
+            frame = Frames(first + static.block, state.displacement, state.velocity, summed)
+        return carry, (outputs, frame)
+
+    if static.checkpoint:
+        block = jax.checkpoint(block)
+    n_blocks = static.steps // static.block
+    starts = jnp.arange(n_blocks, dtype=jnp.int32) * static.block
+    carry, (outputs, frames) = jax.lax.scan(block, (state0, history0, recorders0, error0), starts)
+    state, history, rec, error = carry
+    series = {k: v.reshape((static.steps,) + v.shape[2:]) for k, v in outputs.items()}
+    return Observables(
+        peak_speed=rec["peak_speed"] if obs.peak_speed or thresholds is not None else None,
+        arrival_time=rec["arrival"],
+        peak_force=rec["peak_force"],
+        flat_force=series.get("flat_force"),
+        energy=series.get("energy"),
+        frames=frames,
+        displacement=state.displacement, velocity=state.velocity,
+        flat_displacement=state.flat_displacement, flat_velocity=state.flat_velocity,
+        history=history, error=error)
+
+
+def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Observe(), dtype=jnp.float64,
+                 checkpoint: str = "none"):
+    """A pure function ``run(particle_material) -> Observables`` of the per-particle materials
+    (a :class:`Material` with (N,) fields), for ``jax.jit``, ``jax.vmap`` (sweeps of the same
+    structure compile once) and ``jax.grad``. ``steps`` is rounded up to a multiple of the block
+    (``observe.frames_every``, or ceil(sqrt(steps)) with ``checkpoint="sqrt"``)."""
+    steps = int(steps)
+    if steps < 1:
+        raise ValueError(f"steps: got {steps}; at least one step is needed")
+    static, arrays = _prepare(scene, steps, dt, observe, dtype, checkpoint)
+    steps = -(-steps // static.block) * static.block
+    static = dataclasses.replace(static, steps=steps)
+    fraction = observe.arrival_fraction
+
+    def run(particle_material: Material) -> Observables:
+        mat = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), particle_material)
+        if fraction is None:
+            return _pass(static, arrays, mat, None)
+
+        def one(thresholds, _):
+            result = _pass(static, arrays, mat, thresholds)
+            peak = result.peak_speed
+            return jnp.where(peak > 0, fraction * peak, jnp.inf), result
+
+        inf = jnp.full(static.n_particles, jnp.inf, dtype)
+        _, both = jax.lax.scan(one, inf, None, length=2)
+        return jax.tree_util.tree_map(lambda x: x[1], both)
+
+    run.steps = steps
+    return run
+
+
+def _force_scale(scene: Scene, params: ContactParameters, masses) -> float:
+    """A characteristic contact force (N) of the scene: loads, impactors and initial velocities."""
+    stiffness = float(np.max(params.stiffness))
+    hertz = float(np.max(params.hertz_coefficient))
+    estimates = [float(np.max(params.force_p)) if scene.law.kind == "plastic" else 0.0]
+    for load in scene.loads:
+        estimates.append(float(np.linalg.norm(load.force)))
+
+    def impact(mass, speed):  # linear (K) and Hertz estimates of the peak force of an impact, N
+        hertz_delta = (5.0 * mass * speed ** 2 / (4.0 * hertz)) ** 0.4
+        linear = speed * math.sqrt(stiffness * mass) if scene.law.kind == "plastic" else 0.0
+        return max(linear, hertz * hertz_delta ** 1.5)
+
+    for flat in scene.flats:
+        if flat.moving and flat.velocity:
+            estimates.append(2.0 * impact(flat.mass, abs(flat.velocity)))
+    if scene.velocity is not None and np.any(scene.velocity):
+        estimates.append(impact(float(np.max(masses)), 2.0 * float(np.max(np.abs(scene.velocity)))))
+    return max(max(estimates), 1e-3)
+
+
+def stability_limit(scene: Scene, *, force_scale: float | None = None) -> float:
+    """Estimated RK4 stability limit dt_max = 2 sqrt(2) / omega_max, s.
+
+    omega_max^2 is bounded (block Gershgorin) by max_p sum_b k_b (1/m_p + 1/sqrt(m_p m_q)) with k_b the
+    stiffest tangent of bond b at the scene's force scale F_c: the elastic unloading stiffness 2 E* a,
+    a^2 = (2 F_c + F_y) / (2 pi 1.6 sigma_y) (plastic; at least the linear K) or the Hertz contact radius
+    a = (3 F_c r* / (4 E*))^(1/3); a sphere-flat contact counts twice (F_wall(d) = F_pair(2 d)).
+    F_c is the largest of F_p, the loads, and impact estimates of the flats and initial velocities.
+    """
+    lat = scene.lattice
+    mat = scene.particle_material()
+    i, j, _ = scene.bonds
+    radius = lat.radius
+    masses = np.asarray(sphere_mass(np.asarray(mat.density), radius))
+    wall_particle, _, _ = flat_contacts(scene)
+    owners = np.concatenate([i, wall_particle])
+    partners = np.concatenate([j, wall_particle])
+    mat_a = _gather_material(mat, jnp.asarray(owners))
+    mat_b = _gather_material(mat, jnp.asarray(partners))
+    params = contact_parameters(mat_a, mat_b, radius[owners], radius[partners], constants=scene.law.constants)
+    scale = _force_scale(scene, params, masses) if force_scale is None else force_scale
+    e_star, r_star = np.asarray(params.effective_modulus), np.asarray(params.effective_radius)
+    if scene.law.kind == "plastic":
+        p_y = 1.6 * np.asarray(params.yield_stress)
+        a = np.sqrt((2.0 * scale + np.asarray(params.force_y)) / (2.0 * np.pi * p_y))
+        k = np.maximum(2.0 * e_star * a, np.asarray(params.stiffness))
+    else:
+        k = 2.0 * e_star * (3.0 * scale * r_star / (4.0 * e_star)) ** (1.0 / 3.0)
+    k = k * np.where(np.arange(len(owners)) < len(i), 1.0, 2.0)
+    is_wall = np.arange(len(owners)) >= len(i)
+    row = np.zeros(lat.n_particles)
+    cross = k / np.sqrt(masses[owners] * masses[partners])
+    np.add.at(row, owners, k / masses[owners] + np.where(is_wall, 0.0, cross))
+    np.add.at(row, partners[~is_wall], k[~is_wall] / masses[partners[~is_wall]] + cross[~is_wall])
+    omega = math.sqrt(max(float(row.max(initial=0.0)), 1e-300))
+    return RK4_STABILITY / omega
+
+
+def default_time_step(scene: Scene, *, safety: float = DEFAULT_SAFETY) -> float:
+    """Default dt = :func:`stability_limit` / ``safety`` (20), s."""
+    return stability_limit(scene) / safety
+
+
+def simulate(scene: Scene, *, duration: float | None = None, steps: int | None = None, dt: float | None = None,
+             observe: Observe = Observe(), dtype=jnp.float64, checkpoint: str = "none",
+             check_time_step: bool = True) -> SimulationResult:
+    """Run ``scene`` for ``duration`` seconds (or ``steps`` steps) with RK4, compiled; raise
+    :class:`SimulationError` (with the partial result) if the run went non-finite or out of range."""
+    if (duration is None) == (steps is None):
+        raise ValueError("simulate: give exactly one of duration (s) or steps")
+    limit = stability_limit(scene)
+    if dt is None:
+        dt = limit / DEFAULT_SAFETY
+    elif not (math.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt: got {dt!r}; it must be a positive time step in s")
+    elif check_time_step and dt > limit:
+        raise ValueError(f"dt: {dt:.4g} s is above the estimated RK4 stability limit {limit:.4g} s of this scene; "
+                         f"use dt <= {limit:.4g} s or leave dt unset (default {limit / DEFAULT_SAFETY:.4g} s)")
+    if duration is not None:
+        if not (math.isfinite(duration) and duration > 0):
+            raise ValueError(f"duration: got {duration!r}; it must be positive (s)")
+        steps = int(math.ceil(duration / dt - 1e-9))
+    run = make_rollout(scene, steps=steps, dt=dt, observe=observe, dtype=dtype, checkpoint=checkpoint)
+    observables = jax.jit(run)(scene.particle_material())
+    result = SimulationResult(observables, float(dt), run.steps, scene)
+    step, code, index = (int(x) for x in np.asarray(observables.error))
+    if code:
+        if code == 2:
+            where = f"bond {index} (particles {scene.bonds[0][index]}-{scene.bonds[1][index]})"
+        else:
+            where = f"particle {index}"
+        raise SimulationError(
+            f"simulation stopped at step {step} (t = {step * dt:.6g} s): {ERROR_CODES[code]} at {where}; "
+            f"reduce dt (now {dt:.4g} s) or the impact energy", step=step, code=code, index=index, result=result)
+    return result

@@ -1,0 +1,211 @@
+"""Scenes: a crystal, its per-particle materials, the contact law, rigid flats, loads and initial
+velocities. A Scene is static structure plus host (numpy) arrays; :mod:`gcjax._rollout` compiles it.
+
+Flats are rigid planes normal to z (seed section 2): ``normal = +1`` is a flat below the crystal
+(pushing particles up, e.g. the fixed base), ``normal = -1`` a flat above it (e.g. the impactor).
+A sphere-flat contact uses F_wall(delta_w) = F_pair(2 delta_w) with the sphere's own material
+(PHYSICS.md section 1b). A flat with a footprint polygon touches only the spheres whose centres lie
+inside it (in x-y), fixed when the scene is built.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from ._contact import ContactLaw, check_law_validity, contact_parameters
+from ._lattice import Lattice, find_bonds
+from ._materials import Material, material, mix_materials
+
+__all__ = ["Flat", "Load", "Scene", "make_scene", "base_flat", "impactor", "hexagon", "wave_drive"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Flat:
+    """A rigid flat normal to z at height ``z`` (m); ``mass`` in kg (inf: fixed); ``velocity`` along z (m/s)."""
+
+    z: float
+    normal: int
+    mass: float = math.inf
+    velocity: float = 0.0
+    footprint: np.ndarray | None = None  # (K, 2) polygon in x-y, m; None: unbounded
+    name: str = "flat"
+
+    @property
+    def moving(self) -> bool:
+        return math.isfinite(self.mass)
+
+
+@dataclasses.dataclass(frozen=True)
+class Load:
+    """A constant force ``force`` (N, a 3-vector per particle) on ``particles`` from ``start`` for
+    ``duration`` seconds. It acts over whole time steps: those whose start time t_n lies in
+    [start, start + duration)."""
+
+    particles: np.ndarray
+    force: np.ndarray
+    duration: float
+    start: float = 0.0
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Scene:
+    lattice: Lattice
+    materials: tuple[Material, ...]  # candidate materials
+    layout: np.ndarray  # (N, M) weights over ``materials`` (rows sum to 1)
+    law: ContactLaw
+    bonds: tuple[np.ndarray, np.ndarray, np.ndarray]  # (i, j, d0)
+    flats: tuple[Flat, ...] = ()
+    loads: tuple[Load, ...] = ()
+    velocity: np.ndarray | None = None  # (N, 3) initial velocities, m/s
+    drive_axis: tuple[float, float, float] = (0.0, 0.0, -1.0)
+
+    @property
+    def n_particles(self) -> int:
+        return self.lattice.n_particles
+
+    def particle_material(self, layout=None) -> Material:
+        """Per-particle properties (arrays of shape (N,)) for ``layout`` (default: the scene's)."""
+        return mix_materials(list(self.materials), self.layout if layout is None else layout)
+
+    def replace(self, **changes) -> "Scene":
+        return dataclasses.replace(self, **changes)
+
+
+def _layout_weights(layout, n_particles, n_materials, lattice):
+    if layout is None:
+        layout = np.zeros(n_particles, dtype=int)
+    layout = np.asarray(layout)
+    if layout.ndim == 1 and np.issubdtype(layout.dtype, np.integer):
+        if layout.shape != (n_particles,):
+            raise ValueError(f"layout: got {layout.shape[0]} material indices for {n_particles} particles")
+        if layout.min() < 0 or layout.max() >= n_materials:
+            raise ValueError(f"layout: material index {layout.max() if layout.max() >= n_materials else layout.min()}"
+                             f" is outside 0..{n_materials - 1}")
+        return np.eye(n_materials)[layout]
+    layout = np.asarray(layout, dtype=float)
+    if layout.shape != (n_particles, n_materials):
+        raise ValueError(f"layout: weights must have shape ({n_particles}, {n_materials}), got {layout.shape}")
+    if np.any(layout < 0) or not np.allclose(layout.sum(axis=1), 1.0):
+        raise ValueError("layout: weights must be non-negative and each row must sum to 1")
+    return layout
+
+
+def make_scene(lattice: Lattice, materials="ss302", layout=None, *, law: ContactLaw = ContactLaw(),
+               flats=(), loads=(), velocity=None, bond_margin: float = 1e-3) -> Scene:
+    """Assemble and validate a scene (before anything is compiled).
+
+    ``materials`` is a name, a Material or a list of them; ``layout`` is None (all the first material),
+    an integer array of material indices (N,), or weights (N, M) over the materials for design.
+    """
+    if lattice.n_particles == 0:
+        raise ValueError("scene: the lattice has no particles; use layers >= 1")
+    if isinstance(materials, (str, Material)):
+        materials = [materials]
+    materials = tuple(material(m) for m in materials)
+    if not materials:
+        raise ValueError("materials: the list is empty; give at least one material")
+    weights = _layout_weights(layout, lattice.n_particles, len(materials), lattice)
+    for a, ma in enumerate(materials):
+        for mb in materials[a:]:
+            if law.kind == "plastic":
+                check_law_validity(contact_parameters(ma, mb, lattice.radius.min(), lattice.radius.min(),
+                                                      constants=law.constants),
+                                   what=f"contact {ma.name}-{mb.name}")
+    i, j, d0 = find_bonds(lattice.positions, lattice.radius, lattice.periodic, lattice.box, margin=bond_margin)
+    gap = np.linalg.norm(d0, axis=1) - (lattice.radius[i] + lattice.radius[j])
+    tol = 1e-9 * (lattice.radius[i] + lattice.radius[j])
+    if np.any(gap < -tol):
+        k = int(np.argmin(gap))
+        raise ValueError(f"scene: particles {i[k]} and {j[k]} overlap by {-gap[k]:.4g} m in the reference "
+                         "configuration; move them apart (gcjax starts from touching or separated spheres)")
+    lateral = {"chain": (), "hexagonal": (0,), "hcp": (0, 1)}[lattice.kind]
+    if all(lattice.periodic[a] for a in lateral):  # with free lateral edges the count varies at the edges
+        coordination = np.bincount(i, minlength=lattice.n_particles) + np.bincount(j, minlength=lattice.n_particles)
+        expected = lattice.expected_coordination()
+        if not np.array_equal(coordination, expected):
+            k = int(np.argmax(coordination != expected))
+            raise ValueError(f"scene: particle {k} has {coordination[k]} contacts, the lattice implies "
+                             f"{expected[k]}; check the periodic cell and the radii")
+    if velocity is not None:
+        velocity = np.broadcast_to(np.asarray(velocity, dtype=float), (lattice.n_particles, 3)).copy()
+        if not np.all(np.isfinite(velocity)):
+            raise ValueError("velocity: initial velocities must be finite (m/s)")
+    for flat in flats:
+        if flat.normal not in (1, -1):
+            raise ValueError(f"flat {flat.name!r}: normal must be +1 (below the crystal) or -1 (above)")
+        if not (flat.mass > 0) or not math.isfinite(flat.velocity):
+            raise ValueError(f"flat {flat.name!r}: mass must be > 0 (inf: fixed) and velocity finite")
+    for load in loads:
+        if not (math.isfinite(load.duration) and load.duration > 0):
+            raise ValueError(f"load: duration must be positive and finite, got {load.duration!r} s")
+        if np.any(np.asarray(load.particles) >= lattice.n_particles) or len(load.particles) == 0:
+            raise ValueError("load: particle indices must be non-empty and within the scene")
+    return Scene(lattice, materials, weights, law, (i, j, d0), tuple(flats), tuple(loads), velocity)
+
+
+def hexagon(side: float, center=(0.0, 0.0), rotation: float = 0.0) -> np.ndarray:
+    """Vertices (6, 2) of a regular hexagon with side ``side`` (m), e.g. the drop-tower tip (12.7 mm)."""
+    angles = rotation + np.arange(6) * np.pi / 3
+    return np.asarray(center, float) + side * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+
+
+def base_flat(lattice: Lattice, *, name: str = "base") -> Flat:
+    """A fixed rigid flat (infinite mass) touching the bottom of the lowest layer."""
+    bottom = float(np.min(lattice.positions[:, 2] - lattice.radius))
+    return Flat(z=bottom, normal=1, name=name)
+
+
+def impactor(lattice: Lattice, *, mass: float, speed: float, footprint=None, name: str = "impactor") -> Flat:
+    """A rigid flat of ``mass`` (kg) touching the top layer and moving down at ``speed`` (m/s)."""
+    if not (math.isfinite(mass) and mass > 0):
+        raise ValueError(f"impactor mass: got {mass!r}; it must be positive and finite (kg)")
+    if not (math.isfinite(speed) and speed >= 0):
+        raise ValueError(f"impactor speed: got {speed!r}; it must be >= 0 (m/s, towards the crystal)")
+    top = float(np.max(lattice.positions[:, 2] + lattice.radius))
+    return Flat(z=top, normal=-1, mass=mass, velocity=-speed,
+                footprint=None if footprint is None else np.asarray(footprint, float), name=name)
+
+
+def wave_drive(lattice: Lattice, force_per_contact: float, *, duration: float = 100e-6) -> Load:
+    """The seed's wave-speed drive (PHYSICS.md sections 0 item 7 and 6): a constant force along -z on
+    every top-layer particle for ``duration`` (s), sized so each layer-1/layer-2 contact carries
+    ``force_per_contact`` (the seed uses 2 F_p): force per particle = F n_c cos(theta)."""
+    top = np.flatnonzero(lattice.layer == 0)
+    per_particle = force_per_contact * lattice.contacts_to_next_layer * lattice.cos_theta
+    return Load(particles=top, force=np.array([0.0, 0.0, -per_particle]), duration=duration)
+
+
+def _inside(points, polygon):
+    """Even-odd point-in-polygon test for (P, 2) points."""
+    x, y = points[:, 0][:, None], points[:, 1][:, None]
+    x0, y0 = polygon[:, 0][None, :], polygon[:, 1][None, :]
+    x1, y1 = np.roll(polygon[:, 0], -1)[None, :], np.roll(polygon[:, 1], -1)[None, :]
+    crosses = (y0 > y) != (y1 > y)
+    at = x0 + (y - y0) * (x1 - x0) / np.where(y1 != y0, y1 - y0, 1.0)
+    return np.sum(crosses & (x < at), axis=1) % 2 == 1
+
+
+def flat_contacts(scene: Scene, *, margin: float = 1e-3):
+    """Static sphere-flat contacts: (particle, flat, gap0) for spheres within ``margin`` 2R of a flat
+    (and under its footprint)."""
+    lat = scene.lattice
+    particles, owners, gaps = [], [], []
+    for k, flat in enumerate(scene.flats):
+        gap = flat.normal * (lat.positions[:, 2] - flat.z) - lat.radius
+        near = gap <= margin * 2.0 * lat.radius
+        if flat.footprint is not None:
+            near &= _inside(lat.positions[:, :2], flat.footprint)
+        if np.any(gap[near] < -1e-9 * lat.radius[near]):
+            p = int(np.flatnonzero(near)[np.argmin(gap[near])])
+            raise ValueError(f"flat {flat.name!r}: particle {p} overlaps it by {-gap[p]:.4g} m; move the flat")
+        index = np.flatnonzero(near)
+        particles.append(index)
+        owners.append(np.full(len(index), k))
+        gaps.append(gap[index])
+    if not particles:
+        return np.zeros(0, np.int32), np.zeros(0, np.int32), np.zeros(0)
+    return (np.concatenate(particles).astype(np.int32), np.concatenate(owners).astype(np.int32),
+            np.concatenate(gaps))
