@@ -35,4 +35,37 @@ from ._materials import material as material
 from ._materials import mix_materials as mix_materials
 from ._materials import sphere_mass as sphere_mass
 
+
+from ._analysis import fit_power_law as fit_power_law
+from ._analysis import layer_arrival_times as layer_arrival_times
+from ._analysis import local_wave_speeds as local_wave_speeds
+from ._analysis import mean_wave_speed as mean_wave_speed
+from ._analysis import momentum_weighted_angle as momentum_weighted_angle
+from ._analysis import normalized_speed as normalized_speed
+from ._lattice import Lattice as Lattice
+from ._lattice import chain as chain
+from ._lattice import hcp as hcp
+from ._lattice import hexagonal as hexagonal
+from ._rollout import Frames as Frames
+from ._rollout import Observables as Observables
+from ._rollout import Observe as Observe
+from ._rollout import SimulationError as SimulationError
+from ._rollout import SimulationResult as SimulationResult
+from ._rollout import default_time_step as default_time_step
+from ._rollout import make_rollout as make_rollout
+from ._rollout import simulate as simulate
+from ._rollout import stability_limit as stability_limit
+from ._scene import Flat as Flat
+from ._scene import Load as Load
+from ._scene import Scene as Scene
+from ._scene import base_flat as base_flat
+from ._scene import hexagon as hexagon
+from ._scene import impactor as impactor
+from ._scene import make_scene as make_scene
+from ._scene import wave_drive as wave_drive
+from ._scenefile import load_scene_file as load_scene_file
+from ._scenefile import run_scene_file as run_scene_file
+from ._wavespeed import wave_lattice as wave_lattice
+from ._wavespeed import wave_speed as wave_speed
+
 __version__ = "0.1.0"

@@ -47,3 +47,50 @@ def plot_contact_curve(params, path, *, title: str = ""):
     ax.set_title(title or "Burgoyne-Daraio contact law")
     ax.legend(loc="upper left", fontsize=8)
     return _save(fig, path)
+
+
+def plot_crystal(lattice, values, path, *, title: str = "", label: str = "peak contact force (N)"):
+    """Crystal coloured by a per-particle value: side view (x-z); for 3D also the top layer from above."""
+    from matplotlib.collections import PatchCollection
+    from matplotlib.patches import Circle
+
+    values = np.asarray(values, float)
+    pos, radius = lattice.positions * 1e3, lattice.radius * 1e3
+    three_d = lattice.kind == "hcp"
+    fig, axes = plt.subplots(1, 2 if three_d else 1, figsize=(10 if three_d else 6, 5.5), squeeze=False)
+    vmax = max(float(np.nanmax(values)), 1e-30) if values.size else 1.0
+    order = np.argsort(values)  # the largest values drawn last (on top) in projections
+    views = [("x (mm)", "z (mm)", 0, 2, order)]
+    if three_d:
+        top = np.flatnonzero(lattice.layer == 0)
+        views.append(("x (mm)", "y (mm)", 0, 1, top[np.argsort(values[top])]))
+    for ax, (xl, yl, a, b, idx) in zip(axes[0], views):
+        patches = [Circle((pos[k, a], pos[k, b]), radius[k]) for k in idx]
+        collection = PatchCollection(patches, cmap="inferno", edgecolor="0.3", linewidth=0.3)
+        collection.set_array(values[idx])
+        collection.set_clim(0.0, vmax)
+        ax.add_collection(collection)
+        ax.set_xlim(pos[:, a].min() - 1.5 * radius.max(), pos[:, a].max() + 1.5 * radius.max())
+        ax.set_ylim(pos[:, b].min() - 1.5 * radius.max(), pos[:, b].max() + 1.5 * radius.max())
+        ax.set_aspect("equal")
+        ax.set_xlabel(xl)
+        ax.set_ylabel(yl)
+    axes[0][0].set_title(title or "peak contact force")
+    if three_d:
+        axes[0][1].set_title("top layer (impacted face)")
+    fig.colorbar(collection, ax=axes[0].tolist(), label=label, shrink=0.8)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
+def plot_flat_force(times, force, names, path, *, title: str = "force on the flats"):
+    """Force on each flat versus time (seed Fig. 2 style), kN against µs."""
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for k, name in enumerate(names):
+        ax.plot(np.asarray(times) * 1e6, np.asarray(force)[:, k] / 1e3, label=name)
+    ax.set_xlabel("time (µs)")
+    ax.set_ylabel("force (kN)")
+    ax.set_title(title)
+    ax.legend()
+    return _save(fig, path)

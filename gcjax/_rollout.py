@@ -126,6 +126,7 @@ class _Static:
     n_flats: int
     n_loads: int
     rate_dependent: bool
+    small_strain: bool
 
 
 def _neighbour_table(n, i, j):
@@ -170,6 +171,7 @@ def _prepare(scene: Scene, steps, dt, observe, dtype, checkpoint):
         flat_mass=f(np.array([fl.mass if fl.moving else 0.0 for fl in scene.flats])),
         flat_velocity=f(np.array([fl.velocity if fl.moving else 0.0 for fl in scene.flats])),
         velocity=f(np.zeros((lat.n_particles, 3)) if scene.velocity is None else scene.velocity),
+        displacement=f(np.zeros((lat.n_particles, 3)) if scene.displacement is None else scene.displacement),
         load_force=f(load_force),
         load_start=jnp.asarray([int(math.ceil(ld.start / dt - 1e-9)) for ld in loads], dtype=jnp.int32),
         load_stop=jnp.asarray([int(math.ceil((ld.start + ld.duration) / dt - 1e-9)) for ld in loads],
@@ -186,7 +188,7 @@ def _prepare(scene: Scene, steps, dt, observe, dtype, checkpoint):
     else:
         block = steps
     static = _Static(scene.law, observe, steps, block, checkpoint == "sqrt", lat.n_particles, len(i),
-                     len(wall_particle), n_flats, len(loads), scene.law.rate_dependent)
+                     len(wall_particle), n_flats, len(loads), scene.law.rate_dependent, scene.small_strain)
     return static, arrays
 
 
@@ -204,20 +206,24 @@ def _parameters(static: _Static, arrays, mat: Material):
     return bond, wall, mass
 
 
-def _kinematics(arrays, state: _State, need_rate: bool):
+def _kinematics(static: _Static, arrays, state: _State):
     """Bond overlaps (B,), unit normals i -> j (B, 3), approach speeds; sphere-flat overlaps (W,)."""
     u, v = state.displacement, state.velocity
     i, j, d0 = arrays["bond_i"], arrays["bond_j"], arrays["d0"]
     du = u[j] - u[i]
-    d = d0 + du
-    dist = jnp.sqrt(jnp.sum(d * d, axis=-1))
-    stretch = (2.0 * jnp.sum(d0 * du, axis=-1) + jnp.sum(du * du, axis=-1)) / (arrays["d0_norm"] + dist)
-    delta = -arrays["gap0"] - stretch
-    normal = d / dist[:, None]
+    if static.small_strain:
+        normal = d0 / arrays["d0_norm"][:, None]
+        delta = -arrays["gap0"] - jnp.sum(normal * du, axis=-1)
+    else:
+        d = d0 + du
+        dist = jnp.sqrt(jnp.sum(d * d, axis=-1))
+        stretch = (2.0 * jnp.sum(d0 * du, axis=-1) + jnp.sum(du * du, axis=-1)) / (arrays["d0_norm"] + dist)
+        delta = -arrays["gap0"] - stretch
+        normal = d / dist[:, None]
     p, k, s = arrays["wall_particle"], arrays["wall_flat"], arrays["wall_normal"]
     wall_delta = -arrays["wall_gap"] - s * (u[p, 2] - state.flat_displacement[k])
     rate = wall_rate = None
-    if need_rate:
+    if static.rate_dependent:
         rate = -jnp.sum((v[j] - v[i]) * normal, axis=-1)
         wall_rate = -s * (v[p, 2] - state.flat_velocity[k])
     return delta, normal, rate, wall_delta, wall_rate
@@ -283,7 +289,7 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
     history0 = (zeros_b, zeros_b, zeros_w, zeros_w)
     limit_b = MAX_OVERLAP_RATIO * bond_params.effective_radius
     limit_w = MAX_OVERLAP_RATIO * wall_params.effective_radius
-    state0 = _State(jnp.zeros((n_part, 3), dtype), arrays["velocity"], jnp.zeros(static.n_flats, dtype),
+    state0 = _State(arrays["displacement"], arrays["velocity"], jnp.zeros(static.n_flats, dtype),
                     arrays["flat_velocity"])
     recorders0 = dict(
         peak_speed=jnp.full(n_part, -jnp.inf, dtype) if (obs.peak_speed or thresholds is not None) else None,
@@ -296,7 +302,7 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
 
     def step(carry, n):
         state, history, rec, error = carry
-        kin = _kinematics(arrays, state, static.rate_dependent)
+        kin = _kinematics(static, arrays, state)
         if law.has_history:
             bond_hist = update_history(kin[0], history[0], history[1], bond_params, law, approach_speed=kin[2])
             wall_rate = None if kin[4] is None else 2.0 * kin[4]
@@ -329,7 +335,7 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
 
         def derivative(s):
             return _forces(static, arrays, params, s, history, n,
-                           _kinematics(arrays, s, static.rate_dependent))[0]
+                           _kinematics(static, arrays, s))[0]
 
         new_state, _ = rk4_step(derivative, state, dt, k1=k1)
         if static.n_loads:
@@ -344,8 +350,8 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
         bad_state = ~jnp.all(finite) | ~flats_finite
         bad_overlap = jnp.any(over_b) | jnp.any(over_w)
         wall_index = arrays["wall_particle"][jnp.argmax(over_w)] if static.n_walls else 0
-        index = jnp.where(bad_state, jnp.argmax(~finite),
-                          jnp.where(jnp.any(over_b), jnp.argmax(over_b), wall_index))
+        bond_index = jnp.argmax(over_b) if static.n_bonds else 0
+        index = jnp.where(bad_state, jnp.argmax(~finite), jnp.where(jnp.any(over_b), bond_index, wall_index))
         fresh = (error[1] == 0) & (bad_state | bad_overlap)
         code = jnp.where(bad_state, 1, jnp.where(jnp.any(over_b), 2, 3))
         error = jnp.where(fresh, jnp.stack([n + 1, code, index]).astype(jnp.int32), error)
@@ -358,7 +364,7 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
         frame = None
         if obs.frames_every:
             state, history = carry[0], carry[1]
-            kin = _kinematics(arrays, state, static.rate_dependent)
+            kin = _kinematics(static, arrays, state)
             _, (bond_force, *_rest) = _forces(static, arrays, params, state, history, first + static.block, kin)
             summed = jnp.sum(jnp.concatenate([bond_force, jnp.zeros(1, dtype)])[arrays["table"]], axis=1)
             frame = Frames(first + static.block, state.displacement, state.velocity, summed)
@@ -453,6 +459,8 @@ def stability_limit(scene: Scene, *, force_scale: float | None = None) -> float:
     wall_particle, _, _ = flat_contacts(scene)
     owners = np.concatenate([i, wall_particle])
     partners = np.concatenate([j, wall_particle])
+    if owners.size == 0:
+        return math.inf  # no contact can ever act: any dt is stable
     mat_a = _gather_material(mat, jnp.asarray(owners))
     mat_b = _gather_material(mat, jnp.asarray(partners))
     params = contact_parameters(mat_a, mat_b, radius[owners], radius[partners], constants=scene.law.constants)
@@ -487,6 +495,8 @@ def simulate(scene: Scene, *, duration: float | None = None, steps: int | None =
     if (duration is None) == (steps is None):
         raise ValueError("simulate: give exactly one of duration (s) or steps")
     limit = stability_limit(scene)
+    if dt is None and not math.isfinite(limit):
+        raise ValueError("dt: this scene has no contacts, so no default time step exists; give dt (s)")
     if dt is None:
         dt = limit / DEFAULT_SAFETY
     elif not (math.isfinite(dt) and dt > 0):

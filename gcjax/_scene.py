@@ -60,7 +60,9 @@ class Scene:
     flats: tuple[Flat, ...] = ()
     loads: tuple[Load, ...] = ()
     velocity: np.ndarray | None = None  # (N, 3) initial velocities, m/s
+    displacement: np.ndarray | None = None  # (N, 3) initial displacements from the lattice sites, m
     drive_axis: tuple[float, float, float] = (0.0, 0.0, -1.0)
+    small_strain: bool = False  # linearised kinematics: delta = -gap0 - n0 . du, fixed normals n0
 
     @property
     def n_particles(self) -> int:
@@ -94,11 +96,16 @@ def _layout_weights(layout, n_particles, n_materials, lattice):
 
 
 def make_scene(lattice: Lattice, materials="ss302", layout=None, *, law: ContactLaw = ContactLaw(),
-               flats=(), loads=(), velocity=None, bond_margin: float = 1e-3) -> Scene:
+               flats=(), loads=(), velocity=None, displacement=None, small_strain: bool = False,
+               bond_margin: float = 1e-3) -> Scene:
     """Assemble and validate a scene (before anything is compiled).
 
     ``materials`` is a name, a Material or a list of them; ``layout`` is None (all the first material),
     an integer array of material indices (N,), or weights (N, M) over the materials for design.
+    ``velocity`` and ``displacement`` (N, 3) give the initial state (e.g. a striker, a precompression);
+    the bond list is built from the lattice sites. ``small_strain=True`` linearises the contact
+    kinematics (overlap from the displacement projected on the reference normal, fixed normals): exact
+    for a 1D chain, an O(delta/d) approximation in 2D/3D (see the README), and cheaper.
     """
     if lattice.n_particles == 0:
         raise ValueError("scene: the lattice has no particles; use layers >= 1")
@@ -129,10 +136,16 @@ def make_scene(lattice: Lattice, materials="ss302", layout=None, *, law: Contact
             k = int(np.argmax(coordination != expected))
             raise ValueError(f"scene: particle {k} has {coordination[k]} contacts, the lattice implies "
                              f"{expected[k]}; check the periodic cell and the radii")
-    if velocity is not None:
-        velocity = np.broadcast_to(np.asarray(velocity, dtype=float), (lattice.n_particles, 3)).copy()
-        if not np.all(np.isfinite(velocity)):
-            raise ValueError("velocity: initial velocities must be finite (m/s)")
+    initial = {}
+    for name, value in (("velocity", velocity), ("displacement", displacement)):
+        if value is not None:
+            value = np.asarray(value, dtype=float)
+            if value.shape not in ((3,), (lattice.n_particles, 3)):
+                raise ValueError(f"{name}: expected shape ({lattice.n_particles}, 3) or (3,), got {value.shape}")
+            value = np.broadcast_to(value, (lattice.n_particles, 3)).copy()
+            if not np.all(np.isfinite(value)):
+                raise ValueError(f"{name}: initial values must be finite (SI units)")
+        initial[name] = value
     for flat in flats:
         if flat.normal not in (1, -1):
             raise ValueError(f"flat {flat.name!r}: normal must be +1 (below the crystal) or -1 (above)")
@@ -143,7 +156,8 @@ def make_scene(lattice: Lattice, materials="ss302", layout=None, *, law: Contact
             raise ValueError(f"load: duration must be positive and finite, got {load.duration!r} s")
         if np.any(np.asarray(load.particles) >= lattice.n_particles) or len(load.particles) == 0:
             raise ValueError("load: particle indices must be non-empty and within the scene")
-    return Scene(lattice, materials, weights, law, (i, j, d0), tuple(flats), tuple(loads), velocity)
+    return Scene(lattice, materials, weights, law, (i, j, d0), tuple(flats), tuple(loads), **initial,
+                 small_strain=small_strain)
 
 
 def hexagon(side: float, center=(0.0, 0.0), rotation: float = 0.0) -> np.ndarray:

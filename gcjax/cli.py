@@ -88,6 +88,58 @@ def _cmd_collide(args):
     _emit(out, args.json, f"collision {args.material} - {other} at {args.velocity} m/s ({args.law} law; s, N, m)")
 
 
+def _cmd_wavespeed(args):
+    from ._contact import ContactLaw
+    from ._materials import custom_material, material
+    from ._wavespeed import wave_speed
+
+    if args.material:
+        if any(x is not None for x in (args.density, args.youngs_modulus, args.yield_stress)):
+            raise _UsageError("gcjax wavespeed: give either --material or --density/--youngs-modulus/--yield-stress")
+        mat = material(args.material)
+    else:
+        missing = [flag for flag, x in (("--density", args.density), ("--youngs-modulus", args.youngs_modulus),
+                                        ("--yield-stress", args.yield_stress)) if x is None]
+        if missing:
+            raise _UsageError(f"gcjax wavespeed: give --material or all of --density, --youngs-modulus, "
+                              f"--yield-stress (missing {', '.join(missing)})")
+        mat = custom_material(youngs_modulus=args.youngs_modulus, poisson_ratio=args.poisson, density=args.density,
+                              yield_stress=args.yield_stress, name="model")
+    result = wave_speed(args.dim, mat, law=ContactLaw(kind=args.law), layers=args.layers, width=args.width)
+    keys = ("speed", "local_speeds", "arrival_times", "normalized_speed", "stiffness", "steps", "dt")
+    out = {key: result[key] for key in keys}
+    if args.json:
+        _emit(out, True, "")
+        return
+    print(f"wave speed, {args.dim}D, {mat.name}, {args.law} law, {args.layers} layers (SI units)")
+    print(f"  mean speed (layers 5-25)  {result['speed']:.2f} m/s")
+    print(f"  normalised (seed Eq. 5)   {result['normalized_speed']:.4f}")
+    print(f"  linear stiffness K        {result['stiffness']:.4g} N/m")
+    print(f"  steps x dt                {result['steps']} x {result['dt']:.3g} s")
+
+
+def _cmd_run(args):
+    from pathlib import Path
+
+    from ._scenefile import run_scene_file
+
+    out = args.out or str(Path("results") / Path(args.scene).stem)
+    summary = run_scene_file(args.scene, out)
+    print(f"{args.scene}: {summary['scene']['particles']} particles, {summary['steps']} steps of "
+          f"{summary['dt']:.3g} s ({summary['wall_time']:.1f} s wall)")
+    if "peak_contact_force" in summary:
+        print(f"  peak contact force        {summary['peak_contact_force']:.1f} N")
+    for name, flat in summary.get("flats", {}).items():
+        print(f"  {name:<12s} peak force {flat['peak_force']:.1f} N, contact {flat['contact_duration'] * 1e6:.1f} µs")
+    if "energy" in summary:
+        e = summary["energy"]
+        print(f"  energy: kinetic {e['kinetic']:.4g} J, elastic {e['elastic']:.4g} J, dissipated "
+              f"{e['dissipated']:.4g} J, work {e['work_of_loads']:.4g} J (balance error {e['balance_error']:.1e})")
+    if "wave_speed" in summary:
+        print(f"  wave speed (layers 5-25)  {summary['wave_speed']:.1f} m/s")
+    print(f"  written to {out}/ (summary.json, observables.npz, peak_force.png)")
+
+
 def _parser():
     parser = _Parser(prog="gcjax", description="Impacts on elastic-plastic granular crystals (SI units).")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -112,6 +164,24 @@ def _parser():
     p.add_argument("--radius2", type=_positive_float("--radius2"), default=None)
     p.add_argument("--json", action="store_true")
     p.set_defaults(run=_cmd_collide)
+
+    p = sub.add_parser("wavespeed", help="the seed's wave-speed measurement (sections 2, 4.2)")
+    p.add_argument("--dim", type=int, choices=(1, 2, 3), required=True)
+    p.add_argument("--material", help="a Table-1 material, or give --density, --youngs-modulus, --yield-stress")
+    p.add_argument("--density", type=_positive_float("--density"), help="kg/m^3")
+    p.add_argument("--youngs-modulus", type=_positive_float("--youngs-modulus"), help="Pa")
+    p.add_argument("--yield-stress", type=_positive_float("--yield-stress"), help="Pa")
+    p.add_argument("--poisson", type=float, default=0.3)
+    p.add_argument("--law", choices=("plastic", "hertz"), default="plastic")
+    p.add_argument("--layers", type=int, default=50)
+    p.add_argument("--width", type=int, default=None, help="2D: spheres per row (5); 3D: cell nx (3)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(run=_cmd_wavespeed)
+
+    p = sub.add_parser("run", help="run a scene file (TOML; format in the README)")
+    p.add_argument("scene")
+    p.add_argument("--out", help="output folder (default results/<scene name>)")
+    p.set_defaults(run=_cmd_run)
     return parser
 
 

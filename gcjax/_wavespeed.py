@@ -1,0 +1,69 @@
+"""The seed's wave-speed measurement (sections 2 and 4.2; PHYSICS.md section 6) as one call."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ._analysis import layer_arrival_times, local_wave_speeds, mean_wave_speed, normalized_speed
+from ._contact import ContactLaw, contact_parameters
+from ._lattice import Lattice, chain, hcp, hexagonal
+from ._materials import Material, material
+from ._rollout import Observe, simulate
+from ._scene import make_scene, wave_drive
+
+__all__ = ["wave_lattice", "wave_speed", "ARRIVAL_FRACTION", "DRIVE_DURATION"]
+
+ARRIVAL_FRACTION = 0.005  # arrival: 0.5 % of the particle's peak speed (seed section 2)
+DRIVE_DURATION = 100e-6  # s, seed section 2
+
+
+def wave_lattice(dim: int, layers: int = 50, *, width: int | None = None, radius: float = 3.175e-3) -> Lattice:
+    """The seed's crystals: a chain (1D); hexagonal rows of ``width`` (default 5) spheres (2D); HCP
+    layers in a periodic 3 x 4 cell of 24 spheres, or ``width`` x ``width + width % 2`` (3D)."""
+    if dim == 1:
+        return chain(layers, radius=radius)
+    if dim == 2:
+        return hexagonal(layers, width or 5, radius=radius)
+    if dim == 3:
+        nx = width or 3
+        return hcp(layers, nx, max(4, nx + nx % 2), radius=radius)
+    raise ValueError(f"dim: got {dim!r}; use 1, 2 or 3")
+
+
+def wave_speed(dim: int, mat: Material | str, *, law: ContactLaw = ContactLaw(), layers: int = 50,
+               width: int | None = None, force_per_contact: float | None = None,
+               drive_duration: float = DRIVE_DURATION, duration: float | None = None, dt: float | None = None,
+               radius: float = 3.175e-3, small_strain: bool = False) -> dict:
+    """Wave speed of the seed's protocol: every top-layer particle is pushed for ``drive_duration`` so
+    that each layer-1/layer-2 contact carries ``force_per_contact`` (default 2 F_p); returns the
+    per-layer arrival times, local speeds, their mean over layers 5-25 and seed Eq. (5)'s normalised
+    speed. The run lasts ``duration`` (default: the drive plus twice the travel time to layer 27 at
+    the slower of the linear-regime and Hertz (Nesterenko) speed estimates)."""
+    mat = material(mat)
+    if int(layers) < 7:
+        raise ValueError(f"layers: got {layers}; a wave speed needs at least 7 layers (the seed uses 50)")
+    lattice = wave_lattice(dim, layers, width=width, radius=radius)
+    params = contact_parameters(mat, mat, radius, radius, constants=law.constants)
+    stiffness = float(params.stiffness)
+    force = 2.0 * float(params.force_p) if force_per_contact is None else float(force_per_contact)
+    scene = make_scene(lattice, mat, law=law, loads=[wave_drive(lattice, force, duration=drive_duration)],
+                       small_strain=small_strain)
+    density = float(mat.density)
+    if duration is None:
+        linear = lattice.geometry_factor * math.sqrt(stiffness / (radius * density))
+        e, nu = float(mat.youngs_modulus), float(mat.poisson_ratio)
+        nesterenko = 0.6802 * (2 * e / (2 * radius * density ** 1.5 * (1 - nu ** 2))) ** (1 / 3) * force ** (1 / 6)
+        estimate = min(linear, lattice.geometry_factor * nesterenko)
+        duration = drive_duration + 2.0 * min(layers, 27) * lattice.layer_spacing / estimate
+    result = simulate(scene, duration=duration, dt=dt, observe=Observe(arrival_fraction=ARRIVAL_FRACTION,
+                                                                        peak_force=False))
+    times = layer_arrival_times(np.asarray(result.observables.arrival_time), lattice.layer)
+    local = local_wave_speeds(times, lattice.layer_spacing)
+    speed = mean_wave_speed(local)
+    return dict(speed=speed, local_speeds=local, arrival_times=times,
+                normalized_speed=float(normalized_speed(speed, stiffness=stiffness, radius=radius, density=density,
+                                                        geometry_factor=lattice.geometry_factor)),
+                stiffness=stiffness, steps=result.steps, dt=result.dt, geometry_factor=lattice.geometry_factor,
+                force_per_contact=force, duration=duration)

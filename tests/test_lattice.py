@@ -1,0 +1,82 @@
+"""Crystal builders, jax-md bond lists with image shifts, and scene validation."""
+
+import math
+
+import numpy as np
+import pytest
+
+import gcjax
+from gcjax import ContactLaw, chain, hcp, hexagonal, make_scene
+
+R = 3.175e-3
+
+
+@pytest.mark.parametrize("lattice,contacts", [
+    (chain(6), 5), (hexagonal(4, 5), 50), (hcp(4, 3, 4), 252), (hexagonal(3, 5, periodic=False), 0)])
+def test_bond_counts_and_lengths(lattice, contacts):
+    scene = make_scene(lattice, "ss302")
+    i, j, d0 = scene.bonds
+    np.testing.assert_allclose(np.linalg.norm(d0, axis=1), 2 * R, rtol=1e-12)
+    if contacts:
+        assert len(i) == contacts
+    coordination = np.bincount(i, minlength=lattice.n_particles) + np.bincount(j, minlength=lattice.n_particles)
+    assert coordination.max() <= lattice.expected_coordination().max()
+
+
+def test_periodic_image_shift_in_bond_vectors():
+    lattice = hexagonal(2, 4)
+    i, j, d0 = make_scene(lattice, "ss302").bonds
+    # the in-row bond across the periodic boundary points by +2R along x (through the image), not -6R
+    across = [(a, b) for a, b in zip(i, j) if {a, b} == {0, 3}]
+    assert len(across) == 1
+    k = [n for n, (a, b) in enumerate(zip(i, j)) if {a, b} == {0, 3}][0]
+    assert abs(abs(d0[k, 0]) - 2 * R) < 1e-12 and abs(d0[k, 2]) < 1e-15
+
+
+def test_geometry_factors():
+    assert hexagonal(3, 5).geometry_factor == pytest.approx(3 / (2 * math.sqrt(2)), rel=1e-14)
+    assert hcp(3, 3, 4).geometry_factor == pytest.approx(2 / math.sqrt(3), rel=1e-14)
+    assert hcp(3, 3, 4).layer_spacing == pytest.approx(2 * R * math.sqrt(2 / 3), rel=1e-14)
+
+
+def test_material_layout_by_index_and_weights():
+    lattice = chain(4)
+    scene = make_scene(lattice, ["ss440c", "al2017"], [0, 1, 0, 1])
+    mat = scene.particle_material()
+    np.testing.assert_allclose(mat.density, [7650, 2700, 7650, 2700])
+    soft = make_scene(lattice, ["ss440c", "al2017"], np.full((4, 2), 0.5)).particle_material()
+    np.testing.assert_allclose(soft.density, 0.5 * (7650 + 2700))
+
+
+@pytest.mark.parametrize("build,match", [
+    (lambda: make_scene(chain(3), "vibranium"), "unknown material"),
+    (lambda: chain(0), "layers"),
+    (lambda: hexagonal(3, 2), "width"),
+    (lambda: hcp(3, 3, 5), "even"),
+    (lambda: make_scene(chain(3), "ss302", [0, 1, 0]), "layout"),
+    (lambda: make_scene(chain(3), "ss302", displacement=np.zeros((2, 3))), "displacement"),
+])
+def test_bad_scenes_clear_errors(build, match):
+    with pytest.raises(ValueError, match=match):
+        build()
+
+
+def test_overlapping_particles_rejected():
+    lattice = chain(3)
+    squeezed = gcjax.Lattice(lattice.kind, lattice.positions * 0.99, lattice.radius, lattice.layer, lattice.periodic,
+                             lattice.box, lattice.layer_spacing, 1, 1.0, 0)
+    with pytest.raises(ValueError, match="particles 0 and 1 overlap"):
+        make_scene(squeezed, "ss302")
+
+
+def test_impactor_footprint_selects_particles():
+    lattice = hcp(1, 10, 10, periodic=False)
+    center = lattice.positions[:, :2].mean(axis=0)
+    flat = gcjax.impactor(lattice, mass=1.0, speed=1.0, footprint=gcjax.hexagon(12.7e-3, center))
+    scene = make_scene(lattice, "ss302", flats=[flat], law=ContactLaw())
+    from gcjax._scene import flat_contacts
+    particles, _, gaps = flat_contacts(scene)
+    inside = np.linalg.norm(lattice.positions[particles, :2] - center, axis=1)
+    assert 0 < len(particles) < lattice.n_particles
+    assert inside.max() <= 12.7e-3 + 1e-12  # within the hexagon's circumradius
+    np.testing.assert_allclose(gaps, 0.0, atol=1e-15)

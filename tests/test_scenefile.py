@@ -1,0 +1,99 @@
+"""Scene files and the run / wavespeed commands."""
+
+import json
+
+import numpy as np
+import pytest
+
+import gcjax
+from gcjax.cli import main
+
+
+def write(tmp_path, text, name="scene.toml"):
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+SMALL = """
+[lattice]
+kind = "hcp"
+layers = 2
+nx = 6
+ny = 6
+periodic = false
+[materials]
+names = ["brass260", "ss302"]
+layers = [0, 1]
+[[flats]]
+kind = "base"
+[[flats]]
+kind = "impactor"
+mass = 0.2
+speed = 1.0
+hexagon_side = 8e-3
+[run]
+duration = 6e-5
+[observe]
+energy = true
+"""
+
+
+def test_scene_file_builds_what_it_says(tmp_path):
+    scene, options, observe = gcjax.load_scene_file(write(tmp_path, SMALL))
+    assert scene.lattice.kind == "hcp" and scene.n_particles == 72
+    assert [f.name for f in scene.flats] == ["base", "impactor"]
+    assert scene.flats[1].velocity == -1.0 and scene.flats[1].mass == 0.2
+    np.testing.assert_array_equal(scene.layout.argmax(axis=1), scene.lattice.layer % 2)
+    assert options["duration"] == 6e-5 and observe.energy
+
+
+@pytest.mark.parametrize("text,match", [
+    ("[lattice]\nkind='cubic'\n[run]\nduration=1e-5", "kind"),
+    ("[lattice]\nlayres=3\n[run]\nduration=1e-5", "unknown key 'layres'"),
+    ("[materials]\nnames=['steel']\n[run]\nduration=1e-5", "unknown material"),
+    ("[lattice]\nkind='chain'\n", "duration"),
+    ("[[flats]]\nkind='impactor'\n[run]\nduration=1e-5", "mass"),
+    ("[bogus]\n", "unknown section"),
+])
+def test_scene_file_errors_name_the_field(tmp_path, text, match):
+    with pytest.raises(ValueError, match=match):
+        gcjax.load_scene_file(write(tmp_path, text))
+
+
+def test_run_command_writes_outputs(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["run", str(write(tmp_path, SMALL)), "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["scene"]["particles"] == 72
+    assert summary["flats"]["impactor"]["peak_force"] > 0
+    assert summary["energy"]["balance_error"] < 1e-6
+    data = np.load(out / "observables.npz")
+    assert data["flat_force"].shape == (summary["steps"], 2)
+    assert (out / "peak_force.png").stat().st_size > 10_000
+    assert "peak force" in capsys.readouterr().out
+
+
+def test_examples_parse():
+    for name in ("drop_tower", "wave_2d"):
+        scene, options, _ = gcjax.load_scene_file(f"examples/{name}.toml")
+        assert scene.n_particles > 0 and options["duration"] > 0
+
+
+def test_wavespeed_command_json(capsys):
+    assert main(["wavespeed", "--dim", "1", "--material", "ss302", "--layers", "12", "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert sorted(data) == sorted(["speed", "local_speeds", "arrival_times", "normalized_speed", "stiffness",
+                                   "steps", "dt"])
+    assert len(data["arrival_times"]) == 12 and len(data["local_speeds"]) == 11
+    assert 0.85 < data["normalized_speed"] < 0.97  # PHYSICS.md section 6 expects 0.86-0.96
+    assert data["speed"] == pytest.approx(np.mean(data["local_speeds"][4:11]))
+
+
+def test_wavespeed_custom_material_and_errors(capsys):
+    assert main(["wavespeed", "--dim", "1", "--density", "5000", "--youngs-modulus", "100e9", "--yield-stress",
+                 "500e6", "--layers", "10", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["stiffness"] == pytest.approx(1.3711e7, rel=1e-4)
+    assert main(["wavespeed", "--dim", "1", "--density", "5000"]) == 2
+    assert "--youngs-modulus" in capsys.readouterr().err
+    assert main(["wavespeed", "--dim", "4", "--material", "ss302"]) == 2
