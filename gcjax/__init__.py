@@ -38,6 +38,7 @@ from ._materials import sphere_mass as sphere_mass
 
 from ._analysis import fit_power_law as fit_power_law
 from ._analysis import layer_arrival_times as layer_arrival_times
+from ._analysis import series_arrival_times as series_arrival_times
 from ._analysis import local_wave_speeds as local_wave_speeds
 from ._analysis import mean_wave_speed as mean_wave_speed
 from ._analysis import momentum_weighted_angle as momentum_weighted_angle
@@ -66,6 +67,8 @@ from ._scene import wave_drive as wave_drive
 from ._scenefile import load_scene_file as load_scene_file
 from ._scenefile import run_scene_file as run_scene_file
 from ._wavespeed import wave_lattice as wave_lattice
+from ._wavespeed import analyse_wave as analyse_wave
+from ._wavespeed import wave_scene as wave_scene
 from ._wavespeed import wave_speed as wave_speed
 
 __version__ = "0.1.0"

@@ -12,8 +12,27 @@ import math
 
 import numpy as np
 
-__all__ = ["layer_arrival_times", "local_wave_speeds", "mean_wave_speed", "normalized_speed", "fit_power_law",
+__all__ = ["series_arrival_times", "layer_arrival_times", "local_wave_speeds", "mean_wave_speed", "normalized_speed", "fit_power_law",
            "momentum_weighted_angle"]
+
+
+def series_arrival_times(speed, dt: float, fraction: float = 0.005) -> np.ndarray:
+    """First time each column of ``speed`` (T, K), sampled at t_n = n dt, reaches ``fraction`` of the
+    column's maximum, linearly interpolated between samples (s); NaN for a column that never moves."""
+    speed = np.asarray(speed, float)
+    peak = speed.max(axis=0)
+    threshold = fraction * peak
+    above = speed >= threshold[None, :]
+    first = np.argmax(above, axis=0)
+    out = np.full(speed.shape[1], np.nan)
+    for k in np.flatnonzero((peak > 0) & above.any(axis=0)):
+        n = first[k]
+        if n == 0:
+            out[k] = 0.0
+            continue
+        s0, s1 = speed[n - 1, k], speed[n, k]
+        out[k] = (n - 1 + (threshold[k] - s0) / (s1 - s0)) * dt
+    return out
 
 
 def layer_arrival_times(arrival_time, layer) -> np.ndarray:

@@ -274,17 +274,21 @@ def unloading_curve(delta_max, force_max, params: ContactParameters, *, energy_g
 
 
 def contact_force(delta, delta_max, force_max, params: ContactParameters, law: ContactLaw = ContactLaw(), *,
-                  approach_speed=None):
+                  approach_speed=None, curve=None):
     """Contact force F(delta; delta_max, F_max), N: the loading curve for delta >= delta_max, else the
     unloading curve of (delta_max, F_max); 0 for delta <= max(delta_r, 0).
 
-    ``approach_speed`` (m/s, d delta/dt) is needed only with ``law.rate_dependent``.
+    ``approach_speed`` (m/s, d delta/dt) is needed only with ``law.rate_dependent``. ``curve`` may pass
+    the precomputed ``unloading_curve(delta_max, force_max, params)`` (it depends on the history only, so
+    a time stepper computes it once per step rather than once per stage).
     """
     if law.kind == "hertz":
         return hertz_force(delta, params)
     load_params = _dynamic(params, approach_speed, law.constants) if law.rate_dependent else params
     load = loading_force(delta, load_params, smoothing=law.smoothing)
-    k_un, delta_r = unloading_curve(delta_max, force_max, params, energy_guard=law.energy_guard)
+    if curve is None:
+        curve = unloading_curve(delta_max, force_max, params, energy_guard=law.energy_guard)
+    k_un, delta_r = curve
     unload = k_un * _pow15(delta - delta_r)
     at = jnp.maximum(delta_max, params.delta_y)
     force = _switch(delta, jnp.where(delta_max > 0, delta_max, at), unload, load, law.smoothing) \

@@ -18,7 +18,11 @@ from particle i to j *including the periodic image shift*, so the rollout never 
 from __future__ import annotations
 
 import dataclasses
+import importlib
+import importlib.util
 import math
+import sys
+import types
 import warnings
 
 import numpy as np
@@ -116,12 +120,40 @@ def hcp(layers: int, nx: int, ny: int, *, radius: float = 3.175e-3, periodic: bo
                    math.sqrt(2.0 / 3.0), 6)
 
 
+def _jax_md_geometry():
+    """jax-md's ``space`` and ``partition`` modules, loaded without running ``jax_md/__init__.py``.
+
+    The package's ``__init__`` imports all of jax-md (flax, e3nn-jax, rigid bodies: about 7 s here)
+    while gcjax needs only periodic geometry and neighbour search; a transient package stub lets Python
+    find the two submodules (and their own imports: util, dataclasses). The stub is removed at once, so
+    a later ``import jax_md`` runs the real ``__init__`` and reuses the loaded submodules.
+    """
+    if "jax_md" in sys.modules:
+        from jax_md import partition, space
+
+        return space, partition
+    spec = importlib.util.find_spec("jax_md")
+    if spec is None or spec.submodule_search_locations is None:
+        raise ImportError("jax-md is not installed; install gcjax with its dependencies (pip install -e .)")
+    stub = types.ModuleType("jax_md")
+    stub.__path__ = list(spec.submodule_search_locations)
+    stub.__spec__ = spec
+    sys.modules["jax_md"] = stub
+    try:
+        space = importlib.import_module("jax_md.space")
+        partition = importlib.import_module("jax_md.partition")
+    finally:
+        del sys.modules["jax_md"]
+    return space, partition
+
+
 def find_bonds(positions, radius, periodic, box, *, margin: float = 1e-3):
     """Contact candidates with jax-md neighbour search: pairs (i < j) whose reference gap
     |d0| - (R_i + R_j) is at most ``margin`` (R_i + R_j). Returns (i, j, d0) with d0 = X_j - X_i
     under the minimum-image convention of the periodic axes (image shift included)."""
     import jax.numpy as jnp
-    from jax_md import partition, space  # jax-md is imported only here: it is slow to import
+
+    space, partition = _jax_md_geometry()
 
     positions = np.asarray(positions, dtype=np.float64)
     radius = np.asarray(radius, dtype=np.float64)

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._contact import (ContactLaw, ContactParameters, contact_force, contact_parameters, dissipated_energy,
-                       stored_energy, update_history)
+                       stored_energy, unloading_curve, update_history)
 from ._integrate import rk4_step
 from ._materials import Material, sphere_mass
 from ._scene import Scene, flat_contacts
@@ -53,6 +53,8 @@ class Observe:
       energy: kinetic, stored elastic and plastically dissipated energy and the work done by loads, J,
         at every step (their balance closes: kinetic + elastic + dissipated - work = constant).
       frames_every: store displacement, velocity and summed contact force of every particle every k steps.
+      layer_speed: the mean speed along the drive axis of each layer at every step, m/s (T, n_layers): a
+        bounded record from which layer arrival times follow in one pass (used by the wave-speed protocol).
     """
 
     arrival_fraction: float | None = None
@@ -61,6 +63,7 @@ class Observe:
     flat_force: bool = True
     energy: bool = False
     frames_every: int = 0
+    layer_speed: bool = False
 
 
 class Frames(NamedTuple):
@@ -76,6 +79,7 @@ class Observables(NamedTuple):
     peak_force: jnp.ndarray | None  # (N,)
     flat_force: jnp.ndarray | None  # (T, n_flats)
     energy: jnp.ndarray | None  # (T, 4): kinetic, elastic, dissipated, work of loads
+    layer_speed: jnp.ndarray | None  # (T, n_layers) mean speed along the drive axis, m/s
     frames: Frames | None
     displacement: jnp.ndarray  # (N, 3) final
     velocity: jnp.ndarray  # (N, 3) final
@@ -125,6 +129,7 @@ class _Static:
     n_walls: int
     n_flats: int
     n_loads: int
+    n_layers: int
     rate_dependent: bool
     small_strain: bool
 
@@ -173,9 +178,10 @@ def _prepare(scene: Scene, steps, dt, observe, dtype, checkpoint):
         velocity=f(np.zeros((lat.n_particles, 3)) if scene.velocity is None else scene.velocity),
         displacement=f(np.zeros((lat.n_particles, 3)) if scene.displacement is None else scene.displacement),
         load_force=f(load_force),
-        load_start=jnp.asarray([int(math.ceil(ld.start / dt - 1e-9)) for ld in loads], dtype=jnp.int32),
-        load_stop=jnp.asarray([int(math.ceil((ld.start + ld.duration) / dt - 1e-9)) for ld in loads],
-                              dtype=jnp.int32),
+        load_start=jnp.asarray([ld.start for ld in loads], dtype=jnp.float64),
+        load_stop=jnp.asarray([ld.start + ld.duration for ld in loads], dtype=jnp.float64),
+        layer=jnp.asarray(lat.layer, dtype=jnp.int32),
+        layer_count=f(np.bincount(lat.layer, minlength=lat.n_layers)),
         axis=f(np.asarray(scene.drive_axis, float) / np.linalg.norm(scene.drive_axis)),
         dt=f(dt),
     )
@@ -188,7 +194,8 @@ def _prepare(scene: Scene, steps, dt, observe, dtype, checkpoint):
     else:
         block = steps
     static = _Static(scene.law, observe, steps, block, checkpoint == "sqrt", lat.n_particles, len(i),
-                     len(wall_particle), n_flats, len(loads), scene.law.rate_dependent, scene.small_strain)
+                     len(wall_particle), n_flats, len(loads), lat.n_layers, scene.law.rate_dependent,
+                     scene.small_strain)
     return static, arrays
 
 
@@ -229,27 +236,49 @@ def _kinematics(static: _Static, arrays, state: _State):
     return delta, normal, rate, wall_delta, wall_rate
 
 
-def _forces(static, arrays, params, state, history, n, kin):
+def _curves(static, params, history):
+    """Unloading curves of the bonds and sphere-flat contacts for the current history (once per step)."""
+    if not static.law.has_history:
+        return None, None
+    bond, wall, _ = params
+    guard = static.law.energy_guard
+    return (unloading_curve(history[0], history[1], bond, energy_guard=guard),
+            unloading_curve(history[2], history[3], wall, energy_guard=guard))
+
+
+def _load_active(arrays, n):
+    """Loads act over whole steps: step n (from t_n = n dt) is loaded when t_n lies in [start, stop)."""
+    dt = arrays["dt"]
+    first = jnp.ceil(arrays["load_start"] / dt - 1e-9)
+    last = jnp.ceil(arrays["load_stop"] / dt - 1e-9)
+    return (n >= first) & (n < last)
+
+
+def _forces(static, arrays, params, state, history, n, kin, curves):
     """Accelerations (the state derivative) and the contact forces of bonds and sphere-flat contacts."""
     bond, wall, mass = params
     law = static.law
     delta, normal, rate, wall_delta, wall_rate = kin
-    bond_force = contact_force(delta, history[0], history[1], bond, law, approach_speed=rate)
+    bond_force = contact_force(delta, history[0], history[1], bond, law, approach_speed=rate, curve=curves[0])
     force = jnp.zeros_like(state.displacement)
     if static.n_bonds:
+        # materialise the bond forces: fused into the (B, 3) product, XLA would evaluate the law once per
+        # component (measured 2.5x slower for a 21k-bond crystal)
+        bond_force = jax.lax.optimization_barrier(bond_force)
         vectors = jnp.concatenate([bond_force[:, None] * normal, jnp.zeros((1, 3), normal.dtype)])
         force = jnp.sum(arrays["signs"][:, :, None] * vectors[arrays["table"]], axis=1)
     flat_force = jnp.zeros(static.n_flats, force.dtype)
     wall_force = jnp.zeros(0, force.dtype)
     if static.n_walls:
         wall_rate2 = None if wall_rate is None else 2.0 * wall_rate
-        wall_force = contact_force(2.0 * wall_delta, history[2], history[3], wall, law, approach_speed=wall_rate2)
+        wall_force = contact_force(2.0 * wall_delta, history[2], history[3], wall, law, approach_speed=wall_rate2,
+                                   curve=curves[1])
         s = arrays["wall_normal"]
         force = force.at[arrays["wall_particle"], 2].add(s * wall_force)
         flat_force = jax.ops.segment_sum(wall_force, arrays["wall_flat"], num_segments=static.n_flats)
         flat_push = jax.ops.segment_sum(-s * wall_force, arrays["wall_flat"], num_segments=static.n_flats)
     if static.n_loads:
-        active = (n >= arrays["load_start"]) & (n < arrays["load_stop"])
+        active = _load_active(arrays, n)
         force = force + jnp.tensordot(active.astype(force.dtype), arrays["load_force"], axes=1)
     acceleration = force / mass[:, None]
     flat_acceleration = (flat_push * arrays["flat_inverse_mass"] if static.n_walls
@@ -278,7 +307,8 @@ def _energies(static, arrays, params, state, history, kin, work):
 
 
 def _pass(static: _Static, arrays, mat: Material, thresholds):
-    """One rollout over ``static.steps`` steps; ``thresholds`` (N,) for arrival crossings or None."""
+    """One rollout over ``static.steps`` steps of ``arrays["dt"]``; ``thresholds`` (N,) for arrival
+    crossings or None."""
     params = _parameters(static, arrays, mat)
     bond_params, wall_params, mass = params
     law, obs = static.law, static.observe
@@ -309,7 +339,8 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
             wall_hist = update_history(2.0 * kin[3], history[2], history[3], wall_params, law,
                                        approach_speed=wall_rate)
             history = (*bond_hist, *wall_hist)
-        k1, (bond_force, wall_force, flat_force, _) = _forces(static, arrays, params, state, history, n, kin)
+        curves = _curves(static, params, history)
+        k1, (bond_force, wall_force, flat_force, _) = _forces(static, arrays, params, state, history, n, kin, curves)
 
         outputs = {}
         rec = dict(rec)
@@ -330,16 +361,18 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
             rec["peak_force"] = jnp.maximum(rec["peak_force"], per_particle)
         if obs.flat_force and static.n_flats:
             outputs["flat_force"] = flat_force
+        if obs.layer_speed:
+            total = jax.ops.segment_sum(speed, arrays["layer"], num_segments=static.n_layers)
+            outputs["layer_speed"] = total / arrays["layer_count"]
         if obs.energy:
             outputs["energy"] = _energies(static, arrays, params, state, history, kin, rec["work"])
 
         def derivative(s):
-            return _forces(static, arrays, params, s, history, n,
-                           _kinematics(static, arrays, s))[0]
+            return _forces(static, arrays, params, s, history, n, _kinematics(static, arrays, s), curves)[0]
 
         new_state, _ = rk4_step(derivative, state, dt, k1=k1)
         if static.n_loads:
-            active = (n >= arrays["load_start"]) & (n < arrays["load_stop"])
+            active = _load_active(arrays, n)
             load = jnp.tensordot(active.astype(dtype), arrays["load_force"], axes=1)
             rec["work"] = rec["work"] + jnp.sum(load * (new_state.displacement - state.displacement))
 
@@ -365,7 +398,8 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
         if obs.frames_every:
             state, history = carry[0], carry[1]
             kin = _kinematics(static, arrays, state)
-            _, (bond_force, *_rest) = _forces(static, arrays, params, state, history, first + static.block, kin)
+            _, (bond_force, *_rest) = _forces(static, arrays, params, state, history, first + static.block, kin,
+                                              _curves(static, params, history))
             summed = jnp.sum(jnp.concatenate([bond_force, jnp.zeros(1, dtype)])[arrays["table"]], axis=1)
             frame = Frames(first + static.block, state.displacement, state.velocity, summed)
         return carry, (outputs, frame)
@@ -383,6 +417,7 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
         peak_force=rec["peak_force"],
         flat_force=series.get("flat_force"),
         energy=series.get("energy"),
+        layer_speed=series.get("layer_speed"),
         frames=frames,
         displacement=state.displacement, velocity=state.velocity,
         flat_displacement=state.flat_displacement, flat_velocity=state.flat_velocity,
@@ -391,10 +426,11 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
 
 def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Observe(), dtype=jnp.float64,
                  checkpoint: str = "none"):
-    """A pure function ``run(particle_material) -> Observables`` of the per-particle materials
-    (a :class:`Material` with (N,) fields), for ``jax.jit``, ``jax.vmap`` (sweeps of the same
-    structure compile once) and ``jax.grad``. ``steps`` is rounded up to a multiple of the block
-    (``observe.frames_every``, or ceil(sqrt(steps)) with ``checkpoint="sqrt"``)."""
+    """A pure function ``run(particle_material, dt=None) -> Observables`` of the per-particle materials
+    (a :class:`Material` with (N,) fields) and optionally the time step (a traced scalar, so a sweep
+    can give each member its own dt with the same step count), for ``jax.jit``, ``jax.vmap`` (sweeps of
+    the same structure compile once) and ``jax.grad``. ``steps`` is rounded up to a multiple of the
+    block (``observe.frames_every``, or ceil(sqrt(steps)) with ``checkpoint="sqrt"``)."""
     steps = int(steps)
     if steps < 1:
         raise ValueError(f"steps: got {steps}; at least one step is needed")
@@ -403,13 +439,14 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
     static = dataclasses.replace(static, steps=steps)
     fraction = observe.arrival_fraction
 
-    def run(particle_material: Material) -> Observables:
+    def run(particle_material: Material, dt=None) -> Observables:
         mat = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), particle_material)
+        here = arrays if dt is None else dict(arrays, dt=jnp.asarray(dt, dtype))
         if fraction is None:
-            return _pass(static, arrays, mat, None)
+            return _pass(static, here, mat, None)
 
         def one(thresholds, _):
-            result = _pass(static, arrays, mat, thresholds)
+            result = _pass(static, here, mat, thresholds)
             peak = result.peak_speed
             return jnp.where(peak > 0, fraction * peak, jnp.inf), result
 

@@ -6,14 +6,15 @@ import math
 
 import numpy as np
 
-from ._analysis import layer_arrival_times, local_wave_speeds, mean_wave_speed, normalized_speed
+from ._analysis import local_wave_speeds, mean_wave_speed, normalized_speed, series_arrival_times
 from ._contact import ContactLaw, contact_parameters
 from ._lattice import Lattice, chain, hcp, hexagonal
 from ._materials import Material, material
 from ._rollout import Observe, simulate
 from ._scene import make_scene, wave_drive
 
-__all__ = ["wave_lattice", "wave_speed", "ARRIVAL_FRACTION", "DRIVE_DURATION"]
+__all__ = ["wave_lattice", "wave_scene", "wave_speed", "analyse_wave", "WAVE_OBSERVE", "ARRIVAL_FRACTION",
+           "DRIVE_DURATION"]
 
 ARRIVAL_FRACTION = 0.005  # arrival: 0.5 % of the particle's peak speed (seed section 2)
 DRIVE_DURATION = 100e-6  # s, seed section 2
@@ -32,38 +33,58 @@ def wave_lattice(dim: int, layers: int = 50, *, width: int | None = None, radius
     raise ValueError(f"dim: got {dim!r}; use 1, 2 or 3")
 
 
-def wave_speed(dim: int, mat: Material | str, *, law: ContactLaw = ContactLaw(), layers: int = 50,
+def wave_scene(dim: int, mat: Material | str, *, law: ContactLaw = ContactLaw(), layers: int = 50,
                width: int | None = None, force_per_contact: float | None = None,
-               drive_duration: float = DRIVE_DURATION, duration: float | None = None, dt: float | None = None,
-               radius: float = 3.175e-3, small_strain: bool = False) -> dict:
-    """Wave speed of the seed's protocol: every top-layer particle is pushed for ``drive_duration`` so
-    that each layer-1/layer-2 contact carries ``force_per_contact`` (default 2 F_p); returns the
-    per-layer arrival times, local speeds, their mean over layers 5-25 and seed Eq. (5)'s normalised
-    speed. The run lasts ``duration`` (default: the drive plus twice the travel time to layer 27 at
-    the slower of the linear-regime and Hertz (Nesterenko) speed estimates)."""
+               drive_duration: float = DRIVE_DURATION, radius: float = 3.175e-3, small_strain: bool = False):
+    """The seed's wave-speed scene and a run duration: the drive plus twice the travel time to layer 27
+    at the slower of the linear-regime and Hertz (Nesterenko) speed estimates. Returns (scene, duration)."""
     mat = material(mat)
     if int(layers) < 7:
         raise ValueError(f"layers: got {layers}; a wave speed needs at least 7 layers (the seed uses 50)")
     lattice = wave_lattice(dim, layers, width=width, radius=radius)
     params = contact_parameters(mat, mat, radius, radius, constants=law.constants)
-    stiffness = float(params.stiffness)
     force = 2.0 * float(params.force_p) if force_per_contact is None else float(force_per_contact)
     scene = make_scene(lattice, mat, law=law, loads=[wave_drive(lattice, force, duration=drive_duration)],
                        small_strain=small_strain)
     density = float(mat.density)
-    if duration is None:
-        linear = lattice.geometry_factor * math.sqrt(stiffness / (radius * density))
-        e, nu = float(mat.youngs_modulus), float(mat.poisson_ratio)
-        nesterenko = 0.6802 * (2 * e / (2 * radius * density ** 1.5 * (1 - nu ** 2))) ** (1 / 3) * force ** (1 / 6)
-        estimate = min(linear, lattice.geometry_factor * nesterenko)
-        duration = drive_duration + 2.0 * min(layers, 27) * lattice.layer_spacing / estimate
-    result = simulate(scene, duration=duration, dt=dt, observe=Observe(arrival_fraction=ARRIVAL_FRACTION,
-                                                                        peak_force=False))
-    times = layer_arrival_times(np.asarray(result.observables.arrival_time), lattice.layer)
+    linear = lattice.geometry_factor * math.sqrt(float(params.stiffness) / (radius * density))
+    e, nu = float(mat.youngs_modulus), float(mat.poisson_ratio)
+    nesterenko = 0.6802 * (2 * e / (2 * radius * density ** 1.5 * (1 - nu ** 2))) ** (1 / 3) * force ** (1 / 6)
+    estimate = min(linear, lattice.geometry_factor * nesterenko)
+    return scene, drive_duration + 2.0 * min(layers, 27) * lattice.layer_spacing / estimate
+
+
+WAVE_OBSERVE = Observe(peak_speed=False, peak_force=False, flat_force=False, layer_speed=True)
+
+
+def analyse_wave(layer_speed, dt: float, lattice: Lattice, mat: Material, *, radius: float = 3.175e-3,
+                 constants: str = "seed") -> dict:
+    """Arrival times (0.5 % of each layer's peak speed), local speeds, their mean over layers 5-25 and
+    the seed Eq. (5) normalisation, from a (T, n_layers) record of layer speeds."""
+    stiffness = float(contact_parameters(mat, mat, radius, radius, constants=constants).stiffness)
+    times = series_arrival_times(layer_speed, dt, ARRIVAL_FRACTION)
     local = local_wave_speeds(times, lattice.layer_spacing)
     speed = mean_wave_speed(local)
-    return dict(speed=speed, local_speeds=local, arrival_times=times,
-                normalized_speed=float(normalized_speed(speed, stiffness=stiffness, radius=radius, density=density,
-                                                        geometry_factor=lattice.geometry_factor)),
-                stiffness=stiffness, steps=result.steps, dt=result.dt, geometry_factor=lattice.geometry_factor,
-                force_per_contact=force, duration=duration)
+    return dict(speed=speed, local_speeds=local, arrival_times=times, stiffness=stiffness,
+                normalized_speed=float(normalized_speed(speed, stiffness=stiffness, radius=radius,
+                                                        density=float(mat.density),
+                                                        geometry_factor=lattice.geometry_factor)))
+
+
+def wave_speed(dim: int, mat: Material | str, *, law: ContactLaw = ContactLaw(), layers: int = 50,
+               width: int | None = None, force_per_contact: float | None = None,
+               drive_duration: float = DRIVE_DURATION, duration: float | None = None, dt: float | None = None,
+               radius: float = 3.175e-3, small_strain: bool = False) -> dict:
+    """Wave speed of the seed's protocol (sections 2 and 4.2): every top-layer particle is pushed for
+    ``drive_duration`` so that each layer-1/layer-2 contact carries ``force_per_contact`` (default
+    2 F_p). Returns the per-layer arrival times (s), local speeds (m/s), their mean over layers 5-25,
+    seed Eq. (5)'s normalised speed, K, the step count and dt. In a plane wave every particle of a
+    layer moves alike, so the layer's mean speed gives its arrival time in a single pass."""
+    mat = material(mat)
+    scene, auto = wave_scene(dim, mat, law=law, layers=layers, width=width, force_per_contact=force_per_contact,
+                             drive_duration=drive_duration, radius=radius, small_strain=small_strain)
+    result = simulate(scene, duration=auto if duration is None else duration, dt=dt, observe=WAVE_OBSERVE)
+    out = analyse_wave(np.asarray(result.observables.layer_speed), result.dt, scene.lattice, mat, radius=radius,
+                       constants=law.constants)
+    return dict(out, steps=result.steps, dt=result.dt, geometry_factor=scene.lattice.geometry_factor,
+                duration=result.steps * result.dt)

@@ -80,3 +80,14 @@ def test_impactor_footprint_selects_particles():
     assert 0 < len(particles) < lattice.n_particles
     assert inside.max() <= 12.7e-3 + 1e-12  # within the hexagon's circumradius
     np.testing.assert_allclose(gaps, 0.0, atol=1e-15)
+
+
+def test_jax_md_loaded_lightly_and_full_import_still_works():
+    import subprocess
+    import sys
+
+    code = ("import sys, gcjax; gcjax.make_scene(gcjax.chain(3), 'ss302');"
+            "assert 'jax_md.partition' in sys.modules and 'jax_md.rigid_body' not in sys.modules;"
+            "import jax_md; assert jax_md.partition is sys.modules['jax_md.partition'];"
+            "assert callable(jax_md.energy.soft_sphere)")
+    subprocess.run([sys.executable, "-c", code], check=True)
