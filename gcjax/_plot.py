@@ -94,3 +94,74 @@ def plot_flat_force(times, force, names, path, *, title: str = "force on the fla
     ax.set_title(title)
     ax.legend()
     return _save(fig, path)
+
+
+def _guide_axes(ax, result, frame, *, vmax_force, title):
+    """One Fig. 4 panel: spheres by material (dark SS440c, light Al2017) tinted red by contact force,
+    velocity direction lines (red steel, blue aluminium) scaled by the frame's largest speed."""
+    from matplotlib import patheffects
+    from matplotlib.collections import LineCollection, PatchCollection
+    from matplotlib.patches import Circle
+
+    lat = result["lattice"]
+    pos = (lat.positions + result["frame_displacement"][frame]) * 1e3
+    r = lat.radius * 1e3
+    base = np.where(result["layout"][:, None] == 0, np.array([0.35, 0.35, 0.4]), np.array([0.85, 0.85, 0.88]))
+    level = 0.8 * np.clip(result["frame_force"][frame] / max(vmax_force, 1e-30), 0.0, 1.0)[:, None]
+    colours = (1 - level) * base + level * np.array([0.95, 0.35, 0.3])
+    ax.add_collection(PatchCollection([Circle((x, z), rr) for (x, _, z), rr in zip(pos, r)], facecolor=colours,
+                                      edgecolor="0.2", linewidth=0.3))
+    v = result["frame_velocity"][frame][:, [0, 2]]
+    speed = np.linalg.norm(v, axis=1)
+    scale = 1.8 * r.max() / max(speed.max(), 1e-30)
+    segments = np.stack([pos[:, [0, 2]], pos[:, [0, 2]] + v * scale], axis=1)
+    lines = LineCollection(segments, colors=np.where(result["layout"][:, None] == 0, [[0.6, 0, 0, 1]],
+                                                     [[0.0, 0.2, 1.0, 1]]), linewidths=1.6)
+    lines.set_path_effects([patheffects.Stroke(linewidth=3, foreground="white"), patheffects.Normal()])
+    ax.add_collection(lines)
+    ax.set_xlim(pos[:, 0].min() - 2 * r.max(), pos[:, 0].max() + 2 * r.max())
+    ax.set_ylim(pos[:, 2].min() - 2 * r.max(), pos[:, 2].max() + 2 * r.max())
+    ax.set_aspect("equal")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.set_title(title, fontsize=9)
+
+
+def plot_guide(results, path, *, times_us=(40, 70, 100)):
+    """Seed Fig. 4 (a), (b): the guide at a few times for each law, and (c) peak force maps."""
+    fig, axes = plt.subplots(len(results), len(times_us) + 1, figsize=(3.2 * (len(times_us) + 1), 5.2 * len(results)),
+                             squeeze=False)
+    for row, result in zip(axes, results):
+        vmax = float(np.max(result["frame_force"]))
+        for ax, t in zip(row[:-1], times_us):
+            frame = int(np.argmin(np.abs(result["frame_time"] * 1e6 - t)))
+            _guide_axes(ax, result, frame, vmax_force=vmax,
+                        title=f"{result['law']}: t = {result['frame_time'][frame] * 1e6:.0f} µs")
+        ax = row[-1]
+        lat = result["lattice"]
+        sc = ax.scatter(lat.positions[:, 0] * 1e3, lat.positions[:, 2] * 1e3, c=result["peak_force"] / 1e3,
+                        s=55, cmap="inferno", edgecolors=np.where(result["layout"] == 0, "0.1", "0.7"))
+        ax.set_aspect("equal")
+        ax.set_xticks([])
+        ax.set_yticks([])
+        ax.set_title(f"{result['law']}: peak force, angle {result['velocity_angle_deg']:.1f}°", fontsize=9)
+        fig.colorbar(sc, ax=ax, label="kN", shrink=0.6)
+    return _save(fig, path)
+
+
+def animate_guide(result, path, *, fps: int = 12):
+    """Animated GIF of one guide run (matplotlib's Pillow writer)."""
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
+    fig, ax = plt.subplots(figsize=(4, 6))
+    vmax = float(np.max(result["frame_force"]))
+
+    def draw(frame):
+        ax.clear()
+        _guide_axes(ax, result, frame, vmax_force=vmax,
+                    title=f"{result['law']}: t = {result['frame_time'][frame] * 1e6:.0f} µs")
+
+    animation = FuncAnimation(fig, draw, frames=len(result["frame_time"]))
+    animation.save(path, writer=PillowWriter(fps=fps))
+    plt.close(fig)
+    return path

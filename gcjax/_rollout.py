@@ -426,9 +426,10 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
 
 def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Observe(), dtype=jnp.float64,
                  checkpoint: str = "none"):
-    """A pure function ``run(particle_material, dt=None) -> Observables`` of the per-particle materials
-    (a :class:`Material` with (N,) fields) and optionally the time step (a traced scalar, so a sweep
-    can give each member its own dt with the same step count), for ``jax.jit``, ``jax.vmap`` (sweeps of
+    """A pure function ``run(particle_material, dt=None, load_scale=None) -> Observables`` of the
+    per-particle materials (a :class:`Material` with (N,) fields) and optionally the time step and a
+    factor on every load (traced scalars, so each member of a sweep can have its own dt and drive with
+    the same step count), for ``jax.jit``, ``jax.vmap`` (sweeps of
     the same structure compile once) and ``jax.grad``. ``steps`` is rounded up to a multiple of the
     block (``observe.frames_every``, or ceil(sqrt(steps)) with ``checkpoint="sqrt"``)."""
     steps = int(steps)
@@ -439,9 +440,11 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
     static = dataclasses.replace(static, steps=steps)
     fraction = observe.arrival_fraction
 
-    def run(particle_material: Material, dt=None) -> Observables:
+    def run(particle_material: Material, dt=None, load_scale=None) -> Observables:
         mat = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), particle_material)
         here = arrays if dt is None else dict(arrays, dt=jnp.asarray(dt, dtype))
+        if load_scale is not None:
+            here = dict(here, load_force=here["load_force"] * jnp.asarray(load_scale, dtype))
         if fraction is None:
             return _pass(static, here, mat, None)
 

@@ -13,7 +13,7 @@ from ._materials import Material, material
 from ._rollout import Observe, simulate
 from ._scene import make_scene, wave_drive
 
-__all__ = ["wave_lattice", "wave_scene", "wave_speed", "analyse_wave", "WAVE_OBSERVE", "ARRIVAL_FRACTION",
+__all__ = ["wave_lattice", "wave_scene", "wave_duration", "wave_speed", "analyse_wave", "WAVE_OBSERVE", "ARRIVAL_FRACTION",
            "DRIVE_DURATION"]
 
 ARRIVAL_FRACTION = 0.005  # arrival: 0.5 % of the particle's peak speed (seed section 2)
@@ -46,28 +46,35 @@ def wave_scene(dim: int, mat: Material | str, *, law: ContactLaw = ContactLaw(),
     force = 2.0 * float(params.force_p) if force_per_contact is None else float(force_per_contact)
     scene = make_scene(lattice, mat, law=law, loads=[wave_drive(lattice, force, duration=drive_duration)],
                        small_strain=small_strain)
+    return scene, wave_duration(lattice, mat, force, drive_duration=drive_duration, radius=radius,
+                                stiffness=float(params.stiffness))
+
+
+def wave_duration(lattice: Lattice, mat: Material, force_per_contact: float, *, drive_duration: float,
+                  stiffness: float, radius: float = 3.175e-3) -> float:
+    """Run time for a wave measurement: the drive plus twice the travel time to layer 27 at the slower
+    of the linear-regime speed A sqrt(K/(R rho)) and the Hertz (Nesterenko) estimate at that force."""
     density = float(mat.density)
-    linear = lattice.geometry_factor * math.sqrt(float(params.stiffness) / (radius * density))
+    linear = lattice.geometry_factor * math.sqrt(stiffness / (radius * density))
     e, nu = float(mat.youngs_modulus), float(mat.poisson_ratio)
-    nesterenko = 0.6802 * (2 * e / (2 * radius * density ** 1.5 * (1 - nu ** 2))) ** (1 / 3) * force ** (1 / 6)
+    nesterenko = (0.6802 * (2 * e / (2 * radius * density ** 1.5 * (1 - nu ** 2))) ** (1 / 3)
+                  * force_per_contact ** (1 / 6))
     estimate = min(linear, lattice.geometry_factor * nesterenko)
-    return scene, drive_duration + 2.0 * min(layers, 27) * lattice.layer_spacing / estimate
+    return drive_duration + 2.0 * min(lattice.n_layers, 27) * lattice.layer_spacing / estimate
 
 
 WAVE_OBSERVE = Observe(peak_speed=False, peak_force=False, flat_force=False, layer_speed=True)
 
 
-def analyse_wave(layer_speed, dt: float, lattice: Lattice, mat: Material, *, radius: float = 3.175e-3,
-                 constants: str = "seed") -> dict:
+def analyse_wave(layer_speed, dt: float, lattice: Lattice, *, stiffness: float, density: float,
+                 radius: float = 3.175e-3) -> dict:
     """Arrival times (0.5 % of each layer's peak speed), local speeds, their mean over layers 5-25 and
-    the seed Eq. (5) normalisation, from a (T, n_layers) record of layer speeds."""
-    stiffness = float(contact_parameters(mat, mat, radius, radius, constants=constants).stiffness)
+    the seed Eq. (5) normalisation V / (A sqrt(K / (R rho))), from a (T, n_layers) record of layer speeds."""
     times = series_arrival_times(layer_speed, dt, ARRIVAL_FRACTION)
     local = local_wave_speeds(times, lattice.layer_spacing)
     speed = mean_wave_speed(local)
     return dict(speed=speed, local_speeds=local, arrival_times=times, stiffness=stiffness,
-                normalized_speed=float(normalized_speed(speed, stiffness=stiffness, radius=radius,
-                                                        density=float(mat.density),
+                normalized_speed=float(normalized_speed(speed, stiffness=stiffness, radius=radius, density=density,
                                                         geometry_factor=lattice.geometry_factor)))
 
 
@@ -84,7 +91,8 @@ def wave_speed(dim: int, mat: Material | str, *, law: ContactLaw = ContactLaw(),
     scene, auto = wave_scene(dim, mat, law=law, layers=layers, width=width, force_per_contact=force_per_contact,
                              drive_duration=drive_duration, radius=radius, small_strain=small_strain)
     result = simulate(scene, duration=auto if duration is None else duration, dt=dt, observe=WAVE_OBSERVE)
-    out = analyse_wave(np.asarray(result.observables.layer_speed), result.dt, scene.lattice, mat, radius=radius,
-                       constants=law.constants)
+    stiffness = float(contact_parameters(mat, mat, radius, radius, constants=law.constants).stiffness)
+    out = analyse_wave(np.asarray(result.observables.layer_speed), result.dt, scene.lattice, stiffness=stiffness,
+                       density=float(mat.density), radius=radius)
     return dict(out, steps=result.steps, dt=result.dt, geometry_factor=scene.lattice.geometry_factor,
                 duration=result.steps * result.dt)

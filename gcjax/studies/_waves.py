@@ -1,0 +1,67 @@
+"""Many wave-speed measurements of one crystal structure as one vmapped, compiled program."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._contact import ContactLaw
+from .._materials import Material
+from .._rollout import default_time_step, make_rollout
+from .._scene import make_scene, wave_drive
+from .._wavespeed import DRIVE_DURATION, WAVE_OBSERVE, analyse_wave, wave_duration, wave_lattice
+
+__all__ = ["WaveMember", "batch_wave_speeds"]
+
+
+@dataclasses.dataclass(frozen=True)
+class WaveMember:
+    """One crystal of a batch: its materials and layout, the drive (force on each layer-1/2 contact, N)
+    and the K (N/m) and density (kg/m^3) that normalise its speed (seed Eq. (5))."""
+
+    materials: tuple[Material, ...]
+    layout: np.ndarray | None
+    force_per_contact: float
+    stiffness: float
+    density: float
+    label: str = ""
+
+
+def batch_wave_speeds(dim: int, members: list[WaveMember], *, layers: int = 50, width: int | None = None,
+                      law: ContactLaw = ContactLaw(), drive_duration: float = DRIVE_DURATION,
+                      radius: float = 3.175e-3) -> list[dict]:
+    """Wave speeds of every member with one compiled program (``jax.vmap`` over the per-particle
+    materials, each member with its own dt and drive, the same number of steps)."""
+    lattice = wave_lattice(dim, layers, width=width, radius=radius)
+    first = members[0]
+    base = make_scene(lattice, list(first.materials), first.layout, law=law,
+                      loads=[wave_drive(lattice, first.force_per_contact, duration=drive_duration)])
+    scenes = [make_scene(lattice, list(m.materials), m.layout, law=law,
+                         loads=[wave_drive(lattice, m.force_per_contact, duration=drive_duration)])
+              if m is not first else base for m in members]
+    dts = np.array([default_time_step(s) for s in scenes])
+    durations = []
+    for m in members:
+        softest = min(m.materials, key=lambda x: float(x.youngs_modulus))
+        probe = Material(youngs_modulus=softest.youngs_modulus, poisson_ratio=softest.poisson_ratio,
+                         density=m.density, yield_stress=softest.yield_stress)
+        durations.append(wave_duration(lattice, probe, m.force_per_contact, drive_duration=drive_duration,
+                                       stiffness=m.stiffness, radius=radius))
+    steps = int(np.max(np.ceil(np.array(durations) / dts)))
+    run = make_rollout(base, steps=steps, dt=float(dts[0]), observe=WAVE_OBSERVE)
+    materials = [s.particle_material() for s in scenes]
+    batch = jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.broadcast_to(x, (lattice.n_particles,)) for x in xs]),
+                                   *materials)
+    scales = jnp.asarray([m.force_per_contact / first.force_per_contact for m in members])
+    observables = jax.jit(jax.vmap(run))(batch, jnp.asarray(dts), scales)
+    series = np.asarray(observables.layer_speed)
+    results = []
+    for k, m in enumerate(members):
+        out = analyse_wave(series[k], float(dts[k]), lattice, stiffness=m.stiffness, density=m.density,
+                           radius=radius)
+        results.append(dict(out, dt=float(dts[k]), steps=run.steps, label=m.label,
+                            geometry_factor=lattice.geometry_factor))
+    return results

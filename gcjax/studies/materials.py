@@ -1,0 +1,54 @@
+"""Seed section 4.2, Fig. 3c-d: local wave speed layer by layer for the four Table-1 materials in 1D,
+2D and 3D, raw and normalised by seed Eq. (5), and crystals of alternating layers of two materials."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .._contact import contact_parameters
+from .._materials import MATERIALS, material
+from .._scene import make_scene  # noqa: F401  (re-exported for users composing studies)
+from ._waves import WaveMember, batch_wave_speeds
+
+__all__ = ["real_materials", "ALTERNATING_PAIRS"]
+
+RADIUS = 3.175e-3
+ALTERNATING_PAIRS = (("ss440c", "al2017"), ("ss302", "brass260"))
+
+
+def _uniform(name):
+    mat = material(name)
+    p = contact_parameters(mat, mat, RADIUS, RADIUS)
+    return WaveMember((mat,), None, 2.0 * float(p.force_p), float(p.stiffness), float(mat.density), name)
+
+
+def _alternating(first, second, lattice_layers):
+    """Layers alternate first/second from the top. Each contact between layers joins the two materials,
+    so the drive is 2 F_p of that pair and Eq. (5) uses its K and the mean density."""
+    a, b = material(first), material(second)
+    p = contact_parameters(a, b, RADIUS, RADIUS)
+    return WaveMember((a, b), lattice_layers % 2, 2.0 * float(p.force_p), float(p.stiffness),
+                      0.5 * (float(a.density) + float(b.density)), f"{first}/{second}")
+
+
+def real_materials(dims=(1, 2, 3), *, layers: int = 50) -> dict:
+    """Per dimension: local speeds and their Eq. (5) normalisation for the uniform Table-1 crystals and the
+    alternating pairs (one vmapped program per dimension)."""
+    from .._wavespeed import wave_lattice
+
+    out = {}
+    for dim in dims:
+        layer_index = wave_lattice(dim, layers).layer
+        members = [_uniform(name) for name in MATERIALS]
+        members += [_alternating(a, b, layer_index) for a, b in ALTERNATING_PAIRS]
+        results = batch_wave_speeds(dim, members, layers=layers)
+        scale = {m.label: results[0]["geometry_factor"] * np.sqrt(m.stiffness / (RADIUS * m.density))
+                 for m in members}
+        out[dim] = {r["label"]: dict(speed=r["speed"], normalized_speed=r["normalized_speed"],
+                                     local_speeds=r["local_speeds"],
+                                     normalized_local_speeds=r["local_speeds"] / scale[r["label"]])
+                    for r in results}
+    uniform = [out[d][name]["normalized_speed"] for d in dims for name in MATERIALS]
+    out["uniform_normalized_mean"] = float(np.mean(uniform))
+    out["uniform_normalized_spread"] = float(np.std(uniform) / np.mean(uniform))
+    return out

@@ -1,0 +1,48 @@
+"""Seed section 4.2, Fig. 3a-b: wave speed against density and against yield stress (linear stiffness K)
+in 1D, 2D and 3D, 50 layers, E = 100 GPa, nu = 0.3: ten densities 2000-16000 kg/m^3 at sigma_y = 500 MPa,
+and ten yield stresses 100-2500 MPa at rho = 5000 kg/m^3 (PHYSICS.md section 7 spacing)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .._analysis import fit_power_law
+from .._contact import contact_parameters
+from .._materials import custom_material
+from ._waves import WaveMember, batch_wave_speeds
+
+__all__ = ["sweep", "sweep_values", "YOUNGS_MODULUS"]
+
+YOUNGS_MODULUS = 100e9
+RADIUS = 3.175e-3
+
+
+def sweep_values(vary: str) -> np.ndarray:
+    if vary == "density":
+        return np.linspace(2000.0, 16000.0, 10)
+    if vary == "yield":
+        return np.linspace(100e6, 2500e6, 10)
+    raise ValueError(f"vary: got {vary!r}; use 'density' or 'yield'")
+
+
+def sweep(dim: int, vary: str, *, layers: int = 50, values=None) -> dict:
+    """One vmapped program over the ten model materials; fits V = c x^a (x = rho or K) with the standard
+    error of a, and the seed Eq. (5) normalised speeds (the collapse)."""
+    values = sweep_values(vary) if values is None else np.asarray(values, float)
+    members = []
+    for value in values:
+        density, yield_stress = (value, 500e6) if vary == "density" else (5000.0, value)
+        mat = custom_material(youngs_modulus=YOUNGS_MODULUS, density=density, yield_stress=yield_stress,
+                              name=f"model-{vary}-{value:.4g}")
+        p = contact_parameters(mat, mat, RADIUS, RADIUS)
+        members.append(WaveMember((mat,), None, 2.0 * float(p.force_p), float(p.stiffness), density))
+    results = batch_wave_speeds(dim, members, layers=layers)
+    speeds = np.array([r["speed"] for r in results])
+    stiffness = np.array([m.stiffness for m in members])
+    x = values if vary == "density" else stiffness
+    exponent, error, prefactor = fit_power_law(x, speeds)
+    return dict(dim=dim, vary=vary, values=values, stiffness=stiffness, speeds=speeds,
+                normalized_speeds=np.array([r["normalized_speed"] for r in results]),
+                exponent=exponent, exponent_error=error, prefactor=prefactor,
+                local_speeds=np.array([r["local_speeds"] for r in results]), steps=results[0]["steps"],
+                dt=np.array([r["dt"] for r in results]), geometry_factor=results[0]["geometry_factor"])
