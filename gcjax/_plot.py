@@ -165,3 +165,101 @@ def animate_guide(result, path, *, fps: int = 12):
     animation.save(path, writer=PillowWriter(fps=fps))
     plt.close(fig)
     return path
+
+
+_DIM_COLOURS = {1: "tab:blue", 2: "tab:orange", 3: "tab:purple"}
+
+
+def plot_sweep(results, path, *, vary: str):
+    """Seed Fig. 3a/3b: speed against density or K per dimension with the power-law fit (solid) and
+    the 1D fit scaled by A = 3/(2 sqrt 2), 2/sqrt 3 (dashed)."""
+    fig, ax = plt.subplots(figsize=(6, 4.3))
+    one = next((r for r in results if r["dim"] == 1), None)
+    for r in results:
+        x = r["values"] if vary == "density" else r["stiffness"]
+        grid = np.geomspace(x.min(), x.max(), 100)
+        colour = _DIM_COLOURS[r["dim"]]
+        ax.plot(x, r["speeds"], "o", color=colour, label=f"{r['dim']}D: a = {r['exponent']:.3f} ± {r['exponent_error']:.3f}")
+        ax.plot(grid, r["prefactor"] * grid ** r["exponent"], "-", color=colour, lw=1)
+        if one is not None and r["dim"] > 1:
+            ax.plot(grid, r["geometry_factor"] * one["prefactor"] * grid ** one["exponent"], "--", color=colour, lw=1)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("density (kg/m³)" if vary == "density" else "linear stiffness K (N/m)")
+    ax.set_ylabel("wave speed, layers 5-25 (m/s)")
+    ax.set_title("V ∝ ρ^a" if vary == "density" else "V ∝ K^a" + "   (dashed: 1D fit × A)")
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def plot_real_materials(results, path, *, normalized: bool):
+    """Seed Fig. 3c/3d: local speed layer by layer per material and dimension (raw or Eq. 5)."""
+    dims = [d for d in (1, 2, 3) if d in results]
+    fig, axes = plt.subplots(1, len(dims), figsize=(4.2 * len(dims), 3.8), sharey=True, squeeze=False)
+    key = "normalized_local_speeds" if normalized else "local_speeds"
+    for ax, dim in zip(axes[0], dims):
+        for label, r in results[dim].items():
+            ax.plot(np.arange(1, len(r[key]) + 1), r[key], "-" if "/" not in label else "--", label=label, lw=1.2)
+        ax.set_xlim(1, 30)
+        ax.axvspan(5, 25, color="0.92", zorder=0)
+        ax.set_xlabel("layer")
+        ax.set_title(f"{dim}D")
+    axes[0][0].set_ylabel("V / (A sqrt(K/(R ρ)))" if normalized else "local speed (m/s)")
+    if normalized:
+        axes[0][0].set_ylim(0.7, 1.2)
+    else:
+        axes[0][0].set_ylim(0, 2000)
+    axes[0][-1].legend(fontsize=7)
+    return _save(fig, path)
+
+
+def plot_drop_tower(results, path):
+    """Seed Fig. 2: force on the impactor against time; plastic solid, Hertz dashed."""
+    materials = sorted({r["material"] for r in results})
+    fig, axes = plt.subplots(1, len(materials), figsize=(5.2 * len(materials), 3.8), squeeze=False, sharey=True)
+    colours = {3.0: "tab:blue", 4.0: "tab:red"}
+    for ax, name in zip(axes[0], materials):
+        for r in results:
+            if r["material"] != name:
+                continue
+            ax.plot(r["time"] * 1e6, r["force"] / 1e3, "-" if r["law"] == "plastic" else "--",
+                    color=colours.get(r["velocity"], "k"), label=f"{r['velocity']:g} m/s, {r['law']}")
+        ax.set_xlabel("time (µs)")
+        ax.set_title(name)
+        ax.legend(fontsize=8)
+    axes[0][0].set_ylabel("force on the impactor (kN)")
+    return _save(fig, path)
+
+
+def plot_design(lattice, layout, history, hard, path, *, materials, title=""):
+    """A design study at a glance: the hard layout, the objective history, and the hard objectives."""
+    from matplotlib.collections import PatchCollection
+    from matplotlib.colors import ListedColormap
+    from matplotlib.patches import Circle
+
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4.6), gridspec_kw=dict(width_ratios=[1.1, 1, 1.2]))
+    ax = axes[0]
+    pos, r = lattice.positions * 1e3, lattice.radius * 1e3
+    horizontal = 0 if lattice.kind != "chain" else 2
+    vertical = 2 if lattice.kind != "chain" else 0
+    cmap = ListedColormap(["0.25", "0.85", "tab:orange", "tab:cyan"][: len(materials)])
+    patches = PatchCollection([Circle((p[horizontal], p[vertical]), rr) for p, rr in zip(pos, r)], cmap=cmap,
+                              edgecolor="0.3", linewidth=0.3)
+    patches.set_array(np.asarray(layout, float))
+    patches.set_clim(-0.5, len(materials) - 0.5)
+    ax.add_collection(patches)
+    ax.set_xlim(pos[:, horizontal].min() - 2 * r.max(), pos[:, horizontal].max() + 2 * r.max())
+    ax.set_ylim(pos[:, vertical].min() - 2 * r.max(), pos[:, vertical].max() + 2 * r.max())
+    ax.set_aspect("equal")
+    ax.set_title(f"{title}: optimised layout")
+    bar = fig.colorbar(patches, ax=ax, ticks=range(len(materials)), shrink=0.7)
+    bar.ax.set_yticklabels(materials)
+    axes[1].plot([h["iteration"] for h in history], [h["objective"] for h in history], "o-")
+    axes[1].set_xlabel("iteration")
+    axes[1].set_ylabel("soft objective")
+    axes[1].set_title("optimisation")
+    names = list(hard)
+    axes[2].barh(names, [hard[n] for n in names], color=["tab:green"] + ["0.6"] * (len(names) - 1))
+    axes[2].invert_yaxis()
+    axes[2].set_xlabel("objective, hard materials, exact law (lower is better)")
+    return _save(fig, path)

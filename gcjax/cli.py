@@ -140,6 +140,76 @@ def _cmd_run(args):
     print(f"  written to {out}/ (summary.json, observables.npz, peak_force.png)")
 
 
+def _cmd_sweep(args):
+    from .studies.sweep import sweep
+
+    r = sweep(args.dim, args.vary, layers=args.layers)
+    out = {k: r[k] for k in ("values", "speeds", "normalized_speeds", "exponent", "exponent_error")}
+    if args.json:
+        _emit(out, True, "")
+        return
+    x = "density (kg/m^3)" if args.vary == "density" else "yield stress (Pa)"
+    print(f"{args.dim}D sweep over {x}, {args.layers} layers")
+    for value, speed, norm in zip(r["values"], r["speeds"], r["normalized_speeds"]):
+        print(f"  {value:12.4g}  V = {speed:8.2f} m/s  V_norm = {norm:.4f}")
+    what = "rho" if args.vary == "density" else "K"
+    print(f"  V ~ {what}^a, a = {r['exponent']:.4f} +- {r['exponent_error']:.4f}")
+
+
+def _cmd_droptower(args):
+    from ._contact import ContactLaw
+    from .studies.droptower import drop_tower
+
+    r = drop_tower(args.material, args.velocity, law=ContactLaw(kind=args.law))
+    out = dict(peak_force=r["peak_force"], duration=r["duration"], time=r["time"], force=r["force"])
+    if args.json:
+        _emit(out, True, "")
+        return
+    print(f"drop tower: {r['material']}, {args.velocity} m/s, {args.law} law, {r['particles']} spheres")
+    print(f"  peak force on the impactor  {r['peak_force']:.1f} N")
+    print(f"  impact duration             {r['duration'] * 1e6:.1f} µs (force above 1 % of its peak)")
+    print(f"  dissipated in the spheres   {r['dissipated']:.3f} J")
+
+
+def _cmd_guide(args):
+    from ._contact import ContactLaw
+    from .studies.guide import guide
+
+    r = guide(law=ContactLaw(kind=args.law))
+    out = dict(velocity_angle_deg=r["velocity_angle_deg"], peak_force_per_layer=r["peak_force_per_layer"])
+    if args.json:
+        _emit(out, True, "")
+        return
+    print(f"30 degree stripe guide, {args.law} law")
+    print(f"  momentum-weighted velocity angle in the stripes  {r['velocity_angle_deg']:.2f} deg "
+          f"(window {r['window'][0] * 1e6:.1f}-{r['window'][1] * 1e6:.1f} µs)")
+    print("  peak force per layer (kN): " + " ".join(f"{f / 1e3:.1f}" for f in r["peak_force_per_layer"]))
+
+
+def _cmd_paper(args):
+    from .studies.paper import run_paper
+
+    summary = run_paper(args.out, progress=lambda line: print(line, file=sys.stderr, flush=True))
+    print(f"all studies done in {summary['wall_time_s']:.0f} s; figures and summary.json in {args.out}/")
+
+
+def _cmd_design(args):
+    from .studies.design import run_study
+
+    summary = run_study(args.study, args.out, resume=args.resume,
+                        progress=lambda line: print(line, file=sys.stderr, flush=True))
+    keys = ("objective_initial", "objective_final", "objective_baseline", "hard_objective_final",
+            "hard_objective_baseline", "iterations", "wall_time")
+    out = {k: summary[k] for k in keys}
+    if args.json:
+        _emit(out, True, "")
+        return
+    print(f"design study {summary['study']} ({summary['kind']}), {summary['iterations']} iterations, "
+          f"{summary['wall_time']:.0f} s")
+    for name, value in summary["hard_objectives"].items():
+        print(f"  {name:<24s} hard objective {value:.6g}")
+
+
 def _parser():
     parser = _Parser(prog="gcjax", description="Impacts on elastic-plastic granular crystals (SI units).")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -177,6 +247,36 @@ def _parser():
     p.add_argument("--width", type=int, default=None, help="2D: spheres per row (5); 3D: cell nx (3)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(run=_cmd_wavespeed)
+
+    p = sub.add_parser("sweep", help="seed Fig. 3a-b: wave speed against density or yield stress")
+    p.add_argument("--dim", type=int, choices=(1, 2, 3), required=True)
+    p.add_argument("--vary", choices=("density", "yield"), required=True)
+    p.add_argument("--layers", type=int, default=50)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(run=_cmd_sweep)
+
+    p = sub.add_parser("droptower", help="seed Fig. 2: two HCP layers struck by a 2.3 kg flat")
+    p.add_argument("--material", required=True)
+    p.add_argument("--velocity", type=_positive_float("--velocity"), required=True, help="m/s")
+    p.add_argument("--law", choices=("plastic", "hertz"), default="plastic")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(run=_cmd_droptower)
+
+    p = sub.add_parser("guide", help="seed Fig. 4: the 30 degree stripe guide")
+    p.add_argument("--law", choices=("plastic", "hertz"), default="plastic")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(run=_cmd_guide)
+
+    p = sub.add_parser("paper", help="run every study of the seed and write figures and summary.json")
+    p.add_argument("--out", default="results/paper")
+    p.set_defaults(run=_cmd_paper)
+
+    p = sub.add_parser("design", help="optimise a material layout (a study file in design/)")
+    p.add_argument("study")
+    p.add_argument("--out", default=None, help="output folder (default: results/ beside the study file)")
+    p.add_argument("--resume", action="store_true", help="continue from the checkpoint in the output folder")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(run=_cmd_design)
 
     p = sub.add_parser("run", help="run a scene file (TOML; format in the README)")
     p.add_argument("scene")

@@ -1,0 +1,238 @@
+"""Inverse design: per-particle material layouts as differentiable design variables, objectives of the
+observables, and an optax loop with atomic checkpoints.
+
+An objective is a function ``f(observables, mass, dt) -> scalar`` of a rollout's observables, the
+per-particle masses (kg) and the time step (s); the factories below build them and ``weighted_sum``
+composes them.
+
+Parameterisation. Each free particle p has logits theta_p (one per candidate material); its weights are
+w_p = softmax(beta theta_p), with a projection sharpness beta raised during the optimisation (w tends to
+one-hot as beta grows). Frozen particles keep the scene's layout. Particle properties are the
+weight-averages of the candidates' (:func:`gcjax.mix_materials`), so every per-contact parameter is a
+differentiable function of theta.
+
+Budgets (optional, by penalty): ``mass_penalty`` adds weight * (M / M_target - 1)^2 (or only its excess
+with ``upper=True``); ``fraction_penalty`` adds weight * sum_m (f_m - f_m,target)^2 with f_m the mean
+weight of material m over the free particles.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import pickle
+import time
+from pathlib import Path
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from ._materials import Material, mix_materials, sphere_mass
+from ._scene import Scene
+
+__all__ = ["Design", "smooth_max", "steering_angle", "side_momentum", "flat_peak_force", "particle_peak_force",
+           "transmitted_impulse", "weighted_sum", "mass_penalty", "fraction_penalty", "optimize",
+           "OptimizationResult"]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Design:
+    """Which particles are designed (``free``, a boolean (N,) mask) over the scene's candidate materials."""
+
+    scene: Scene
+    free: np.ndarray
+
+    @property
+    def n_free(self) -> int:
+        return int(np.count_nonzero(self.free))
+
+    def weights(self, logits, sharpness=1.0):
+        """(N, M) weights: softmax(sharpness * logits) on free particles, the scene's layout elsewhere."""
+        free_weights = jax.nn.softmax(sharpness * logits, axis=-1)
+        base = jnp.asarray(self.scene.layout)
+        return base.at[np.flatnonzero(self.free)].set(free_weights)
+
+    def material(self, logits, sharpness=1.0) -> Material:
+        return mix_materials(list(self.scene.materials), self.weights(logits, sharpness))
+
+    def initial_logits(self, layout=None, *, strength: float = 0.0, seed: int = 0):
+        """Logits favouring ``layout`` (material indices (N,) or None = uniform) by ``strength``, plus a
+        small random perturbation that breaks symmetry."""
+        n_materials = len(self.scene.materials)
+        logits = np.zeros((self.n_free, n_materials))
+        if layout is not None:
+            logits += strength * np.eye(n_materials)[np.asarray(layout)[self.free]]
+        logits += 1e-3 * np.random.default_rng(seed).normal(size=logits.shape)
+        return jnp.asarray(logits)
+
+    def hard_layout(self, logits) -> np.ndarray:
+        """The projected design: material index per particle (argmax on free particles)."""
+        layout = np.asarray(self.scene.layout).argmax(axis=1)
+        layout[self.free] = np.asarray(logits).argmax(axis=1)
+        return layout
+
+    def logits_of(self, layout, *, strength: float = 50.0):
+        """Logits whose projection is ``layout`` (for evaluating hand-made designs)."""
+        return jnp.asarray(strength * np.eye(len(self.scene.materials))[np.asarray(layout)[self.free]])
+
+    def particle_mass(self, logits, sharpness=1.0):
+        """Per-particle masses, kg."""
+        density = self.material(logits, sharpness).density
+        return sphere_mass(density, jnp.asarray(self.scene.lattice.radius))
+
+    def mass(self, logits, sharpness=1.0):
+        """Total mass of the crystal, kg."""
+        return jnp.sum(self.particle_mass(logits, sharpness))
+
+
+# ----------------------------------------------------------------------------------------- objectives
+
+def smooth_max(values, temperature):
+    """tau log sum exp(x / tau) over all entries: max(x) <= smooth_max <= max(x) + tau log(n), so it
+    converges to the maximum as tau -> 0 (tau in the units of x)."""
+    values = jnp.ravel(values)
+    return temperature * jax.nn.logsumexp(values / temperature)
+
+
+def _window(frames_step, dt, window):
+    t = frames_step * dt
+    return (t >= window[0]) & (t <= window[1])
+
+
+def steering_angle(region, window, *, target_deg: float, axis=(0.0, 0.0, -1.0), lateral=(1.0, 0.0, 0.0)):
+    """Loss (rad^2) between the momentum-weighted velocity direction of the ``region`` particles over the
+    frames in ``window`` (s, s) and ``target_deg`` (to the drive axis, positive towards ``lateral``)."""
+    region = np.asarray(region)
+    target = math.radians(target_deg)
+
+    def objective(observables, mass, dt):
+        frames = observables.frames
+        weight = _window(frames.step, dt, window)[:, None, None]
+        momentum = jnp.sum(weight * frames.velocity[:, region] * mass[region][None, :, None], axis=(0, 1))
+        angle = jnp.arctan2(momentum @ jnp.asarray(lateral), momentum @ jnp.asarray(axis))
+        return (angle - target) ** 2
+
+    return objective
+
+
+def side_momentum(region, window, *, lateral=(1.0, 0.0, 0.0)):
+    """Minus the lateral momentum (kg m/s, summed over the frames in ``window``) of the ``region`` particles:
+    minimising it pushes momentum sideways."""
+    region = np.asarray(region)
+
+    def objective(observables, mass, dt):
+        frames = observables.frames
+        weight = _window(frames.step, dt, window)[:, None]
+        lateral_speed = frames.velocity[:, region] @ jnp.asarray(lateral)
+        return -jnp.sum(weight * lateral_speed * mass[region][None, :])
+
+    return objective
+
+
+def flat_peak_force(flat: int, *, temperature: float):
+    """Smooth maximum over time of the force on flat ``flat`` (N; ``temperature`` in N)."""
+    def objective(observables, mass, dt):
+        return smooth_max(observables.flat_force[:, flat], temperature)
+
+    return objective
+
+
+def particle_peak_force(particles, *, temperature: float):
+    """Smooth maximum over the frames and the ``particles`` of their summed contact force (N)."""
+    particles = np.asarray(particles)
+
+    def objective(observables, mass, dt):
+        return smooth_max(observables.frames.contact_force[:, particles], temperature)
+
+    return objective
+
+
+def transmitted_impulse(flat: int):
+    """Impulse delivered to flat ``flat``, N s (sum of force x dt)."""
+    def objective(observables, mass, dt):
+        return jnp.sum(observables.flat_force[:, flat]) * dt
+
+    return objective
+
+
+def weighted_sum(*terms):
+    """sum_k w_k f_k for terms (w_k, f_k) of objectives."""
+    def objective(observables, mass, dt):
+        return sum(w * f(observables, mass, dt) for w, f in terms)
+
+    return objective
+
+
+def mass_penalty(design: Design, target: float, *, weight: float = 10.0, upper: bool = False):
+    """weight (M/M_target - 1)^2 (only where M > M_target with ``upper``): a penalty on the logits."""
+    def penalty(logits, sharpness):
+        excess = design.mass(logits, sharpness) / target - 1.0
+        return weight * (jnp.maximum(excess, 0.0) if upper else excess) ** 2
+
+    return penalty
+
+
+def fraction_penalty(design: Design, fractions, *, weight: float = 10.0):
+    """weight sum_m (f_m - target_m)^2 over the mean weights of the free particles."""
+    fractions = jnp.asarray(fractions)
+
+    def penalty(logits, sharpness):
+        mean = jnp.mean(jax.nn.softmax(sharpness * logits, axis=-1), axis=0)
+        return weight * jnp.sum((mean - fractions) ** 2)
+
+    return penalty
+
+
+# ------------------------------------------------------------------------------------------ the loop
+
+@dataclasses.dataclass
+class OptimizationResult:
+    logits: jnp.ndarray
+    history: list  # one dict per iteration: iteration, objective, sharpness, seconds
+    iterations: int
+    wall_time: float
+
+
+def _save_atomic(path: Path, payload) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with open(tmp, "wb") as handle:
+        pickle.dump(payload, handle)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(tmp, path)  # a crash leaves either the old or the new checkpoint, never half of one
+
+
+def optimize(loss: Callable, logits, *, iterations: int, optimizer=None, sharpness=(1.0, 1.0),
+             checkpoint: str | Path | None = None, resume: bool = False, progress=print) -> OptimizationResult:
+    """Minimise ``loss(logits, sharpness)`` with optax; sharpness goes geometrically from ``sharpness[0]``
+    to ``sharpness[1]``. After every iteration the logits, optimiser state and history are written
+    atomically to ``checkpoint``; with ``resume`` the loop continues from it and loses no completed
+    iteration."""
+    optimizer = optax.adam(0.1) if optimizer is None else optimizer
+    value_and_grad = jax.jit(jax.value_and_grad(loss))
+    state, history, start = optimizer.init(logits), [], 0
+    checkpoint = None if checkpoint is None else Path(checkpoint)
+    if resume and checkpoint is not None and checkpoint.exists():
+        with open(checkpoint, "rb") as handle:
+            saved = pickle.load(handle)
+        logits, state, history = jnp.asarray(saved["logits"]), saved["state"], saved["history"]
+        start = len(history)
+        progress(f"resumed from {checkpoint} after iteration {start}")
+    began = time.perf_counter()
+    for it in range(start, iterations):
+        beta = sharpness[0] * (sharpness[1] / sharpness[0]) ** (it / max(iterations - 1, 1))
+        t0 = time.perf_counter()
+        value, grad = value_and_grad(logits, beta)
+        updates, state = optimizer.update(grad, state, logits)
+        logits = optax.apply_updates(logits, updates)
+        history.append(dict(iteration=it + 1, objective=float(value), sharpness=float(beta),
+                            seconds=time.perf_counter() - t0))
+        progress(f"iteration {it + 1}/{iterations}: objective {float(value):.6g} (sharpness {beta:.3g}, "
+                 f"{history[-1]['seconds']:.1f} s)")
+        if checkpoint is not None:
+            _save_atomic(checkpoint, dict(logits=np.asarray(logits), state=jax.device_get(state), history=history))
+    return OptimizationResult(logits, history, iterations, time.perf_counter() - began)

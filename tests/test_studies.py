@@ -1,0 +1,90 @@
+"""Reduced-size runs of the paper's studies (the full ones run with `gcjax paper`)."""
+
+import json
+
+import numpy as np
+import pytest
+
+import gcjax
+from gcjax.cli import main
+from gcjax.studies import droptower, guide, materials, sweep
+from gcjax.studies._waves import WaveMember, batch_wave_speeds
+
+
+def test_batched_wave_speeds_equal_single_runs():
+    """The vmapped program (per-member dt and drive) gives each member's single-run speed."""
+    mats = [gcjax.custom_material(youngs_modulus=100e9, density=5000.0, yield_stress=s) for s in (300e6, 1500e6)]
+    members = []
+    for mat in mats:
+        p = gcjax.contact_parameters(mat, mat, 3.175e-3, 3.175e-3)
+        members.append(WaveMember((mat,), None, 2 * float(p.force_p), float(p.stiffness), 5000.0))
+    batch = batch_wave_speeds(2, members, layers=12)
+    for mat, result in zip(mats, batch):
+        single = gcjax.wave_speed(2, mat, layers=12, dt=result["dt"], duration=result["steps"] * result["dt"])
+        assert result["speed"] == pytest.approx(single["speed"], rel=1e-10)
+
+
+def test_density_sweep_reduced():
+    r = sweep.sweep(1, "density", layers=12, values=[2000.0, 6000.0, 16000.0])
+    assert r["exponent"] == pytest.approx(-0.5, abs=0.02)  # the seed: V ~ rho^(-1/2)
+    assert np.all((0.8 < r["normalized_speeds"]) & (r["normalized_speeds"] < 1.0))
+
+
+def test_yield_sweep_reduced_3d():
+    r = sweep.sweep(3, "yield", layers=9, values=[300e6, 2000e6])
+    assert 0.3 < r["exponent"] < 0.6  # roughly sqrt(K) (measured 0.45 at full size)
+    assert r["speeds"][1] > r["speeds"][0]
+
+
+def test_real_materials_reduced():
+    r = materials.real_materials(dims=(1,), layers=10)
+    normalized = [r[1][name]["normalized_speed"] for name in gcjax.MATERIALS]
+    assert all(0.85 < v < 0.96 for v in normalized)
+    assert r[1]["ss440c/al2017"]["speed"] > 0
+
+
+def test_drop_tower_reduced():
+    plastic = droptower.drop_tower("brass260", 3.0, cells=6, duration=3e-4)
+    hertz = droptower.drop_tower("brass260", 3.0, cells=6, duration=3e-4, law=gcjax.ContactLaw(kind="hertz"))
+    assert 0 < plastic["peak_force"] < hertz["peak_force"]  # plasticity softens the impact
+    assert 5e-5 < plastic["duration"] < 3e-4
+    assert plastic["dissipated"] > 0 and hertz["dissipated"] == 0
+    assert plastic["force"].shape == plastic["time"].shape
+
+
+def test_stripe_layout_follows_30_degree_lines():
+    lattice = gcjax.hexagonal(16, 15)
+    layout = guide.stripe_layout(lattice)
+    assert np.all(layout[lattice.layer < 10] == 0)
+    # one row down, a close-packed line moves by +R in x (30 degrees from the drive axis)
+    pos = lattice.positions
+    for k in range(10, 15):
+        for p in np.flatnonzero(lattice.layer == k):
+            below = np.flatnonzero((lattice.layer == k + 1) & np.isclose(pos[:, 0], (pos[p, 0] + 3.175e-3)
+                                                                       % lattice.box[0]))
+            assert layout[below[0]] == layout[p]
+    assert 0.4 < layout[lattice.layer >= 10].mean() < 0.6
+
+
+def test_guide_reduced_runs_both_laws():
+    out = {kind: guide.guide(law=gcjax.ContactLaw(kind=kind), layers=16, duration=1.6e-4, frames=40)
+           for kind in ("plastic", "hertz")}
+    for r in out.values():
+        assert np.isfinite(r["velocity_angle_deg"]) and r["peak_force_per_layer"].shape == (16,)
+    assert out["plastic"]["peak_force_per_layer"].max() < out["hertz"]["peak_force_per_layer"].max()
+
+
+def test_study_commands_json(capsys):
+    assert main(["sweep", "--dim", "1", "--vary", "yield", "--layers", "10", "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert sorted(data) == ["exponent", "exponent_error", "normalized_speeds", "speeds", "values"]
+    assert len(data["speeds"]) == 10
+
+
+@pytest.mark.slow
+def test_paper_quick(tmp_path):
+    from gcjax.studies.paper import run_paper
+
+    summary = run_paper(tmp_path, quick=True, progress=lambda _: None)
+    assert (tmp_path / "fig4_guide.png").exists() and (tmp_path / "summary.json").exists()
+    assert summary["sweep_density"]["rows"]["1D"]["exponent"] == pytest.approx(-0.5, abs=0.03)
