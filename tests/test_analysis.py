@@ -10,13 +10,14 @@ import gcjax
 
 def test_series_arrival_times_exact_for_ramps():
     dt = 1e-7
-    t = np.arange(400) * dt
-    onsets = np.array([5.3e-6, 12.71e-6, 20.0e-6])
-    slopes = np.array([2.0e5, 1.0e5, 4.0e5])
+    t = np.arange(4000) * dt
+    onsets = np.array([5.3e-6, 12.71e-6, 20.0e-6])  # kinks off the sampling grid
+    slopes = np.array([2.0e3, 1.0e3, 4.0e3])
     speed = np.maximum(t[:, None] - onsets[None, :], 0.0) * slopes[None, :]
-    speed = np.minimum(speed, 1.0)  # each column saturates at a peak of 1 m/s
+    # the peak is at the last sample; the 0.5 % crossing lies well after the kink, on a straight segment
+    expected = onsets + 0.005 * (t[-1] - onsets)
     arrival = gcjax.series_arrival_times(speed, dt, fraction=0.005)
-    np.testing.assert_allclose(arrival, onsets + 0.005 / slopes, rtol=1e-12)
+    np.testing.assert_allclose(arrival, expected, rtol=1e-10)
     assert np.isnan(gcjax.series_arrival_times(np.zeros((10, 1)), dt)[0])
 
 

@@ -60,9 +60,9 @@ def test_stripe_layout_follows_30_degree_lines():
     pos = lattice.positions
     for k in range(10, 15):
         for p in np.flatnonzero(lattice.layer == k):
-            below = np.flatnonzero((lattice.layer == k + 1) & np.isclose(pos[:, 0], (pos[p, 0] + 3.175e-3)
-                                                                       % lattice.box[0]))
-            assert layout[below[0]] == layout[p]
+            shift = (pos[:, 0] - pos[p, 0] - 3.175e-3 + lattice.box[0] / 2) % lattice.box[0] - lattice.box[0] / 2
+            below = np.flatnonzero((lattice.layer == k + 1) & (np.abs(shift) < 1e-9))
+            assert len(below) == 1 and layout[below[0]] == layout[p]
     assert 0.4 < layout[lattice.layer >= 10].mean() < 0.6
 
 
