@@ -31,7 +31,7 @@ import optax
 from .._contact import ContactLaw, contact_parameters
 from .._design import (Design, flat_peak_force, mass_penalty, optimize, steering_angle)
 from .._lattice import chain, hexagonal
-from .._materials import material
+from .._materials import material, mix_materials, sphere_mass
 from .._rollout import Observe, default_time_step, make_rollout
 from .._scene import Load, base_flat, make_scene, wave_drive
 from .guide import FIRST_STRIPED_ROW, guide_scene, stripe_layout
@@ -66,14 +66,20 @@ class Problem:
 
         return loss
 
-    def hard_objective(self, layout) -> float:
-        """Objective (no penalty) of a hard layout with the exact law."""
+    def hard_objectives(self, layouts: dict) -> dict:
+        """Objective (no penalty) of each hard layout with the exact law: one vmapped, compiled program."""
         scene = self.design.scene.replace(law=dataclasses.replace(self.design.scene.law, smoothing=0.0))
-        run = jax.jit(make_rollout(scene, steps=self.steps, dt=self.dt, observe=self.observe))
-        weights = np.eye(len(scene.materials))[np.asarray(layout)]
-        observables = run(scene.particle_material(weights))
-        mass = self.design.particle_mass(self.design.logits_of(layout), 1.0)
-        return float(self.objective(observables, mass, self.dt))
+        run = make_rollout(scene, steps=self.steps, dt=self.dt, observe=self.observe)
+        names = list(layouts)
+        logits = jnp.stack([self.design.logits_of(layouts[name]) for name in names])
+
+        def one(theta):
+            weights = jnp.round(self.design.weights(theta, 1.0))  # exactly one-hot
+            mass = sphere_mass(mix_materials(list(scene.materials), weights).density, scene.lattice.radius)
+            return self.objective(run(mix_materials(list(scene.materials), weights)), mass, self.dt)
+
+        values = jax.jit(jax.vmap(one))(logits)
+        return {name: float(v) for name, v in zip(names, values)}
 
 
 # ------------------------------------------------------------------------------------------ studies
@@ -191,9 +197,7 @@ def run_study(path, out_dir=None, *, resume: bool = False, progress=print) -> di
     final_value = float(jax.jit(loss)(result.logits, settings["sharpness"][1]))
     progress("re-simulating the hard designs with the exact law")
     layout = design.hard_layout(result.logits)
-    hard = {"optimised": problem.hard_objective(layout)}
-    for name, baseline_layout in problem.baselines.items():
-        hard[name] = problem.hard_objective(baseline_layout)
+    hard = problem.hard_objectives({"optimised": layout, **problem.baselines})
     summary = dict(study=settings["name"], kind=settings["kind"], objective_initial=initial_value,
                    objective_final=final_value,
                    objective_baseline=(float(jax.jit(loss)(design.logits_of(problem.baselines[problem.baseline]),

@@ -1,0 +1,117 @@
+"""Design: parameterisation, objectives, gradients through the rollout against finite differences,
+checkpointing schemes, and the optax loop with atomic checkpoints and resume."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+import gcjax
+from gcjax import ContactLaw, Observe, base_flat, contact_parameters, hexagonal, make_scene, material, wave_drive
+from gcjax._design import (Design, flat_peak_force, fraction_penalty, mass_penalty, optimize, smooth_max,
+                           steering_angle, weighted_sum)
+from gcjax.cli import main
+from gcjax.studies.design import Problem
+
+
+def small_problem(law):
+    lattice = hexagonal(6, 3)
+    steel = material("ss440c")
+    force = 2 * float(contact_parameters(steel, steel, 3.175e-3, 3.175e-3).force_p)
+    scene = make_scene(lattice, ["ss440c", "al2017"], np.zeros(lattice.n_particles, int), law=law,
+                       flats=[base_flat(lattice)], loads=[wave_drive(lattice, force, duration=20e-6)])
+    design = Design(scene, lattice.layer >= 1)
+    dt = gcjax.default_time_step(scene)
+    objective = weighted_sum((1.0, flat_peak_force(0, temperature=100.0)),
+                             (1e3, steering_angle(lattice.layer >= 1, (5e-6, 35e-6), target_deg=30.0)))
+    return Problem(design, objective, int(40e-6 / dt), dt, Observe(flat_force=True, frames_every=10), {})
+
+
+@pytest.mark.parametrize("law,tolerance", [
+    (ContactLaw(kind="hertz"), 1e-8),   # measured 5e-11
+    (ContactLaw(smoothing=0.05), 1e-8),  # measured 2e-10
+    (ContactLaw(), 1e-5),  # exact switches: measured 8e-7 (history switches between +-h)
+], ids=["hertz", "plastic-smoothed", "plastic-exact"])
+def test_gradient_matches_central_differences(law, tolerance):
+    problem = small_problem(law)
+    design = problem.design
+    theta = design.initial_logits(None) + 0.3 * jax.random.normal(jax.random.PRNGKey(1), (design.n_free, 2))
+    direction = jax.random.normal(jax.random.PRNGKey(2), theta.shape)
+    loss = jax.jit(problem.loss(law, checkpoint="none"))
+    gradient = jax.jit(jax.grad(problem.loss(law, checkpoint="none")))(theta, 2.0)
+    gradient_sqrt = jax.jit(jax.grad(problem.loss(law, checkpoint="sqrt")))(theta, 2.0)
+    np.testing.assert_allclose(gradient_sqrt, gradient, rtol=1e-10, atol=1e-12 * float(jnp.max(jnp.abs(gradient))))
+    h = 1e-5
+    fd = (float(loss(theta + h * direction, 2.0)) - float(loss(theta - h * direction, 2.0))) / (2 * h)
+    ad = float(jnp.sum(gradient * direction))
+    assert abs(fd / ad - 1) < tolerance
+
+
+def test_smooth_max_converges_to_max():
+    x = jnp.asarray(np.random.default_rng(0).normal(size=1000) * 50 + 300)
+    for tau in (10.0, 1.0, 0.1, 0.01):
+        gap = float(smooth_max(x, tau) - jnp.max(x))
+        assert 0 <= gap <= tau * np.log(x.size) + 1e-9
+    assert float(smooth_max(x, 1e-3)) == pytest.approx(float(jnp.max(x)), abs=1e-2)
+
+
+def test_design_weights_frozen_and_projection():
+    problem = small_problem(ContactLaw())
+    design = problem.design
+    logits = design.initial_logits(None) + (jnp.linspace(-1, 1, design.n_free) + 0.37)[:, None] * jnp.array([1.0, -1.0])
+    w = design.weights(logits, 2000.0)
+    np.testing.assert_allclose(w.sum(axis=1), 1.0)
+    np.testing.assert_array_equal(w[~design.free], design.scene.layout[~design.free])
+    hard = design.hard_layout(logits)
+    np.testing.assert_allclose(w[design.free], np.eye(2)[hard[design.free]], atol=1e-6)
+    np.testing.assert_array_equal(design.hard_layout(design.logits_of(hard)), hard)
+    mass_all_steel = float(design.mass(design.logits_of(np.zeros(len(hard), int))))
+    assert float(mass_penalty(design, mass_all_steel)(design.logits_of(np.zeros(len(hard), int)), 1.0)) < 1e-20
+    assert float(mass_penalty(design, mass_all_steel, upper=True)(logits, 1.0)) == 0.0  # lighter than the cap
+    assert float(fraction_penalty(design, [0.5, 0.5])(jnp.zeros_like(logits), 1.0)) < 1e-20
+
+
+def test_optimize_resume_loses_nothing(tmp_path):
+    target = jnp.array([[1.0, -2.0], [0.5, 3.0]])
+
+    def loss(logits, sharpness):
+        return jnp.sum((sharpness * logits - target) ** 2)
+
+    start = jnp.zeros((2, 2))
+    full = optimize(loss, start, iterations=6, optimizer=optax.adam(0.1), sharpness=(1.0, 2.0),
+                    progress=lambda _: None)
+    path = tmp_path / "checkpoint.pkl"
+
+    class Interrupted(Exception):
+        pass
+
+    def interrupt_after_three(line):
+        if line.startswith("iteration 4/"):
+            raise Interrupted  # the process dies during iteration 4's report, before its checkpoint
+
+    with pytest.raises(Interrupted):
+        optimize(loss, start, iterations=6, optimizer=optax.adam(0.1), sharpness=(1.0, 2.0), checkpoint=path,
+                 progress=interrupt_after_three)
+    assert path.exists() and not path.with_suffix(".pkl.tmp").exists()
+    resumed = optimize(loss, start, iterations=6, optimizer=optax.adam(0.1), sharpness=(1.0, 2.0), checkpoint=path,
+                       resume=True, progress=lambda _: None)
+    assert [h["iteration"] for h in resumed.history] == [1, 2, 3, 4, 5, 6]
+    np.testing.assert_allclose(resumed.logits, full.logits, rtol=1e-12)
+    assert resumed.history[-1]["objective"] < resumed.history[0]["objective"]
+
+
+def test_design_command_small_study(tmp_path, capsys):
+    study = tmp_path / "config.toml"
+    study.write_text("[study]\nkind='graded_chain'\niterations=2\nlearning_rate=0.3\n"
+                     "[parameters]\nbeads=6\nduration=2e-4\ntemperature=20.0\n")
+    assert main(["design", str(study), "--out", str(tmp_path / "out"), "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert sorted(data) == sorted(["objective_initial", "objective_final", "objective_baseline",
+                                   "hard_objective_final", "hard_objective_baseline", "iterations", "wall_time"])
+    assert data["iterations"] == 2 and np.isfinite(data["hard_objective_final"])
+    assert (tmp_path / "out" / "design.png").exists() and (tmp_path / "out" / "checkpoint.pkl").exists()
+    assert main(["design", str(study), "--out", str(tmp_path / "out"), "--resume", "--json"]) == 0
+    assert "resumed" in capsys.readouterr().err
