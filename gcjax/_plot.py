@@ -258,8 +258,66 @@ def plot_design(lattice, layout, history, hard, path, *, materials, title=""):
     axes[1].set_xlabel("iteration")
     axes[1].set_ylabel("soft objective")
     axes[1].set_title("optimisation")
-    names = list(hard)
-    axes[2].barh(names, [hard[n] for n in names], color=["tab:green"] + ["0.6"] * (len(names) - 1))
+    names = [n if hard[n] is not None else f"{n} (run left the law's range)" for n in hard]
+    axes[2].barh(names, [hard[n] if hard[n] is not None else 0.0 for n in hard],
+                 color=["tab:green"] + ["0.6"] * (len(names) - 1))
     axes[2].invert_yaxis()
     axes[2].set_xlabel("objective, hard materials, exact law (lower is better)")
     return _save(fig, path)
+
+
+def plot_bench(report, out):
+    """Benchmark figures: work-precision, throughput, gradient cost, batching."""
+    from pathlib import Path
+
+    out = Path(out)
+    rows = report["work_precision"]
+    scenes = sorted({r["scene"] for r in rows})
+    fig, axes = plt.subplots(1, len(scenes), figsize=(4.6 * len(scenes), 3.8), squeeze=False)
+    for ax, scene in zip(axes[0], scenes):
+        for integrator, marker in (("rk4", "o-"), ("verlet", "s--")):
+            sel = sorted((r for r in rows if r["scene"] == scene and r["integrator"] == integrator),
+                         key=lambda r: r["seconds"])
+            for key, colour in (("state_error", "tab:blue"), ("peak_force_error", "tab:red"),
+                                ("arrival_error", "tab:green")):
+                ax.loglog([r["seconds"] for r in sel], [max(r[key], 1e-16) for r in sel], marker, color=colour,
+                          label=f"{integrator}: {key.replace('_', ' ')}", ms=4, lw=1)
+        ax.axhline(1e-4, color="0.5", lw=0.8, ls=":")
+        ax.set_xlabel("wall time (s)")
+        ax.set_title(scene)
+    axes[0][0].set_ylabel("relative error vs converged RK4")
+    axes[0][-1].legend(fontsize=6)
+    _save(fig, out / "work_precision.png")
+
+    rows = report["throughput"]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for dim, colour in (("1D", "tab:blue"), ("2D", "tab:orange"), ("3D", "tab:purple")):
+        for dtype, style in (("float64", "o-"), ("float32", "s--")):
+            sel = [r for r in rows if r["dim"] == dim and r["dtype"] == dtype]
+            ax.loglog([r["particles"] for r in sel], [r["particle_steps_per_second"] for r in sel], style,
+                      color=colour, label=f"{dim} {dtype}", ms=4)
+    ax.set_xlabel("particles")
+    ax.set_ylabel("particle-steps per second (RK4)")
+    ax.legend(fontsize=7)
+    _save(fig, out / "throughput.png")
+
+    rows = report["gradients"]
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
+    for scheme, style in (("none", "o-"), ("sqrt", "s--")):
+        sel = [r for r in rows if r["scheme"] == scheme]
+        axes[0].loglog([r["steps"] for r in sel], [r["gradient_temp_bytes"] / 2 ** 20 for r in sel], style,
+                       label=scheme)
+        axes[1].semilogx([r["steps"] for r in sel], [r["time_ratio"] for r in sel], style, label=scheme)
+    axes[0].set_xlabel("steps T")
+    axes[0].set_ylabel("gradient temporaries (MiB)")
+    axes[1].set_xlabel("steps T")
+    axes[1].set_ylabel("gradient time / forward time")
+    axes[0].legend()
+    _save(fig, out / "gradients.png")
+
+    rows = report["batching"]
+    fig, ax = plt.subplots(figsize=(5, 3.6))
+    ax.semilogx([r["batch"] for r in rows], [r["seconds_per_simulation"] for r in rows], "o-", base=2)
+    ax.set_xlabel("batch size (vmap)")
+    ax.set_ylabel("seconds per simulation")
+    _save(fig, out / "batching.png")

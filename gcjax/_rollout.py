@@ -29,6 +29,7 @@ from ._materials import Material, sphere_mass
 from ._scene import Scene, flat_contacts
 
 __all__ = ["Observe", "Observables", "Frames", "SimulationResult", "SimulationError", "make_rollout", "simulate",
+           "run_batch",
            "stability_limit", "default_time_step", "RK4_STABILITY", "DEFAULT_SAFETY", "MAX_OVERLAP_RATIO"]
 
 RK4_STABILITY = 2.0 * math.sqrt(2.0)  # classic RK4 is stable on the imaginary axis for |omega dt| <= 2 sqrt 2
@@ -86,6 +87,7 @@ class Observables(NamedTuple):
     flat_displacement: jnp.ndarray  # (n_flats,) final
     flat_velocity: jnp.ndarray  # (n_flats,) final
     history: tuple  # final (delta_max, force_max) of bonds and of sphere-flat contacts (pair units)
+    peak_overlap_ratio: jnp.ndarray  # max over time and contacts of delta / (0.5 r*): >= 1 stops the run
     error: jnp.ndarray  # (3,) int: step (-1 if none), code, index
 
 
@@ -132,6 +134,7 @@ class _Static:
     n_layers: int
     rate_dependent: bool
     small_strain: bool
+    integrator: str = "rk4"
 
 
 def _neighbour_table(n, i, j):
@@ -327,6 +330,7 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
         arrival=jnp.full(n_part, jnp.nan, dtype) if thresholds is not None else None,
         previous_speed=jnp.zeros(n_part, dtype) if thresholds is not None else None,
         work=jnp.zeros((), dtype),
+        overlap=jnp.zeros((), dtype),
     )
     error0 = jnp.array([-1, 0, -1], dtype=jnp.int32)
 
@@ -370,7 +374,16 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
         def derivative(s):
             return _forces(static, arrays, params, s, history, n, _kinematics(static, arrays, s), curves)[0]
 
-        new_state, _ = rk4_step(derivative, state, dt, k1=k1)
+        if static.integrator == "rk4":
+            new_state, _ = rk4_step(derivative, state, dt, k1=k1)
+        else:  # velocity Verlet (kick-drift-kick): the start-of-step forces are k1, one more evaluation
+            half = state.velocity + 0.5 * dt * k1.velocity
+            flat_half = state.flat_velocity + 0.5 * dt * k1.flat_velocity
+            drifted = _State(state.displacement + dt * half, half, state.flat_displacement + dt * flat_half,
+                             flat_half)
+            end = derivative(drifted)
+            new_state = drifted._replace(velocity=half + 0.5 * dt * end.velocity,
+                                         flat_velocity=flat_half + 0.5 * dt * end.flat_velocity)
         if static.n_loads:
             active = _load_active(arrays, n)
             load = jnp.tensordot(active.astype(dtype), arrays["load_force"], axes=1)
@@ -380,6 +393,8 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
         flats_finite = jnp.all(jnp.isfinite(new_state.flat_displacement) & jnp.isfinite(new_state.flat_velocity))
         over_b = kin[0] > limit_b
         over_w = 2.0 * kin[3] > limit_w
+        ratios = jnp.concatenate([kin[0] / limit_b, 2.0 * kin[3] / limit_w, jnp.zeros(1, dtype)])
+        rec["overlap"] = jnp.where(error[1] == 0, jnp.maximum(rec["overlap"], jnp.max(ratios)), rec["overlap"])
         bad_state = ~jnp.all(finite) | ~flats_finite
         bad_overlap = jnp.any(over_b) | jnp.any(over_w)
         wall_index = arrays["wall_particle"][jnp.argmax(over_w)] if static.n_walls else 0
@@ -421,23 +436,27 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
         frames=frames,
         displacement=state.displacement, velocity=state.velocity,
         flat_displacement=state.flat_displacement, flat_velocity=state.flat_velocity,
-        history=history, error=error)
+        history=history, peak_overlap_ratio=rec["overlap"], error=error)
 
 
 def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Observe(), dtype=jnp.float64,
-                 checkpoint: str = "none"):
+                 checkpoint: str = "none", integrator: str = "rk4"):
     """A pure function ``run(particle_material, dt=None, load_scale=None) -> Observables`` of the
     per-particle materials (a :class:`Material` with (N,) fields) and optionally the time step and a
     factor on every load (traced scalars, so each member of a sweep can have its own dt and drive with
     the same step count), for ``jax.jit``, ``jax.vmap`` (sweeps of
     the same structure compile once) and ``jax.grad``. ``steps`` is rounded up to a multiple of the
-    block (``observe.frames_every``, or ceil(sqrt(steps)) with ``checkpoint="sqrt"``)."""
+    block (``observe.frames_every``, or ceil(sqrt(steps)) with ``checkpoint="sqrt"``). ``integrator``
+    is classic RK4 (default, the seed's) or velocity Verlet (2nd order, for work-precision comparisons;
+    it updates velocities with the start- and end-of-step forces)."""
     steps = int(steps)
     if steps < 1:
         raise ValueError(f"steps: got {steps}; at least one step is needed")
+    if integrator not in ("rk4", "verlet"):
+        raise ValueError(f"integrator: got {integrator!r}; use 'rk4' (the seed's) or 'verlet' (velocity Verlet)")
     static, arrays = _prepare(scene, steps, dt, observe, dtype, checkpoint)
     steps = -(-steps // static.block) * static.block
-    static = dataclasses.replace(static, steps=steps)
+    static = dataclasses.replace(static, steps=steps, integrator=integrator)
     fraction = observe.arrival_fraction
 
     def run(particle_material: Material, dt=None, load_scale=None) -> Observables:
@@ -529,7 +548,7 @@ def default_time_step(scene: Scene, *, safety: float = DEFAULT_SAFETY) -> float:
 
 def simulate(scene: Scene, *, duration: float | None = None, steps: int | None = None, dt: float | None = None,
              observe: Observe = Observe(), dtype=jnp.float64, checkpoint: str = "none",
-             check_time_step: bool = True) -> SimulationResult:
+             check_time_step: bool = True, integrator: str = "rk4") -> SimulationResult:
     """Run ``scene`` for ``duration`` seconds (or ``steps`` steps) with RK4, compiled; raise
     :class:`SimulationError` (with the partial result) if the run went non-finite or out of range."""
     if (duration is None) == (steps is None):
@@ -548,7 +567,8 @@ def simulate(scene: Scene, *, duration: float | None = None, steps: int | None =
         if not (math.isfinite(duration) and duration > 0):
             raise ValueError(f"duration: got {duration!r}; it must be positive (s)")
         steps = int(math.ceil(duration / dt - 1e-9))
-    run = make_rollout(scene, steps=steps, dt=dt, observe=observe, dtype=dtype, checkpoint=checkpoint)
+    run = make_rollout(scene, steps=steps, dt=dt, observe=observe, dtype=dtype, checkpoint=checkpoint,
+                       integrator=integrator)
     observables = jax.jit(run)(scene.particle_material())
     result = SimulationResult(observables, float(dt), run.steps, scene)
     step, code, index = (int(x) for x in np.asarray(observables.error))
@@ -561,3 +581,19 @@ def simulate(scene: Scene, *, duration: float | None = None, steps: int | None =
             f"simulation stopped at step {step} (t = {step * dt:.6g} s): {ERROR_CODES[code]} at {where}; "
             f"reduce dt (now {dt:.4g} s) or the impact energy", step=step, code=code, index=index, result=result)
     return result
+
+
+def run_batch(run, batch, *extra, devices=None):
+    """``jax.vmap(run)`` over a batch (leading axis of every leaf of ``batch`` and ``extra``), sharded
+    over ``devices`` (default: all local devices) along the batch axis with ``jax.sharding``. The batch
+    size must be a multiple of the number of devices. Results equal the single-device ones."""
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    devices = jax.local_devices() if devices is None else list(devices)
+    size = jax.tree_util.tree_leaves(batch)[0].shape[0]
+    if size % len(devices):
+        raise ValueError(f"batch: {size} members do not split evenly over {len(devices)} devices")
+    mesh = Mesh(np.asarray(devices), ("batch",))
+    sharding = NamedSharding(mesh, PartitionSpec("batch"))
+    placed = jax.device_put((batch, *extra), sharding)
+    return jax.jit(jax.vmap(run))(*placed)

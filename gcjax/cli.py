@@ -207,7 +207,24 @@ def _cmd_design(args):
     print(f"design study {summary['study']} ({summary['kind']}), {summary['iterations']} iterations, "
           f"{summary['wall_time']:.0f} s")
     for name, value in summary["hard_objectives"].items():
-        print(f"  {name:<24s} hard objective {value:.6g}")
+        shown = "the run left the contact law's range" if value is None else f"{value:.6g}"
+        print(f"  {name:<24s} hard objective {shown}")
+
+
+def _cmd_bench(args):
+    from ._bench import run_bench
+
+    report = run_bench(args.out, quick=args.quick, progress=lambda line: print(line, file=sys.stderr, flush=True))
+    if args.json:
+        _emit({k: report[k] for k in ("work_precision_summary", "cost_exponents", "specialisation", "peers",
+                                      "gradients", "batching", "wall_time_s")}, True, "")
+        return
+    print(f"benchmarks done in {report['wall_time_s']:.0f} s; bench.json and figures in {args.out}/")
+    for key, row in report["work_precision_summary"].items():
+        print(f"  {key:<28s} order {row['observed_order']:.2f}, error at default dt {row['error_at_default_dt']:.2e}")
+    for name, row in report["specialisation"].items():
+        print(f"  {name:<56s} {row['speedup']:.2f}x")
+    print(f"  speed-up over plain NumPy (Hertz chain): {report['peers']['speedup_over_numpy']:.1f}x")
 
 
 def _parser():
@@ -277,6 +294,12 @@ def _parser():
     p.add_argument("--resume", action="store_true", help="continue from the checkpoint in the output folder")
     p.add_argument("--json", action="store_true")
     p.set_defaults(run=_cmd_design)
+
+    p = sub.add_parser("bench", help="benchmarks: work-precision, throughput, gradients, batching, peers")
+    p.add_argument("--quick", action="store_true", help="smaller sizes (a few minutes)")
+    p.add_argument("--out", default="results/bench")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(run=_cmd_bench)
 
     p = sub.add_parser("run", help="run a scene file (TOML; format in the README)")
     p.add_argument("scene")

@@ -53,6 +53,7 @@ class Problem:
     baseline: str | None = None  # the baseline the study compares against
     initial: np.ndarray | None = None  # layout the logits start from (None: uniform mixture)
     notes: dict = dataclasses.field(default_factory=dict)
+    barrier: float = 0.0  # objective units: + barrier * relu(peak overlap ratio - 0.8)^2 keeps designs in range
 
     def loss(self, law: ContactLaw, *, checkpoint: str = "sqrt"):
         """``loss(logits, sharpness)``: the objective of the soft design under ``law`` plus penalties."""
@@ -62,12 +63,16 @@ class Problem:
         def loss(logits, sharpness):
             observables = run(self.design.material(logits, sharpness))
             value = self.objective(observables, self.design.particle_mass(logits, sharpness), self.dt)
+            # a design whose contacts leave the law's range stops the rollout (the state freezes, which
+            # would look like perfect protection): keep the optimiser away from that edge
+            value = value + self.barrier * jnp.maximum(observables.peak_overlap_ratio - 0.8, 0.0) ** 2
             return value + sum(p(logits, sharpness) for p in self.penalties)
 
         return loss
 
     def hard_objectives(self, layouts: dict) -> dict:
-        """Objective (no penalty) of each hard layout with the exact law: one vmapped, compiled program."""
+        """Objective (no penalty) of each hard layout with the exact law: one vmapped, compiled program.
+        A layout whose run stopped (overlap beyond the law's range, non-finite state) gets None."""
         scene = self.design.scene.replace(law=dataclasses.replace(self.design.scene.law, smoothing=0.0))
         run = make_rollout(scene, steps=self.steps, dt=self.dt, observe=self.observe)
         names = list(layouts)
@@ -76,10 +81,11 @@ class Problem:
         def one(theta):
             weights = jnp.round(self.design.weights(theta, 1.0))  # exactly one-hot
             mass = sphere_mass(mix_materials(list(scene.materials), weights).density, scene.lattice.radius)
-            return self.objective(run(mix_materials(list(scene.materials), weights)), mass, self.dt)
+            observables = run(mix_materials(list(scene.materials), weights))
+            return self.objective(observables, mass, self.dt), observables.error[1]
 
-        values = jax.jit(jax.vmap(one))(logits)
-        return {name: float(v) for name, v in zip(names, values)}
+        values, codes = jax.jit(jax.vmap(one))(logits)
+        return {name: (float(v) if int(c) == 0 else None) for name, v, c in zip(names, values, codes)}
 
 
 # ------------------------------------------------------------------------------------------ studies
@@ -101,17 +107,19 @@ def stripe_guide_problem(*, layers: int = 25, width: int = 15, duration: float =
     baselines = {"seed stripes": stripes, "uniform SS440c": np.zeros(lattice.n_particles, int),
                  "uniform Al2017": np.where(free, 1, 0)}
     return Problem(Design(scene, free), objective, steps, dt, observe, baselines, baseline="seed stripes",
-                   initial=stripes, notes=dict(target_deg=target_deg, window=list(window)))
+                   initial=stripes, notes=dict(target_deg=target_deg, window=list(window)), barrier=10.0)
 
 
-def protect_problem(*, layers: int = 16, width: int = 8, duration: float = 1.6e-4, smoothing: float = 0.02,
-                    temperature: float = 200.0, mass_weight: float = 30.0) -> Problem:
-    """Protect the base: a 2D crystal on a fixed base flat, the 2 F_p SS440c drive on the top row; all rows
-    below the first 3 free (SS440c or Al2017); minimise the smooth maximum of the force on the base
-    (temperature in N) with the total mass held to that of the seed-style 30 degree stripes."""
+def protect_problem(*, layers: int = 16, width: int = 8, duration: float = 3e-4, smoothing: float = 0.02,
+                    temperature: float = 50.0, mass_weight: float = 3.0, drive_material: str = "al2017") -> Problem:
+    """Protect the base: a 2D crystal on a fixed base flat, the 2 F_p drive of ``drive_material`` on the
+    top row for 100 us; all rows below the first 3 free (SS440c or Al2017); minimise the smooth maximum of
+    the force on the base (temperature in N) with the total mass held to that of 30 degree stripes.
+    (The seed's 2 F_p SS440c drive pushes SS440c-Al2017 contacts beyond the law's range, delta > 0.5 r*,
+    when Al2017 sits three rows under the impact; the Al2017 drive keeps every layout in range.)"""
     lattice = hexagonal(layers, width)
-    steel = material("ss440c")
-    force = 2.0 * float(contact_parameters(steel, steel, 3.175e-3, 3.175e-3).force_p)
+    driver = material(drive_material)
+    force = 2.0 * float(contact_parameters(driver, driver, 3.175e-3, 3.175e-3).force_p)
     free = lattice.layer >= 3
     stripes = stripe_layout(lattice, first_row=3)
     scene = make_scene(lattice, ["ss440c", "al2017"], stripes, law=ContactLaw(smoothing=smoothing),
@@ -125,7 +133,7 @@ def protect_problem(*, layers: int = 16, width: int = 8, duration: float = 1.6e-
                  "uniform Al2017": np.where(free, 1, 0)}
     return Problem(design, flat_peak_force(0, temperature=temperature), steps, dt, observe, baselines,
                    penalties=(mass_penalty(design, target, weight=mass_weight * 1e4),), baseline="stripes",
-                   initial=stripes, notes=dict(mass_budget_kg=target, temperature_N=temperature))
+                   initial=stripes, notes=dict(mass_budget_kg=target, temperature_N=temperature), barrier=1e6)
 
 
 def graded_chain_problem(*, beads: int = 50, materials=("ss440c", "ss302", "brass260", "al2017"),
@@ -148,7 +156,7 @@ def graded_chain_problem(*, beads: int = 50, materials=("ss440c", "ss302", "bras
     graded[1:] = np.minimum(np.arange(beads) * len(materials) // beads, len(materials) - 1)
     baselines["graded (stiff to soft)"] = graded
     return Problem(Design(scene, free), flat_peak_force(0, temperature=temperature), steps, dt, observe,
-                   baselines, baseline="uniform ss440c", notes=dict(temperature_N=temperature))
+                   baselines, baseline="uniform ss440c", notes=dict(temperature_N=temperature), barrier=1e5)
 
 
 STUDY_KINDS = {"stripe_guide": stripe_guide_problem, "protect": protect_problem,

@@ -1,0 +1,150 @@
+"""Specialised paths equal the general one; stability stress tests; Verlet order; sharding over devices."""
+
+import math
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import gcjax
+from gcjax import ContactLaw, Observe, chain, hcp, make_scene, simulate
+
+R = 3.175e-3
+
+
+def loaded(lattice, **options):
+    top = np.flatnonzero(lattice.layer == 0)
+    return make_scene(lattice, "ss302", loads=[gcjax.Load(top, np.array([0, 0, -800.0]), 30e-6)], **options)
+
+
+def final(scene, observe=Observe(), **options):
+    return simulate(scene, steps=600, dt=gcjax.default_time_step(scene), observe=observe, **options).observables
+
+
+def test_observers_off_do_not_change_the_dynamics():
+    scene = loaded(hcp(5, 3, 4))
+    full = final(scene, Observe(energy=True, layer_speed=True, frames_every=100, arrival_fraction=0.005))
+    lean = final(scene, Observe(peak_force=False, peak_speed=False, flat_force=False))
+    np.testing.assert_array_equal(full.displacement, lean.displacement)
+    np.testing.assert_array_equal(full.velocity, lean.velocity)
+
+
+def test_no_flats_equals_a_flat_that_never_touches():
+    lattice = hcp(5, 3, 4)
+    far = gcjax.Flat(z=float(lattice.positions[:, 2].min()) - 1.0, normal=1)  # 1 m below: no contact candidate
+    near_but_idle = gcjax.impactor(lattice, mass=1.0, speed=0.0)  # touches, never pushes (force 0 at 0 overlap)
+    base = final(loaded(lattice))
+    for flat in (far, near_but_idle):
+        other = final(loaded(lattice, flats=[flat]))
+        np.testing.assert_allclose(other.displacement, base.displacement, rtol=0, atol=1e-15)
+
+
+def test_rate_path_with_zero_constant_equals_rate_free_path():
+    lattice = chain(8)
+    custom = gcjax.custom_material(youngs_modulus=200e9, density=7860.0, yield_stress=600e6, rate_constant=0.0)
+    top = np.array([0])
+    scenes = [make_scene(lattice, custom, law=law, loads=[gcjax.Load(top, np.array([0, 0, -600.0]), 30e-6)])
+              for law in (ContactLaw(), ContactLaw(rate_dependent=True))]
+    a, b = (final(s) for s in scenes)
+    np.testing.assert_allclose(b.displacement, a.displacement, rtol=1e-13, atol=1e-18)
+
+
+def test_small_strain_equals_exact_on_a_chain():
+    a = final(loaded(chain(10)))
+    b = final(loaded(chain(10), small_strain=True))
+    np.testing.assert_allclose(b.displacement, a.displacement, rtol=1e-12, atol=1e-18)
+
+
+def test_verlet_is_second_order():
+    n = 6
+    p = gcjax.contact_parameters(gcjax.material("ss302"), gcjax.material("ss302"), R, R)
+    force = float(p.hertz_coefficient) * (2e-7) ** 1.5
+    loads = [gcjax.Load(np.array([0]), np.array([0.0, 0.0, -force]), 1.0),
+             gcjax.Load(np.array([n - 1]), np.array([0.0, 0.0, force]), 1.0)]
+    u0 = np.zeros((n, 3))
+    u0[:, 2] = 2e-7 * (np.arange(n) - (n - 1) / 2)
+    v0 = np.zeros((n, 3))
+    v0[:, 2] = 0.002 * np.sin(np.arange(n))
+    scene = make_scene(chain(n), "ss302", law=ContactLaw(kind="hertz"), velocity=v0, displacement=u0, loads=loads)
+    reference = simulate(scene, steps=400 * 64, dt=2e-6 / 64).observables.displacement
+    errors = [float(np.max(np.abs(simulate(scene, steps=400 * k, dt=2e-6 / k, integrator="verlet")
+                                  .observables.displacement - reference))) for k in (1, 2, 4)]
+    orders = [math.log2(errors[i] / errors[i + 1]) for i in range(2)]
+    assert all(1.8 < q < 2.2 for q in orders), orders
+
+
+@pytest.mark.parametrize("speed", [0.01, 1.0, 30.0, 200.0])
+def test_impact_speeds_stay_stable_or_stop_clearly(speed):
+    """A striker on an SS440c/Al2017 chain (strongest material contrast) from 0.01 to 200 m/s: the run
+    conserves energy to 1e-4, or stops with a clear error naming the contact."""
+    lattice = chain(12)
+    velocity = np.zeros((12, 3))
+    velocity[0, 2] = -speed
+    scene = make_scene(lattice, ["ss440c", "al2017"], np.arange(12) % 2, velocity=velocity)
+    try:
+        result = simulate(scene, duration=8e-5, observe=Observe(energy=True))
+    except gcjax.SimulationError as error:
+        assert speed >= 30 and error.code == 2 and "bond" in str(error)
+        return
+    e = np.asarray(result.observables.energy)
+    total = e[:, 0] + e[:, 1] + e[:, 2]
+    assert np.max(np.abs(total - total[0])) / total[0] < 1e-4
+    assert float(result.observables.peak_overlap_ratio) < 1.0
+
+
+def test_radius_contrast_and_float32_run():
+    lattice = chain(6)
+    radii = np.where(np.arange(6) % 2, R, 0.5 * R)
+    z = -np.concatenate([[0], np.cumsum(radii[:-1] + radii[1:])])
+    lattice = gcjax.Lattice("chain", np.stack([0 * z, 0 * z, z], 1), radii, np.arange(6), (False,) * 3, np.zeros(3),
+                            2 * R, 1, 1.0, 0)
+    velocity = np.zeros((6, 3))
+    velocity[0, 2] = -2.0
+    scene = make_scene(lattice, "ss302", velocity=velocity)
+    runs = [simulate(scene, duration=1e-4, dtype=d, observe=Observe(energy=True)) for d in (jnp.float64, jnp.float32)]
+    e64, e32 = (np.asarray(r.observables.energy) for r in runs)
+    assert np.max(np.abs(e32 - e64)) / np.max(e64) < 1e-4
+
+
+def test_time_steps_up_to_and_past_the_limit():
+    """Below the estimated limit the run is stable; far past it the run stops with a clear error."""
+    velocity = np.zeros((10, 3))
+    velocity[0, 2] = -5.0
+    scene = make_scene(chain(10), "ss440c", velocity=velocity)
+    limit = gcjax.stability_limit(scene)
+    ok = simulate(scene, duration=1e-4, dt=limit, observe=Observe(energy=True))
+    assert np.all(np.isfinite(np.asarray(ok.observables.energy)))
+    with pytest.raises(gcjax.SimulationError):
+        simulate(scene, duration=1e-3, dt=10 * limit, check_time_step=False)
+
+
+def test_sharded_batch_equals_single_device():
+    """A batch sharded over two host devices gives the single-device result (to round-off)."""
+    code = """
+import os
+os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+import jax, jax.numpy as jnp, numpy as np, gcjax
+assert len(jax.devices()) == 2
+lattice = gcjax.hexagonal(6, 3)
+top = np.flatnonzero(lattice.layer == 0)
+scene = gcjax.make_scene(lattice, "ss302", loads=[gcjax.Load(top, np.array([0, 0, -500.0]), 20e-6)])
+run = gcjax.make_rollout(scene, steps=300, dt=gcjax.default_time_step(scene))
+base = scene.particle_material()
+ys = jnp.array([400e6, 600e6, 800e6, 1000e6])
+batch = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (4,) + x.shape), base)
+batch = gcjax.Material(batch.youngs_modulus, batch.poisson_ratio, batch.density, ys[:, None] * jnp.ones(base.yield_stress.shape), batch.rate_constant)
+sharded = gcjax.run_batch(run, batch)
+assert len(sharded.displacement.sharding.device_set) == 2
+single = jax.jit(jax.vmap(run))(jax.device_put(batch, jax.devices()[0]))
+# the same to round-off: the two compiled programs may order sums differently (lateral components of a
+# plane wave are exactly zero in theory and ~1e-18 m in both)
+scale = float(np.max(np.abs(np.asarray(single.displacement))))
+np.testing.assert_allclose(np.asarray(sharded.displacement), np.asarray(single.displacement), rtol=1e-12, atol=1e-12 * scale)
+print("ok")
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "ok" in out.stdout
