@@ -54,11 +54,13 @@ def work_precision(quick: bool) -> list[dict]:
     for label, lattice in scenes.items():
         scene = _drive_scene(lattice)
         limit = stability_limit(scene)
-        duration = layers * lattice.layer_spacing / 900.0 + 20e-6
+        # every run ends at the same time: steps = base * (fraction / 5), the reference 64x the coarsest
+        base = int(round((layers * lattice.layer_spacing / 900.0 + 20e-6) / (limit / 5)))
         observe = Observe(peak_force=True, layer_speed=True)
 
         def run(dt, integrator):
-            r = make_rollout(scene, steps=int(round(duration / dt)), dt=dt, observe=observe, integrator=integrator)
+            r = make_rollout(scene, steps=int(round(base * (limit / 5) / dt)), dt=dt, observe=observe,
+                             integrator=integrator)
             f = jax.jit(r)
             mat = scene.particle_material()
             seconds = _median_time(f, mat, repeats=2)
@@ -97,8 +99,8 @@ def _order_and_targets(rows):
         out[f"{key[0]} / {key[1]}"] = dict(
             observed_order=order, error_at_default_dt=None if at_default is None else max(
                 at_default["state_error"], at_default["peak_force_error"], at_default["arrival_error"]),
-            largest_dt_within_1e-4=max(good) if good else None,
-            largest_dt_within_1e-4_over_default=(max(good) / at_default["dt"]) if good and at_default else None)
+            dt_for_1e4_error=max(good) if good else None,
+            dt_for_1e4_error_over_default=(max(good) / at_default["dt"]) if good and at_default else None)
     return out
 
 
