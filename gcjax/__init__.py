@@ -72,4 +72,18 @@ from ._wavespeed import analyse_wave as analyse_wave
 from ._wavespeed import wave_scene as wave_scene
 from ._wavespeed import wave_speed as wave_speed
 
+
+from ._design import Design as Design
+from ._design import OptimizationResult as OptimizationResult
+from ._design import flat_peak_force as flat_peak_force
+from ._design import fraction_penalty as fraction_penalty
+from ._design import mass_penalty as mass_penalty
+from ._design import optimize as optimize
+from ._design import particle_peak_force as particle_peak_force
+from ._design import side_momentum as side_momentum
+from ._design import smooth_max as smooth_max
+from ._design import steering_angle as steering_angle
+from ._design import transmitted_impulse as transmitted_impulse
+from ._design import weighted_sum as weighted_sum
+
 __version__ = "0.1.0"
