@@ -5,7 +5,6 @@ quotes ratios measured in the same run (this machine's timings are noisy)."""
 from __future__ import annotations
 
 import json
-import math
 import os
 import platform
 import time

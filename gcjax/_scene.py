@@ -76,7 +76,7 @@ class Scene:
         return dataclasses.replace(self, **changes)
 
 
-def _layout_weights(layout, n_particles, n_materials, lattice):
+def _layout_weights(layout, n_particles, n_materials):
     if layout is None:
         layout = np.zeros(n_particles, dtype=int)
     layout = np.asarray(layout)
@@ -114,7 +114,7 @@ def make_scene(lattice: Lattice, materials="ss302", layout=None, *, law: Contact
     materials = tuple(material(m) for m in materials)
     if not materials:
         raise ValueError("materials: the list is empty; give at least one material")
-    weights = _layout_weights(layout, lattice.n_particles, len(materials), lattice)
+    weights = _layout_weights(layout, lattice.n_particles, len(materials))
     for a, ma in enumerate(materials):
         for mb in materials[a:]:
             if law.kind == "plastic":

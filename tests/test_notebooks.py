@@ -1,6 +1,5 @@
 """The notebooks execute (at reduced size, GCJAX_QUICK=1) so they cannot rot."""
 
-import os
 from pathlib import Path
 
 import nbformat

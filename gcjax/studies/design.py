@@ -33,7 +33,7 @@ from .._design import (Design, flat_peak_force, mass_penalty, optimize, steering
 from .._lattice import chain, hexagonal
 from .._materials import material, mix_materials, sphere_mass
 from .._rollout import Observe, default_time_step, make_rollout
-from .._scene import Load, base_flat, make_scene, wave_drive
+from .._scene import base_flat, make_scene, wave_drive
 from .guide import FIRST_STRIPED_ROW, guide_scene, stripe_layout
 
 __all__ = ["Problem", "load_study", "run_study", "STUDY_KINDS"]

@@ -7,7 +7,6 @@ import numpy as np
 
 from .._contact import contact_parameters
 from .._materials import MATERIALS, material
-from .._scene import make_scene  # noqa: F401  (re-exported for users composing studies)
 from ._waves import WaveMember, batch_wave_speeds
 
 __all__ = ["real_materials", "ALTERNATING_PAIRS"]
