@@ -12,8 +12,18 @@ import math
 
 import numpy as np
 
-__all__ = ["series_arrival_times", "layer_arrival_times", "local_wave_speeds", "mean_wave_speed", "normalized_speed", "fit_power_law",
+__all__ = ["pulse_duration", "series_arrival_times", "layer_arrival_times", "local_wave_speeds", "mean_wave_speed", "normalized_speed", "fit_power_law",
            "momentum_weighted_angle"]
+
+
+def pulse_duration(force, dt: float, fraction: float = 0.01) -> float:
+    """Time (s) from the first to the last sample where ``force`` exceeds ``fraction`` of its peak; 0 if
+    it never rises above zero."""
+    force = np.asarray(force, float)
+    if not force.size or force.max() <= 0:
+        return 0.0
+    above = np.flatnonzero(force > fraction * force.max())
+    return float((above[-1] - above[0] + 1) * dt)
 
 
 def series_arrival_times(speed, dt: float, fraction: float = 0.005) -> np.ndarray:

@@ -249,15 +249,19 @@ def _curves(static, params, history):
             unloading_curve(history[2], history[3], wall, energy_guard=guard))
 
 
-def _load_active(arrays, n):
-    """Loads act over whole steps: step n (from t_n = n dt) is loaded when t_n lies in [start, stop)."""
+def _external_force(static, arrays, n, dtype):
+    """(N, 3) applied force of step n, or None without loads. Loads act over whole steps: step n (from
+    t_n = n dt) is loaded when t_n lies in [start, stop), so the force is constant within a step."""
+    if not static.n_loads:
+        return None
     dt = arrays["dt"]
     first = jnp.ceil(arrays["load_start"] / dt - 1e-9)
     last = jnp.ceil(arrays["load_stop"] / dt - 1e-9)
-    return (n >= first) & (n < last)
+    active = (n >= first) & (n < last)
+    return jnp.tensordot(active.astype(dtype), arrays["load_force"], axes=1)
 
 
-def _forces(static, arrays, params, state, history, n, kin, curves):
+def _forces(static, arrays, params, state, history, external, kin, curves):
     """Accelerations (the state derivative) and the contact forces of bonds and sphere-flat contacts."""
     bond, wall, mass = params
     law = static.law
@@ -280,9 +284,8 @@ def _forces(static, arrays, params, state, history, n, kin, curves):
         force = force.at[arrays["wall_particle"], 2].add(s * wall_force)
         flat_force = jax.ops.segment_sum(wall_force, arrays["wall_flat"], num_segments=static.n_flats)
         flat_push = jax.ops.segment_sum(-s * wall_force, arrays["wall_flat"], num_segments=static.n_flats)
-    if static.n_loads:
-        active = _load_active(arrays, n)
-        force = force + jnp.tensordot(active.astype(force.dtype), arrays["load_force"], axes=1)
+    if external is not None:
+        force = force + external
     acceleration = force / mass[:, None]
     flat_acceleration = (flat_push * arrays["flat_inverse_mass"] if static.n_walls
                          else jnp.zeros(static.n_flats, force.dtype))
@@ -344,7 +347,9 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
                                        approach_speed=wall_rate)
             history = (*bond_hist, *wall_hist)
         curves = _curves(static, params, history)
-        k1, (bond_force, wall_force, flat_force, _) = _forces(static, arrays, params, state, history, n, kin, curves)
+        external = _external_force(static, arrays, n, dtype)
+        k1, (bond_force, wall_force, flat_force, _) = _forces(static, arrays, params, state, history, external, kin,
+                                                              curves)
 
         outputs = {}
         rec = dict(rec)
@@ -372,7 +377,7 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
             outputs["energy"] = _energies(static, arrays, params, state, history, kin, rec["work"])
 
         def derivative(s):
-            return _forces(static, arrays, params, s, history, n, _kinematics(static, arrays, s), curves)[0]
+            return _forces(static, arrays, params, s, history, external, _kinematics(static, arrays, s), curves)[0]
 
         if static.integrator == "rk4":
             new_state, _ = rk4_step(derivative, state, dt, k1=k1)
@@ -384,10 +389,8 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
             end = derivative(drifted)
             new_state = drifted._replace(velocity=half + 0.5 * dt * end.velocity,
                                          flat_velocity=flat_half + 0.5 * dt * end.flat_velocity)
-        if static.n_loads:
-            active = _load_active(arrays, n)
-            load = jnp.tensordot(active.astype(dtype), arrays["load_force"], axes=1)
-            rec["work"] = rec["work"] + jnp.sum(load * (new_state.displacement - state.displacement))
+        if external is not None:
+            rec["work"] = rec["work"] + jnp.sum(external * (new_state.displacement - state.displacement))
 
         finite = jnp.all(jnp.isfinite(new_state.displacement) & jnp.isfinite(new_state.velocity), axis=-1)
         flats_finite = jnp.all(jnp.isfinite(new_state.flat_displacement) & jnp.isfinite(new_state.flat_velocity))
@@ -413,7 +416,8 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
         if obs.frames_every:
             state, history = carry[0], carry[1]
             kin = _kinematics(static, arrays, state)
-            _, (bond_force, *_rest) = _forces(static, arrays, params, state, history, first + static.block, kin,
+            external = _external_force(static, arrays, first + static.block, dtype)
+            _, (bond_force, *_rest) = _forces(static, arrays, params, state, history, external, kin,
                                               _curves(static, params, history))
             summed = jnp.sum(jnp.concatenate([bond_force, jnp.zeros(1, dtype)])[arrays["table"]], axis=1)
             frame = Frames(first + static.block, state.displacement, state.velocity, summed)

@@ -161,7 +161,7 @@ def run_scene_file(path, out_dir) -> dict:
 
     import jax.numpy as jnp
 
-    from ._analysis import layer_arrival_times, local_wave_speeds, mean_wave_speed
+    from ._analysis import layer_arrival_times, local_wave_speeds, mean_wave_speed, pulse_duration
     from ._plot import plot_crystal, plot_flat_force
     from ._rollout import simulate
 
@@ -193,11 +193,9 @@ def run_scene_file(path, out_dir) -> dict:
         summary["flats"] = {}
         for k, flat in enumerate(scene.flats):
             f = force[:, k]
-            touching = np.flatnonzero(f > 0.01 * f.max()) if f.max() > 0 else np.zeros(0, int)
-            summary["flats"][flat.name] = dict(
+            summary["flats"][flat.name] = dict(  # contact_duration: the force above 1 % of its peak
                 peak_force=float(f.max()), impulse=float(np.sum(f) * result.dt),
-                contact_duration=float((touching[-1] - touching[0] + 1) * result.dt) if touching.size else 0.0)
-            # contact_duration: the time the force exceeds 1 % of its peak
+                contact_duration=pulse_duration(f, result.dt))
         plot_flat_force(result.times, force, [f.name for f in scene.flats], out / "flat_force.png")
     if obs.energy is not None:
         energy = np.asarray(obs.energy)

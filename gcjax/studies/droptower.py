@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .._analysis import pulse_duration
 from .._contact import ContactLaw
 from .._lattice import hcp
 from .._materials import material
@@ -47,7 +48,7 @@ def drop_tower(mat, velocity: float, *, law: ContactLaw = ContactLaw(), cells: i
     in_contact = np.asarray(frames.step) <= above[-1] + every
     displacement = np.linalg.norm(np.asarray(frames.displacement)[in_contact], axis=-1).max()
     return dict(material=mat.name, velocity=velocity, law=law.kind, time=result.times, force=force,
-                peak_force=float(force.max()), duration=float((above[-1] - above[0] + 1) * result.dt),
+                peak_force=float(force.max()), duration=pulse_duration(force, result.dt),
                 dissipated=float(energy[-1, 2]), rebound_speed=float(result.observables.flat_velocity[1]),
                 particles=lattice.n_particles, dt=result.dt, steps=result.steps,
                 max_displacement=float(displacement / lattice.radius.max()),
