@@ -5,6 +5,7 @@ quotes ratios measured in the same run (this machine's timings are noisy)."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
 import time
@@ -17,8 +18,8 @@ import numpy as np
 from ._contact import ContactLaw, contact_parameters
 from ._lattice import chain, hcp, hexagonal
 from ._materials import material, sphere_mass
-from ._rollout import Observe, make_rollout, stability_limit
-from ._scene import Load, base_flat, make_scene, wave_drive
+from ._rollout import CHECKPOINTS, DEFAULT_SAFETY, ERROR_CODES, Observe, make_rollout, stability_limit
+from ._scene import Flat, Load, base_flat, make_scene, wave_drive
 
 __all__ = ["run_bench"]
 
@@ -146,29 +147,39 @@ def _cost_exponents(rows):
 # ------------------------------------------------------------------------------------------ gradients
 
 def gradients(quick: bool) -> list[dict]:
-    """Time and XLA temporary memory of the gradient of a peak-force objective against the forward run."""
-    lattice = chain(100)
-    scene = make_scene(lattice, ["ss440c", "al2017"], np.zeros(100, int), flats=[base_flat(lattice)],
-                       loads=[Load(np.array([0]), np.array([0.0, 0.0, -500.0]), 1.0)], law=ContactLaw(smoothing=0.02))
-    dt = stability_limit(scene) / 20
+    """Time and XLA temporary memory of the gradient of a peak-force objective against the forward run,
+    per checkpointing scheme: a 100-bead chain on a fixed base under a constant load, and a 240-sphere
+    3D crystal on a base under the wave drive (smoothed plastic law, two candidate materials)."""
+    chain_lattice, crystal = chain(100), hcp(20, 3, 4)
+    steel = material("ss440c")
+    drive = 2.0 * float(contact_parameters(steel, steel, RADIUS, RADIUS).force_p)
+    scenes = [("1D chain", chain_lattice, Load(np.array([0]), np.array([0.0, 0.0, -500.0]), 1.0),
+               (1000, 10000) if quick else (1000, 10000, 100000)),
+              ("3D HCP", crystal, wave_drive(crystal, drive), (1000,) if quick else (1000, 10000))]
     rows = []
-    for steps in ((1000, 10000) if quick else (1000, 10000, 100000)):
-        for scheme in ("none", "sqrt"):
-            run = make_rollout(scene, steps=steps, dt=dt, observe=Observe(flat_force=True, peak_force=False,
-                                                                          peak_speed=False), checkpoint=scheme)
+    for label, lattice, load, step_counts in scenes:
+        scene = make_scene(lattice, ["ss440c", "al2017"], np.zeros(lattice.n_particles, int),
+                           flats=[base_flat(lattice)], loads=[load], law=ContactLaw(smoothing=0.02))
+        dt = stability_limit(scene) / 20
+        weight = jnp.full(lattice.n_particles, 0.3)
+        for steps in step_counts:
+            for scheme in CHECKPOINTS:
+                run = make_rollout(scene, steps=steps, dt=dt, observe=Observe(flat_force=True, peak_force=False,
+                                                                              peak_speed=False), checkpoint=scheme)
 
-            def loss(weight):
-                mat = scene.particle_material(jnp.stack([1 - weight, weight], axis=1))
-                return jnp.max(run(mat).flat_force)
+                def loss(weight, run=run, scene=scene):
+                    mat = scene.particle_material(jnp.stack([1 - weight, weight], axis=1))
+                    return jnp.max(run(mat).flat_force)
 
-            weight = jnp.full(100, 0.3)
-            forward, gradient = jax.jit(loss), jax.jit(jax.grad(loss))
-            memory = gradient.lower(weight).compile().memory_analysis().temp_size_in_bytes
-            memory_forward = forward.lower(weight).compile().memory_analysis().temp_size_in_bytes
-            t_forward, t_gradient = _median_time(forward, weight, repeats=2), _median_time(gradient, weight, repeats=2)
-            rows.append(dict(steps=steps, scheme=scheme, forward_seconds=t_forward, gradient_seconds=t_gradient,
-                             time_ratio=t_gradient / t_forward, gradient_temp_bytes=int(memory),
-                             forward_temp_bytes=int(memory_forward)))
+                forward = jax.jit(loss).lower(weight).compile()
+                gradient = jax.jit(jax.grad(loss)).lower(weight).compile()
+                t_forward, t_gradient = _median_time(forward, weight, repeats=2), _median_time(gradient, weight,
+                                                                                                 repeats=2)
+                rows.append(dict(scene=label, particles=lattice.n_particles, steps=steps, scheme=scheme,
+                                 forward_seconds=t_forward, gradient_seconds=t_gradient,
+                                 time_ratio=t_gradient / t_forward,
+                                 gradient_temp_bytes=int(gradient.memory_analysis().temp_size_in_bytes),
+                                 forward_temp_bytes=int(forward.memory_analysis().temp_size_in_bytes)))
     return rows
 
 
@@ -190,26 +201,151 @@ def batching(quick: bool) -> list[dict]:
 # ------------------------------------------------------------------------------------ specialisation
 
 def specialisation(quick: bool) -> dict:
-    """Speed-up of each compiled-out feature against the general path on the same 3D crystal."""
+    """Speed-up of each compiled-out feature against the general path on the same 3D crystal, one feature
+    at a time (the others as in the general path), then all of them; and the cost of the rate term."""
     lattice = hcp(20 if quick else 50, 3, 4)
     steps = 400
+    ledger, off = Observe(energy=True), Observe(peak_force=False, peak_speed=False, flat_force=False)
+    flats = [base_flat(lattice)]
     variants = {
-        "general (plastic, exact geometry, energy ledger, flats)":
-            _drive_scene(lattice, **{"flats": [base_flat(lattice)]}),
-        "no flats": _drive_scene(lattice),
-        "hertz law": _drive_scene(lattice, law=ContactLaw(kind="hertz")),
-        "small-strain kinematics": _drive_scene(lattice, small_strain=True),
+        "general (plastic, exact geometry, flats, energy ledger and peaks)":
+            (_drive_scene(lattice, flats=flats), ledger),
+        "no flats": (_drive_scene(lattice), ledger),
+        "hertz law": (_drive_scene(lattice, law=ContactLaw(kind="hertz"), flats=flats), ledger),
+        "small-strain kinematics": (_drive_scene(lattice, small_strain=True, flats=flats), ledger),
+        "observers off": (_drive_scene(lattice, flats=flats), off),
+        "all of these": (_drive_scene(lattice, law=ContactLaw(kind="hertz"), small_strain=True), off),
+        "with the rate term (added)": (_drive_scene(lattice, law=ContactLaw(rate_dependent=True), flats=flats), ledger),
     }
     rows = {}
-    for name, scene in variants.items():
-        observe = Observe(energy=True) if name.startswith("general") else Observe(peak_force=False)
+    for name, (scene, observe) in variants.items():
         run = jax.jit(make_rollout(scene, steps=steps, dt=stability_limit(scene) / 20, observe=observe))
         rows[name] = _median_time(run, scene.particle_material()) / steps
-    lean = jax.jit(make_rollout(variants["no flats"], steps=steps, dt=stability_limit(variants["no flats"]) / 20,
-                                observe=Observe(peak_force=False, peak_speed=False, flat_force=False)))
-    rows["no flats, observers off"] = _median_time(lean, variants["no flats"].particle_material()) / steps
-    general = rows["general (plastic, exact geometry, energy ledger, flats)"]
+    general = rows[next(iter(rows))]
     return {name: dict(seconds_per_step=t, speedup=general / t) for name, t in rows.items()}
+
+
+# -------------------------------------------------------------------------------------- wave-front window
+
+def wave_front_window(quick: bool) -> dict:
+    """Skip the particles the wave has not reached: a Hertz chain struck on bead 0, run until the wave
+    reaches its far end, in ``chunks`` rollouts over growing leading parts of the chain (each handing
+    its state to the next) against one rollout of the whole chain. The window of each chunk is the
+    last particle moving at the chunk's end (from a framed run of the whole chain) plus a margin; the
+    windowed run must reproduce the whole run to round-off (what it skips is exactly at rest; the
+    programs for shorter chains may round differently)."""
+    n = 1000 if quick else 10000
+    chunks, margin = 8, 64
+    scene = _hertz_impact_scene(chain(n))
+    dt = stability_limit(scene) / DEFAULT_SAFETY
+    mat = scene.particle_material()
+    probe = jax.jit(make_rollout(scene, steps=1000, dt=dt, observe=Observe(frames_every=1000)))
+    moving = np.flatnonzero(np.asarray(probe(mat).frames.velocity)[-1, :, 2])
+    speed = moving.max() * 2 * RADIUS / (1000 * dt)  # the front's speed in m/s (leading precursor)
+    steps = int(math.ceil(n * 2 * RADIUS / speed / dt / chunks)) * chunks
+    lean = Observe(peak_force=False, peak_speed=False)
+    whole = jax.jit(make_rollout(scene, steps=steps, dt=dt, observe=Observe(
+        peak_force=False, peak_speed=False, frames_every=steps // chunks)))
+    start = time.perf_counter()
+    full = jax.block_until_ready(whole(mat))
+    whole_seconds_with_compile = time.perf_counter() - start
+    whole_seconds = _median_time(whole, mat, repeats=2)
+    frames = np.asarray(full.frames.velocity)
+    windows = [min(n, int(np.flatnonzero(np.any(frames[k] != 0, axis=1)).max()) + 1 + margin)
+               for k in range(chunks)]
+    u, v = np.zeros((n, 3)), np.asarray(scene.velocity, float).copy()
+    seconds = compile_seconds = 0.0
+    for k, size in enumerate(windows):
+        part = make_scene(chain(size), "ss302", law=scene.law, velocity=v[:size], displacement=u[:size])
+        run = jax.jit(make_rollout(part, steps=steps // chunks, dt=dt, observe=lean))
+        start = time.perf_counter()
+        out = jax.block_until_ready(run(part.particle_material()))
+        compile_seconds += time.perf_counter() - start
+        seconds += _median_time(run, part.particle_material(), repeats=2)
+        u[:size], v[:size] = np.asarray(out.displacement), np.asarray(out.velocity)
+    return dict(particles=n, steps=steps, chunks=chunks, margin=margin, windows=windows,
+                front_speed=float(speed), whole_seconds=whole_seconds, windowed_seconds=seconds,
+                speedup=whole_seconds / seconds,
+                speedup_with_compile=whole_seconds_with_compile / compile_seconds,
+                identical=bool(np.array_equal(u, np.asarray(full.displacement))
+                               and np.array_equal(v, np.asarray(full.velocity))),
+                max_relative_difference=float(np.max(np.abs(u - np.asarray(full.displacement)))
+                                              / np.max(np.abs(np.asarray(full.displacement)))))
+
+
+# ------------------------------------------------------------------------------------------ stability
+
+def _ledger_error(energy):
+    """max |E(t) - E(0)| / max E of kinetic + elastic + dissipated - work of loads over a run."""
+    energy = np.asarray(energy, float)
+    total = energy[:, 0] + energy[:, 1] + energy[:, 2] - energy[:, 3]
+    return float(np.max(np.abs(total - total[0])) / np.max(np.abs(energy[:, :3])))
+
+
+def _striker_chain(n, speed, *, law=ContactLaw(), walls=False):
+    """An SS440c / Al2017 alternating chain (the strongest contrast) struck at ``speed`` (m/s) on bead 0;
+    with ``walls`` closed between two fixed flats, so the energy stays in it for ever."""
+    lattice = chain(n)
+    velocity = np.zeros((n, 3))
+    velocity[0, 2] = -speed
+    flats = [Flat(z=RADIUS, normal=-1, name="top"), base_flat(lattice)] if walls else []
+    return make_scene(lattice, ["ss440c", "al2017"], np.arange(n) % 2, law=law, velocity=velocity, flats=flats)
+
+
+def stability(quick: bool) -> dict:
+    """Empirical RK4 stability limit against the estimate, impact speeds 0.01-200 m/s, and the energy
+    drift of runs of 1e6 steps (1e5 with ``quick``)."""
+    ledger = Observe(energy=True, peak_force=False, peak_speed=False, flat_force=False)
+    # dt = estimate x 2^(k/8), 1/4 to 32, 4000 steps each in one vmapped program: the largest dt whose
+    # run neither stops nor changes its energy by half (stable) or by 1e-3 (accurate), and the runs past
+    # the stable limit that did not stop (a wrong answer given without an error)
+    factors = 2.0 ** (np.arange(-16, 41) / 8.0)
+    limits = {}
+    for label, scene in (("1D plastic chain, 5 m/s", _striker_chain(20, 5.0)),
+                         ("3D Hertz HCP, 1 m/s", _hertz_impact_scene(hcp(6, 3, 4)))):
+        estimate = stability_limit(scene)
+        run = make_rollout(scene, steps=4000, dt=estimate, observe=ledger)
+        batch = jax.jit(jax.vmap(run, in_axes=(None, 0)))(scene.particle_material(), jnp.asarray(factors * estimate))
+        stopped = np.asarray(batch.error[:, 1]) != 0
+        errors = np.array([_ledger_error(batch.energy[k]) for k in range(len(factors))])
+
+        def largest(good):
+            first_bad = int(np.argmin(good)) if not good.all() else len(good)
+            return float(factors[first_bad - 1]) if first_bad else None
+
+        stable = largest(~stopped & (errors < 0.5))
+        limits[label] = dict(estimated_limit=estimate, stable_over_estimate=stable,
+                             accurate_over_estimate=largest(~stopped & (errors < 1e-3)),
+                             default_over_stable=1.0 / DEFAULT_SAFETY / stable,
+                             unstable_without_stop=[float(f) for f, st, e in zip(factors, stopped, errors)
+                                                    if stable and f > stable and not st],
+                             factors=factors.tolist(), stopped=stopped.tolist(), ledger_errors=errors.tolist())
+    speeds = []
+    for speed in (0.01, 0.1, 1.0, 10.0, 30.0, 100.0, 200.0):
+        scene = _striker_chain(40 if quick else 200, speed)
+        run = jax.jit(make_rollout(scene, steps=4000, dt=stability_limit(scene) / DEFAULT_SAFETY, observe=ledger))
+        obs = run(scene.particle_material())
+        step, code, index = (int(x) for x in np.asarray(obs.error))
+        speeds.append(dict(speed=speed, stopped=bool(code), step=step, reason=ERROR_CODES.get(code),
+                           ledger_error=_ledger_error(np.asarray(obs.energy)[: step if code else None]),
+                           peak_overlap_ratio=float(obs.peak_overlap_ratio)))
+    drift = []
+    steps = 100_000 if quick else 1_000_000
+    for label, law, integrator, dtype in (("Hertz", ContactLaw(kind="hertz"), "rk4", jnp.float64),
+                                          ("Hertz", ContactLaw(kind="hertz"), "rk4", jnp.float32),
+                                          ("Hertz", ContactLaw(kind="hertz"), "verlet", jnp.float64),
+                                          ("plastic", ContactLaw(), "rk4", jnp.float64)):
+        scene = _striker_chain(100, 1.0, law=law, walls=True)
+        run = jax.jit(make_rollout(scene, steps=steps, dt=stability_limit(scene) / DEFAULT_SAFETY, observe=ledger,
+                                   dtype=dtype, integrator=integrator))
+        start = time.perf_counter()
+        energy = np.asarray(run(scene.particle_material()).energy, float)
+        total = energy[:, 0] + energy[:, 1] + energy[:, 2] - energy[:, 3]
+        drift.append(dict(law=label, integrator=integrator, dtype=jnp.dtype(dtype).name, steps=steps,
+                          seconds=time.perf_counter() - start,
+                          final_drift=float((total[-1] - total[0]) / total[0]), max_drift=_ledger_error(energy),
+                          dissipated_fraction=float(energy[-1, 2] / total[0])))
+    return dict(limits=limits, impact_speeds=speeds, energy_drift=drift)
 
 
 # --------------------------------------------------------------------------------------------- peers
@@ -238,30 +374,144 @@ def _numpy_hertz_chain(n, steps, dt, k_hertz, mass, speed):
     return u, v
 
 
+def _load_lammps():
+    """The lammps module, or None. The PyPI wheel links MPICH's libmpi.so.12 (from the ``mpich`` wheel,
+    installed in ``sys.prefix/lib``): it is preloaded so LD_LIBRARY_PATH need not be set."""
+    import ctypes
+    import sys
+
+    for folder in (Path(sys.prefix) / "lib", *map(Path, os.environ.get("LD_LIBRARY_PATH", "").split(":"))):
+        library = folder / "libmpi.so.12"
+        if library.exists():
+            ctypes.CDLL(str(library), mode=ctypes.RTLD_GLOBAL)
+            break
+    try:
+        from lammps import lammps
+        lammps(cmdargs=["-log", "none", "-screen", "none", "-nocite"]).close()
+    except (ImportError, OSError):
+        return None
+    return lammps
+
+
+def _lammps_hertz(lammps, scene, dt, steps):
+    """``scene`` (one material, Hertz, initial velocities, no flats or loads) in LAMMPS: pair_style
+    granular with hertz/material, no damping, no tangential force, fix nve/sphere (velocity Verlet).
+    Returns the final displacement and velocity (N, 3) and the seconds of the timed run."""
+    lat, mat = scene.lattice, scene.materials[0]
+    radius = float(lat.radius[0])
+    reference = lat.positions.copy()
+    lo, hi = reference.min(axis=0) - 4 * radius, reference.max(axis=0) + 4 * radius
+    for axis in range(3):
+        if lat.periodic[axis]:
+            lo[axis], hi[axis] = 0.0, lat.box[axis]
+            reference[:, axis] %= lat.box[axis]
+    lmp = lammps(cmdargs=["-log", "none", "-screen", "none", "-nocite"])
+    lmp.commands_list([
+        "units si", "atom_style sphere", "atom_modify map array", "comm_modify vel yes",
+        "boundary " + " ".join("p" if p else "f" for p in lat.periodic),
+        "region cell block {} {} {} {} {} {} units box".format(*np.ravel(np.stack([lo, hi], axis=1))),
+        "create_box 1 cell"])
+    n = lat.n_particles
+    lmp.create_atoms(n, list(range(1, n + 1)), [1] * n, reference.ravel().tolist(),
+                     np.asarray(scene.velocity, float).ravel().tolist())
+    lmp.commands_list([
+        f"set type 1 diameter {2 * radius!r}", f"set type 1 density {float(mat.density)!r}",
+        "pair_style granular",
+        f"pair_coeff * * hertz/material {float(mat.youngs_modulus)!r} 0.0 {float(mat.poisson_ratio)!r} "
+        "tangential linear_nohistory 0.0 0.0",
+        f"neighbor {0.2 * radius!r} bin", "neigh_modify delay 0 every 1 check yes",
+        "fix integrate all nve/sphere", f"timestep {dt!r}", "run 0"])
+    start = time.perf_counter()
+    lmp.command(f"run {steps} pre no post no")
+    seconds = time.perf_counter() - start
+    order = np.argsort(lmp.numpy.extract_atom("id")[:n])
+    x = np.array(lmp.numpy.extract_atom("x")[:n][order])
+    v = np.array(lmp.numpy.extract_atom("v")[:n][order])
+    lmp.close()
+    displacement = x - reference
+    for axis in range(3):
+        if lat.periodic[axis]:
+            box = lat.box[axis]
+            displacement[:, axis] = (displacement[:, axis] + 0.5 * box) % box - 0.5 * box
+    return displacement, v, seconds
+
+
+def _hertz_impact_scene(lattice, speed=1.0):
+    """SS302 spheres, Hertz law, the top layer moving at ``speed`` (m/s) along -z: no flats or loads."""
+    velocity = np.zeros((lattice.n_particles, 3))
+    velocity[lattice.layer == 0, 2] = -speed
+    return make_scene(lattice, "ss302", law=ContactLaw(kind="hertz"), velocity=velocity)
+
+
+def _lammps_comparison(lammps, label, scene, steps):
+    """gcjax (RK4 and velocity Verlet) against LAMMPS (velocity Verlet) on one Hertz scene: run times at
+    the default dt, the agreement of the Verlet runs, and the error of each against gcjax RK4 at dt / 8;
+    LAMMPS at dt / 2 and dt / 4 gives its error order, hence its run time at gcjax RK4's error."""
+    dt = stability_limit(scene) / 20
+    lean = Observe(peak_force=False, peak_speed=False)
+
+    def ours(integrator, fraction=1):
+        run = jax.jit(make_rollout(scene, steps=steps * fraction, dt=dt / fraction, observe=lean,
+                                   integrator=integrator))
+        mat = scene.particle_material()
+        return np.asarray(run(mat).velocity), _median_time(run, mat, repeats=3)
+
+    reference, _ = ours("rk4", 8)
+    scale = np.max(np.abs(reference))
+    rk4, rk4_seconds = ours("rk4")
+    verlet, verlet_seconds = ours("verlet")
+    lammps_runs = []
+    for fraction in (1, 2, 4):
+        runs = [_lammps_hertz(lammps, scene, dt / fraction, steps * fraction) for _ in range(3 if fraction == 1 else 1)]
+        velocity = runs[0][1]
+        lammps_runs.append(dict(dt=dt / fraction, seconds=float(np.median([r[2] for r in runs])),
+                                error=float(np.max(np.abs(velocity - reference)) / scale)))
+        if fraction == 1:
+            agreement = float(np.max(np.abs(velocity - verlet)) / scale)
+    rk4_error = float(np.max(np.abs(rk4 - reference)) / scale)
+    dts = np.array([r["dt"] for r in lammps_runs])
+    errors = np.array([r["error"] for r in lammps_runs])
+    order = float(np.polyfit(np.log(dts), np.log(errors), 1)[0])
+    # LAMMPS dt reaching gcjax RK4's error, and its run time there (time proportional to 1/dt)
+    dt_equal = dt * (rk4_error / lammps_runs[0]["error"]) ** (1.0 / order)
+    lammps_equal_seconds = lammps_runs[0]["seconds"] * dt / dt_equal
+    return dict(scene=label, particles=scene.lattice.n_particles, bonds=len(scene.bonds[0]), steps=steps, dt=dt,
+                gcjax_rk4_seconds=rk4_seconds, gcjax_verlet_seconds=verlet_seconds,
+                lammps_seconds=lammps_runs[0]["seconds"], lammps_runs=lammps_runs,
+                verlet_agreement_with_lammps=agreement, gcjax_rk4_error=rk4_error,
+                gcjax_verlet_error=float(np.max(np.abs(verlet - reference)) / scale),
+                lammps_error=lammps_runs[0]["error"], lammps_order=order,
+                lammps_seconds_at_gcjax_rk4_error=lammps_equal_seconds,
+                speedup_over_lammps_at_equal_error=lammps_equal_seconds / rk4_seconds,
+                speedup_over_lammps_same_dt=lammps_runs[0]["seconds"] / rk4_seconds)
+
+
 def peers(quick: bool) -> dict:
+    """A plain NumPy RK4 Hertz chain, and (with the lammps module) LAMMPS on a Hertz chain and a Hertz
+    3D HCP crystal. LAMMPS runs on one core (one MPI rank); gcjax uses what XLA takes of the machine."""
     n, steps = (1000, 500) if quick else (1000, 2000)
-    mat = material("ss302")
-    velocity = np.zeros((n, 3))
-    velocity[0, 2] = -1.0
-    scene = make_scene(chain(n), mat, law=ContactLaw(kind="hertz"), velocity=velocity)
+    scene = _hertz_impact_scene(chain(n))
     dt = stability_limit(scene) / 20
     run = jax.jit(make_rollout(scene, steps=steps, dt=dt, observe=Observe(peak_force=False, peak_speed=False)))
     gcjax_seconds = _median_time(run, scene.particle_material())
+    mat = material("ss302")
     p = contact_parameters(mat, mat, RADIUS, RADIUS)
     mass = float(sphere_mass(float(mat.density), RADIUS))
     start = time.perf_counter()
-    u, v = _numpy_hertz_chain(n, steps, dt, float(p.hertz_coefficient), mass, 1.0)
+    _, v = _numpy_hertz_chain(n, steps, dt, float(p.hertz_coefficient), mass, 1.0)
     numpy_seconds = time.perf_counter() - start
     ours = np.asarray(run(scene.particle_material()).velocity)[:, 2]
-    try:
-        import lammps  # noqa: F401
-
-        lammps_note = "the lammps module imports, but the LAMMPS comparison is not implemented yet"
-    except ImportError:
-        lammps_note = "LAMMPS not installed (optional 'bench' extra); no comparison made"
-    return dict(hertz_chain_particles=n, steps=steps, gcjax_seconds=gcjax_seconds, numpy_seconds=numpy_seconds,
-                speedup_over_numpy=numpy_seconds / gcjax_seconds,
-                max_velocity_difference=float(np.max(np.abs(ours - v))), lammps=lammps_note)
+    out = dict(hertz_chain_particles=n, steps=steps, gcjax_seconds=gcjax_seconds, numpy_seconds=numpy_seconds,
+               speedup_over_numpy=numpy_seconds / gcjax_seconds,
+               max_velocity_difference=float(np.max(np.abs(ours - v))))
+    lammps = _load_lammps()
+    if lammps is None:
+        out["lammps"] = "LAMMPS not installed (pip install -e '.[bench]'); no comparison made"
+        return out
+    crystal = hcp(25, 5, 4) if quick else hcp(100, 5, 4)
+    out["lammps"] = [_lammps_comparison(lammps, "Hertz chain", scene, steps),
+                     _lammps_comparison(lammps, "Hertz 3D HCP", _hertz_impact_scene(crystal), steps)]
+    return out
 
 
 # ------------------------------------------------------------------------------------------- driver
@@ -276,6 +526,7 @@ def run_bench(out_dir="results/bench", *, quick: bool = False, progress=print) -
     start = time.perf_counter()
     for name, function in (("work_precision", work_precision), ("throughput", throughput),
                            ("gradients", gradients), ("batching", batching), ("specialisation", specialisation),
+                           ("wave_front_window", wave_front_window), ("stability", stability),
                            ("peers", peers)):
         progress(f"[{time.perf_counter() - start:6.1f} s] {name}")
         report[name] = function(quick)

@@ -2,9 +2,10 @@
 
 The relative coordinate obeys m* d^2 delta/dt^2 = -F(delta; history) with m* = m1 m2 / (m1 + m2)
 (sphere on a flat: m* = m and F_wall(delta_w) = F_pair(2 delta_w), PHYSICS.md section 1b). The
-history (delta_max, F_max) is held fixed within an RK4 step and updated after it (DESIGN.md).
-Events between steps (maximum compression, separation) are located on the cubic Hermite
-interpolant of (delta, d delta/dt) at the two ends of the step, which is fourth-order accurate.
+history (delta_max, F_max) is held fixed within an RK4 step and updated after it (DESIGN.md) with the
+largest overlap within the step. Events between steps (maximum compression, separation) are located on
+the cubic Hermite interpolant of (delta, d delta/dt) at the two ends of the step, which is
+fourth-order accurate.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import jax.numpy as jnp
 
 from ._contact import (ContactLaw, contact_force, contact_parameters, hertz_force, loading_force, unloading_curve,
                        update_history)
-from ._integrate import rk4_step
+from ._integrate import hermite, hermite_peak, hermite_value, rk4_step
 from ._materials import Material, material, sphere_mass
 
 __all__ = ["CollisionResult", "collide", "collision_observables", "hertz_contact_time"]
@@ -40,32 +41,12 @@ def hertz_contact_time(reduced_mass, hertz_coefficient, velocity):
     return 3.21807 * (reduced_mass / hertz_coefficient) ** 0.4 * velocity ** -0.2
 
 
-def _hermite(y0, d0, y1, d1, h):
-    """Coefficients of the cubic c0 + c1 s + c2 s^2 + c3 s^3 (s in [0, 1]) matching values and slopes."""
-    return y0, h * d0, 3.0 * (y1 - y0) - h * (2.0 * d0 + d1), 2.0 * (y0 - y1) + h * (d0 + d1)
-
-
-def _cubic(c, s):
-    return c[0] + s * (c[1] + s * (c[2] + s * c[3]))
-
-
-def _peak_on_step(c):
-    """Maximum of the Hermite cubic on [0, 1] (where its slope vanishes)."""
-    a, b, q = 3.0 * c[3], 2.0 * c[2], c[1]
-    disc = jnp.maximum(b * b - 4.0 * a * q, 0.0)
-    safe_a = jnp.where(jnp.abs(a) > 0, a, 1.0)
-    roots = jnp.stack([(-b + jnp.sqrt(disc)) / (2.0 * safe_a), (-b - jnp.sqrt(disc)) / (2.0 * safe_a)])
-    roots = jnp.where(jnp.abs(a) > 0, roots, -q / jnp.where(b != 0, b, 1.0))
-    candidates = jnp.concatenate([jnp.clip(roots, 0.0, 1.0), jnp.array([0.0, 1.0])])
-    return jnp.max(_cubic(c, candidates))
-
-
 def _crossing_on_step(c, level):
     """First s in [0, 1] where the cubic falls to ``level`` (bisection, 50 halvings)."""
     def halve(_, bounds):
         lo, hi = bounds
         mid = 0.5 * (lo + hi)
-        above = _cubic(c, mid) > level
+        above = hermite_value(c, mid) > level
         return jnp.where(above, mid, lo), jnp.where(above, hi, mid)
 
     lo, hi = jax.lax.fori_loop(0, 50, halve, (jnp.zeros(()), jnp.ones(())))
@@ -130,11 +111,13 @@ def collision_observables(params, reduced_mass, velocity, dt, law: ContactLaw = 
         step, y, history, done, peak_overlap, peak_force, contact_time, exit_speed = carry
         y_new, _ = rk4_step(derivative(history), y, dt)
         peak_force = jnp.maximum(peak_force, force(y_new[0], history, y_new[1]))
+        # the history takes the largest overlap within the step (on the Hermite cubic), not the sample
+        step_peak, peak_rate = hermite_peak(y[0], y[1], y_new[0], y_new[1], dt)
         if law.has_history:
-            history = update_history(scale * y_new[0], history[0], history[1], params, law,
-                                     approach_speed=scale * y_new[1])
-        c = _hermite(y[0], y[1], y_new[0], y_new[1], dt)
-        peak_overlap = jnp.where((y[1] > 0) & (y_new[1] <= 0), _peak_on_step(c), peak_overlap)
+            history = update_history(scale * step_peak, history[0], history[1], params, law,
+                                     approach_speed=scale * peak_rate)
+        peak_overlap = jnp.maximum(peak_overlap, step_peak)
+        c = hermite(y[0], y[1], y_new[0], y_new[1], dt)
         # separation: the force is zero below max(delta_r, 0) of the final unloading curve
         release = _release_overlap(history, params, law) / scale
         separated = (y_new[1] < 0) & (y_new[0] <= release)

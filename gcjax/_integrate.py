@@ -1,10 +1,12 @@
-"""Classic fourth-order Runge-Kutta step for pytrees (seed section 2: fixed-step RK4)."""
+"""Classic fourth-order Runge-Kutta step for pytrees (seed section 2: fixed-step RK4), and the cubic
+Hermite interpolant of a step, on which events between steps (a maximum) are located."""
 
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 
-__all__ = ["rk4_step"]
+__all__ = ["rk4_step", "hermite", "hermite_value", "hermite_peak"]
 
 
 def _axpy(a, x, y):
@@ -24,3 +26,31 @@ def rk4_step(derivative, state, dt, *, k1=None):
     k4 = derivative(_axpy(dt, k3, state))
     increment = jax.tree_util.tree_map(lambda a, b, c, d: (a + 2.0 * b + 2.0 * c + d) / 6.0, k1, k2, k3, k4)
     return _axpy(dt, increment, state), (k1, k2, k3, k4)
+
+
+def hermite(y0, d0, y1, d1, h):
+    """Coefficients (c0, c1, c2, c3) of the cubic c0 + c1 s + c2 s^2 + c3 s^3, s = (t - t0)/h in [0, 1],
+    matching values y and slopes dy/dt at both ends of a step of length h (fourth-order accurate)."""
+    return y0, h * d0, 3.0 * (y1 - y0) - h * (2.0 * d0 + d1), 2.0 * (y0 - y1) + h * (d0 + d1)
+
+
+def hermite_value(c, s):
+    return c[0] + s * (c[1] + s * (c[2] + s * c[3]))
+
+
+def hermite_peak(y0, d0, y1, d1, h):
+    """Elementwise maximum over a step of the Hermite cubic through (y0, d0) and (y1, d1), and the
+    slope dy/dt there. Where the slope turns from rising (d0 > 0) to falling (d1 <= 0) the maximum is
+    the one stationary point in the step, s* = 2 c1 / (-b + sqrt(b^2 - 4 a c1)) with a = 3 c3,
+    b = 2 c2 (the cancellation-free root, valid for either sign of a and for a = 0), where the slope
+    is zero; elsewhere it is the larger end. Gradients stay finite (guarded divisions and sqrt)."""
+    c = hermite(y0, d0, y1, d1, h)
+    a, b, q = 3.0 * c[3], 2.0 * c[2], c[1]
+    disc = b * b - 4.0 * a * q
+    root = jnp.where(disc > 0, jnp.sqrt(jnp.where(disc > 0, disc, 1.0)), 0.0)
+    denominator = root - b
+    interior = (d0 > 0) & (d1 <= 0) & (denominator > 0)
+    s = jnp.clip(2.0 * q / jnp.where(interior, denominator, 1.0), 0.0, 1.0)
+    rising = y1 >= y0
+    peak = jnp.where(interior, hermite_value(c, s), jnp.where(rising, y1, y0))
+    return peak, jnp.where(interior, 0.0, jnp.where(rising, d1, d0))

@@ -267,7 +267,7 @@ def plot_design(lattice, layout, history, hard, path, *, materials, title=""):
 
 
 def plot_bench(report, out):
-    """Benchmark figures: work-precision, throughput, gradient cost, batching."""
+    """Benchmark figures: work-precision, throughput, gradient cost, batching, stability, peers."""
     from pathlib import Path
 
     out = Path(out)
@@ -302,17 +302,23 @@ def plot_bench(report, out):
     _save(fig, out / "throughput.png")
 
     rows = report["gradients"]
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
-    for scheme, style in (("none", "o-"), ("sqrt", "s--")):
-        sel = [r for r in rows if r["scheme"] == scheme]
-        axes[0].loglog([r["steps"] for r in sel], [r["gradient_temp_bytes"] / 2 ** 20 for r in sel], style,
-                       label=scheme)
-        axes[1].semilogx([r["steps"] for r in sel], [r["time_ratio"] for r in sel], style, label=scheme)
+    fig, axes = plt.subplots(1, 2, figsize=(9.5, 3.8))
+    for scene, colour in (("1D chain", "tab:blue"), ("3D HCP", "tab:purple")):
+        for scheme, style in (("none", "o-"), ("step", "^-."), ("sqrt", "s--")):
+            sel = [r for r in rows if r["scheme"] == scheme and r["scene"] == scene]
+            if not sel:
+                continue
+            label = f"{scene}, {scheme}"
+            axes[0].loglog([r["steps"] for r in sel], [r["gradient_temp_bytes"] / 2 ** 20 for r in sel], style,
+                           color=colour, label=label)
+            axes[1].semilogx([r["steps"] for r in sel], [r["time_ratio"] for r in sel], style, color=colour,
+                             label=label)
     axes[0].set_xlabel("steps T")
     axes[0].set_ylabel("gradient temporaries (MiB)")
+    axes[1].axhline(4.0, color="0.5", ls=":", lw=0.8)
     axes[1].set_xlabel("steps T")
     axes[1].set_ylabel("gradient time / forward time")
-    axes[0].legend()
+    axes[0].legend(fontsize=7)
     _save(fig, out / "gradients.png")
 
     rows = report["batching"]
@@ -321,3 +327,53 @@ def plot_bench(report, out):
     ax.set_xlabel("batch size (vmap)")
     ax.set_ylabel("seconds per simulation")
     _save(fig, out / "batching.png")
+
+    stability = report["stability"]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    for (label, row), colour in zip(stability["limits"].items(), ("tab:blue", "tab:purple")):
+        factors, errors, stopped = (np.asarray(row[k], float) for k in ("factors", "ledger_errors", "stopped"))
+        axes[0].loglog(factors, np.maximum(errors, 1e-16), "o-", color=colour, ms=3, lw=1, label=label)
+        axes[0].loglog(factors[stopped > 0], np.full(int(np.sum(stopped)), 3.0), "x", color=colour, ms=5)
+    axes[0].axvline(1.0, color="0.3", lw=0.8, ls="--")
+    axes[0].axvline(1.0 / 20.0, color="0.3", lw=0.8, ls=":")
+    axes[0].set_xlabel("dt / estimated RK4 limit (dotted: default, dashed: estimate)")
+    axes[0].set_ylabel("energy-ledger error over 4000 steps (x: stopped)")
+    axes[0].legend(fontsize=7)
+    for row in stability["energy_drift"]:
+        axes[1].bar(f"{row['law']}\n{row['integrator']} {row['dtype']}", max(abs(row["max_drift"]), 1e-16))
+    axes[1].set_yscale("log")
+    axes[1].set_ylabel(f"max energy-ledger drift, {stability['energy_drift'][0]['steps']:.0e} steps")
+    axes[1].tick_params(axis="x", labelsize=7)
+    _save(fig, out / "stability.png")
+
+    lammps = report["peers"].get("lammps")
+    if isinstance(lammps, list):
+        fig, axes = plt.subplots(1, len(lammps), figsize=(4.8 * len(lammps), 3.8), squeeze=False)
+        for ax, row in zip(axes[0], lammps):
+            runs = row["lammps_runs"]
+            ax.loglog([r["seconds"] for r in runs], [r["error"] for r in runs], "s-", color="tab:gray",
+                      label="LAMMPS (velocity Verlet), dt, dt/2, dt/4")
+            ax.loglog([runs[0]["seconds"], row["lammps_seconds_at_gcjax_rk4_error"]],
+                      [runs[0]["error"], row["gcjax_rk4_error"]], ":", color="tab:gray",
+                      label="LAMMPS, dt^2 extrapolated")
+            ax.loglog([row["gcjax_rk4_seconds"]], [row["gcjax_rk4_error"]], "o", color="tab:blue",
+                      label="gcjax RK4, dt")
+            ax.loglog([row["gcjax_verlet_seconds"]], [row["gcjax_verlet_error"]], "^", color="tab:orange",
+                      label="gcjax velocity Verlet, dt")
+            ax.set_title(f"{row['scene']}: {row['particles']} spheres, {row['steps']} steps", fontsize=9)
+            ax.set_xlabel("wall time (s)")
+            ax.set_ylabel("final-velocity error vs RK4 at dt/8")
+        axes[0][0].legend(fontsize=7)
+        _save(fig, out / "peers.png")
+
+    window = report["wave_front_window"]
+    fig, ax = plt.subplots(figsize=(5, 3.6))
+    chunks = np.arange(1, window["chunks"] + 1)
+    ax.step(chunks, window["windows"], where="mid", label="window (particles simulated)")
+    ax.axhline(window["particles"], color="0.4", ls="--", label="whole chain")
+    ax.set_xlabel("chunk of the run")
+    ax.set_ylabel("particles")
+    ax.set_title(f"wave-front window: {window['speedup']:.2f}x run time, "
+                 f"{window['speedup_with_compile']:.2f}x with compile", fontsize=9)
+    ax.legend(fontsize=7)
+    _save(fig, out / "window.png")

@@ -7,9 +7,14 @@ overlap of bond (i, j) is written without cancellation::
     delta = -(|d0| - R_i - R_j) - (2 d0 . du + du . du) / (|d0| + |d0 + du|),   du = u_j - u_i
 
 Within one RK4 step every stage uses the plastic history from the start of the step; at the start
-of each step the history takes the current overlaps (delta_max <- max(delta_max, delta)). Errors
-are values inside the loop: the first non-finite state or overlap beyond the law's range freezes the
-state and is carried out as (step, code, index), raised at the boundary as :class:`SimulationError`.
+of each step the history takes the largest overlap of the step just taken, located on the cubic
+Hermite interpolant of (delta, d delta/dt) at its two ends (delta_max <- max(delta_max, peak)):
+sampling the overlap at step ends would miss a peak inside a step by O(dt^2). Per-particle peak
+forces are taken at the same in-step peaks. Errors
+are values inside the loop: the first non-finite state, overlap beyond the law's range or kinetic
+energy above 1.1 x what the scene was given (initial kinetic energy, the loading work of initial
+overlaps and the work of the loads: only an unstable integration exceeds it) freezes the state and is
+carried out as (step, code, index), raised at the boundary as :class:`SimulationError`.
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ import numpy as np
 
 from ._contact import (ContactLaw, ContactParameters, contact_force, contact_parameters, dissipated_energy,
                        stored_energy, unloading_curve, update_history)
-from ._integrate import rk4_step
+from ._integrate import hermite_peak, rk4_step
 from ._materials import Material, sphere_mass
 from ._scene import Scene, flat_contacts
 
@@ -34,10 +39,13 @@ __all__ = ["Observe", "Observables", "Frames", "SimulationResult", "SimulationEr
 
 RK4_STABILITY = 2.0 * math.sqrt(2.0)  # classic RK4 is stable on the imaginary axis for |omega dt| <= 2 sqrt 2
 DEFAULT_SAFETY = 20.0  # default dt = stability limit / 20
+CHECKPOINTS = ("none", "step", "sqrt")  # reverse-mode memory schemes of make_rollout
 MAX_OVERLAP_RATIO = 0.5  # a pair overlap beyond 0.5 r* is outside the contact law's range: the run stops
+KINETIC_BOUND = 1.1  # kinetic energy above 1.1 x the energy given (10 % margin) only an unstable run reaches
 
 ERROR_CODES = {1: "non-finite state", 2: "overlap beyond the contact law's range (delta > 0.5 r*)",
-               3: "sphere-flat overlap beyond the contact law's range (2 delta_w > 0.5 r*)"}
+               3: "sphere-flat overlap beyond the contact law's range (2 delta_w > 0.5 r*)",
+               4: "kinetic energy above 1.1 x the energy the scene was given (the integration is unstable)"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -125,7 +133,7 @@ class _Static:
     observe: Observe
     steps: int
     block: int
-    checkpoint: bool
+    checkpoint: str  # "none" | "step" | "sqrt"
     n_particles: int
     n_bonds: int
     n_walls: int
@@ -154,6 +162,12 @@ def _neighbour_table(n, i, j):
     return table, signs
 
 
+def _snap_touching(gap, scale):
+    """Gaps within 1e-9 of ``scale`` (m) are round-off of spheres built touching: exactly 0, so that a
+    crystal at rest stays exactly at rest (no forces of 1e-16 m overlaps ahead of a wave)."""
+    return np.where(np.abs(gap) <= 1e-9 * scale, 0.0, gap)
+
+
 def _gather_material(mat: Material, index) -> Material:
     return jax.tree_util.tree_map(lambda x: jnp.asarray(x)[index], mat)
 
@@ -171,9 +185,12 @@ def _prepare(scene: Scene, steps, dt, observe, dtype, checkpoint):
         load_force[k, np.asarray(load.particles)] = np.asarray(load.force, float)
     arrays = dict(
         radius=f(lat.radius), bond_i=jnp.asarray(i), bond_j=jnp.asarray(j), d0=f(d0),
-        d0_norm=f(np.linalg.norm(d0, axis=1)), gap0=f(np.linalg.norm(d0, axis=1) - lat.radius[i] - lat.radius[j]),
+        d0_norm=f(np.linalg.norm(d0, axis=1)),
+        gap0=f(_snap_touching(np.linalg.norm(d0, axis=1) - lat.radius[i] - lat.radius[j],
+                              lat.radius[i] + lat.radius[j])),
         table=jnp.asarray(table), signs=f(signs),
-        wall_particle=jnp.asarray(wall_particle), wall_flat=jnp.asarray(wall_flat), wall_gap=f(wall_gap),
+        wall_particle=jnp.asarray(wall_particle), wall_flat=jnp.asarray(wall_flat),
+        wall_gap=f(_snap_touching(wall_gap, lat.radius[wall_particle])),
         wall_normal=f(np.array([scene.flats[k].normal for k in wall_flat], float)),
         flat_inverse_mass=f(np.array([0.0 if not fl.moving else 1.0 / fl.mass for fl in scene.flats])),
         flat_mass=f(np.array([fl.mass if fl.moving else 0.0 for fl in scene.flats])),
@@ -188,15 +205,15 @@ def _prepare(scene: Scene, steps, dt, observe, dtype, checkpoint):
         axis=f(np.asarray(scene.drive_axis, float) / np.linalg.norm(scene.drive_axis)),
         dt=f(dt),
     )
-    if checkpoint not in ("none", "sqrt"):
-        raise ValueError(f"checkpoint: got {checkpoint!r}; use 'none' or 'sqrt'")
+    if checkpoint not in CHECKPOINTS:
+        raise ValueError(f"checkpoint: got {checkpoint!r}; use one of {', '.join(map(repr, CHECKPOINTS))}")
     if observe.frames_every:
         block = int(observe.frames_every)
     elif checkpoint == "sqrt":
         block = max(1, int(math.ceil(math.sqrt(steps))))
     else:
         block = steps
-    static = _Static(scene.law, observe, steps, block, checkpoint == "sqrt", lat.n_particles, len(i),
+    static = _Static(scene.law, observe, steps, block, checkpoint, lat.n_particles, len(i),
                      len(wall_particle), n_flats, len(loads), lat.n_layers, scene.law.rate_dependent,
                      scene.small_strain)
     return static, arrays
@@ -218,7 +235,7 @@ def _parameters(static: _Static, arrays, mat: Material):
 
 def _kinematics(static: _Static, arrays, state: _State):
     """Bond overlaps (B,), unit normals i -> j (B, 3), approach speeds; sphere-flat overlaps (W,)."""
-    u, v = state.displacement, state.velocity
+    u = state.displacement
     i, j, d0 = arrays["bond_i"], arrays["bond_j"], arrays["d0"]
     du = u[j] - u[i]
     if static.small_strain:
@@ -234,9 +251,27 @@ def _kinematics(static: _Static, arrays, state: _State):
     wall_delta = -arrays["wall_gap"] - s * (u[p, 2] - state.flat_displacement[k])
     rate = wall_rate = None
     if static.rate_dependent:
-        rate = -jnp.sum((v[j] - v[i]) * normal, axis=-1)
-        wall_rate = -s * (v[p, 2] - state.flat_velocity[k])
+        rate, wall_rate = _overlap_rates(arrays, state, normal)
     return delta, normal, rate, wall_delta, wall_rate
+
+
+def _overlap_rates(arrays, state: _State, normal):
+    """d delta/dt of the bonds (B,) and of the sphere-flat overlaps (W,), m/s."""
+    v = state.velocity
+    i, j = arrays["bond_i"], arrays["bond_j"]
+    p, k, s = arrays["wall_particle"], arrays["wall_flat"], arrays["wall_normal"]
+    return -jnp.sum((v[j] - v[i]) * normal, axis=-1), -s * (v[p, 2] - state.flat_velocity[k])
+
+
+def _step_peaks(kin, rates, previous, n, dt):
+    """Largest bond and pair-unit sphere-flat overlap within the step that ended at t_n, and the rate
+    d delta/dt there, from the Hermite cubic of (delta, rate) at t_{n-1} and t_n (the sample at n = 0)."""
+    now = (kin[0], rates[0], 2.0 * kin[3], 2.0 * rates[1])
+    peaks = []
+    for k in (0, 2):
+        peak, slope = hermite_peak(previous[k], previous[k + 1], now[k], now[k + 1], dt)
+        peaks += [jnp.where(n > 0, peak, now[k]), jnp.where(n > 0, slope, now[k + 1])]
+    return tuple(peaks), now
 
 
 def _curves(static, params, history):
@@ -250,15 +285,17 @@ def _curves(static, params, history):
 
 
 def _external_force(static, arrays, n, dtype):
-    """(N, 3) applied force of step n, or None without loads. Loads act over whole steps: step n (from
-    t_n = n dt) is loaded when t_n lies in [start, stop), so the force is constant within a step."""
+    """(N, 3) applied force of step n, or None without loads: each load's force times the fraction of
+    the step [t_n, t_n + dt) that lies in [start, stop). The force is constant within a step and its
+    impulse is exact, so a load switched on or off inside a step costs a second-order error only
+    (second order globally; loads starting and stopping on step boundaries keep RK4's full order)."""
     if not static.n_loads:
         return None
     dt = arrays["dt"]
-    first = jnp.ceil(arrays["load_start"] / dt - 1e-9)
-    last = jnp.ceil(arrays["load_stop"] / dt - 1e-9)
-    active = (n >= first) & (n < last)
-    return jnp.tensordot(active.astype(dtype), arrays["load_force"], axes=1)
+    t0 = n * dt
+    inside = jnp.minimum(t0 + dt, arrays["load_stop"]) - jnp.maximum(t0, arrays["load_start"])
+    fraction = jnp.clip(inside / dt, 0.0, 1.0)
+    return jnp.tensordot(fraction.astype(dtype), arrays["load_force"], axes=1)
 
 
 def _forces(static, arrays, params, state, history, external, kin, curves):
@@ -336,15 +373,29 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
         overlap=jnp.zeros((), dtype),
     )
     error0 = jnp.array([-1, 0, -1], dtype=jnp.int32)
+    # energy given at the start (kinetic, and the loading work of initial overlaps): with the work of the
+    # loads, a bound on the kinetic energy that only an unstable integration breaks
+    kin0 = _kinematics(static, arrays, state0)
+    history_at0 = history0
+    if law.has_history:
+        history_at0 = (*update_history(kin0[0], zeros_b, zeros_b, bond_params, law, approach_speed=kin0[2]),
+                       *update_history(2.0 * kin0[3], zeros_w, zeros_w, wall_params, law,
+                                       approach_speed=None if kin0[4] is None else 2.0 * kin0[4]))
+    energy0 = jnp.sum(_energies(static, arrays, params, state0, history_at0, kin0, jnp.zeros((), dtype))[:3])
+    tracked = law.has_history or obs.peak_force  # in-step peaks of the overlaps are needed
+    previous0 = (zeros_b, zeros_b, zeros_w, zeros_w) if tracked else None
 
     def step(carry, n):
-        state, history, rec, error = carry
+        state, history, previous, rec, error = carry
         kin = _kinematics(static, arrays, state)
+        if tracked:
+            rates = (kin[2], kin[4]) if static.rate_dependent else _overlap_rates(arrays, state, kin[1])
+            peaks, previous = _step_peaks(kin, rates, previous, n, dt)
+            peak_rate, wall_peak_rate = (peaks[1], peaks[3]) if static.rate_dependent else (None, None)
         if law.has_history:
-            bond_hist = update_history(kin[0], history[0], history[1], bond_params, law, approach_speed=kin[2])
-            wall_rate = None if kin[4] is None else 2.0 * kin[4]
-            wall_hist = update_history(2.0 * kin[3], history[2], history[3], wall_params, law,
-                                       approach_speed=wall_rate)
+            bond_hist = update_history(peaks[0], history[0], history[1], bond_params, law, approach_speed=peak_rate)
+            wall_hist = update_history(peaks[2], history[2], history[3], wall_params, law,
+                                       approach_speed=wall_peak_rate)
             history = (*bond_hist, *wall_hist)
         curves = _curves(static, params, history)
         external = _external_force(static, arrays, n, dtype)
@@ -363,10 +414,14 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
             t_cross = jnp.maximum((n - jnp.clip(fraction, 0.0, 1.0)) * dt, 0.0)
             rec["arrival"] = jnp.where(crossed, t_cross, rec["arrival"])
             rec["previous_speed"] = speed
-        if rec["peak_force"] is not None:
-            per_particle = jnp.max(jnp.concatenate([bond_force, jnp.zeros(1, dtype)])[arrays["table"]], axis=1)
+        if rec["peak_force"] is not None:  # the force is monotone in delta for a fixed history
+            bond_peak = contact_force(peaks[0], history[0], history[1], bond_params, law, approach_speed=peak_rate,
+                                      curve=None if curves is None else curves[0])
+            per_particle = jnp.max(jnp.concatenate([bond_peak, jnp.zeros(1, dtype)])[arrays["table"]], axis=1)
             if static.n_walls:
-                per_particle = per_particle.at[arrays["wall_particle"]].max(wall_force)
+                wall_peak = contact_force(peaks[2], history[2], history[3], wall_params, law,
+                                          approach_speed=wall_peak_rate, curve=None if curves is None else curves[1])
+                per_particle = per_particle.at[arrays["wall_particle"]].max(wall_peak)
             rec["peak_force"] = jnp.maximum(rec["peak_force"], per_particle)
         if obs.flat_force and static.n_flats:
             outputs["flat_force"] = flat_force
@@ -400,18 +455,24 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
         rec["overlap"] = jnp.where(error[1] == 0, jnp.maximum(rec["overlap"], jnp.max(ratios)), rec["overlap"])
         bad_state = ~jnp.all(finite) | ~flats_finite
         bad_overlap = jnp.any(over_b) | jnp.any(over_w)
+        particle_kinetic = 0.5 * mass * jnp.sum(new_state.velocity ** 2, axis=-1)
+        kinetic = jnp.sum(particle_kinetic) + 0.5 * jnp.sum(arrays["flat_mass"] * new_state.flat_velocity ** 2)
+        bad_energy = kinetic > KINETIC_BOUND * (energy0 + rec["work"])
         wall_index = arrays["wall_particle"][jnp.argmax(over_w)] if static.n_walls else 0
         bond_index = jnp.argmax(over_b) if static.n_bonds else 0
-        index = jnp.where(bad_state, jnp.argmax(~finite), jnp.where(jnp.any(over_b), bond_index, wall_index))
-        fresh = (error[1] == 0) & (bad_state | bad_overlap)
-        code = jnp.where(bad_state, 1, jnp.where(jnp.any(over_b), 2, 3))
+        index = jnp.where(bad_state, jnp.argmax(~finite), jnp.where(
+            jnp.any(over_b), bond_index, jnp.where(jnp.any(over_w), wall_index, jnp.argmax(particle_kinetic))))
+        fresh = (error[1] == 0) & (bad_state | bad_overlap | bad_energy)
+        code = jnp.where(bad_state, 1, jnp.where(jnp.any(over_b), 2, jnp.where(jnp.any(over_w), 3, 4)))
         error = jnp.where(fresh, jnp.stack([n + 1, code, index]).astype(jnp.int32), error)
         stopped = error[1] != 0
         new_state = jax.tree_util.tree_map(lambda a, b: jnp.where(stopped, a, b), state, new_state)
-        return (new_state, history, rec, error), outputs
+        return (new_state, history, previous, rec, error), outputs
 
     def block(carry, first):
-        carry, outputs = jax.lax.scan(step, carry, first + jnp.arange(static.block, dtype=jnp.int32))
+        body = jax.checkpoint(step, policy=jax.checkpoint_policies.nothing_saveable) \
+            if static.checkpoint == "step" else step
+        carry, outputs = jax.lax.scan(body, carry, first + jnp.arange(static.block, dtype=jnp.int32))
         frame = None
         if obs.frames_every:
             state, history = carry[0], carry[1]
@@ -423,12 +484,12 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
             frame = Frames(first + static.block, state.displacement, state.velocity, summed)
         return carry, (outputs, frame)
 
-    if static.checkpoint:
+    if static.checkpoint == "sqrt":
         block = jax.checkpoint(block)
     n_blocks = static.steps // static.block
     starts = jnp.arange(n_blocks, dtype=jnp.int32) * static.block
-    carry, (outputs, frames) = jax.lax.scan(block, (state0, history0, recorders0, error0), starts)
-    state, history, rec, error = carry
+    carry, (outputs, frames) = jax.lax.scan(block, (state0, history0, previous0, recorders0, error0), starts)
+    state, history, _, rec, error = carry
     series = {k: v.reshape((static.steps,) + v.shape[2:]) for k, v in outputs.items()}
     return Observables(
         peak_speed=rec["peak_speed"] if obs.peak_speed or thresholds is not None else None,
@@ -452,7 +513,13 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
     the same structure compile once) and ``jax.grad``. ``steps`` is rounded up to a multiple of the
     block (``observe.frames_every``, or ceil(sqrt(steps)) with ``checkpoint="sqrt"``). ``integrator``
     is classic RK4 (default, the seed's) or velocity Verlet (2nd order, for work-precision comparisons;
-    it updates velocities with the start- and end-of-step forces)."""
+    it updates velocities with the start- and end-of-step forces).
+
+    ``checkpoint`` sets what reverse mode keeps (forward runs are unaffected): ``"none"`` every
+    intermediate of every step (memory ~ T x the step's temporaries); ``"step"`` only each step's
+    state, the step recomputed in the backward pass (memory ~ T x state, often faster on CPU: less
+    memory traffic); ``"sqrt"`` the state every ceil(sqrt(T)) steps, each block recomputed (memory ~
+    sqrt(T)). ``gcjax bench`` measures all three."""
     steps = int(steps)
     if steps < 1:
         raise ValueError(f"steps: got {steps}; at least one step is needed")

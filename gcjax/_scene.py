@@ -41,8 +41,8 @@ class Flat:
 @dataclasses.dataclass(frozen=True)
 class Load:
     """A constant force ``force`` (N, a 3-vector per particle) on ``particles`` from ``start`` for
-    ``duration`` seconds. It acts over whole time steps: those whose start time t_n lies in
-    [start, start + duration)."""
+    ``duration`` seconds. In a step that it covers only in part, it acts with the force times the part
+    covered (constant within the step, exact impulse)."""
 
     particles: np.ndarray
     force: np.ndarray

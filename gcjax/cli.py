@@ -217,14 +217,31 @@ def _cmd_bench(args):
     report = run_bench(args.out, quick=args.quick, progress=lambda line: print(line, file=sys.stderr, flush=True))
     if args.json:
         _emit({k: report[k] for k in ("work_precision_summary", "cost_exponents", "specialisation", "peers",
-                                      "gradients", "batching", "wall_time_s")}, True, "")
+                                      "gradients", "batching", "wave_front_window", "wall_time_s")}, True, "")
         return
     print(f"benchmarks done in {report['wall_time_s']:.0f} s; bench.json and figures in {args.out}/")
     for key, row in report["work_precision_summary"].items():
         print(f"  {key:<28s} order {row['observed_order']:.2f}, error at default dt {row['error_at_default_dt']:.2e}")
     for name, row in report["specialisation"].items():
         print(f"  {name:<56s} {row['speedup']:.2f}x")
-    print(f"  speed-up over plain NumPy (Hertz chain): {report['peers']['speedup_over_numpy']:.1f}x")
+    window = report["wave_front_window"]
+    print(f"  wave-front window ({window['particles']}-bead chain): {window['speedup']:.2f}x "
+          f"({window['speedup_with_compile']:.2f}x with compile)")
+    for label, row in report["stability"]["limits"].items():
+        print(f"  {label}: stable to {row['stable_over_estimate']:.2f}x the estimated RK4 limit, "
+              f"energy within 1e-3 to {row['accurate_over_estimate']:.2f}x")
+    for row in report["stability"]["energy_drift"]:
+        print(f"  energy drift, {row['steps']:.0e} steps, {row['law']} {row['integrator']} {row['dtype']}: "
+              f"{row['max_drift']:.1e}")
+    peers = report["peers"]
+    print(f"  speed-up over plain NumPy (Hertz chain): {peers['speedup_over_numpy']:.1f}x")
+    if isinstance(peers["lammps"], str):
+        print(f"  {peers['lammps']}")
+    else:
+        for row in peers["lammps"]:
+            print(f"  LAMMPS, {row['scene']}: Verlet runs agree to {row['verlet_agreement_with_lammps']:.1e}; "
+                  f"gcjax RK4 {row['speedup_over_lammps_at_equal_error']:.1f}x faster at equal error, "
+                  f"{row['speedup_over_lammps_same_dt']:.2f}x at the same dt")
 
 
 def _parser():
@@ -295,7 +312,7 @@ def _parser():
     p.add_argument("--json", action="store_true")
     p.set_defaults(run=_cmd_design)
 
-    p = sub.add_parser("bench", help="benchmarks: work-precision, throughput, gradients, batching, peers")
+    p = sub.add_parser("bench", help="benchmarks: work-precision, throughput, gradients, batching, window, stability, peers")
     p.add_argument("--quick", action="store_true", help="smaller sizes (a few minutes)")
     p.add_argument("--out", default="results/bench")
     p.add_argument("--json", action="store_true")

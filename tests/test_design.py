@@ -32,7 +32,9 @@ def small_problem(law):
 
 @pytest.mark.parametrize("law,tolerance", [
     (ContactLaw(kind="hertz"), 1e-8),   # measured 5e-11
-    (ContactLaw(smoothing=0.05), 1e-8),  # measured 2e-10
+    # smoothed law: 1.2e-7 at h = 1e-5 (3e-10 at h = 3e-6): the history maximum is piecewise smooth (the
+    # step holding a contact's in-step peak changes), and one such switch lies ~5e-6 from theta
+    (ContactLaw(smoothing=0.05), 1e-6),
     (ContactLaw(), 1e-5),  # exact switches: measured 8e-7 (history switches between +-h)
 ], ids=["hertz", "plastic-smoothed", "plastic-exact"])
 def test_gradient_matches_central_differences(law, tolerance):

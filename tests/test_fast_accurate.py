@@ -147,3 +147,52 @@ print("ok")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     assert "ok" in out.stdout
+
+
+def test_plastic_chain_converges_with_a_drive_ending_inside_a_step():
+    """A plastic chain driven for 100 us (not a whole number of steps), final state against a
+    reference at dt = limit / 160: within 2e-5 at the default dt (measured 2.9e-6) and converging
+    (error ratio > 4 from limit / 10 to limit / 40; measured 7.8). With loads over whole steps and the
+    history sampled at step ends this was 1.8e-3 at the default dt, and first order."""
+    steel = gcjax.material("ss440c")
+    force = 2.0 * float(gcjax.contact_parameters(steel, steel, R, R).force_p)
+    lattice = chain(16)
+    scene = make_scene(lattice, steel, loads=[gcjax.wave_drive(lattice, force)])
+    limit = gcjax.stability_limit(scene)
+    coarse_steps = int(16 * lattice.layer_spacing / 900.0 / (limit / 10)) + 20  # every run ends at the same time
+
+    def state(safety):
+        dt = limit / safety
+        return np.asarray(simulate(scene, steps=coarse_steps * safety // 10, dt=dt,
+                                   observe=Observe(peak_force=False, peak_speed=False)).observables.displacement)
+
+    reference = state(160)
+
+    def error(safety):
+        return np.max(np.abs(state(safety) - reference)) / np.max(np.abs(reference))
+
+    coarse, default, fine = error(10), error(20), error(40)
+    assert default < 2e-5
+    assert coarse / fine > 4.0
+
+
+def test_unstable_run_that_never_overlaps_too_far_stops_on_the_energy_bound():
+    """Far past the limit (check_time_step=False) a 3D crystal blows up with its spheres flying apart, so
+    no overlap leaves the law's range: the kinetic-energy bound (1.1 x the energy given) stops it."""
+    lattice = hcp(6, 3, 4)
+    velocity = np.zeros((lattice.n_particles, 3))
+    velocity[lattice.layer == 0, 2] = -1.0
+    scene = make_scene(lattice, "ss302", law=ContactLaw(kind="hertz"), velocity=velocity)
+    with pytest.raises(gcjax.SimulationError, match="kinetic energy above") as info:
+        simulate(scene, steps=4000, dt=8 * gcjax.stability_limit(scene), check_time_step=False)
+    assert info.value.code == 4 and 0 <= info.value.index < lattice.n_particles
+
+
+def test_spheres_ahead_of_the_wave_stay_exactly_at_rest():
+    """Touching spheres built from rounded coordinates have gaps of ~1e-16 m; they are snapped to 0, so the
+    chain ahead of the wave does not move at all (the window of the bench relies on it)."""
+    velocity = np.zeros((400, 3))
+    velocity[0, 2] = -1.0
+    scene = make_scene(chain(400), "ss302", law=ContactLaw(kind="hertz"), velocity=velocity)
+    v = np.asarray(simulate(scene, steps=100).observables.velocity)
+    assert np.any(v[:10] != 0) and np.all(v[40:] == 0)

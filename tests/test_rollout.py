@@ -179,14 +179,15 @@ def test_sphere_drop_on_base_matches_collision():
     assert float(np.max(result.observables.flat_force)) == pytest.approx(float(reference.peak_force), rel=1e-4)
 
 
-def test_load_acts_for_whole_steps_and_work_is_exact():
+@pytest.mark.parametrize("start", [0.0, 3.25e-6])
+def test_load_impulse_is_exact_and_work_is_exact(start):
     lattice = chain(1)
-    load = gcjax.Load(particles=np.array([0]), force=np.array([0.0, 0.0, -2.0]), duration=10.5e-6)
+    load = gcjax.Load(particles=np.array([0]), force=np.array([0.0, 0.0, -2.0]), duration=10.5e-6, start=start)
     scene = make_scene(lattice, "ss302", loads=[load])
     result = simulate(scene, steps=40, dt=1e-6, observe=Observe(energy=True))
     mass = float(gcjax.sphere_mass(7860.0, R))
-    # active for steps t_n = 0..10 us (11 steps), then free flight
-    assert float(result.observables.velocity[0, 2]) == pytest.approx(-2.0 * 11e-6 / mass, rel=1e-12)
+    # the steps it covers in part carry the covered fraction: the impulse is F * duration exactly
+    assert float(result.observables.velocity[0, 2]) == pytest.approx(-2.0 * 10.5e-6 / mass, rel=1e-12)
     e = np.asarray(result.observables.energy)
     assert e[-1, 0] == pytest.approx(e[-1, 3], rel=1e-12)
 
@@ -204,9 +205,9 @@ def test_blow_up_stops_with_step_and_index():
     with pytest.raises(gcjax.SimulationError, match=r"stopped at step \d+ .* (particle|bond) \d+") as info:
         simulate(scene, duration=2e-3, dt=8 * limit, check_time_step=False, observe=Observe(energy=True))
     err = info.value
-    assert err.step > 0 and err.code in (1, 2)
-    # nothing already computed is lost: the record up to the failure is finite
-    energy = np.asarray(err.result.observables.energy)[: err.step - 1]
+    assert err.step > 0 and err.code in (1, 2, 4)  # measured: 4, the kinetic-energy bound, at step 1
+    # nothing already computed is lost: the record up to the failure (taken at step starts) is finite
+    energy = np.asarray(err.result.observables.energy)[: err.step]
     assert np.all(np.isfinite(energy)) and np.all(np.isfinite(err.result.observables.displacement))
 
 
