@@ -63,7 +63,7 @@ def work_precision(quick: bool) -> list[dict]:
                              integrator=integrator)
             f = jax.jit(r)
             mat = scene.particle_material()
-            seconds = _median_time(f, mat, repeats=2)
+            seconds = _median_time(f, mat, repeats=1 if quick else 3)
             return f(mat), seconds
 
         from ._analysis import series_arrival_times
@@ -154,8 +154,9 @@ def gradients(quick: bool) -> list[dict]:
     steel = material("ss440c")
     drive = 2.0 * float(contact_parameters(steel, steel, RADIUS, RADIUS).force_p)
     scenes = [("1D chain", chain_lattice, Load(np.array([0]), np.array([0.0, 0.0, -500.0]), 1.0),
-               (1000, 10000) if quick else (1000, 10000, 100000)),
-              ("3D HCP", crystal, wave_drive(crystal, drive), (1000,) if quick else (1000, 10000))]
+               (500, 5000) if quick else (1000, 10000, 100000)),
+              ("3D HCP", crystal, wave_drive(crystal, drive), (500,) if quick else (1000, 10000))]
+    repeats = 1 if quick else 2
     rows = []
     for label, lattice, load, step_counts in scenes:
         scene = make_scene(lattice, ["ss440c", "al2017"], np.zeros(lattice.n_particles, int),
@@ -173,8 +174,8 @@ def gradients(quick: bool) -> list[dict]:
 
                 forward = jax.jit(loss).lower(weight).compile()
                 gradient = jax.jit(jax.grad(loss)).lower(weight).compile()
-                t_forward, t_gradient = _median_time(forward, weight, repeats=2), _median_time(gradient, weight,
-                                                                                                 repeats=2)
+                t_forward = _median_time(forward, weight, repeats=repeats)
+                t_gradient = _median_time(gradient, weight, repeats=repeats)
                 rows.append(dict(scene=label, particles=lattice.n_particles, steps=steps, scheme=scheme,
                                  forward_seconds=t_forward, gradient_seconds=t_gradient,
                                  time_ratio=t_gradient / t_forward,
@@ -296,10 +297,10 @@ def stability(quick: bool) -> dict:
     """Empirical RK4 stability limit against the estimate, impact speeds 0.01-200 m/s, and the energy
     drift of runs of 1e6 steps (1e5 with ``quick``)."""
     ledger = Observe(energy=True, peak_force=False, peak_speed=False, flat_force=False)
-    # dt = estimate x 2^(k/8), 1/4 to 32, 4000 steps each in one vmapped program: the largest dt whose
+    # dt = estimate x 2^(k/4), 1/32 to 32, 4000 steps each in one vmapped program: the largest dt whose
     # run neither stops nor changes its energy by half (stable) or by 1e-3 (accurate), and the runs past
     # the stable limit that did not stop (a wrong answer given without an error)
-    factors = 2.0 ** (np.arange(-16, 41) / 8.0)
+    factors = 2.0 ** (np.arange(-40, 41, 2) / 8.0)
     limits = {}
     for label, scene in (("1D plastic chain, 5 m/s", _striker_chain(20, 5.0)),
                          ("3D Hertz HCP, 1 m/s", _hertz_impact_scene(hcp(6, 3, 4)))):

@@ -284,6 +284,7 @@ def plot_bench(report, out):
                           label=f"{integrator}: {key.replace('_', ' ')}", ms=4, lw=1)
         ax.axhline(1e-4, color="0.5", lw=0.8, ls=":")
         ax.set_xlabel("wall time (s)")
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_title(scene)
     axes[0][0].set_ylabel("relative error vs converged RK4")
     axes[0][-1].legend(fontsize=6)
@@ -332,8 +333,9 @@ def plot_bench(report, out):
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     for (label, row), colour in zip(stability["limits"].items(), ("tab:blue", "tab:purple")):
         factors, errors, stopped = (np.asarray(row[k], float) for k in ("factors", "ledger_errors", "stopped"))
-        axes[0].loglog(factors, np.maximum(errors, 1e-16), "o-", color=colour, ms=3, lw=1, label=label)
-        axes[0].loglog(factors[stopped > 0], np.full(int(np.sum(stopped)), 3.0), "x", color=colour, ms=5)
+        ran = stopped == 0
+        axes[0].loglog(factors[ran], np.maximum(errors[ran], 1e-16), "o-", color=colour, ms=3, lw=1, label=label)
+        axes[0].loglog(factors[~ran], np.full(int(np.sum(~ran)), 3.0), "x", color=colour, ms=5)
     axes[0].axvline(1.0, color="0.3", lw=0.8, ls="--")
     axes[0].axvline(1.0 / 20.0, color="0.3", lw=0.8, ls=":")
     axes[0].set_xlabel("dt / estimated RK4 limit (dotted: default, dashed: estimate)")
@@ -361,6 +363,7 @@ def plot_bench(report, out):
             ax.loglog([row["gcjax_verlet_seconds"]], [row["gcjax_verlet_error"]], "^", color="tab:orange",
                       label="gcjax velocity Verlet, dt")
             ax.set_title(f"{row['scene']}: {row['particles']} spheres, {row['steps']} steps", fontsize=9)
+            ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
             ax.set_xlabel("wall time (s)")
             ax.set_ylabel("final-velocity error vs RK4 at dt/8")
         axes[0][0].legend(fontsize=7)
