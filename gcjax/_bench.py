@@ -24,6 +24,7 @@ from ._scene import Flat, Load, base_flat, make_scene, wave_drive
 __all__ = ["run_bench"]
 
 RADIUS = 3.175e-3
+GRADIENT_MEMORY_LIMIT = 8 * 2 ** 30  # bytes of XLA temporaries above which a gradient is not run
 
 
 def _median_time(function, *args, repeats: int = 3) -> float:
@@ -175,7 +176,10 @@ def gradients(quick: bool) -> list[dict]:
                 forward = jax.jit(loss).lower(weight).compile()
                 gradient = jax.jit(jax.grad(loss)).lower(weight).compile()
                 t_forward = _median_time(forward, weight, repeats=repeats)
-                t_gradient = _median_time(gradient, weight, repeats=repeats)
+                # a gradient whose temporaries would not fit (no checkpointing at 1e5 steps: ~24 GB) is
+                # compiled for its memory figure but not run
+                fits = gradient.memory_analysis().temp_size_in_bytes < GRADIENT_MEMORY_LIMIT
+                t_gradient = _median_time(gradient, weight, repeats=repeats) if fits else math.nan
                 rows.append(dict(scene=label, particles=lattice.n_particles, steps=steps, scheme=scheme,
                                  forward_seconds=t_forward, gradient_seconds=t_gradient,
                                  time_ratio=t_gradient / t_forward,
