@@ -287,14 +287,20 @@ def _ledger_error(energy):
     return float(np.max(np.abs(total - total[0])) / np.max(np.abs(energy[:, :3])))
 
 
+def _struck(lattice, speed):
+    """(N, 3) initial velocities: the top layer moving at ``speed`` (m/s) along -z, the rest at rest."""
+    velocity = np.zeros((lattice.n_particles, 3))
+    velocity[lattice.layer == 0, 2] = -speed
+    return velocity
+
+
 def _striker_chain(n, speed, *, law=ContactLaw(), walls=False):
     """An SS440c / Al2017 alternating chain (the strongest contrast) struck at ``speed`` (m/s) on bead 0;
     with ``walls`` closed between two fixed flats, so the energy stays in it for ever."""
     lattice = chain(n)
-    velocity = np.zeros((n, 3))
-    velocity[0, 2] = -speed
     flats = [Flat(z=RADIUS, normal=-1, name="top"), base_flat(lattice)] if walls else []
-    return make_scene(lattice, ["ss440c", "al2017"], np.arange(n) % 2, law=law, velocity=velocity, flats=flats)
+    return make_scene(lattice, ["ss440c", "al2017"], np.arange(n) % 2, law=law, velocity=_struck(lattice, speed),
+                      flats=flats)
 
 
 def stability(quick: bool) -> dict:
@@ -443,9 +449,7 @@ def _lammps_hertz(lammps, scene, dt, steps):
 
 def _hertz_impact_scene(lattice, speed=1.0):
     """SS302 spheres, Hertz law, the top layer moving at ``speed`` (m/s) along -z: no flats or loads."""
-    velocity = np.zeros((lattice.n_particles, 3))
-    velocity[lattice.layer == 0, 2] = -speed
-    return make_scene(lattice, "ss302", law=ContactLaw(kind="hertz"), velocity=velocity)
+    return make_scene(lattice, "ss302", law=ContactLaw(kind="hertz"), velocity=_struck(lattice, speed))
 
 
 def _lammps_comparison(lammps, label, scene, steps):

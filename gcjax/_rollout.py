@@ -330,12 +330,26 @@ def _forces(static, arrays, params, state, history, external, kin, curves):
     return derivative, (bond_force, wall_force, flat_force, force)
 
 
+def _kinetic_energy(arrays, mass, state):
+    """Kinetic energy of each particle (N,) and of everything, moving flats included, J."""
+    particle = 0.5 * mass * jnp.sum(state.velocity ** 2, axis=-1)
+    return particle, jnp.sum(particle) + 0.5 * jnp.sum(arrays["flat_mass"] * state.flat_velocity ** 2)
+
+
+def _grown_history(static, params, history, overlaps, rates):
+    """The history after the bonds and sphere-flat contacts reached ``overlaps`` = (bond, pair-unit wall)
+    overlaps at approach speeds ``rates`` (used only by the rate-dependent law)."""
+    bond, wall, _ = params
+    law = static.law
+    return (*update_history(overlaps[0], history[0], history[1], bond, law, approach_speed=rates[0]),
+            *update_history(overlaps[1], history[2], history[3], wall, law, approach_speed=rates[1]))
+
+
 def _energies(static, arrays, params, state, history, kin, work):
     bond, wall, mass = params
     delta, wall_delta = kin[0], kin[3]
     guard = static.law.energy_guard
-    kinetic = 0.5 * jnp.sum(mass * jnp.sum(state.velocity ** 2, axis=-1))
-    kinetic = kinetic + 0.5 * jnp.sum(arrays["flat_mass"] * state.flat_velocity ** 2)
+    kinetic = _kinetic_energy(arrays, mass, state)[1]
     if static.law.kind == "hertz":
         elastic = jnp.sum(0.4 * bond.hertz_coefficient * jnp.maximum(delta, 0.0) ** 2.5)
         elastic = elastic + jnp.sum(0.2 * wall.hertz_coefficient * jnp.maximum(2.0 * wall_delta, 0.0) ** 2.5)
@@ -378,9 +392,8 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
     kin0 = _kinematics(static, arrays, state0)
     history_at0 = history0
     if law.has_history:
-        history_at0 = (*update_history(kin0[0], zeros_b, zeros_b, bond_params, law, approach_speed=kin0[2]),
-                       *update_history(2.0 * kin0[3], zeros_w, zeros_w, wall_params, law,
-                                       approach_speed=None if kin0[4] is None else 2.0 * kin0[4]))
+        history_at0 = _grown_history(static, params, history0, (kin0[0], 2.0 * kin0[3]),
+                                     (kin0[2], None if kin0[4] is None else 2.0 * kin0[4]))
     energy0 = jnp.sum(_energies(static, arrays, params, state0, history_at0, kin0, jnp.zeros((), dtype))[:3])
     tracked = law.has_history or obs.peak_force  # in-step peaks of the overlaps are needed
     previous0 = (zeros_b, zeros_b, zeros_w, zeros_w) if tracked else None
@@ -393,10 +406,7 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
             peaks, previous = _step_peaks(kin, rates, previous, n, dt)
             peak_rate, wall_peak_rate = (peaks[1], peaks[3]) if static.rate_dependent else (None, None)
         if law.has_history:
-            bond_hist = update_history(peaks[0], history[0], history[1], bond_params, law, approach_speed=peak_rate)
-            wall_hist = update_history(peaks[2], history[2], history[3], wall_params, law,
-                                       approach_speed=wall_peak_rate)
-            history = (*bond_hist, *wall_hist)
+            history = _grown_history(static, params, history, (peaks[0], peaks[2]), (peak_rate, wall_peak_rate))
         curves = _curves(static, params, history)
         external = _external_force(static, arrays, n, dtype)
         k1, (bond_force, wall_force, flat_force, _) = _forces(static, arrays, params, state, history, external, kin,
@@ -455,8 +465,7 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
         rec["overlap"] = jnp.where(error[1] == 0, jnp.maximum(rec["overlap"], jnp.max(ratios)), rec["overlap"])
         bad_state = ~jnp.all(finite) | ~flats_finite
         bad_overlap = jnp.any(over_b) | jnp.any(over_w)
-        particle_kinetic = 0.5 * mass * jnp.sum(new_state.velocity ** 2, axis=-1)
-        kinetic = jnp.sum(particle_kinetic) + 0.5 * jnp.sum(arrays["flat_mass"] * new_state.flat_velocity ** 2)
+        particle_kinetic, kinetic = _kinetic_energy(arrays, mass, new_state)
         bad_energy = kinetic > KINETIC_BOUND * (energy0 + rec["work"])
         wall_index = arrays["wall_particle"][jnp.argmax(over_w)] if static.n_walls else 0
         bond_index = jnp.argmax(over_b) if static.n_bonds else 0
