@@ -74,6 +74,7 @@ from ._wavespeed import wave_speed as wave_speed
 
 
 from ._design import Design as Design
+from ._design import OptimizationError as OptimizationError
 from ._design import OptimizationResult as OptimizationResult
 from ._design import flat_peak_force as flat_peak_force
 from ._design import fraction_penalty as fraction_penalty

@@ -43,6 +43,7 @@ __all__ = [
 REFERENCE_RADIUS = 0.0015875  # r_ref of the FEM fits, m (= r* of two 6.35 mm spheres; the seed rounds to 0.00159)
 YIELD_PRESSURE_FACTOR = 1.6  # p_y = 1.6 sigma_y, von Mises first yield under Hertz pressure (nu ~ 0.3)
 REFERENCE_STRAIN_RATE = 1e-3  # 1/s, PHYSICS.md section 2
+SWITCH_FLOOR = 1e-3  # the smoothed unloading/loading switch sits at max(delta_max, 1e-3 delta_y)
 
 # (delta_p: a, b; c1: a, b, c; c2: a, b) of the FEM fits:
 #   delta_p = [a (E*/sy)^-1 + b] (r*/r_ref),  c1 = a (E*/sy)^b + c,  c2 = [a (E*/sy)^-1 + b] (r*/r_ref)^2
@@ -261,7 +262,11 @@ def unloading_curve(delta_max, force_max, params: ContactParameters, *, energy_g
     Below first yield (delta_max <= delta_y) unloading is Hertz itself: (k_H, 0).
     """
     plastic = delta_max > params.delta_y
-    _, f_safe = _positive(force_max)
+    # double where: off the plastic branch the curve is evaluated at (delta_p, F_p), where every operation
+    # below is well conditioned. A history of a far precursor (delta_max ~ 1e-200 m, F_max ~ 1e-280 N)
+    # would otherwise give width^1.5 = 0 and an infinite derivative that the outer where turns into NaN.
+    delta_max = jnp.where(plastic, delta_max, params.delta_p)
+    _, f_safe = _positive(jnp.where(plastic, force_max, params.force_p))
     p_y = YIELD_PRESSURE_FACTOR * params.yield_stress
     a_p2 = (2.0 * f_safe + params.force_y) / (2.0 * jnp.pi * p_y)
     a_p = jnp.sqrt(a_p2)
@@ -290,9 +295,14 @@ def contact_force(delta, delta_max, force_max, params: ContactParameters, law: C
         curve = unloading_curve(delta_max, force_max, params, energy_guard=law.energy_guard)
     k_un, delta_r = curve
     unload = k_un * _pow15(delta - delta_r)
-    at = jnp.maximum(delta_max, params.delta_y)
-    force = _switch(delta, jnp.where(delta_max > 0, delta_max, at), unload, load, law.smoothing) \
-        if law.smoothing else jnp.where(delta < delta_max, unload, load)
+    if law.smoothing:
+        # the blend at delta_max; below SWITCH_FLOOR delta_y both sides are the same Hertz curve, so the
+        # blend sits at that floor instead (a window of width ~ delta_max ~ 1e-300 m has a derivative
+        # 1 / width that overflows)
+        floor = SWITCH_FLOOR * params.delta_y
+        force = _switch(delta, jnp.where(delta_max > floor, delta_max, floor), unload, load, law.smoothing)
+    else:
+        force = jnp.where(delta < delta_max, unload, load)
     return jnp.where(delta > 0, force, 0.0)
 
 

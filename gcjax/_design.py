@@ -36,7 +36,7 @@ from ._scene import Scene
 
 __all__ = ["Design", "smooth_max", "steering_angle", "side_momentum", "flat_peak_force", "particle_peak_force",
            "transmitted_impulse", "weighted_sum", "mass_penalty", "fraction_penalty", "optimize",
-           "OptimizationResult"]
+           "OptimizationResult", "OptimizationError"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -113,7 +113,9 @@ def steering_angle(region, window, *, target_deg: float, axis=(0.0, 0.0, -1.0), 
         frames = observables.frames
         weight = _window(frames.step, dt, window)[:, None, None]
         momentum = jnp.sum(weight * frames.velocity[:, region] * mass[region][None, :, None], axis=(0, 1))
-        angle = jnp.arctan2(momentum @ jnp.asarray(lateral), momentum @ jnp.asarray(axis))
+        along, across = momentum @ jnp.asarray(axis), momentum @ jnp.asarray(lateral)
+        moving = (along != 0) | (across != 0)  # atan2 has no derivative at (0, 0): no momentum, angle 0
+        angle = jnp.arctan2(jnp.where(moving, across, 0.0), jnp.where(moving, along, 1.0))
         return (angle - target) ** 2
 
     return objective
@@ -206,12 +208,39 @@ def _save_atomic(path: Path, payload) -> None:
     os.replace(tmp, path)  # a crash leaves either the old or the new checkpoint, never half of one
 
 
+class OptimizationError(RuntimeError):
+    """The objective or its gradient went non-finite at ``iteration``; ``result`` holds the history up to
+    the last finite iteration and the logits at which it was evaluated. The checkpoint is left as that
+    iteration wrote it (its logits are those after its update, the resume point)."""
+
+    def __init__(self, message, *, iteration, result):
+        super().__init__(message)
+        self.iteration, self.result = iteration, result
+
+
+def _check_finite(value, grad, iteration, checkpoint, result) -> None:
+    """Raise :class:`OptimizationError` before a non-finite objective or gradient reaches the optimiser."""
+    value = float(value)
+    grad = np.asarray(grad)
+    bad = ~np.isfinite(grad)
+    if math.isfinite(value) and not bad.any():
+        return
+    what = f"objective {value!r}" if not math.isfinite(value) else "gradient"
+    where = f"; {int(bad.sum())} of {grad.size} gradient entries are non-finite" if bad.any() else ""
+    kept = f"; the checkpoint {str(checkpoint)!r} keeps iteration {iteration - 1}" if checkpoint else ""
+    raise OptimizationError(
+        f"optimisation stopped at iteration {iteration}: non-finite {what}{where}{kept}. The loss or its "
+        "gradient is not finite at these logits: check the objective (e.g. a division by a zero measure) "
+        "and that every run stays in the contact law's range", iteration=iteration, result=result)
+
+
 def optimize(loss: Callable, logits, *, iterations: int, optimizer=None, sharpness=(1.0, 1.0),
              checkpoint: str | Path | None = None, resume: bool = False, progress=print) -> OptimizationResult:
     """Minimise ``loss(logits, sharpness)`` with optax; sharpness goes geometrically from ``sharpness[0]``
     to ``sharpness[1]``. After every iteration the logits, optimiser state and history are written
     atomically to ``checkpoint``; with ``resume`` the loop continues from it and loses no completed
-    iteration."""
+    iteration. A non-finite objective or gradient stops the loop at once with :class:`OptimizationError`
+    (the checkpoint keeps the last finite iteration)."""
     optimizer = optax.adam(0.1) if optimizer is None else optimizer
     value_and_grad = jax.jit(jax.value_and_grad(loss))
     state, history, start = optimizer.init(logits), [], 0
@@ -223,10 +252,14 @@ def optimize(loss: Callable, logits, *, iterations: int, optimizer=None, sharpne
         start = len(history)
         progress(f"resumed from {checkpoint} after iteration {start}")
     began = time.perf_counter()
+    last_finite = logits  # the logits of the last iteration whose objective and gradient were finite
     for it in range(start, iterations):
         beta = sharpness[0] * (sharpness[1] / sharpness[0]) ** (it / max(iterations - 1, 1))
         t0 = time.perf_counter()
         value, grad = value_and_grad(logits, beta)
+        _check_finite(value, grad, it + 1, checkpoint,
+                      OptimizationResult(last_finite, history, it, time.perf_counter() - began))
+        last_finite = logits
         updates, state = optimizer.update(grad, state, logits)
         logits = optax.apply_updates(logits, updates)
         history.append(dict(iteration=it + 1, objective=float(value), sharpness=float(beta),

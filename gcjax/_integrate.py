@@ -43,13 +43,23 @@ def hermite_peak(y0, d0, y1, d1, h):
     slope dy/dt there. Where the slope turns from rising (d0 > 0) to falling (d1 <= 0) the maximum is
     the one stationary point in the step, s* = 2 c1 / (-b + sqrt(b^2 - 4 a c1)) with a = 3 c3,
     b = 2 c2 (the cancellation-free root, valid for either sign of a and for a = 0), where the slope
-    is zero; elsewhere it is the larger end. Gradients stay finite (guarded divisions and sqrt)."""
+    is zero; elsewhere it is the larger end.
+
+    The root is taken of the slope polynomial scaled by its largest coefficient (s* does not change), and
+    only where that coefficient exceeds sqrt(tiny) of the dtype (1.5e-154 in float64): the stationary
+    point of a slope below that (a precursor overlap of ~1e-200 m) is the larger end to all digits, and
+    its squares and their derivatives would underflow or overflow. Every primal and cotangent is finite
+    for every finite input (guarded divisions and sqrt)."""
     c = hermite(y0, d0, y1, d1, h)
     a, b, q = 3.0 * c[3], 2.0 * c[2], c[1]
+    scale = jnp.maximum(jnp.maximum(jnp.abs(a), jnp.abs(b)), jnp.abs(q))
+    resolved = scale > jnp.sqrt(jnp.finfo(jnp.result_type(scale)).tiny)
+    scale = jnp.where(resolved, scale, 1.0)
+    a, b, q = a / scale, b / scale, q / scale
     disc = b * b - 4.0 * a * q
     root = jnp.where(disc > 0, jnp.sqrt(jnp.where(disc > 0, disc, 1.0)), 0.0)
     denominator = root - b
-    interior = (d0 > 0) & (d1 <= 0) & (denominator > 0)
+    interior = resolved & (d0 > 0) & (d1 <= 0) & (denominator > 0)
     s = jnp.clip(2.0 * q / jnp.where(interior, denominator, 1.0), 0.0, 1.0)
     rising = y1 >= y0
     peak = jnp.where(interior, hermite_value(c, s), jnp.where(rising, y1, y0))

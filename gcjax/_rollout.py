@@ -27,8 +27,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._contact import (ContactLaw, ContactParameters, contact_force, contact_parameters, dissipated_energy,
-                       stored_energy, unloading_curve, update_history)
+from ._contact import (ContactLaw, ContactParameters, _pow25, contact_force, contact_parameters,
+                       dissipated_energy, stored_energy, unloading_curve, update_history)
 from ._integrate import hermite_peak, rk4_step
 from ._materials import Material, sphere_mass
 from ._scene import Scene, flat_contacts
@@ -351,8 +351,8 @@ def _energies(static, arrays, params, state, history, kin, work):
     guard = static.law.energy_guard
     kinetic = _kinetic_energy(arrays, mass, state)[1]
     if static.law.kind == "hertz":
-        elastic = jnp.sum(0.4 * bond.hertz_coefficient * jnp.maximum(delta, 0.0) ** 2.5)
-        elastic = elastic + jnp.sum(0.2 * wall.hertz_coefficient * jnp.maximum(2.0 * wall_delta, 0.0) ** 2.5)
+        elastic = jnp.sum(0.4 * bond.hertz_coefficient * _pow25(delta))
+        elastic = elastic + jnp.sum(0.2 * wall.hertz_coefficient * _pow25(2.0 * wall_delta))
         dissipated = jnp.zeros((), elastic.dtype)
     else:
         elastic = jnp.sum(stored_energy(delta, history[0], history[1], bond, energy_guard=guard))
@@ -420,7 +420,10 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
         if thresholds is not None:
             crossed = jnp.isnan(rec["arrival"]) & (speed >= thresholds)
             rise = speed - rec["previous_speed"]
-            fraction = jnp.where(rise > 0, (speed - thresholds) / jnp.where(rise > 0, rise, 1.0), 0.0)
+            # a rise below sqrt(tiny) (a precursor of ~1e-200 m/s) crosses at the step itself: dividing
+            # by it would overflow the derivative
+            resolved = crossed & (rise > jnp.sqrt(jnp.finfo(dtype).tiny))
+            fraction = jnp.where(resolved, (speed - thresholds) / jnp.where(resolved, rise, 1.0), 0.0)
             t_cross = jnp.maximum((n - jnp.clip(fraction, 0.0, 1.0)) * dt, 0.0)
             rec["arrival"] = jnp.where(crossed, t_cross, rec["arrival"])
             rec["previous_speed"] = speed

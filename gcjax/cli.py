@@ -335,6 +335,14 @@ def main(argv=None) -> int:
     except (ValueError, KeyError, FileNotFoundError) as error:
         print(f"gcjax: error: {error}", file=sys.stderr)
         return 2
+    except RuntimeError as error:  # SimulationError, OptimizationError: a run that stopped, one line
+        from ._design import OptimizationError
+        from ._rollout import SimulationError
+
+        if not isinstance(error, (SimulationError, OptimizationError)):
+            raise
+        print(f"gcjax: error: {error}", file=sys.stderr)
+        return 2
     return 0
 
 

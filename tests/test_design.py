@@ -2,6 +2,7 @@
 checkpointing schemes, and the optax loop with atomic checkpoints and resume."""
 
 import json
+import pickle
 
 import jax
 import jax.numpy as jnp
@@ -117,3 +118,59 @@ def test_design_command_small_study(tmp_path, capsys):
     assert (tmp_path / "out" / "design.png").exists() and (tmp_path / "out" / "checkpoint.pkl").exists()
     assert main(["design", str(study), "--out", str(tmp_path / "out"), "--resume", "--json"]) == 0
     assert "resumed" in capsys.readouterr().err
+
+
+def test_optimize_stops_at_a_non_finite_objective_and_keeps_the_last_finite_checkpoint(tmp_path):
+    def loss(logits, sharpness):  # finite for the first iterations, then log of a negative number: NaN
+        return jnp.sum(logits ** 2) + jnp.log(1.0 - jnp.sum(logits))
+
+    path = tmp_path / "checkpoint.pkl"
+    start = jnp.zeros((2, 2))
+    with pytest.raises(gcjax.OptimizationError, match=r"iteration (\d+): non-finite") as info:
+        optimize(loss, start, iterations=50, optimizer=optax.sgd(0.3), checkpoint=path, progress=lambda _: None)
+    error = info.value
+    assert error.iteration > 1
+    saved = pickle.loads(path.read_bytes())
+    assert len(saved["history"]) == error.iteration - 1 == len(error.result.history)
+    assert all(np.isfinite(h["objective"]) for h in saved["history"])
+    # the error carries the logits at which the objective was last finite; the checkpoint the resume point
+    assert np.isfinite(float(loss(error.result.logits, 1.0)))
+    assert not np.isfinite(float(loss(jnp.asarray(saved["logits"]), 1.0)))
+
+
+def test_optimize_stops_at_a_non_finite_gradient():
+    def loss(logits, sharpness):  # finite value, infinite derivative of sqrt at 0
+        return jnp.sum(jnp.sqrt(jnp.abs(logits)))
+
+    with pytest.raises(gcjax.OptimizationError, match="iteration 1: non-finite gradient; 4 of 4"):
+        optimize(loss, jnp.zeros((2, 2)), iterations=3, progress=lambda _: None)
+
+
+def test_design_command_exits_2_on_a_non_finite_objective(tmp_path, capsys, monkeypatch):
+    import gcjax.studies.design as studies
+
+    # the study's loss replaced by a cheap one that is NaN (the study's own losses are tested finite below)
+    monkeypatch.setattr(studies.Problem, "loss", lambda self, law, **kwargs:
+                        lambda logits, sharpness: jnp.sum(logits * sharpness) * jnp.nan)
+    study = tmp_path / "config.toml"
+    study.write_text("[study]\nkind='graded_chain'\niterations=2\n[parameters]\nbeads=4\nduration=5e-5\n")
+    assert main(["design", str(study), "--out", str(tmp_path / "out"), "--json"]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == "" and "iteration 1: non-finite objective" in captured.err
+    assert "Traceback" not in captured.err and not (tmp_path / "out" / "result.json").exists()
+
+
+@pytest.mark.parametrize("kind,parameters", [
+    ("stripe_guide", dict(layers=14, width=6, duration=4e-5, window=(1e-5, 4e-5), frames=8)),
+    ("protect", dict(layers=8, width=4, duration=4e-5)),
+    ("graded_chain", dict(beads=10, duration=1e-4)),
+])
+def test_every_design_study_has_a_finite_loss_and_gradient_at_its_initial_logits(kind, parameters):
+    from gcjax.studies.design import STUDY_KINDS
+
+    problem = STUDY_KINDS[kind](**parameters)
+    design = problem.design
+    logits = design.initial_logits(problem.initial, strength=1.0)  # as run_study starts
+    value, gradient = jax.jit(jax.value_and_grad(problem.loss(design.scene.law)))(logits, 1.0)
+    assert np.isfinite(float(value))
+    assert np.all(np.isfinite(np.asarray(gradient))) and float(jnp.max(jnp.abs(gradient))) > 0
