@@ -44,9 +44,11 @@ def test_gradient_matches_central_differences(law, tolerance):
     theta = design.initial_logits(None) + 0.3 * jax.random.normal(jax.random.PRNGKey(1), (design.n_free, 2))
     direction = jax.random.normal(jax.random.PRNGKey(2), theta.shape)
     loss = jax.jit(problem.loss(law, checkpoint="none"))
-    gradient = jax.jit(jax.grad(problem.loss(law, checkpoint="none")))(theta, 2.0)
-    gradient_sqrt = jax.jit(jax.grad(problem.loss(law, checkpoint="sqrt")))(theta, 2.0)
-    np.testing.assert_allclose(gradient_sqrt, gradient, rtol=1e-10, atol=1e-12 * float(jnp.max(jnp.abs(gradient))))
+    gradient = jax.jit(jax.grad(problem.loss(law, checkpoint="sqrt")))(theta, 2.0)  # the design default
+    if law.kind == "hertz":  # the three reverse-mode memory schemes give the same gradient (one law suffices)
+        for scheme in ("none", "step"):
+            other = jax.jit(jax.grad(problem.loss(law, checkpoint=scheme)))(theta, 2.0)
+            np.testing.assert_allclose(other, gradient, rtol=1e-10, atol=1e-12 * float(jnp.max(jnp.abs(gradient))))
     h = 1e-5
     fd = (float(loss(theta + h * direction, 2.0)) - float(loss(theta - h * direction, 2.0))) / (2 * h)
     ad = float(jnp.sum(gradient * direction))

@@ -172,7 +172,6 @@ ROLLOUTS = [
     ("hexagonal", True, True, True, ContactLaw(kind="hertz"), "small", 25),
     ("hcp", True, False, True, ContactLaw(), "large", 12),
     ("hcp", False, True, False, ContactLaw(smoothing=0.02, rate_dependent=True), "small", 15),
-    ("chain", True, False, False, ContactLaw(smoothing=0.02), "large", 60),
 ]
 
 

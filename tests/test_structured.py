@@ -1,0 +1,85 @@
+"""The structured (lattice-indexed) step equals the general bond-table step: chains take shifted slices instead
+of gathers (issue 11); everything else keeps the table. Compared to round-off on the final state, the observers
+and the plastic history, with flats, loads and impacts, both laws, float32 and float64, and for gradients."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import gcjax
+from gcjax._rollout import _prepare
+
+R = 3.175e-3
+STEEL = gcjax.material("ss440c")
+FP = float(gcjax.contact_parameters(STEEL, STEEL, R, R).force_p)
+
+
+def test_the_step_chooses_slices_for_chains_only():
+    def topology(lattice, **kw):
+        scene = gcjax.make_scene(lattice, "ss440c")
+        return _prepare(scene, 10, 1e-8, gcjax.Observe(), jnp.float64, "none", **kw)[0].topology
+
+    assert topology(gcjax.chain(7)) == "chain"
+    assert topology(gcjax.chain(7), structured=False) == "table"
+    assert topology(gcjax.hexagonal(4, 3)) == "table" and topology(gcjax.hcp(2, 3, 4)) == "table"
+
+
+def _chain_scene(case, law):
+    lattice = gcjax.chain(12)
+    materials, layout = ["ss440c", "al2017"], np.arange(12) % 2
+    if case == "impact":  # an impactor flat on a chain that stands on a base flat
+        flats = [gcjax.base_flat(lattice), gcjax.impactor(lattice, mass=0.05, speed=2.0)]
+        return gcjax.make_scene(lattice, materials, layout, law=law, flats=flats)
+    if case == "load":
+        return gcjax.make_scene(lattice, materials, layout, law=law, flats=[gcjax.base_flat(lattice)],
+                                loads=[gcjax.wave_drive(lattice, 2 * FP, duration=20e-6)])
+    velocity = np.zeros((12, 3))
+    velocity[0] = (0.3, 0.0, -3.0)  # an oblique striker: lateral motion, exact (not small-strain) geometry
+    return gcjax.make_scene(lattice, materials, layout, law=law, velocity=velocity)
+
+
+OBSERVE = gcjax.Observe(peak_force=True, peak_speed=True, flat_force=True, energy=True, frames_every=50,
+                        arrival_fraction=0.01)
+
+
+PLASTIC, HERTZ = gcjax.ContactLaw(), gcjax.ContactLaw(kind="hertz")
+SMOOTH_RATE = gcjax.ContactLaw(smoothing=0.02, rate_dependent=True)
+# every case, law and dtype appears at least once (each case costs two compiles)
+CASES = [("impact", PLASTIC, jnp.float64), ("load", HERTZ, jnp.float64), ("striker", SMOOTH_RATE, jnp.float64),
+         ("impact", HERTZ, jnp.float32), ("load", PLASTIC, jnp.float32)]
+
+
+@pytest.mark.parametrize("case,law,dtype", CASES,
+                         ids=[f"{c}-{law.kind}{law.smoothing:g}-{jnp.dtype(d).name}" for c, law, d in CASES])
+def test_chain_slices_equal_the_bond_table(case, law, dtype):
+    scene = _chain_scene(case, law)
+    dt = gcjax.default_time_step(scene)
+    runs = [jax.jit(gcjax.make_rollout(scene, steps=400, dt=dt, observe=OBSERVE, dtype=dtype, structured=s))
+            for s in (True, False)]
+    fast, general = (run(scene.particle_material()) for run in runs)
+    assert int(fast.error[1]) == int(general.error[1]) == 0
+    tolerance = 1e-12 if dtype == jnp.float64 else 2e-5  # relative to each field's largest value
+    for name, a, b in zip(fast._fields, fast, general):
+        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+            x, y = np.asarray(x, float), np.asarray(y, float)
+            scale = np.nanmax(np.abs(y), initial=0.0) or 1.0
+            np.testing.assert_allclose(x, y, rtol=0, atol=tolerance * scale, err_msg=name)
+
+
+def test_chain_slices_give_the_bond_table_gradient():
+    scene = _chain_scene("load", gcjax.ContactLaw())
+    dt = gcjax.default_time_step(scene)
+    m0 = scene.particle_material()
+
+    def loss(structured):
+        run = gcjax.make_rollout(scene, steps=150, dt=dt, observe=gcjax.Observe(), structured=structured)
+        return lambda e, y: jnp.sum(run(dataclasses.replace(m0, youngs_modulus=e, yield_stress=y)).velocity ** 2)
+
+    args = (jnp.asarray(m0.youngs_modulus), jnp.asarray(m0.yield_stress))
+    fast, general = (jax.jit(jax.grad(loss(s), argnums=(0, 1)))(*args) for s in (True, False))
+    for a, b in zip(fast, general):
+        assert np.all(np.isfinite(np.asarray(a)))
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12 * float(jnp.max(jnp.abs(b))))
