@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 
 __all__ = ["main"]
@@ -325,9 +326,33 @@ def _parser():
     return parser
 
 
+def compilation_cache_dir() -> str | None:
+    """Where the CLI keeps JAX's persistent compilation cache, so that a repeated command does not compile
+    again: ``$GCJAX_CACHE_DIR``, else ``$XDG_CACHE_HOME/gcjax/jax`` (``~/.cache/gcjax/jax``); None (off)
+    when ``GCJAX_NO_CACHE`` is set to anything but 0 or empty."""
+    if os.environ.get("GCJAX_NO_CACHE", "") not in ("", "0"):
+        return None
+    if os.environ.get("GCJAX_CACHE_DIR"):
+        return os.environ["GCJAX_CACHE_DIR"]
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "gcjax", "jax")
+
+
+def _enable_compilation_cache() -> None:
+    path = compilation_cache_dir()
+    if path is None:
+        return
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)  # every rollout worth keeping
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
 def main(argv=None) -> int:
     try:
         args = _parser().parse_args(argv)
+        _enable_compilation_cache()
         args.run(args)
     except _UsageError as error:
         print(f"error: {error}", file=sys.stderr)

@@ -54,3 +54,28 @@ def test_bad_arguments_one_line_exit_2(capsys, argv, word):
     code, out, err = run(capsys, *argv)
     assert code == 2
     assert out == "" and err.count("\n") == 1 and word in err and "Traceback" not in err
+
+
+def test_repeated_command_reuses_the_persistent_compilation_cache(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    scene = tmp_path / "chain.toml"
+    scene.write_text('[lattice]\nkind = "chain"\nlayers = 6\n[materials]\nnames = ["ss302"]\n'
+                     '[drive]\nforce_per_contact = "2Fp"\nduration = 1e-5\n[run]\nduration = 2e-5\n')
+    cache = tmp_path / "cache"
+
+    def run(**env):
+        environment = {k: v for k, v in os.environ.items() if k != "GCJAX_NO_CACHE"}
+        environment.update(GCJAX_CACHE_DIR=str(cache), **env)
+        done = subprocess.run([sys.executable, "-m", "gcjax.cli", "run", str(scene), "--out", str(tmp_path / "o")],
+                              capture_output=True, text=True, env=environment, timeout=300)
+        assert done.returncode == 0, done.stderr
+        return sorted(p.name for p in cache.rglob("*") if p.is_file()) if cache.exists() else []
+
+    first = run()
+    assert first, "the first run wrote no compiled program to the cache"
+    assert run() == first  # the second found every program there: nothing new compiled
+    (tmp_path / "cache").rename(tmp_path / "old")
+    assert run(GCJAX_NO_CACHE="1") == []  # off by the environment variable
