@@ -203,6 +203,97 @@ def batching(quick: bool) -> list[dict]:
     return rows
 
 
+# ------------------------------------------------------------------------------------- step cost
+
+def _bare_hertz_chain(n, steps, dt, k_hertz, mass):
+    """The peer of issue 11: a bare plain-JAX RK4 of a Hertz chain along z, two shifted slices per force
+    evaluation and ``d * sqrt(d)``; returns ``run(u, v) -> (u, v)`` (not jitted)."""
+    def acceleration(u):
+        d = u[:-1] - u[1:]
+        positive = d > 0
+        f = k_hertz * jnp.where(positive, d, 0.0) * jnp.sqrt(jnp.where(positive, d, 1.0))
+        zero = jnp.zeros((1,), u.dtype)
+        return (jnp.concatenate([zero, f]) - jnp.concatenate([f, zero])) / mass
+
+    def step(carry, _):
+        u, v = carry
+        k1u, k1v = v, acceleration(u)
+        k2u, k2v = v + 0.5 * dt * k1v, acceleration(u + 0.5 * dt * k1u)
+        k3u, k3v = v + 0.5 * dt * k2v, acceleration(u + 0.5 * dt * k2u)
+        k4u, k4v = v + dt * k3v, acceleration(u + dt * k3u)
+        return (u + dt / 6 * (k1u + 2 * k2u + 2 * k3u + k4u), v + dt / 6 * (k1v + 2 * k2v + 2 * k3v + k4v)), None
+
+    return lambda u, v: jax.lax.scan(step, (u, v), None, length=steps)[0]
+
+
+def _step_passes(compiled) -> int:
+    """Fusions (separate passes over memory) in the body of the innermost loop of a compiled rollout, the
+    step: parsed from the optimised HLO."""
+    import re
+
+    text = compiled.as_text()
+    bodies, current = {}, None
+    for line in text.splitlines():
+        header = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{$", line)
+        if header:
+            current = bodies.setdefault(header.group(1), [])
+        elif current is not None:
+            current.append(line)
+    loops = [name.lstrip("%") for name in re.findall(r"body=(%?[\w.\-]+)", text)]
+    inner = [b for b in loops if not any(" while(" in line for line in bodies.get(b, []))]
+    return max((sum(" fusion(" in line for line in bodies.get(b, [])) for b in inner), default=0)
+
+
+def _timed_rollout(scene, steps, observe, **options):
+    """(seconds per step, fusions per step, compile seconds) of a jitted rollout."""
+    run = jax.jit(make_rollout(scene, steps=steps, dt=stability_limit(scene) / DEFAULT_SAFETY, observe=observe,
+                               **options))
+    material_ = scene.particle_material()
+    start = time.perf_counter()
+    compiled = run.lower(material_).compile()
+    compile_seconds = time.perf_counter() - start
+    return _median_time(compiled, material_, repeats=5) / steps, _step_passes(compiled), compile_seconds
+
+
+def step_cost(quick: bool) -> list[dict]:
+    """Per-step time, passes over memory (fusions) per step and compile time of the 1000-bead chain on
+    its structured path (shifted slices) and on the general bond table, beside the bare plain-JAX stencil
+    of issue 11, all in one run; and of the 960-sphere periodic HCP crystal (general path)."""
+    off = Observe(peak_speed=False, peak_force=False, flat_force=False)
+    n, steps = 1000, 1000 if quick else 4000
+    velocity = np.zeros((n, 3))
+    velocity[0, 2] = -1.0
+    rows = []
+    hertz_chain = make_scene(chain(n), "ss440c", law=ContactLaw(kind="hertz"), velocity=velocity)
+    steel = material("ss440c")
+    k_hertz = float(contact_parameters(steel, steel, RADIUS, RADIUS).hertz_coefficient)
+    dt = stability_limit(hertz_chain) / DEFAULT_SAFETY
+    bare = jax.jit(_bare_hertz_chain(n, steps, dt, k_hertz, float(sphere_mass(steel.density, RADIUS))))
+    u0, v0 = jnp.zeros(n), jnp.zeros(n).at[0].set(1.0)
+    start = time.perf_counter()
+    compiled = bare.lower(u0, v0).compile()
+    bare_compile = time.perf_counter() - start
+    stencil = _median_time(compiled, u0, v0, repeats=5) / steps
+    rows.append(dict(scene="1000-bead chain", case="bare plain-JAX Hertz stencil (the peer)",
+                     seconds_per_step=stencil, fusions_per_step=_step_passes(compiled), compile_s=bare_compile))
+    cases = [("hertz, observers off", hertz_chain, off),
+             ("plastic, default observers", make_scene(chain(n), "ss440c", velocity=velocity), Observe())]
+    for label, scene, observe in cases:
+        for structured, path in ((True, "shifted slices"), (False, "bond table")):
+            seconds, fusions, compile_s = _timed_rollout(scene, steps, observe, structured=structured)
+            rows.append(dict(scene="1000-bead chain", case=f"gcjax {label}, {path}", seconds_per_step=seconds,
+                             fusions_per_step=fusions, compile_s=compile_s))
+    crystal = hcp(12, 10, 8)
+    for label, law in (("hertz", ContactLaw(kind="hertz")), ("plastic", ContactLaw())):
+        seconds, fusions, compile_s = _timed_rollout(_drive_scene(crystal, law=law, name="ss302"),
+                                                     100 if quick else 400, off)
+        rows.append(dict(scene="960-sphere HCP", case=f"gcjax {label}, observers off, bond table",
+                         seconds_per_step=seconds, fusions_per_step=fusions, compile_s=compile_s))
+    for row in rows:
+        row["ratio_to_stencil"] = row["seconds_per_step"] / stencil
+    return rows
+
+
 # ------------------------------------------------------------------------------------ specialisation
 
 def specialisation(quick: bool) -> dict:
@@ -525,23 +616,35 @@ def peers(quick: bool) -> dict:
 
 # ------------------------------------------------------------------------------------------- driver
 
-def run_bench(out_dir="results/bench", *, quick: bool = False, progress=print) -> dict:
+SECTIONS = {"work_precision": work_precision, "throughput": throughput, "gradients": gradients,
+            "batching": batching, "step_cost": step_cost, "specialisation": specialisation,
+            "wave_front_window": wave_front_window, "stability": stability, "peers": peers}
+
+
+def run_bench(out_dir="results/bench", *, quick: bool = False, sections=None, progress=print) -> dict:
+    """Run the benchmark ``sections`` (default: all of :data:`SECTIONS`), write ``bench.json`` (merged
+    into an existing one, so a section can be re-run alone) and the figures."""
     from . import _plot
 
+    sections = list(SECTIONS) if sections is None else list(sections)
+    unknown = [name for name in sections if name not in SECTIONS]
+    if unknown:
+        raise ValueError(f"bench section: got {unknown[0]!r}; use one of {', '.join(SECTIONS)}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    report = dict(machine=dict(platform=platform.platform(), processor=platform.processor(), cpus=os.cpu_count(),
+    path = out / "bench.json"
+    report = json.loads(path.read_text()) if path.exists() and len(sections) < len(SECTIONS) else {}
+    report.update(machine=dict(platform=platform.platform(), processor=platform.processor(), cpus=os.cpu_count(),
                                jax=jax.__version__, device=str(jax.devices()[0])), quick=quick)
     start = time.perf_counter()
-    for name, function in (("work_precision", work_precision), ("throughput", throughput),
-                           ("gradients", gradients), ("batching", batching), ("specialisation", specialisation),
-                           ("wave_front_window", wave_front_window), ("stability", stability),
-                           ("peers", peers)):
+    for name in sections:
         progress(f"[{time.perf_counter() - start:6.1f} s] {name}")
-        report[name] = function(quick)
-    report["work_precision_summary"] = _order_and_targets(report["work_precision"])
-    report["cost_exponents"] = _cost_exponents(report["throughput"])
+        report[name] = SECTIONS[name](quick)
+    if "work_precision" in report:
+        report["work_precision_summary"] = _order_and_targets(report["work_precision"])
+    if "throughput" in report:
+        report["cost_exponents"] = _cost_exponents(report["throughput"])
     report["wall_time_s"] = time.perf_counter() - start
-    (out / "bench.json").write_text(json.dumps(report, indent=1, default=float))
+    path.write_text(json.dumps(report, indent=1, default=float))
     _plot.plot_bench(report, out)
     return report

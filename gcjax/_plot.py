@@ -271,112 +271,140 @@ def plot_bench(report, out):
     from pathlib import Path
 
     out = Path(out)
-    rows = report["work_precision"]
-    scenes = sorted({r["scene"] for r in rows})
-    fig, axes = plt.subplots(1, len(scenes), figsize=(4.6 * len(scenes), 3.8), squeeze=False)
-    for ax, scene in zip(axes[0], scenes):
-        for integrator, marker in (("rk4", "o-"), ("verlet", "s--")):
-            sel = sorted((r for r in rows if r["scene"] == scene and r["integrator"] == integrator),
-                         key=lambda r: r["seconds"])
-            for key, colour in (("state_error", "tab:blue"), ("peak_force_error", "tab:red"),
-                                ("arrival_error", "tab:green")):
-                ax.loglog([r["seconds"] for r in sel], [max(r[key], 1e-16) for r in sel], marker, color=colour,
-                          label=f"{integrator}: {key.replace('_', ' ')}", ms=4, lw=1)
-        ax.axhline(1e-4, color="0.5", lw=0.8, ls=":")
-        ax.set_xlabel("wall time (s)")
-        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
-        ax.set_title(scene)
-    axes[0][0].set_ylabel("relative error vs converged RK4")
-    axes[0][-1].legend(fontsize=6)
-    _save(fig, out / "work_precision.png")
-
-    rows = report["throughput"]
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for dim, colour in (("1D", "tab:blue"), ("2D", "tab:orange"), ("3D", "tab:purple")):
-        for dtype, style in (("float64", "o-"), ("float32", "s--")):
-            sel = [r for r in rows if r["dim"] == dim and r["dtype"] == dtype]
-            ax.loglog([r["particles"] for r in sel], [r["particle_steps_per_second"] for r in sel], style,
-                      color=colour, label=f"{dim} {dtype}", ms=4)
-    ax.set_xlabel("particles")
-    ax.set_ylabel("particle-steps per second (RK4)")
-    ax.legend(fontsize=7)
-    _save(fig, out / "throughput.png")
-
-    rows = report["gradients"]
-    fig, axes = plt.subplots(1, 2, figsize=(9.5, 3.8))
-    for scene, colour in (("1D chain", "tab:blue"), ("3D HCP", "tab:purple")):
-        for scheme, style in (("none", "o-"), ("step", "^-."), ("sqrt", "s--")):
-            sel = [r for r in rows if r["scheme"] == scheme and r["scene"] == scene]
-            if not sel:
-                continue
-            label = f"{scene}, {scheme}"
-            axes[0].loglog([r["steps"] for r in sel], [r["gradient_temp_bytes"] / 2 ** 20 for r in sel], style,
-                           color=colour, label=label)
-            axes[1].semilogx([r["steps"] for r in sel], [r["time_ratio"] for r in sel], style, color=colour,
-                             label=label)
-    axes[0].set_xlabel("steps T")
-    axes[0].set_ylabel("gradient temporaries (MiB)")
-    axes[1].axhline(4.0, color="0.5", ls=":", lw=0.8)
-    axes[1].set_xlabel("steps T")
-    axes[1].set_ylabel("gradient time / forward time")
-    axes[0].legend(fontsize=7)
-    _save(fig, out / "gradients.png")
-
-    rows = report["batching"]
-    fig, ax = plt.subplots(figsize=(5, 3.6))
-    ax.semilogx([r["batch"] for r in rows], [r["seconds_per_simulation"] for r in rows], "o-", base=2)
-    ax.set_xlabel("batch size (vmap)")
-    ax.set_ylabel("seconds per simulation")
-    _save(fig, out / "batching.png")
-
-    stability = report["stability"]
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    for (label, row), colour in zip(stability["limits"].items(), ("tab:blue", "tab:purple")):
-        factors, errors, stopped = (np.asarray(row[k], float) for k in ("factors", "ledger_errors", "stopped"))
-        ran = stopped == 0
-        axes[0].loglog(factors[ran], np.maximum(errors[ran], 1e-16), "o-", color=colour, ms=3, lw=1, label=label)
-        axes[0].loglog(factors[~ran], np.full(int(np.sum(~ran)), 3.0), "x", color=colour, ms=5)
-    axes[0].axvline(1.0, color="0.3", lw=0.8, ls="--")
-    axes[0].axvline(1.0 / 20.0, color="0.3", lw=0.8, ls=":")
-    axes[0].set_xlabel("dt / estimated RK4 limit (dotted: default, dashed: estimate)")
-    axes[0].set_ylabel("energy-ledger error over 4000 steps (x: stopped)")
-    axes[0].legend(fontsize=7)
-    for row in stability["energy_drift"]:
-        axes[1].bar(f"{row['law']}\n{row['integrator']} {row['dtype']}", max(abs(row["max_drift"]), 1e-16))
-    axes[1].set_yscale("log")
-    axes[1].set_ylabel(f"max energy-ledger drift, {stability['energy_drift'][0]['steps']:.0e} steps")
-    axes[1].tick_params(axis="x", labelsize=7)
-    _save(fig, out / "stability.png")
-
-    lammps = report["peers"].get("lammps")
-    if isinstance(lammps, list):
-        fig, axes = plt.subplots(1, len(lammps), figsize=(4.8 * len(lammps), 3.8), squeeze=False)
-        for ax, row in zip(axes[0], lammps):
-            runs = row["lammps_runs"]
-            ax.loglog([r["seconds"] for r in runs], [r["error"] for r in runs], "s-", color="tab:gray",
-                      label="LAMMPS (velocity Verlet), dt, dt/2, dt/4")
-            ax.loglog([runs[0]["seconds"], row["lammps_seconds_at_gcjax_rk4_error"]],
-                      [runs[0]["error"], row["gcjax_rk4_error"]], ":", color="tab:gray",
-                      label="LAMMPS, dt^2 extrapolated")
-            ax.loglog([row["gcjax_rk4_seconds"]], [row["gcjax_rk4_error"]], "o", color="tab:blue",
-                      label="gcjax RK4, dt")
-            ax.loglog([row["gcjax_verlet_seconds"]], [row["gcjax_verlet_error"]], "^", color="tab:orange",
-                      label="gcjax velocity Verlet, dt")
-            ax.set_title(f"{row['scene']}: {row['particles']} spheres, {row['steps']} steps", fontsize=9)
-            ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+    if "work_precision" in report:
+        rows = report["work_precision"]
+        scenes = sorted({r["scene"] for r in rows})
+        fig, axes = plt.subplots(1, len(scenes), figsize=(4.6 * len(scenes), 3.8), squeeze=False)
+        for ax, scene in zip(axes[0], scenes):
+            for integrator, marker in (("rk4", "o-"), ("verlet", "s--")):
+                sel = sorted((r for r in rows if r["scene"] == scene and r["integrator"] == integrator),
+                             key=lambda r: r["seconds"])
+                for key, colour in (("state_error", "tab:blue"), ("peak_force_error", "tab:red"),
+                                    ("arrival_error", "tab:green")):
+                    ax.loglog([r["seconds"] for r in sel], [max(r[key], 1e-16) for r in sel], marker, color=colour,
+                              label=f"{integrator}: {key.replace('_', ' ')}", ms=4, lw=1)
+            ax.axhline(1e-4, color="0.5", lw=0.8, ls=":")
             ax.set_xlabel("wall time (s)")
-            ax.set_ylabel("final-velocity error vs RK4 at dt/8")
-        axes[0][0].legend(fontsize=7)
-        _save(fig, out / "peers.png")
+            ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+            ax.set_title(scene)
+        axes[0][0].set_ylabel("relative error vs converged RK4")
+        axes[0][-1].legend(fontsize=6)
+        _save(fig, out / "work_precision.png")
 
-    window = report["wave_front_window"]
-    fig, ax = plt.subplots(figsize=(5, 3.6))
-    chunks = np.arange(1, window["chunks"] + 1)
-    ax.step(chunks, window["windows"], where="mid", label="window (particles simulated)")
-    ax.axhline(window["particles"], color="0.4", ls="--", label="whole chain")
-    ax.set_xlabel("chunk of the run")
-    ax.set_ylabel("particles")
-    ax.set_title(f"wave-front window: {window['speedup']:.2f}x run time, "
-                 f"{window['speedup_with_compile']:.2f}x with compile", fontsize=9)
-    ax.legend(fontsize=7)
-    _save(fig, out / "window.png")
+    if "throughput" in report:
+        rows = report["throughput"]
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for dim, colour in (("1D", "tab:blue"), ("2D", "tab:orange"), ("3D", "tab:purple")):
+            for dtype, style in (("float64", "o-"), ("float32", "s--")):
+                sel = [r for r in rows if r["dim"] == dim and r["dtype"] == dtype]
+                ax.loglog([r["particles"] for r in sel], [r["particle_steps_per_second"] for r in sel], style,
+                          color=colour, label=f"{dim} {dtype}", ms=4)
+        ax.set_xlabel("particles")
+        ax.set_ylabel("particle-steps per second (RK4)")
+        ax.legend(fontsize=7)
+        _save(fig, out / "throughput.png")
+
+    if "gradients" in report:
+        rows = report["gradients"]
+        fig, axes = plt.subplots(1, 2, figsize=(9.5, 3.8))
+        for scene, colour in (("1D chain", "tab:blue"), ("3D HCP", "tab:purple")):
+            for scheme, style in (("none", "o-"), ("step", "^-."), ("sqrt", "s--")):
+                sel = [r for r in rows if r["scheme"] == scheme and r["scene"] == scene]
+                if not sel:
+                    continue
+                label = f"{scene}, {scheme}"
+                axes[0].loglog([r["steps"] for r in sel], [r["gradient_temp_bytes"] / 2 ** 20 for r in sel], style,
+                               color=colour, label=label)
+                axes[1].semilogx([r["steps"] for r in sel], [r["time_ratio"] for r in sel], style, color=colour,
+                                 label=label)
+        axes[0].set_xlabel("steps T")
+        axes[0].set_ylabel("gradient temporaries (MiB)")
+        axes[1].axhline(4.0, color="0.5", ls=":", lw=0.8)
+        axes[1].set_xlabel("steps T")
+        axes[1].set_ylabel("gradient time / forward time")
+        axes[0].legend(fontsize=7)
+        _save(fig, out / "gradients.png")
+
+    if "batching" in report:
+        rows = report["batching"]
+        fig, ax = plt.subplots(figsize=(5, 3.6))
+        ax.semilogx([r["batch"] for r in rows], [r["seconds_per_simulation"] for r in rows], "o-", base=2)
+        ax.set_xlabel("batch size (vmap)")
+        ax.set_ylabel("seconds per simulation")
+        _save(fig, out / "batching.png")
+
+    if "stability" in report:
+        stability = report["stability"]
+        fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+        for (label, row), colour in zip(stability["limits"].items(), ("tab:blue", "tab:purple")):
+            factors, errors, stopped = (np.asarray(row[k], float) for k in ("factors", "ledger_errors", "stopped"))
+            ran = stopped == 0
+            axes[0].loglog(factors[ran], np.maximum(errors[ran], 1e-16), "o-", color=colour, ms=3, lw=1, label=label)
+            axes[0].loglog(factors[~ran], np.full(int(np.sum(~ran)), 3.0), "x", color=colour, ms=5)
+        axes[0].axvline(1.0, color="0.3", lw=0.8, ls="--")
+        axes[0].axvline(1.0 / 20.0, color="0.3", lw=0.8, ls=":")
+        axes[0].set_xlabel("dt / estimated RK4 limit (dotted: default, dashed: estimate)")
+        axes[0].set_ylabel("energy-ledger error over 4000 steps (x: stopped)")
+        axes[0].legend(fontsize=7)
+        for row in stability["energy_drift"]:
+            axes[1].bar(f"{row['law']}\n{row['integrator']} {row['dtype']}", max(abs(row["max_drift"]), 1e-16))
+        axes[1].set_yscale("log")
+        axes[1].set_ylabel(f"max energy-ledger drift, {stability['energy_drift'][0]['steps']:.0e} steps")
+        axes[1].tick_params(axis="x", labelsize=7)
+        _save(fig, out / "stability.png")
+
+    if "peers" in report:
+        lammps = report["peers"].get("lammps")
+        if isinstance(lammps, list):
+            fig, axes = plt.subplots(1, len(lammps), figsize=(4.8 * len(lammps), 3.8), squeeze=False)
+            for ax, row in zip(axes[0], lammps):
+                runs = row["lammps_runs"]
+                ax.loglog([r["seconds"] for r in runs], [r["error"] for r in runs], "s-", color="tab:gray",
+                          label="LAMMPS (velocity Verlet), dt, dt/2, dt/4")
+                ax.loglog([runs[0]["seconds"], row["lammps_seconds_at_gcjax_rk4_error"]],
+                          [runs[0]["error"], row["gcjax_rk4_error"]], ":", color="tab:gray",
+                          label="LAMMPS, dt^2 extrapolated")
+                ax.loglog([row["gcjax_rk4_seconds"]], [row["gcjax_rk4_error"]], "o", color="tab:blue",
+                          label="gcjax RK4, dt")
+                ax.loglog([row["gcjax_verlet_seconds"]], [row["gcjax_verlet_error"]], "^", color="tab:orange",
+                          label="gcjax velocity Verlet, dt")
+                ax.set_title(f"{row['scene']}: {row['particles']} spheres, {row['steps']} steps", fontsize=9)
+                ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+                ax.set_xlabel("wall time (s)")
+                ax.set_ylabel("final-velocity error vs RK4 at dt/8")
+            axes[0][0].legend(fontsize=7)
+            _save(fig, out / "peers.png")
+
+    if "wave_front_window" in report:
+        window = report["wave_front_window"]
+        fig, ax = plt.subplots(figsize=(5, 3.6))
+        chunks = np.arange(1, window["chunks"] + 1)
+        ax.step(chunks, window["windows"], where="mid", label="window (particles simulated)")
+        ax.axhline(window["particles"], color="0.4", ls="--", label="whole chain")
+        ax.set_xlabel("chunk of the run")
+        ax.set_ylabel("particles")
+        ax.set_title(f"wave-front window: {window['speedup']:.2f}x run time, "
+                     f"{window['speedup_with_compile']:.2f}x with compile", fontsize=9)
+        ax.legend(fontsize=7)
+        _save(fig, out / "window.png")
+    if "step_cost" in report:
+        _plot_step_cost(report["step_cost"], out / "step_cost.png")
+
+
+def _plot_step_cost(rows, path):
+    """Per-step time against the bare stencil, with the passes over memory (fusions) of each step."""
+    fig, ax = plt.subplots(figsize=(8.5, 0.42 * len(rows) + 1.4))
+    labels = [f"{r['scene']}: {r['case']}" for r in rows]
+    times = [r["seconds_per_step"] * 1e6 for r in rows]
+    colours = ["tab:gray" if "peer" in r["case"] else "tab:green" if "slices" in r["case"] else "tab:blue"
+               for r in rows]
+    ax.barh(range(len(rows)), times, color=colours)
+    for k, r in enumerate(rows):
+        ax.text(times[k], k, f"  {times[k]:.0f} us, {r['ratio_to_stencil']:.1f}x, {r['fusions_per_step']} fusions,"
+                f" compile {r['compile_s']:.1f} s", va="center", fontsize=7)
+    ax.set_yticks(range(len(rows)), labels, fontsize=7)
+    ax.invert_yaxis()
+    ax.set_xscale("log")
+    ax.set_xlim(right=max(times) * 30)
+    ax.set_xlabel("time per RK4 step (us, median; ratio to the bare stencil of the same run)")
+    _save(fig, path)

@@ -215,34 +215,44 @@ def _cmd_design(args):
 def _cmd_bench(args):
     from ._bench import run_bench
 
-    report = run_bench(args.out, quick=args.quick, progress=lambda line: print(line, file=sys.stderr, flush=True))
+    sections = None if args.only is None else [name.strip() for name in args.only.split(",") if name.strip()]
+    report = run_bench(args.out, quick=args.quick, sections=sections,
+                       progress=lambda line: print(line, file=sys.stderr, flush=True))
     if args.json:
         _emit({k: report[k] for k in ("work_precision_summary", "cost_exponents", "specialisation", "peers",
-                                      "gradients", "batching", "wave_front_window", "wall_time_s")}, True, "")
+                                      "gradients", "batching", "step_cost", "wave_front_window", "wall_time_s")
+               if k in report}, True, "")
         return
     print(f"benchmarks done in {report['wall_time_s']:.0f} s; bench.json and figures in {args.out}/")
-    for key, row in report["work_precision_summary"].items():
+    for key, row in report.get("work_precision_summary", {}).items():
         print(f"  {key:<28s} order {row['observed_order']:.2f}, error at default dt {row['error_at_default_dt']:.2e}")
-    for name, row in report["specialisation"].items():
+    for row in report.get("step_cost", []):
+        print(f"  {row['scene']}, {row['case']}: {row['seconds_per_step'] * 1e6:.1f} us/step "
+              f"({row['ratio_to_stencil']:.1f}x the bare stencil), {row['fusions_per_step']} fusions per step, "
+              f"compile {row['compile_s']:.1f} s")
+    for name, row in report.get("specialisation", {}).items():
         print(f"  {name:<56s} {row['speedup']:.2f}x")
-    window = report["wave_front_window"]
-    print(f"  wave-front window ({window['particles']}-bead chain): {window['speedup']:.2f}x "
-          f"({window['speedup_with_compile']:.2f}x with compile)")
-    for label, row in report["stability"]["limits"].items():
-        print(f"  {label}: stable to {row['stable_over_estimate']:.2f}x the estimated RK4 limit, "
-              f"energy within 1e-3 to {row['accurate_over_estimate']:.2f}x")
-    for row in report["stability"]["energy_drift"]:
-        print(f"  energy drift, {row['steps']:.0e} steps, {row['law']} {row['integrator']} {row['dtype']}: "
-              f"{row['max_drift']:.1e}")
-    peers = report["peers"]
-    print(f"  speed-up over plain NumPy (Hertz chain): {peers['speedup_over_numpy']:.1f}x")
-    if isinstance(peers["lammps"], str):
-        print(f"  {peers['lammps']}")
-    else:
-        for row in peers["lammps"]:
-            print(f"  LAMMPS, {row['scene']}: Verlet runs agree to {row['verlet_agreement_with_lammps']:.1e}; "
-                  f"gcjax RK4 {row['speedup_over_lammps_at_equal_error']:.1f}x faster at equal error, "
-                  f"{row['speedup_over_lammps_same_dt']:.2f}x at the same dt")
+    if "wave_front_window" in report:
+        window = report["wave_front_window"]
+        print(f"  wave-front window ({window['particles']}-bead chain): {window['speedup']:.2f}x "
+              f"({window['speedup_with_compile']:.2f}x with compile)")
+    if "stability" in report:
+        for label, row in report["stability"]["limits"].items():
+            print(f"  {label}: stable to {row['stable_over_estimate']:.2f}x the estimated RK4 limit, "
+                  f"energy within 1e-3 to {row['accurate_over_estimate']:.2f}x")
+        for row in report["stability"]["energy_drift"]:
+            print(f"  energy drift, {row['steps']:.0e} steps, {row['law']} {row['integrator']} {row['dtype']}: "
+                  f"{row['max_drift']:.1e}")
+    if "peers" in report:
+        peers = report["peers"]
+        print(f"  speed-up over plain NumPy (Hertz chain): {peers['speedup_over_numpy']:.1f}x")
+        if isinstance(peers["lammps"], str):
+            print(f"  {peers['lammps']}")
+        else:
+            for row in peers["lammps"]:
+                print(f"  LAMMPS, {row['scene']}: Verlet runs agree to {row['verlet_agreement_with_lammps']:.1e}; "
+                      f"gcjax RK4 {row['speedup_over_lammps_at_equal_error']:.1f}x faster at equal error, "
+                      f"{row['speedup_over_lammps_same_dt']:.2f}x at the same dt")
 
 
 def _parser():
@@ -316,6 +326,9 @@ def _parser():
     p = sub.add_parser("bench", help="benchmarks: work-precision, throughput, gradients, batching, window, stability, peers")
     p.add_argument("--quick", action="store_true", help="smaller sizes (a few minutes)")
     p.add_argument("--out", default="results/bench")
+    p.add_argument("--only", default=None, metavar="SECTION[,SECTION]",
+                   help="run only these sections (work_precision, throughput, gradients, batching, step_cost, "
+                        "specialisation, wave_front_window, stability, peers), merged into an existing bench.json")
     p.add_argument("--json", action="store_true")
     p.set_defaults(run=_cmd_bench)
 
@@ -328,12 +341,15 @@ def _parser():
 
 def compilation_cache_dir() -> str | None:
     """Where the CLI keeps JAX's persistent compilation cache, so that a repeated command does not compile
-    again: ``$GCJAX_CACHE_DIR``, else ``$XDG_CACHE_HOME/gcjax/jax`` (``~/.cache/gcjax/jax``); None (off)
-    when ``GCJAX_NO_CACHE`` is set to anything but 0 or empty."""
-    if os.environ.get("GCJAX_NO_CACHE", "") not in ("", "0"):
-        return None
+    again (measured: a 3D rollout's compile 2.2 s -> 0.36 s on the second run): ``$GCJAX_CACHE_DIR`` if
+    set, else ``$XDG_CACHE_HOME/gcjax/jax`` (``~/.cache/gcjax/jax``) when ``GCJAX_CACHE=1``; None (off)
+    otherwise. Off by default because on CPUs whose LLVM tuning flags include +prefer-no-gather (this
+    machine) jaxlib 0.10 logs two spurious ERROR lines ("could lead to SIGILL") for every program it loads
+    from the cache (jax issue 38445, openxla issue 44565), although the program is the one compiled here."""
     if os.environ.get("GCJAX_CACHE_DIR"):
         return os.environ["GCJAX_CACHE_DIR"]
+    if os.environ.get("GCJAX_CACHE", "") in ("", "0"):
+        return None
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return os.path.join(base, "gcjax", "jax")
 

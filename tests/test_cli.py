@@ -64,18 +64,18 @@ def test_repeated_command_reuses_the_persistent_compilation_cache(tmp_path):
     scene = tmp_path / "chain.toml"
     scene.write_text('[lattice]\nkind = "chain"\nlayers = 6\n[materials]\nnames = ["ss302"]\n'
                      '[drive]\nforce_per_contact = "2Fp"\nduration = 1e-5\n[run]\nduration = 2e-5\n')
-    cache = tmp_path / "cache"
 
-    def run(**env):
-        environment = {k: v for k, v in os.environ.items() if k != "GCJAX_NO_CACHE"}
-        environment.update(GCJAX_CACHE_DIR=str(cache), **env)
+    def run(**env):  # JAX_LOG_COMPILES makes jax log every persistent-cache hit
+        environment = {k: v for k, v in os.environ.items() if not k.startswith("GCJAX_CACHE")}
+        environment.update(JAX_LOG_COMPILES="1", **env)
         done = subprocess.run([sys.executable, "-m", "gcjax.cli", "run", str(scene), "--out", str(tmp_path / "o")],
                               capture_output=True, text=True, env=environment, timeout=300)
         assert done.returncode == 0, done.stderr
-        return sorted(p.name for p in cache.rglob("*") if p.is_file()) if cache.exists() else []
+        return done.stderr.count("Persistent compilation cache hit")
 
-    first = run()
-    assert first, "the first run wrote no compiled program to the cache"
-    assert run() == first  # the second found every program there: nothing new compiled
-    (tmp_path / "cache").rename(tmp_path / "old")
-    assert run(GCJAX_NO_CACHE="1") == []  # off by the environment variable
+    cache = tmp_path / "cache"
+    assert run(GCJAX_CACHE_DIR=str(cache)) == 0 and any(cache.iterdir())  # compiled and stored
+    assert run(GCJAX_CACHE_DIR=str(cache)) >= 1  # the repeated command loads what it compiled
+    assert run(XDG_CACHE_HOME=str(tmp_path / "xdg"), GCJAX_CACHE="1") == 0
+    assert any((tmp_path / "xdg" / "gcjax" / "jax").iterdir())  # GCJAX_CACHE=1: the user cache directory
+    assert run(XDG_CACHE_HOME=str(tmp_path / "off")) == 0 and not (tmp_path / "off" / "gcjax").exists()  # default
