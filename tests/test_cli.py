@@ -76,6 +76,16 @@ def test_repeated_command_reuses_the_persistent_compilation_cache(tmp_path):
     cache = tmp_path / "cache"
     assert run(GCJAX_CACHE_DIR=str(cache)) == 0 and any(cache.iterdir())  # compiled and stored
     assert run(GCJAX_CACHE_DIR=str(cache)) >= 1  # the repeated command loads what it compiled
-    assert run(XDG_CACHE_HOME=str(tmp_path / "xdg"), GCJAX_CACHE="1") == 0
-    assert any((tmp_path / "xdg" / "gcjax" / "jax").iterdir())  # GCJAX_CACHE=1: the user cache directory
-    assert run(XDG_CACHE_HOME=str(tmp_path / "off")) == 0 and not (tmp_path / "off" / "gcjax").exists()  # default
+
+
+def test_compilation_cache_directory_choice(monkeypatch, tmp_path):
+    from gcjax.cli import compilation_cache_dir
+
+    for name in ("GCJAX_CACHE", "GCJAX_CACHE_DIR"):
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert compilation_cache_dir() is None  # off by default
+    monkeypatch.setenv("GCJAX_CACHE", "1")
+    assert compilation_cache_dir() == str(tmp_path / "gcjax" / "jax")
+    monkeypatch.setenv("GCJAX_CACHE_DIR", str(tmp_path / "mine"))
+    assert compilation_cache_dir() == str(tmp_path / "mine")

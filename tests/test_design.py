@@ -36,8 +36,8 @@ def small_problem(law):
     # smoothed law: 1.2e-7 at h = 1e-5 (3e-10 at h = 3e-6): the history maximum is piecewise smooth (the
     # step holding a contact's in-step peak changes), and one such switch lies ~5e-6 from theta
     (ContactLaw(smoothing=0.05), 1e-6),
-    (ContactLaw(), 1e-5),  # exact switches: measured 8e-7 (history switches between +-h)
-], ids=["hertz", "plastic-smoothed", "plastic-exact"])
+    # the exact plastic law (measured 8e-7 here) is compared with central differences in test_gradients.py
+], ids=["hertz", "plastic-smoothed"])
 def test_gradient_matches_central_differences(law, tolerance):
     problem = small_problem(law)
     design = problem.design
@@ -108,7 +108,7 @@ def test_optimize_resume_loses_nothing(tmp_path):
     assert resumed.history[-1]["objective"] < resumed.history[0]["objective"]
 
 
-def test_design_command_small_study(tmp_path, capsys):
+def test_design_command_small_study(tmp_path, capsys, monkeypatch):
     study = tmp_path / "config.toml"
     study.write_text("[study]\nkind='graded_chain'\niterations=2\nlearning_rate=0.3\n"
                      "[parameters]\nbeads=6\nduration=2e-4\ntemperature=20.0\n")
@@ -118,8 +118,19 @@ def test_design_command_small_study(tmp_path, capsys):
                                    "hard_objective_final", "hard_objective_baseline", "iterations", "wall_time"])
     assert data["iterations"] == 2 and np.isfinite(data["hard_objective_final"])
     assert (tmp_path / "out" / "design.png").exists() and (tmp_path / "out" / "checkpoint.pkl").exists()
-    assert main(["design", str(study), "--out", str(tmp_path / "out"), "--resume", "--json"]) == 0
-    assert "resumed" in capsys.readouterr().err
+    # --resume reaches optimize(resume=True, the checkpoint of the output folder); what resuming does is
+    # tested in test_optimize_resume_loses_nothing (a real second run here would compile everything again)
+
+    class Reached(Exception):
+        pass
+
+    def optimize_stub(*args, resume, checkpoint, **kwargs):
+        raise Reached((resume, checkpoint))
+
+    monkeypatch.setattr(gcjax.studies.design, "optimize", optimize_stub)
+    with pytest.raises(Reached) as reached:
+        main(["design", str(study), "--out", str(tmp_path / "out"), "--resume", "--json"])
+    assert reached.value.args[0] == (True, tmp_path / "out" / "checkpoint.pkl")
 
 
 def test_optimize_stops_at_a_non_finite_objective_and_keeps_the_last_finite_checkpoint(tmp_path):

@@ -171,7 +171,7 @@ ROLLOUTS = [
     ("hexagonal", False, True, False, ContactLaw(smoothing=0.02), "large", 30),
     ("hexagonal", True, True, True, ContactLaw(kind="hertz"), "small", 25),
     ("hcp", True, False, True, ContactLaw(), "large", 12),
-    ("hcp", False, True, False, ContactLaw(smoothing=0.02, rate_dependent=True), "small", 15),
+    ("hcp", False, True, False, ContactLaw(rate_dependent=True), "small", 15),
 ]
 
 

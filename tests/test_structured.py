@@ -70,15 +70,16 @@ def test_chain_slices_equal_the_bond_table(case, law, dtype):
 
 
 def test_chain_slices_give_the_bond_table_gradient():
-    scene = _chain_scene("load", gcjax.ContactLaw())
+    # the transposes of slices and of gathers differ, not the law's: Hertz keeps the compile short
+    scene = _chain_scene("load", gcjax.ContactLaw(kind="hertz"))
     dt = gcjax.default_time_step(scene)
     m0 = scene.particle_material()
 
     def loss(structured):
         run = gcjax.make_rollout(scene, steps=150, dt=dt, observe=gcjax.Observe(), structured=structured)
-        return lambda e, y: jnp.sum(run(dataclasses.replace(m0, youngs_modulus=e, yield_stress=y)).velocity ** 2)
+        return lambda e, y: jnp.sum(run(dataclasses.replace(m0, youngs_modulus=e, density=y)).velocity ** 2)
 
-    args = (jnp.asarray(m0.youngs_modulus), jnp.asarray(m0.yield_stress))
+    args = (jnp.asarray(m0.youngs_modulus), jnp.asarray(m0.density))
     fast, general = (jax.jit(jax.grad(loss(s), argnums=(0, 1)))(*args) for s in (True, False))
     for a, b in zip(fast, general):
         assert np.all(np.isfinite(np.asarray(a)))
