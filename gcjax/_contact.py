@@ -290,10 +290,12 @@ def contact_force(delta, delta_max, force_max, params: ContactParameters, law: C
     if law.kind == "hertz":
         return hertz_force(delta, params)
     load_params = _dynamic(params, approach_speed, law.constants) if law.rate_dependent else params
-    load = loading_force(delta, load_params, smoothing=law.smoothing)
     if curve is None:
         curve = unloading_curve(delta_max, force_max, params, energy_guard=law.energy_guard)
     k_un, delta_r = curve
+    if not law.smoothing:
+        return _exact_force(delta, delta_max, k_un, delta_r, load_params)
+    load = loading_force(delta, load_params, smoothing=law.smoothing)
     unload = k_un * _pow15(delta - delta_r)
     if law.smoothing:
         # the blend at delta_max; below SWITCH_FLOOR delta_y both sides are the same Hertz curve, so the
@@ -304,6 +306,22 @@ def contact_force(delta, delta_max, force_max, params: ContactParameters, law: C
     else:
         force = jnp.where(delta < delta_max, unload, load)
     return jnp.where(delta > 0, force, 0.0)
+
+
+def _exact_force(delta, delta_max, k_un, delta_r, params: ContactParameters):
+    """The exact piecewise law with one square root: the unloading curve (delta < delta_max) and virgin
+    Hertz loading (delta < delta_y) are both k (x)^(3/2), with x = delta - delta_r or delta, so one
+    ``_pow15`` serves both; the transition and linear branches need none (the same values as
+    ``where(delta < delta_max, k_un (delta - delta_r)^(3/2), loading_force(delta))``, tested)."""
+    unloading = delta < delta_max
+    elastic = unloading | (delta < params.delta_y)
+    k = jnp.where(unloading, k_un, params.hertz_coefficient)
+    elastic_force = k * _pow15(jnp.where(unloading, delta - delta_r, delta))
+    positive, safe = _positive(delta)
+    transition = safe * (params.alpha + params.beta * jnp.log(safe))
+    linear = jnp.pi * params.c1 * params.yield_stress * (2.0 * params.effective_radius * delta + params.c2)
+    force = jnp.where(elastic, elastic_force, jnp.where(delta < params.delta_p, transition, linear))
+    return jnp.where(positive, force, 0.0)
 
 
 def update_history(delta, delta_max, force_max, params: ContactParameters, law: ContactLaw = ContactLaw(), *,

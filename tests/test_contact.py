@@ -253,3 +253,26 @@ def test_parameters_differentiable_in_material():
     sy, h = 600e6, 1e3
     fd = (stiffness(sy + h) - stiffness(sy - h)) / (2 * h)
     assert float(jax.grad(stiffness)(sy)) == pytest.approx(float(fd), rel=1e-7)
+
+
+def test_one_root_exact_law_equals_the_composed_curves():
+    """contact_force's exact (unsmoothed) path evaluates one square root per contact; it must equal the
+    law as composed from its parts, where(delta < delta_max, unloading curve, loading curve), everywhere."""
+    from gcjax import unloading_curve
+
+    for law in (ContactLaw(), ContactLaw(energy_guard=False), ContactLaw(rate_dependent=True)):
+        for name in NAMES:
+            m = material(name)
+            p = contact_parameters(m, m, R, R)
+            dy, dp = float(p.delta_y), float(p.delta_p)
+            delta = jnp.concatenate([jnp.array([-1e-6, 0.0, 1e-300, dy, dp]), jnp.geomspace(1e-3 * dy, 5 * dp, 400)])
+            for dm in (0.0, 0.5 * dy, dy, 3 * dy, dp, 2 * dp):
+                fm = float(loading_force(dm, p))
+                speed = jnp.full(delta.shape, 3.0)
+                curve = unloading_curve(dm, fm, p, energy_guard=law.energy_guard)
+                load_params = gcjax._contact._dynamic(p, speed, law.constants) if law.rate_dependent else p
+                reference = jnp.where(delta < dm, curve[0] * gcjax._contact._pow15(delta - curve[1]),
+                                      loading_force(delta, load_params))
+                reference = jnp.where(delta > 0, reference, 0.0)
+                got = contact_force(delta, dm, fm, p, law, approach_speed=speed)
+                np.testing.assert_array_equal(np.asarray(got), np.asarray(reference))
