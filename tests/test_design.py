@@ -108,6 +108,7 @@ def test_optimize_resume_loses_nothing(tmp_path):
     assert resumed.history[-1]["objective"] < resumed.history[0]["objective"]
 
 
+@pytest.mark.slow  # the whole study end to end through the CLI: ~45 s of compiles
 def test_design_command_small_study(tmp_path, capsys, monkeypatch):
     study = tmp_path / "config.toml"
     study.write_text("[study]\nkind='graded_chain'\niterations=2\nlearning_rate=0.3\n"
@@ -175,8 +176,9 @@ def test_design_command_exits_2_on_a_non_finite_objective(tmp_path, capsys, monk
 
 @pytest.mark.parametrize("kind,parameters", [
     ("stripe_guide", dict(layers=14, width=6, duration=4e-5, window=(1e-5, 4e-5), frames=8)),
-    ("protect", dict(layers=8, width=4, duration=4e-5)),
-    ("graded_chain", dict(beads=10, duration=1e-4)),
+    # ~35 s of compiles each: in the slow run (CI runs both)
+    pytest.param("protect", dict(layers=8, width=4, duration=4e-5), marks=pytest.mark.slow),
+    pytest.param("graded_chain", dict(beads=10, duration=1e-4), marks=pytest.mark.slow),
 ])
 def test_every_design_study_has_a_finite_loss_and_gradient_at_its_initial_logits(kind, parameters):
     from gcjax.studies.design import STUDY_KINDS

@@ -175,10 +175,15 @@ ROLLOUTS = [
 ]
 
 
+# the 3D free-sided impact with the rate-dependent law compiles for ~45 s: in the slow run (CI runs both)
+ROLLOUTS = [pytest.param(*r, marks=pytest.mark.slow) if r[4].rate_dependent else r for r in ROLLOUTS]
+
+
 @pytest.mark.parametrize("kind,periodic,flats,loads,law,size,steps", ROLLOUTS,
                          ids=[f"{r[0]}-{'periodic' if r[1] else 'free'}-{'flat' if r[2] else 'noflat'}-"
-                              f"{'load' if r[3] else 'impact'}-{r[4].kind}{r[4].smoothing:g}-{r[5]}-{r[6]}"
-                              for r in ROLLOUTS])
+                              f"{'load' if r[3] else 'impact'}-{r[4].kind}{r[4].smoothing:g}"
+                              f"{'-rate' if r[4].rate_dependent else ''}-{r[5]}-{r[6]}"
+                              for r in (p.values if hasattr(p, "values") else p for p in ROLLOUTS)])
 def test_rollout_gradients_are_finite_and_match_central_differences(kind, periodic, flats, loads, law, size,
                                                                     steps):
     scene = _scene(kind, periodic=periodic, flats=flats, loads=loads, law=law, size=size)

@@ -118,6 +118,7 @@ def _ratios(**options):
     return speeds[2] / speeds[1], speeds[3] / speeds[1]
 
 
+@pytest.mark.slow  # four 3D wave runs, ~25 s
 def test_plane_wave_ratios_with_scaled_drive():
     """PHYSICS.md section 4: V_nD / V_1D = sqrt(n_c) cos^2(theta) when each layer-1/2 contact carries 2 F_p
     and the drive lasts 100 us / (sqrt(n_c) cos(theta)); model material sigma_y = 500 MPa, rho = 5000.
