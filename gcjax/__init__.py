@@ -55,6 +55,7 @@ from ._rollout import SimulationResult as SimulationResult
 from ._rollout import default_time_step as default_time_step
 from ._rollout import make_rollout as make_rollout
 from ._rollout import run_batch as run_batch
+from ._rollout import use_host_cores as use_host_cores
 from ._rollout import simulate as simulate
 from ._rollout import stability_limit as stability_limit
 from ._scene import Flat as Flat

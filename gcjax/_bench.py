@@ -637,14 +637,18 @@ def run_bench(out_dir="results/bench", *, quick: bool = False, sections=None, pr
     report.update(machine=dict(platform=platform.platform(), processor=platform.processor(), cpus=os.cpu_count(),
                                jax=jax.__version__, device=str(jax.devices()[0])), quick=quick)
     start = time.perf_counter()
+    seconds = report.setdefault("section_wall_time_s", {})
     for name in sections:
         progress(f"[{time.perf_counter() - start:6.1f} s] {name}")
+        began = time.perf_counter()
         report[name] = SECTIONS[name](quick)
+        seconds[name] = time.perf_counter() - began
     if "work_precision" in report:
         report["work_precision_summary"] = _order_and_targets(report["work_precision"])
     if "throughput" in report:
         report["cost_exponents"] = _cost_exponents(report["throughput"])
-    report["wall_time_s"] = time.perf_counter() - start
+    if len(sections) == len(SECTIONS):
+        report["wall_time_s"] = time.perf_counter() - start
     path.write_text(json.dumps(report, indent=1, default=float))
     _plot.plot_bench(report, out)
     return report

@@ -34,7 +34,7 @@ from ._materials import Material, sphere_mass
 from ._scene import Scene, flat_contacts
 
 __all__ = ["Observe", "Observables", "Frames", "SimulationResult", "SimulationError", "make_rollout", "simulate",
-           "run_batch",
+           "run_batch", "use_host_cores",
            "stability_limit", "default_time_step", "RK4_STABILITY", "DEFAULT_SAFETY", "MAX_OVERLAP_RATIO"]
 
 RK4_STABILITY = 2.0 * math.sqrt(2.0)  # classic RK4 is stable on the imaginary axis for |omega dt| <= 2 sqrt 2
@@ -710,15 +710,43 @@ def simulate(scene: Scene, *, duration: float | None = None, steps: int | None =
 
 def run_batch(run, batch, *extra, devices=None):
     """``jax.vmap(run)`` over a batch (leading axis of every leaf of ``batch`` and ``extra``), sharded
-    over ``devices`` (default: all local devices) along the batch axis with ``jax.sharding``. The batch
-    size must be a multiple of the number of devices. Results equal the single-device ones."""
+    over ``devices`` (default: all local devices) along the batch axis with ``jax.sharding``. A batch that
+    does not split evenly is padded with copies of its last member, whose results are dropped. Results
+    equal the single-device ones (to round-off: the programs may order sums differently)."""
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
     devices = jax.local_devices() if devices is None else list(devices)
     size = jax.tree_util.tree_leaves(batch)[0].shape[0]
-    if size % len(devices):
-        raise ValueError(f"batch: {size} members do not split evenly over {len(devices)} devices")
+    padded = -(-size // len(devices)) * len(devices)
+
+    def pad(x):
+        x = jnp.asarray(x)
+        return jnp.concatenate([x, jnp.repeat(x[-1:], padded - size, axis=0)]) if padded > size else x
+
     mesh = Mesh(np.asarray(devices), ("batch",))
     sharding = NamedSharding(mesh, PartitionSpec("batch"))
-    placed = jax.device_put((batch, *extra), sharding)
-    return jax.jit(jax.vmap(run))(*placed)
+    placed = jax.device_put(jax.tree_util.tree_map(pad, (batch, *extra)), sharding)
+    result = jax.jit(jax.vmap(run))(*placed)
+    return jax.tree_util.tree_map(lambda x: x[:size], result) if padded > size else result
+
+
+def use_host_cores(count: int | None = None) -> int:
+    """Make XLA's CPU backend expose ``count`` host devices (default: the number of cores, at most 8), so
+    that :func:`run_batch` spreads a batch over the cores; a single rollout still runs on one. Works only
+    before JAX's first computation (later it changes nothing); returns the number of local devices the
+    process will have. The CLI calls it at start; ``GCJAX_HOST_DEVICES=1`` keeps one device."""
+    import os
+
+    try:
+        from jax._src.xla_bridge import backends_are_initialized
+    except ImportError:  # a jax without it: assume the backend is up (nothing is changed)
+        def backends_are_initialized():
+            return True
+
+    if count is None:
+        count = int(os.environ.get("GCJAX_HOST_DEVICES", 0)) or min(os.cpu_count() or 1, 8)
+    flags = os.environ.get("XLA_FLAGS", "")
+    if backends_are_initialized() or "xla_force_host_platform_device_count" in flags or count <= 1:
+        return jax.local_device_count()
+    os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={int(count)}".strip()
+    return jax.local_device_count()

@@ -220,10 +220,12 @@ def _cmd_bench(args):
                        progress=lambda line: print(line, file=sys.stderr, flush=True))
     if args.json:
         _emit({k: report[k] for k in ("work_precision_summary", "cost_exponents", "specialisation", "peers",
-                                      "gradients", "batching", "step_cost", "wave_front_window", "wall_time_s")
+                                      "gradients", "batching", "step_cost", "wave_front_window", "wall_time_s",
+                                      "section_wall_time_s")
                if k in report}, True, "")
         return
-    print(f"benchmarks done in {report['wall_time_s']:.0f} s; bench.json and figures in {args.out}/")
+    took = sum(report["section_wall_time_s"][name] for name in (sections or report["section_wall_time_s"]))
+    print(f"benchmarks done in {took:.0f} s; bench.json and figures in {args.out}/")
     for key, row in report.get("work_precision_summary", {}).items():
         print(f"  {key:<28s} order {row['observed_order']:.2f}, error at default dt {row['error_at_default_dt']:.2e}")
     for row in report.get("step_cost", []):
@@ -368,6 +370,9 @@ def _enable_compilation_cache() -> None:
 def main(argv=None) -> int:
     try:
         args = _parser().parse_args(argv)
+        from ._rollout import use_host_cores
+
+        use_host_cores()  # one XLA device per core, before the first computation: batches use both
         _enable_compilation_cache()
         args.run(args)
     except _UsageError as error:

@@ -89,3 +89,23 @@ def test_compilation_cache_directory_choice(monkeypatch, tmp_path):
     assert compilation_cache_dir() == str(tmp_path / "gcjax" / "jax")
     monkeypatch.setenv("GCJAX_CACHE_DIR", str(tmp_path / "mine"))
     assert compilation_cache_dir() == str(tmp_path / "mine")
+
+
+def test_cli_gives_batches_one_device_per_core():
+    import os
+    import subprocess
+    import sys
+
+    code = ("from gcjax.cli import main; import jax; assert main(['contact', 'ss302', '--json']) == 0; "
+            "print('devices', jax.local_device_count())")
+
+    def devices(**env):
+        environment = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "GCJAX_HOST_DEVICES")}
+        environment.update(env)
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=environment,
+                             timeout=300)
+        assert out.returncode == 0, out.stderr[-2000:]
+        return int(out.stdout.split("devices")[-1])
+
+    assert devices() == min(os.cpu_count(), 8)
+    assert devices(GCJAX_HOST_DEVICES="1") == 1

@@ -142,6 +142,12 @@ single = jax.jit(jax.vmap(run))(jax.device_put(batch, jax.devices()[0]))
 # plane wave are exactly zero in theory and ~1e-18 m in both)
 scale = float(np.max(np.abs(np.asarray(single.displacement))))
 np.testing.assert_allclose(np.asarray(sharded.displacement), np.asarray(single.displacement), rtol=1e-12, atol=1e-12 * scale)
+# a batch of 3 on 2 devices is padded with a copy of its last member, and the padding dropped
+odd = gcjax.run_batch(run, jax.tree_util.tree_map(lambda x: x[:3], batch))
+assert odd.displacement.shape[0] == 3
+np.testing.assert_allclose(np.asarray(odd.displacement), np.asarray(single.displacement)[:3], rtol=1e-12, atol=1e-12 * scale)
+# use_host_cores after the first computation changes nothing
+assert gcjax.use_host_cores(4) == 2
 print("ok")
 """
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)

@@ -10,7 +10,7 @@ import numpy as np
 
 from .._contact import ContactLaw
 from .._materials import Material
-from .._rollout import default_time_step, make_rollout
+from .._rollout import default_time_step, make_rollout, run_batch
 from .._scene import make_scene, wave_drive
 from .._wavespeed import DRIVE_DURATION, WAVE_OBSERVE, analyse_wave, wave_duration, wave_lattice
 
@@ -34,7 +34,8 @@ def batch_wave_speeds(dim: int, members: list[WaveMember], *, layers: int = 50, 
                       law: ContactLaw = ContactLaw(), drive_duration: float = DRIVE_DURATION,
                       radius: float = 3.175e-3) -> list[dict]:
     """Wave speeds of every member with one compiled program (``jax.vmap`` over the per-particle
-    materials, each member with its own dt and drive, the same number of steps)."""
+    materials, each member with its own dt and drive, the same number of steps), the batch sharded over
+    the local devices (:func:`gcjax.run_batch`; the CLI makes one per core)."""
     lattice = wave_lattice(dim, layers, width=width, radius=radius)
     first = members[0]
     base = make_scene(lattice, list(first.materials), first.layout, law=law,
@@ -56,7 +57,7 @@ def batch_wave_speeds(dim: int, members: list[WaveMember], *, layers: int = 50, 
     batch = jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.broadcast_to(x, (lattice.n_particles,)) for x in xs]),
                                    *materials)
     scales = jnp.asarray([m.force_per_contact / first.force_per_contact for m in members])
-    observables = jax.jit(jax.vmap(run))(batch, jnp.asarray(dts), scales)
+    observables = run_batch(run, batch, jnp.asarray(dts), scales)  # sharded over the host devices
     series = np.asarray(observables.layer_speed)
     results = []
     for k, m in enumerate(members):
