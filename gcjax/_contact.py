@@ -226,12 +226,19 @@ def hertz_force(delta, params: ContactParameters):
     return params.hertz_coefficient * _pow15(delta)
 
 
+def _plastic_branches(delta, safe, params: ContactParameters):
+    """The transition delta (alpha + beta ln delta) (``safe``: delta guarded positive) and linear
+    pi c1 sigma_y (2 r* delta + c2) branches of the loading curve, N."""
+    transition = safe * (params.alpha + params.beta * jnp.log(safe))
+    linear = jnp.pi * params.c1 * params.yield_stress * (2.0 * params.effective_radius * delta + params.c2)
+    return transition, linear
+
+
 def loading_force(delta, params: ContactParameters, *, smoothing: float = 0.0):
     """Virgin loading curve of seed Eq. (3) with the factor pi (PHYSICS.md section 1), N; 0 for delta <= 0."""
     positive, safe = _positive(delta)
     hertz = params.hertz_coefficient * _pow15(delta)
-    transition = safe * (params.alpha + params.beta * jnp.log(safe))
-    linear = jnp.pi * params.c1 * params.yield_stress * (2.0 * params.effective_radius * delta + params.c2)
+    transition, linear = _plastic_branches(delta, safe, params)
     force = _switch(delta, params.delta_y, hertz, transition, smoothing)
     force = _switch(delta, params.delta_p, force, linear, smoothing)
     return jnp.where(positive, force, 0.0)
@@ -297,14 +304,11 @@ def contact_force(delta, delta_max, force_max, params: ContactParameters, law: C
         return _exact_force(delta, delta_max, k_un, delta_r, load_params)
     load = loading_force(delta, load_params, smoothing=law.smoothing)
     unload = k_un * _pow15(delta - delta_r)
-    if law.smoothing:
-        # the blend at delta_max; below SWITCH_FLOOR delta_y both sides are the same Hertz curve, so the
-        # blend sits at that floor instead (a window of width ~ delta_max ~ 1e-300 m has a derivative
-        # 1 / width that overflows)
-        floor = SWITCH_FLOOR * params.delta_y
-        force = _switch(delta, jnp.where(delta_max > floor, delta_max, floor), unload, load, law.smoothing)
-    else:
-        force = jnp.where(delta < delta_max, unload, load)
+    # the blend at delta_max; below SWITCH_FLOOR delta_y both sides are the same Hertz curve, so the blend
+    # sits at that floor instead (a window of width ~ delta_max ~ 1e-300 m has a derivative 1 / width that
+    # overflows)
+    floor = SWITCH_FLOOR * params.delta_y
+    force = _switch(delta, jnp.where(delta_max > floor, delta_max, floor), unload, load, law.smoothing)
     return jnp.where(delta > 0, force, 0.0)
 
 
@@ -318,8 +322,7 @@ def _exact_force(delta, delta_max, k_un, delta_r, params: ContactParameters):
     k = jnp.where(unloading, k_un, params.hertz_coefficient)
     elastic_force = k * _pow15(jnp.where(unloading, delta - delta_r, delta))
     positive, safe = _positive(delta)
-    transition = safe * (params.alpha + params.beta * jnp.log(safe))
-    linear = jnp.pi * params.c1 * params.yield_stress * (2.0 * params.effective_radius * delta + params.c2)
+    transition, linear = _plastic_branches(delta, safe, params)
     force = jnp.where(elastic, elastic_force, jnp.where(delta < params.delta_p, transition, linear))
     return jnp.where(positive, force, 0.0)
 
