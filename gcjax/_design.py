@@ -227,7 +227,8 @@ def _check_finite(value, grad, iteration, checkpoint, result) -> None:
         return
     what = f"objective {value!r}" if not math.isfinite(value) else "gradient"
     where = f"; {int(bad.sum())} of {grad.size} gradient entries are non-finite" if bad.any() else ""
-    kept = f"; the checkpoint {str(checkpoint)!r} keeps iteration {iteration - 1}" if checkpoint else ""
+    kept = (f"; the checkpoint {str(checkpoint)!r} keeps iteration {iteration - 1}"
+            if checkpoint is not None and iteration > 1 else "")
     raise OptimizationError(
         f"optimisation stopped at iteration {iteration}: non-finite {what}{where}{kept}. The loss or its "
         "gradient is not finite at these logits: check the objective (e.g. a division by a zero measure) "
