@@ -175,8 +175,9 @@ ROLLOUTS = [
 ]
 
 
-# the 3D free-sided impact with the rate-dependent law compiles for ~45 s: in the slow run (CI runs both)
-ROLLOUTS = [pytest.param(*r, marks=pytest.mark.slow) if r[4].rate_dependent else r for r in ROLLOUTS]
+# the free-sided impacts (smoothed 2D, rate-dependent 3D) compile for ~40 s each: in the slow run (CI runs both;
+# the smoothed law's gradient is also compared with central differences in test_design.py's default run)
+ROLLOUTS = [pytest.param(*r, marks=pytest.mark.slow) if not r[1] else r for r in ROLLOUTS]
 
 
 @pytest.mark.parametrize("kind,periodic,flats,loads,law,size,steps", ROLLOUTS,
