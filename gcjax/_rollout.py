@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from typing import NamedTuple
 
 import jax
@@ -735,8 +736,6 @@ def use_host_cores(count: int | None = None) -> int:
     that :func:`run_batch` spreads a batch over the cores; a single rollout still runs on one. Works only
     before JAX's first computation (later it changes nothing); returns the number of local devices the
     process will have. The CLI calls it at start; ``GCJAX_HOST_DEVICES=1`` keeps one device."""
-    import os
-
     try:
         from jax._src.xla_bridge import backends_are_initialized
     except ImportError:  # a jax without it: assume the backend is up (nothing is changed)
