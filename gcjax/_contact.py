@@ -255,10 +255,12 @@ def loading_work(delta, params: ContactParameters):
     dy, dp = params.delta_y, params.delta_p
     hertz = 0.4 * params.hertz_coefficient * _pow25(jnp.minimum(delta, dy))
     g_y = _transition_primitive(dy, params)
-    transition = _transition_primitive(jnp.clip(delta, dy, dp), params) - g_y
+    # each regime's share is exactly 0 before it starts (compiled, G(clip(delta)) - G(delta_y) may differ
+    # in its last bit: a contact at rest would hold -1e-18 J of plastic work)
+    transition = jnp.where(delta > dy, _transition_primitive(jnp.clip(delta, dy, dp), params) - g_y, 0.0)
     beyond = jnp.maximum(delta, dp)
-    linear = (0.5 * params.stiffness * (beyond ** 2 - dp ** 2)
-              + jnp.pi * params.c1 * params.yield_stress * params.c2 * (beyond - dp))
+    linear = jnp.where(delta > dp, 0.5 * params.stiffness * (beyond ** 2 - dp ** 2)
+                       + jnp.pi * params.c1 * params.yield_stress * params.c2 * (beyond - dp), 0.0)
     return hertz + transition + linear
 
 

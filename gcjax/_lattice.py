@@ -18,6 +18,7 @@ from particle i to j *including the periodic image shift*, so the rollout never 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib
 import importlib.util
 import math
@@ -150,13 +151,30 @@ def _jax_md_geometry():
 def find_bonds(positions, radius, periodic, box, *, margin: float = 1e-3):
     """Contact candidates with jax-md neighbour search: pairs (i < j) whose reference gap
     |d0| - (R_i + R_j) is at most ``margin`` (R_i + R_j). Returns (i, j, d0) with d0 = X_j - X_i
-    under the minimum-image convention of the periodic axes (image shift included)."""
+    under the minimum-image convention of the periodic axes (image shift included), as read-only arrays.
+
+    The search is remembered for the last few geometries (a sweep builds one crystal many times, and
+    each search compiles jax-md's neighbour function: about 1 s)."""
+    positions = np.ascontiguousarray(positions, dtype=np.float64)
+    radius = np.ascontiguousarray(radius, dtype=np.float64)
+    box = np.ascontiguousarray(box, dtype=np.float64)
+    return _cached_bonds(positions.tobytes(), radius.tobytes(), tuple(bool(p) for p in periodic), box.tobytes(),
+                         float(margin))
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_bonds(positions, radius, periodic, box, margin):
+    bonds = _search_bonds(np.frombuffer(positions).reshape(-1, 3), np.frombuffer(radius), periodic,
+                          np.frombuffer(box), margin)
+    for array in bonds:
+        array.flags.writeable = False
+    return bonds
+
+
+def _search_bonds(positions, radius, periodic, box, margin):
     import jax.numpy as jnp
 
     space, partition = _jax_md_geometry()
-
-    positions = np.asarray(positions, dtype=np.float64)
-    radius = np.asarray(radius, dtype=np.float64)
     n = len(radius)
     cutoff = 2.0 * radius.max() * (1.0 + margin) * (1.0 + 1e-9)
     lo, hi = positions.min(axis=0), positions.max(axis=0)

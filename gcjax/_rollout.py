@@ -20,6 +20,7 @@ carried out as (step, code, index), raised at the boundary as :class:`Simulation
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 from typing import NamedTuple
@@ -33,6 +34,7 @@ from ._contact import (ContactLaw, ContactParameters, _pow25, contact_force, con
 from ._integrate import hermite_peak, rk4_step
 from ._materials import Material, sphere_mass
 from ._scene import Scene, flat_contacts
+from ._symmetry import expand_observables, reduce_scene
 
 __all__ = ["Observe", "Observables", "Frames", "SimulationResult", "SimulationError", "make_rollout", "simulate",
            "run_batch", "use_host_cores",
@@ -114,6 +116,12 @@ class SimulationResult:
     dt: float
     steps: int
     scene: Scene
+    reduction: object = None  # a gcjax._symmetry.Reduction where the smallest periodic cell was simulated
+
+    @property
+    def simulated_particles(self) -> int:
+        """Particles the rollout integrated: the scene's, or one per layer on the smallest periodic cell."""
+        return self.scene.n_particles if self.reduction is None else len(self.reduction.representative)
 
     @property
     def times(self) -> np.ndarray:
@@ -145,6 +153,7 @@ class _Static:
     small_strain: bool
     integrator: str = "rk4"
     topology: str = "table"  # how bonds reach particles: "table" (gathers, any bonds) or "chain" (slices)
+    bonds_per_link: int = 0  # chain topology: the bonds joining each particle k to k + 1
 
 
 def _neighbour_table(n, i, j):
@@ -164,26 +173,40 @@ def _neighbour_table(n, i, j):
     return table, signs
 
 
-def _topology(n, i, j, *, structured: bool = True) -> str:
-    """The cheapest exact way from bond values to particles: ``"chain"`` where bond b joins particles b and
-    b + 1 (every 1D chain gcjax builds), so bond differences and per-particle sums are two shifted slices
-    and no gather; else ``"table"``, the (N, Z) gather table that serves any bond list."""
-    if structured and n >= 2 and len(i) == n - 1 and np.array_equal(i, np.arange(n - 1)) \
-            and np.array_equal(j, np.arange(1, n)):
-        return "chain"
-    return "table"
+def _topology(n, i, j, *, structured: bool = True) -> tuple[str, int]:
+    """The cheapest exact way from bond values to particles, and the bonds per link: ``("chain", c)``
+    where bonds c k ... c k + c - 1 all join particles k and k + 1 (every 1D chain gcjax builds, c = 1,
+    and the one-particle-per-layer cell of a layer-uniform crystal, c = n_c), so bond differences and
+    per-particle sums are shifted slices and no gather; else ``("table", 0)``, the (N, Z) gather table
+    that serves any bond list."""
+    links = n - 1
+    if structured and links >= 1 and len(i) and len(i) % links == 0:
+        copies = len(i) // links
+        link = np.repeat(np.arange(links), copies)
+        if np.array_equal(i, link) and np.array_equal(j, link + 1):
+            return "chain", copies
+    return "table", 0
 
 
 def _bond_difference(static, arrays, x):
     """x[j] - x[i] for every bond, (B, ...)."""
     if static.topology == "chain":
-        return x[1:] - x[:-1]
+        step = x[1:] - x[:-1]
+        return step if static.bonds_per_link == 1 else jnp.repeat(step, static.bonds_per_link, axis=0)
     return x[arrays["bond_j"]] - x[arrays["bond_i"]]
+
+
+def _per_link(static, values, reduce):
+    """Bond values (B, ...) combined over the bonds of each link (n - 1, ...) of a chain topology."""
+    if static.bonds_per_link == 1:
+        return values
+    return reduce(values.reshape((-1, static.bonds_per_link) + values.shape[1:]), axis=1)
 
 
 def _bond_sum(static, arrays, values, *, signed: bool):
     """Per-particle sum over its bonds of ``values`` (B, ...), with sign +1 at j and -1 at i if ``signed``."""
     if static.topology == "chain":
+        values = _per_link(static, values, jnp.sum)
         pad = jnp.zeros((1,) + values.shape[1:], values.dtype)
         head, tail = jnp.concatenate([pad, values]), jnp.concatenate([values, pad])
         return head - tail if signed else head + tail
@@ -197,6 +220,7 @@ def _bond_max(static, arrays, values):
     """Per-particle maximum over its bonds of non-negative ``values`` (B,), 0 for a particle without bonds."""
     pad = jnp.zeros(1, values.dtype)
     if static.topology == "chain":
+        values = _per_link(static, values, jnp.max)
         return jnp.maximum(jnp.concatenate([pad, values]), jnp.concatenate([values, pad]))
     return jnp.max(jnp.concatenate([values, pad])[arrays["table"]], axis=1)
 
@@ -252,9 +276,10 @@ def _prepare(scene: Scene, steps, dt, observe, dtype, checkpoint, structured=Tru
         block = max(1, int(math.ceil(math.sqrt(steps))))
     else:
         block = steps
+    topology, bonds_per_link = _topology(lat.n_particles, i, j, structured=structured)
     static = _Static(scene.law, observe, steps, block, checkpoint, lat.n_particles, len(i),
                      len(wall_particle), n_flats, len(loads), lat.n_layers, scene.law.rate_dependent,
-                     scene.small_strain, topology=_topology(lat.n_particles, i, j, structured=structured))
+                     scene.small_strain, topology=topology, bonds_per_link=bonds_per_link)
     return static, arrays
 
 
@@ -627,6 +652,14 @@ def _force_scale(scene: Scene, params: ContactParameters, masses) -> float:
     return max(max(estimates), 1e-3)
 
 
+@functools.partial(jax.jit, static_argnums=4)
+def _pair_parameters(mat: Material, owners, partners, radius, constants):
+    """Contact parameters of the pairs (owners, partners), compiled once per shape (op by op, the ~50
+    operations of :func:`contact_parameters` would each compile on first use: ~2 s of a sweep)."""
+    return contact_parameters(_gather_material(mat, owners), _gather_material(mat, partners), radius[owners],
+                              radius[partners], constants=constants)
+
+
 def stability_limit(scene: Scene, *, force_scale: float | None = None) -> float:
     """Estimated RK4 stability limit dt_max = 2 sqrt(2) / omega_max, s.
 
@@ -646,9 +679,7 @@ def stability_limit(scene: Scene, *, force_scale: float | None = None) -> float:
     partners = np.concatenate([j, wall_particle])
     if owners.size == 0:
         return math.inf  # no contact can ever act: any dt is stable
-    mat_a = _gather_material(mat, jnp.asarray(owners))
-    mat_b = _gather_material(mat, jnp.asarray(partners))
-    params = contact_parameters(mat_a, mat_b, radius[owners], radius[partners], constants=scene.law.constants)
+    params = _pair_parameters(mat, owners, partners, radius, scene.law.constants)
     scale = _force_scale(scene, params, masses) if force_scale is None else force_scale
     e_star, r_star = np.asarray(params.effective_modulus), np.asarray(params.effective_radius)
     if scene.law.kind == "plastic":
@@ -674,9 +705,15 @@ def default_time_step(scene: Scene, *, safety: float = DEFAULT_SAFETY) -> float:
 
 def simulate(scene: Scene, *, duration: float | None = None, steps: int | None = None, dt: float | None = None,
              observe: Observe = Observe(), dtype=jnp.float64, checkpoint: str = "none",
-             check_time_step: bool = True, integrator: str = "rk4") -> SimulationResult:
+             check_time_step: bool = True, integrator: str = "rk4", symmetry: bool = True) -> SimulationResult:
     """Run ``scene`` for ``duration`` seconds (or ``steps`` steps) with RK4, compiled; raise
-    :class:`SimulationError` (with the partial result) if the run went non-finite or out of range."""
+    :class:`SimulationError` (with the partial result) if the run went non-finite or out of range.
+
+    A periodic scene that is uniform across each layer (materials, initial state, loads, flats without
+    footprints: the wave-speed protocol) runs on its smallest periodic cell, one particle per layer
+    (:func:`gcjax._symmetry.reduce_scene`), and its records are expanded to the full scene
+    (``result.reduction`` says so, ``result.simulated_particles`` how many ran); ``symmetry=False``
+    runs the full cell."""
     if (duration is None) == (steps is None):
         raise ValueError("simulate: give exactly one of duration (s) or steps")
     limit = stability_limit(scene)
@@ -693,10 +730,14 @@ def simulate(scene: Scene, *, duration: float | None = None, steps: int | None =
         if not (math.isfinite(duration) and duration > 0):
             raise ValueError(f"duration: got {duration!r}; it must be positive (s)")
         steps = int(math.ceil(duration / dt - 1e-9))
-    run = make_rollout(scene, steps=steps, dt=dt, observe=observe, dtype=dtype, checkpoint=checkpoint,
+    reduced, reduction = reduce_scene(scene) if symmetry else (None, None)
+    target = scene if reduced is None else reduced
+    run = make_rollout(target, steps=steps, dt=dt, observe=observe, dtype=dtype, checkpoint=checkpoint,
                        integrator=integrator)
-    observables = jax.jit(run)(scene.particle_material())
-    result = SimulationResult(observables, float(dt), run.steps, scene)
+    observables = jax.jit(run)(target.particle_material())
+    if reduced is not None:
+        observables = expand_observables(observables, reduction)
+    result = SimulationResult(observables, float(dt), run.steps, scene, reduction if reduced is not None else None)
     step, code, index = (int(x) for x in np.asarray(observables.error))
     if code:
         if code == 2:

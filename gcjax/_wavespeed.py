@@ -81,7 +81,7 @@ def analyse_wave(layer_speed, dt: float, lattice: Lattice, *, stiffness: float, 
 def wave_speed(dim: int, mat: Material | str, *, law: ContactLaw = ContactLaw(), layers: int = 50,
                width: int | None = None, force_per_contact: float | None = None,
                drive_duration: float = DRIVE_DURATION, duration: float | None = None, dt: float | None = None,
-               radius: float = 3.175e-3, small_strain: bool = False) -> dict:
+               radius: float = 3.175e-3, small_strain: bool = False, symmetry: bool = True) -> dict:
     """Wave speed of the seed's protocol (sections 2 and 4.2): every top-layer particle is pushed for
     ``drive_duration`` so that each layer-1/layer-2 contact carries ``force_per_contact`` (default
     2 F_p). Returns the per-layer arrival times (s), local speeds (m/s), their mean over layers 5-25,
@@ -90,9 +90,10 @@ def wave_speed(dim: int, mat: Material | str, *, law: ContactLaw = ContactLaw(),
     mat = material(mat)
     scene, auto = wave_scene(dim, mat, law=law, layers=layers, width=width, force_per_contact=force_per_contact,
                              drive_duration=drive_duration, radius=radius, small_strain=small_strain)
-    result = simulate(scene, duration=auto if duration is None else duration, dt=dt, observe=WAVE_OBSERVE)
+    result = simulate(scene, duration=auto if duration is None else duration, dt=dt, observe=WAVE_OBSERVE,
+                      symmetry=symmetry)
     stiffness = float(contact_parameters(mat, mat, radius, radius, constants=law.constants).stiffness)
     out = analyse_wave(np.asarray(result.observables.layer_speed), result.dt, scene.lattice, stiffness=stiffness,
                        density=float(mat.density), radius=radius)
     return dict(out, steps=result.steps, dt=result.dt, geometry_factor=scene.lattice.geometry_factor,
-                duration=result.steps * result.dt)
+                duration=result.steps * result.dt, simulated_particles=result.simulated_particles)

@@ -106,8 +106,10 @@ def _cmd_wavespeed(args):
                               f"--yield-stress (missing {', '.join(missing)})")
         mat = custom_material(youngs_modulus=args.youngs_modulus, poisson_ratio=args.poisson, density=args.density,
                               yield_stress=args.yield_stress, name="model")
-    result = wave_speed(args.dim, mat, law=ContactLaw(kind=args.law), layers=args.layers, width=args.width)
-    keys = ("speed", "local_speeds", "arrival_times", "normalized_speed", "stiffness", "steps", "dt")
+    result = wave_speed(args.dim, mat, law=ContactLaw(kind=args.law), layers=args.layers, width=args.width,
+                        symmetry=not args.full_cell)
+    keys = ("speed", "local_speeds", "arrival_times", "normalized_speed", "stiffness", "steps", "dt",
+            "simulated_particles")
     out = {key: result[key] for key in keys}
     if args.json:
         _emit(out, True, "")
@@ -117,6 +119,7 @@ def _cmd_wavespeed(args):
     print(f"  normalised (seed Eq. 5)   {result['normalized_speed']:.4f}")
     print(f"  linear stiffness K        {result['stiffness']:.4g} N/m")
     print(f"  steps x dt                {result['steps']} x {result['dt']:.3g} s")
+    print(f"  particles simulated       {result['simulated_particles']} (--full-cell runs the whole periodic cell)")
 
 
 def _cmd_run(args):
@@ -142,19 +145,22 @@ def _cmd_run(args):
 
 
 def _cmd_sweep(args):
-    from .studies.sweep import sweep
+    from .studies.sweep import sweeps
 
-    r = sweep(args.dim, args.vary, layers=args.layers)
-    out = {k: r[k] for k in ("values", "speeds", "normalized_speeds", "exponent", "exponent_error")}
+    table = sweeps(tuple(dict.fromkeys(args.dim)), tuple(dict.fromkeys(args.vary)), layers=args.layers,
+                   symmetry=not args.full_cell)
+    keys = ("values", "speeds", "normalized_speeds", "exponent", "exponent_error", "simulated_particles")
     if args.json:
-        _emit(out, True, "")
+        rows = {f"{dim}D-{vary}": {k: r[k] for k in keys} for (dim, vary), r in table.items()}
+        _emit(next(iter(rows.values())) if len(rows) == 1 else rows, True, "")
         return
-    x = "density (kg/m^3)" if args.vary == "density" else "yield stress (Pa)"
-    print(f"{args.dim}D sweep over {x}, {args.layers} layers")
-    for value, speed, norm in zip(r["values"], r["speeds"], r["normalized_speeds"]):
-        print(f"  {value:12.4g}  V = {speed:8.2f} m/s  V_norm = {norm:.4f}")
-    what = "rho" if args.vary == "density" else "K"
-    print(f"  V ~ {what}^a, a = {r['exponent']:.4f} +- {r['exponent_error']:.4f}")
+    for (dim, vary), r in table.items():
+        x = "density (kg/m^3)" if vary == "density" else "yield stress (Pa)"
+        print(f"{dim}D sweep over {x}, {args.layers} layers, {r['simulated_particles']} particles simulated")
+        for value, speed, norm in zip(r["values"], r["speeds"], r["normalized_speeds"]):
+            print(f"  {value:12.4g}  V = {speed:8.2f} m/s  V_norm = {norm:.4f}")
+        what = "rho" if vary == "density" else "K"
+        print(f"  V ~ {what}^a, a = {r['exponent']:.4f} +- {r['exponent_error']:.4f}")
 
 
 def _cmd_droptower(args):
@@ -292,13 +298,19 @@ def _parser():
     p.add_argument("--law", choices=("plastic", "hertz"), default="plastic")
     p.add_argument("--layers", type=int, default=50)
     p.add_argument("--width", type=int, default=None, help="2D: spheres per row (5); 3D: cell nx (3)")
+    p.add_argument("--full-cell", action="store_true",
+                   help="simulate the whole periodic cell (default: one particle per layer, the same plane wave)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(run=_cmd_wavespeed)
 
-    p = sub.add_parser("sweep", help="seed Fig. 3a-b: wave speed against density or yield stress")
-    p.add_argument("--dim", type=int, choices=(1, 2, 3), required=True)
-    p.add_argument("--vary", choices=("density", "yield"), required=True)
+    p = sub.add_parser("sweep", help="seed Fig. 3a-b: wave speed against density and yield stress (all by default)")
+    p.add_argument("--dim", type=int, choices=(1, 2, 3), nargs="+", default=[1, 2, 3],
+                   help="dimensions (default: 1 2 3; one compiled program per dimension)")
+    p.add_argument("--vary", choices=("density", "yield"), nargs="+", default=["density", "yield"],
+                   help="varied quantities (default: both)")
     p.add_argument("--layers", type=int, default=50)
+    p.add_argument("--full-cell", action="store_true",
+                   help="simulate the whole periodic cell (default: one particle per layer, the same plane wave)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(run=_cmd_sweep)
 

@@ -276,3 +276,17 @@ def test_one_root_exact_law_equals_the_composed_curves():
                 reference = jnp.where(delta > 0, reference, 0.0)
                 got = contact_force(delta, dm, fm, p, law, approach_speed=speed)
                 np.testing.assert_array_equal(np.asarray(got), np.asarray(reference))
+
+
+def test_virgin_contacts_hold_exactly_no_energy():
+    """Compiled, a contact never loaded (or loaded elastically) has exactly zero plastic work and loading
+    work at rest: round-off of -1e-18 J once made a crystal at rest trip the kinetic-energy bound."""
+    from gcjax import dissipated_energy, loading_work
+
+    for a in NAMES:
+        for b in NAMES:
+            p = contact_parameters(material(a), material(b), R, R)
+            history = jnp.array([0.0, 1e-300, 0.5 * float(p.delta_y), float(p.delta_y)])
+            force = loading_force(history, p)
+            assert np.all(np.asarray(jax.jit(lambda d, f: dissipated_energy(d, f, p))(history, force)) == 0.0)
+            assert float(jax.jit(lambda d: loading_work(d, p))(jnp.zeros(()))) == 0.0

@@ -32,7 +32,9 @@ def small_problem(law):
 
 
 @pytest.mark.parametrize("law,tolerance", [
-    (ContactLaw(kind="hertz"), 1e-8),   # measured 5e-11
+    # ~45 s of compiles: in the slow run (Hertz rollout gradients are also compared with central differences
+    # in test_gradients.py's default run)
+    pytest.param(ContactLaw(kind="hertz"), 1e-8, marks=pytest.mark.slow),   # measured 5e-11
     # smoothed law: 1.2e-7 at h = 1e-5 (3e-10 at h = 3e-6): the history maximum is piecewise smooth (the
     # step holding a contact's in-step peak changes), and one such switch lies ~5e-6 from theta
     (ContactLaw(smoothing=0.05), 1e-6),

@@ -84,7 +84,7 @@ def test_wavespeed_command_json(capsys):
     assert main(["wavespeed", "--dim", "1", "--material", "ss302", "--layers", "12", "--json"]) == 0
     data = json.loads(capsys.readouterr().out)
     assert sorted(data) == sorted(["speed", "local_speeds", "arrival_times", "normalized_speed", "stiffness",
-                                   "steps", "dt"])
+                                   "steps", "dt", "simulated_particles"])
     assert len(data["arrival_times"]) == 12 and len(data["local_speeds"]) == 11
     assert 0.85 < data["normalized_speed"] < 0.97  # PHYSICS.md section 6 expects 0.86-0.96
     assert data["speed"] == pytest.approx(np.mean(data["local_speeds"][4:11]))

@@ -11,6 +11,7 @@ import pytest
 
 import gcjax
 from gcjax._rollout import _prepare
+from gcjax._symmetry import reduce_scene
 
 R = 3.175e-3
 STEEL = gcjax.material("ss440c")
@@ -18,16 +19,28 @@ FP = float(gcjax.contact_parameters(STEEL, STEEL, R, R).force_p)
 
 
 def test_the_step_chooses_slices_for_chains_only():
-    def topology(lattice, **kw):
-        scene = gcjax.make_scene(lattice, "ss440c")
-        return _prepare(scene, 10, 1e-8, gcjax.Observe(), jnp.float64, "none", **kw)[0].topology
+    def topology(scene, **kw):
+        static = _prepare(scene, 10, 1e-8, gcjax.Observe(), jnp.float64, "none", **kw)[0]
+        return static.topology, static.bonds_per_link
 
-    assert topology(gcjax.chain(7)) == "chain"
-    assert topology(gcjax.chain(7), structured=False) == "table"
-    assert topology(gcjax.hexagonal(4, 3)) == "table" and topology(gcjax.hcp(2, 3, 4)) == "table"
+    def plain(lattice):
+        return gcjax.make_scene(lattice, "ss440c")
+
+    assert topology(plain(gcjax.chain(7))) == ("chain", 1)
+    assert topology(plain(gcjax.chain(7)), structured=False) == ("table", 0)
+    assert topology(plain(gcjax.hexagonal(4, 3)))[0] == "table" and topology(plain(gcjax.hcp(2, 3, 4)))[0] == "table"
+    # the smallest periodic cell of a layer-uniform crystal is a chain with n_c bonds per link
+    assert topology(reduce_scene(plain(gcjax.hexagonal(4, 3)))[0]) == ("chain", 2)
+    assert topology(reduce_scene(plain(gcjax.hcp(3, 3, 4)))[0]) == ("chain", 3)
 
 
 def _chain_scene(case, law):
+    if case.startswith("cell"):  # the one-particle-per-layer cell of a hexagonal or HCP crystal: links of 2 or 3
+        lattice = gcjax.hexagonal(10, 3) if case == "cell2d" else gcjax.hcp(10, 3, 4)
+        flats = [gcjax.base_flat(lattice), gcjax.impactor(lattice, mass=0.05, speed=2.0)]
+        scene = gcjax.make_scene(lattice, ["ss440c", "al2017"], lattice.layer % 2, law=law, flats=flats,
+                                 loads=[gcjax.wave_drive(lattice, FP, duration=10e-6)])
+        return reduce_scene(scene)[0]
     lattice = gcjax.chain(12)
     materials, layout = ["ss440c", "al2017"], np.arange(12) % 2
     if case == "impact":  # an impactor flat on a chain that stands on a base flat
@@ -49,11 +62,14 @@ PLASTIC, HERTZ = gcjax.ContactLaw(), gcjax.ContactLaw(kind="hertz")
 SMOOTH_RATE = gcjax.ContactLaw(smoothing=0.02, rate_dependent=True)
 # every case, law and dtype appears at least once (each case costs two compiles)
 CASES = [("impact", PLASTIC, jnp.float64), ("load", HERTZ, jnp.float64), ("striker", SMOOTH_RATE, jnp.float64),
-         ("impact", HERTZ, jnp.float32), ("load", PLASTIC, jnp.float32)]
+         ("impact", HERTZ, jnp.float32), ("load", PLASTIC, jnp.float32), ("cell2d", PLASTIC, jnp.float64),
+         ("cell3d", HERTZ, jnp.float32)]
+SLOW_CASES = {("load", PLASTIC, jnp.float32)}  # ~20 s: in the slow run (float32 is also compared in impact-hertz and cell3d-hertz)
 
 
-@pytest.mark.parametrize("case,law,dtype", CASES,
-                         ids=[f"{c}-{law.kind}{law.smoothing:g}-{jnp.dtype(d).name}" for c, law, d in CASES])
+@pytest.mark.parametrize("case,law,dtype", [
+    pytest.param(c, law, d, id=f"{c}-{law.kind}{law.smoothing:g}-{jnp.dtype(d).name}",
+                 marks=[pytest.mark.slow] if (c, law, d) in SLOW_CASES else []) for c, law, d in CASES])
 def test_chain_slices_equal_the_bond_table(case, law, dtype):
     scene = _chain_scene(case, law)
     dt = gcjax.default_time_step(scene)
@@ -69,9 +85,10 @@ def test_chain_slices_equal_the_bond_table(case, law, dtype):
             np.testing.assert_allclose(x, y, rtol=0, atol=tolerance * scale, err_msg=name)
 
 
-def test_chain_slices_give_the_bond_table_gradient():
+@pytest.mark.parametrize("case", ["load", pytest.param("cell3d", marks=pytest.mark.slow)])  # cell3d: ~30 s
+def test_chain_slices_give_the_bond_table_gradient(case):
     # the transposes of slices and of gathers differ, not the law's: Hertz keeps the compile short
-    scene = _chain_scene("load", gcjax.ContactLaw(kind="hertz"))
+    scene = _chain_scene(case, gcjax.ContactLaw(kind="hertz"))
     dt = gcjax.default_time_step(scene)
     m0 = scene.particle_material()
 

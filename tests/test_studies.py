@@ -43,6 +43,7 @@ def test_real_materials_reduced():
     assert r[1]["ss440c/al2017"]["speed"] > 0
 
 
+@pytest.mark.slow  # ~30 s; the drop tower also runs in test_paper_quick (slow) and in the notebook
 def test_drop_tower_reduced():
     plastic = droptower.drop_tower("brass260", 3.0, cells=6, duration=3e-4)
     hertz = droptower.drop_tower("brass260", 3.0, cells=6, duration=3e-4, law=gcjax.ContactLaw(kind="hertz"))
@@ -77,8 +78,14 @@ def test_guide_reduced_runs_both_laws():
 def test_study_commands_json(capsys):
     assert main(["sweep", "--dim", "1", "--vary", "yield", "--layers", "10", "--json"]) == 0
     data = json.loads(capsys.readouterr().out)
-    assert sorted(data) == ["exponent", "exponent_error", "normalized_speeds", "speeds", "values"]
+    assert sorted(data) == ["exponent", "exponent_error", "normalized_speeds", "simulated_particles", "speeds",
+                            "values"]
     assert len(data["speeds"]) == 10
+    # several dimensions and quantities in one command: one program per dimension, both quantities batched
+    assert main(["sweep", "--dim", "1", "--layers", "8", "--json"]) == 0
+    both = json.loads(capsys.readouterr().out)
+    assert sorted(both) == ["1D-density", "1D-yield"]
+    assert both["1D-density"]["exponent"] < -0.4 and both["1D-yield"]["exponent"] > 0.4
 
 
 @pytest.mark.slow

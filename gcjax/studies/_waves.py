@@ -12,6 +12,7 @@ from .._contact import ContactLaw
 from .._materials import Material
 from .._rollout import default_time_step, make_rollout, run_batch
 from .._scene import make_scene, wave_drive
+from .._symmetry import reduce_scene
 from .._wavespeed import DRIVE_DURATION, WAVE_OBSERVE, analyse_wave, wave_duration, wave_lattice
 
 __all__ = ["WaveMember", "batch_wave_speeds"]
@@ -32,10 +33,12 @@ class WaveMember:
 
 def batch_wave_speeds(dim: int, members: list[WaveMember], *, layers: int = 50, width: int | None = None,
                       law: ContactLaw = ContactLaw(), drive_duration: float = DRIVE_DURATION,
-                      radius: float = 3.175e-3) -> list[dict]:
+                      radius: float = 3.175e-3, symmetry: bool = True) -> list[dict]:
     """Wave speeds of every member with one compiled program (``jax.vmap`` over the per-particle
     materials, each member with its own dt and drive, the same number of steps), the batch sharded over
-    the local devices (:func:`gcjax.run_batch`; the CLI makes one per core)."""
+    the local devices (:func:`gcjax.run_batch`; the CLI makes one per core). Where every member is
+    uniform across each layer (and ``symmetry``), the program runs on the smallest periodic cell, one
+    particle per layer (:func:`gcjax._symmetry.reduce_scene`; tested equal to the full cell)."""
     lattice = wave_lattice(dim, layers, width=width, radius=radius)
     first = members[0]
     base = make_scene(lattice, list(first.materials), first.layout, law=law,
@@ -52,9 +55,13 @@ def batch_wave_speeds(dim: int, members: list[WaveMember], *, layers: int = 50, 
         durations.append(wave_duration(lattice, probe, m.force_per_contact, drive_duration=drive_duration,
                                        stiffness=m.stiffness, radius=radius))
     steps = int(np.max(np.ceil(np.array(durations) / dts)))
-    run = make_rollout(base, steps=steps, dt=float(dts[0]), observe=WAVE_OBSERVE)
-    materials = [s.particle_material() for s in scenes]
-    batch = jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.broadcast_to(x, (lattice.n_particles,)) for x in xs]),
+    reduced = [reduce_scene(s)[0] for s in scenes] if symmetry else [None]
+    if any(r is None for r in reduced):
+        reduced = scenes
+    run = make_rollout(reduced[0], steps=steps, dt=float(dts[0]), observe=WAVE_OBSERVE)
+    particles = reduced[0].n_particles
+    materials = [s.particle_material() for s in reduced]
+    batch = jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.broadcast_to(x, (particles,)) for x in xs]),
                                    *materials)
     scales = jnp.asarray([m.force_per_contact / first.force_per_contact for m in members])
     observables = run_batch(run, batch, jnp.asarray(dts), scales)  # sharded over the host devices
@@ -64,5 +71,5 @@ def batch_wave_speeds(dim: int, members: list[WaveMember], *, layers: int = 50, 
         out = analyse_wave(series[k], float(dts[k]), lattice, stiffness=m.stiffness, density=m.density,
                            radius=radius)
         results.append(dict(out, dt=float(dts[k]), steps=run.steps, label=m.label,
-                            geometry_factor=lattice.geometry_factor))
+                            geometry_factor=lattice.geometry_factor, simulated_particles=particles))
     return results

@@ -42,11 +42,10 @@ def run_paper(out_dir="results/paper", *, layers: int = 50, progress=print, quic
         timings[name] = time.perf_counter() - start
         progress(f"[{time.perf_counter() - start:6.1f} s] {name}")
 
+    step("sweeps of density and yield stress, 1D/2D/3D")
+    table = sweep.sweeps((1, 2, 3), ("density", "yield"), layers=layers)
     for vary in ("density", "yield"):
-        rows = []
-        for dim in (1, 2, 3):
-            step(f"sweep {vary} {dim}D")
-            rows.append(sweep.sweep(dim, vary, layers=layers))
+        rows = [table[(dim, vary)] for dim in (1, 2, 3)]
         ratios = {f"{d}D/1D": float(np.mean(rows[d - 1]["speeds"] / rows[0]["speeds"])) for d in (2, 3)}
         spread = float(np.std([r["normalized_speeds"] for r in rows]) / np.mean([r["normalized_speeds"] for r in rows]))
         summary[f"sweep_{vary}"] = dict(rows={f"{r['dim']}D": {k: r[k] for k in ("values", "stiffness", "speeds",

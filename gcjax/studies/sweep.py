@@ -11,7 +11,7 @@ from .._contact import contact_parameters
 from .._materials import custom_material
 from ._waves import WaveMember, batch_wave_speeds
 
-__all__ = ["sweep", "sweep_values", "YOUNGS_MODULUS"]
+__all__ = ["sweep", "sweeps", "sweep_values", "YOUNGS_MODULUS"]
 
 YOUNGS_MODULUS = 100e9
 RADIUS = 3.175e-3
@@ -25,10 +25,7 @@ def sweep_values(vary: str) -> np.ndarray:
     raise ValueError(f"vary: got {vary!r}; use 'density' or 'yield'")
 
 
-def sweep(dim: int, vary: str, *, layers: int = 50, values=None) -> dict:
-    """One vmapped program over the ten model materials; fits V = c x^a (x = rho or K) with the standard
-    error of a, and the seed Eq. (5) normalised speeds (the collapse)."""
-    values = sweep_values(vary) if values is None else np.asarray(values, float)
+def _members(vary: str, values) -> list[WaveMember]:
     members = []
     for value in values:
         density, yield_stress = (value, 500e6) if vary == "density" else (5000.0, value)
@@ -36,7 +33,10 @@ def sweep(dim: int, vary: str, *, layers: int = 50, values=None) -> dict:
                               name=f"model-{vary}-{value:.4g}")
         p = contact_parameters(mat, mat, RADIUS, RADIUS)
         members.append(WaveMember((mat,), None, 2.0 * float(p.force_p), float(p.stiffness), density))
-    results = batch_wave_speeds(dim, members, layers=layers)
+    return members
+
+
+def _fit(dim, vary, values, members, results) -> dict:
     speeds = np.array([r["speed"] for r in results])
     stiffness = np.array([m.stiffness for m in members])
     x = values if vary == "density" else stiffness
@@ -45,4 +45,31 @@ def sweep(dim: int, vary: str, *, layers: int = 50, values=None) -> dict:
                 normalized_speeds=np.array([r["normalized_speed"] for r in results]),
                 exponent=exponent, exponent_error=error, prefactor=prefactor,
                 local_speeds=np.array([r["local_speeds"] for r in results]), steps=results[0]["steps"],
-                dt=np.array([r["dt"] for r in results]), geometry_factor=results[0]["geometry_factor"])
+                dt=np.array([r["dt"] for r in results]), geometry_factor=results[0]["geometry_factor"],
+                simulated_particles=results[0]["simulated_particles"])
+
+
+def sweeps(dims=(1, 2, 3), varies=("density", "yield"), *, layers: int = 50, values=None,
+           symmetry: bool = True) -> dict:
+    """The parametric study: for each dimension one vmapped program over every model material of every
+    varied quantity (ten densities and ten yield stresses: 20 crystals, one compilation per dimension).
+    Fits V = c x^a (x = rho or K) with the standard error of a, and gives the seed Eq. (5) normalised
+    speeds (the collapse). Returns {(dim, vary): result}. ``values`` replaces the default values of every
+    varied quantity; ``symmetry=False`` simulates the whole periodic cell instead of one particle per layer."""
+    grids = {vary: sweep_values(vary) if values is None else np.asarray(values, float) for vary in varies}
+    plans = {vary: _members(vary, grid) for vary, grid in grids.items()}
+    out = {}
+    for dim in dims:
+        members = [m for vary in varies for m in plans[vary]]
+        results = batch_wave_speeds(dim, members, layers=layers, symmetry=symmetry)
+        offset = 0
+        for vary in varies:
+            count = len(plans[vary])
+            out[(dim, vary)] = _fit(dim, vary, grids[vary], plans[vary], results[offset:offset + count])
+            offset += count
+    return out
+
+
+def sweep(dim: int, vary: str, *, layers: int = 50, values=None, symmetry: bool = True) -> dict:
+    """One dimension and one varied quantity of :func:`sweeps` (one vmapped program over its ten materials)."""
+    return sweeps((dim,), (vary,), layers=layers, values=values, symmetry=symmetry)[(dim, vary)]
