@@ -244,10 +244,10 @@ def _step_passes(compiled) -> int:
     return max((sum(" fusion(" in line for line in bodies.get(b, [])) for b in inner), default=0)
 
 
-def _timed_rollout(scene, steps, observe, **options):
-    """(seconds per step, fusions per step, compile seconds) of a jitted rollout."""
-    run = jax.jit(make_rollout(scene, steps=steps, dt=stability_limit(scene) / DEFAULT_SAFETY, observe=observe,
-                               **options))
+def _timed_rollout(scene, steps, observe, *, dt=None, **options):
+    """(seconds per step, fusions per step, compile seconds) of a jitted rollout (default dt: limit / 20)."""
+    dt = stability_limit(scene) / DEFAULT_SAFETY if dt is None else dt
+    run = jax.jit(make_rollout(scene, steps=steps, dt=dt, observe=observe, **options))
     material_ = scene.particle_material()
     start = time.perf_counter()
     compiled = run.lower(material_).compile()
@@ -322,6 +322,32 @@ def specialisation(quick: bool) -> dict:
 
 
 # -------------------------------------------------------------------------------------- wave-front window
+
+def symmetry(quick: bool) -> list[dict]:
+    """The seed's wave-speed scene (SS302, plastic, 2 F_p drive) on its whole periodic cell and on its
+    smallest one (one sphere per layer, what ``simulate`` and the sweeps run): seconds and fusions per step,
+    compile seconds, and the largest difference of the layer speeds over the first steps."""
+    from ._symmetry import reduce_scene
+    from ._wavespeed import WAVE_OBSERVE, wave_scene
+
+    rows = []
+    steps = 300 if quick else 2000
+    for dim in (2, 3):
+        scene, _ = wave_scene(dim, "ss302", layers=20 if quick else 50)
+        reduced, _ = reduce_scene(scene)
+        dt = stability_limit(scene) / DEFAULT_SAFETY
+        speeds, row = [], dict(dim=dim, particles=scene.n_particles, reduced_particles=reduced.n_particles)
+        for name, target in (("full", scene), ("reduced", reduced)):
+            run = make_rollout(target, steps=steps, dt=dt, observe=WAVE_OBSERVE)
+            per_step, passes, compile_seconds = _timed_rollout(target, steps, WAVE_OBSERVE, dt=dt)
+            speeds.append(np.asarray(jax.jit(run)(target.particle_material()).layer_speed))
+            row.update({f"{name}_seconds_per_step": per_step, f"{name}_fusions_per_step": passes,
+                        f"{name}_compile_seconds": compile_seconds})
+        row["speedup"] = row["full_seconds_per_step"] / row["reduced_seconds_per_step"]
+        row["max_layer_speed_difference"] = float(np.max(np.abs(speeds[0] - speeds[1])) / np.max(np.abs(speeds[0])))
+        rows.append(row)
+    return rows
+
 
 def wave_front_window(quick: bool) -> dict:
     """Skip the particles the wave has not reached: a Hertz chain struck on bead 0, run until the wave
@@ -617,7 +643,7 @@ def peers(quick: bool) -> dict:
 # ------------------------------------------------------------------------------------------- driver
 
 SECTIONS = {"work_precision": work_precision, "throughput": throughput, "gradients": gradients,
-            "batching": batching, "step_cost": step_cost, "specialisation": specialisation,
+            "batching": batching, "step_cost": step_cost, "specialisation": specialisation, "symmetry": symmetry,
             "wave_front_window": wave_front_window, "stability": stability, "peers": peers}
 
 

@@ -389,6 +389,29 @@ def plot_bench(report, out):
         _save(fig, out / "window.png")
     if "step_cost" in report:
         _plot_step_cost(report["step_cost"], out / "step_cost.png")
+    if "symmetry" in report:
+        _plot_symmetry(report["symmetry"], out / "symmetry.png")
+
+
+def _plot_symmetry(rows, path):
+    """Per-step time of the wave-speed scene on its whole periodic cell and on one sphere per layer."""
+    fig, ax = plt.subplots(figsize=(7.5, 2.6))
+    labels, times = [], []
+    for r in rows:
+        for name in ("full", "reduced"):
+            count = r["particles"] if name == "full" else r["reduced_particles"]
+            labels.append(f"{r['dim']}D {name} cell ({count} spheres)")
+            times.append(r[f"{name}_seconds_per_step"] * 1e6)
+    ax.barh(range(len(times)), times, color=["tab:blue", "tab:green"] * len(rows))
+    for k, r in enumerate(rows):
+        ax.text(times[2 * k + 1], 2 * k + 1, f"  {r['speedup']:.1f}x faster, layer speeds equal to "
+                f"{r['max_layer_speed_difference']:.0e}", va="center", fontsize=7)
+    ax.set_yticks(range(len(times)), labels, fontsize=7)
+    ax.invert_yaxis()
+    ax.set_xscale("log")
+    ax.set_xlim(right=max(times) * 30)
+    ax.set_xlabel("time per RK4 step (us, median), wave-speed scene, SS302, plastic law")
+    _save(fig, path)
 
 
 def _plot_step_cost(rows, path):

@@ -426,113 +426,140 @@ def _energies(static, arrays, params, state, history, kin, work):
     return jnp.stack([kinetic, elastic, dissipated, work])
 
 
-def _pass(static: _Static, arrays, mat: Material, thresholds):
-    """One rollout over ``static.steps`` steps of ``arrays["dt"]``; ``thresholds`` (N,) for arrival
-    crossings or None."""
-    params = _parameters(static, arrays, mat)
-    bond_params, wall_params, mass = params
-    law, obs = static.law, static.observe
-    dtype = arrays["d0"].dtype
-    dt = arrays["dt"]
-    n_part = static.n_particles
-    zeros_b, zeros_w = jnp.zeros(static.n_bonds, dtype), jnp.zeros(static.n_walls, dtype)
-    history0 = (zeros_b, zeros_b, zeros_w, zeros_w)
-    limit_b = MAX_OVERLAP_RATIO * bond_params.effective_radius
-    limit_w = MAX_OVERLAP_RATIO * wall_params.effective_radius
-    state0 = _State(arrays["displacement"], arrays["velocity"], jnp.zeros(static.n_flats, dtype),
-                    arrays["flat_velocity"])
-    recorders0 = dict(
-        peak_speed=jnp.full(n_part, -jnp.inf, dtype) if (obs.peak_speed or thresholds is not None) else None,
-        peak_force=jnp.zeros(n_part, dtype) if obs.peak_force else None,
-        arrival=jnp.full(n_part, jnp.nan, dtype) if thresholds is not None else None,
-        previous_speed=jnp.zeros(n_part, dtype) if thresholds is not None else None,
-        work=jnp.zeros((), dtype),
-        overlap=jnp.zeros((), dtype),
-    )
-    error0 = jnp.array([-1, 0, -1], dtype=jnp.int32)
-    # energy given at the start (kinetic, and the loading work of initial overlaps): with the work of the
-    # loads, a bound on the kinetic energy that only an unstable integration breaks
+class _StepView(NamedTuple):
+    """What the observers and guards see of step n (all at the start of the step, t_n = n dt)."""
+
+    n: jnp.ndarray
+    state: _State
+    history: tuple
+    kin: tuple  # _kinematics: bond and sphere-flat overlaps, normals, rates
+    peaks: tuple | None  # _step_peaks: in-step peak overlaps of bonds and sphere-flat contacts, their rates
+    curves: tuple  # unloading curves of the history
+    forces: tuple  # (bond_force, wall_force, flat_force, particle force)
+    speed: jnp.ndarray  # (N,) speed along the drive axis
+    work: jnp.ndarray  # work done by the loads up to t_n, J
+
+
+class _Observer(NamedTuple):
+    """An on-the-fly record, optax-style: ``init() -> carry``; ``update(carry, view) -> (carry, output)``
+    with ``output`` a per-step record (stacked over the steps) or None; ``result(carry)`` the final value."""
+
+    init: object
+    update: object
+    result: object = lambda carry: carry
+
+
+def _peak_speed_observer():
+    return _Observer(lambda n, dtype: jnp.full(n, -jnp.inf, dtype),
+                     lambda peak, view: (jnp.maximum(peak, view.speed), None))
+
+
+def _arrival_observer(thresholds, dt):
+    """First time the drive-axis speed reaches ``thresholds`` (N,), linearly interpolated in the step."""
+
+    def update(carry, view):
+        arrival, previous_speed = carry
+        speed, n = view.speed, view.n
+        crossed = jnp.isnan(arrival) & (speed >= thresholds)
+        rise = speed - previous_speed
+        # a rise below sqrt(tiny) (a precursor of ~1e-200 m/s) crosses at the step itself: dividing
+        # by it would overflow the derivative
+        resolved = crossed & (rise > jnp.sqrt(jnp.finfo(speed.dtype).tiny))
+        fraction = jnp.where(resolved, (speed - thresholds) / jnp.where(resolved, rise, 1.0), 0.0)
+        t_cross = jnp.maximum((n - jnp.clip(fraction, 0.0, 1.0)) * dt, 0.0)
+        return (jnp.where(crossed, t_cross, arrival), speed), None
+
+    return _Observer(lambda n, dtype: (jnp.full(n, jnp.nan, dtype), jnp.zeros(n, dtype)), update,
+                     lambda carry: carry[0])
+
+
+def _peak_force_observer(static, arrays, params):
+    """Largest contact force on each particle, at the in-step peak overlaps (the force is monotone in
+    delta for a fixed history)."""
+    bond, wall, _ = params
+    law = static.law
+
+    def update(peak, view):
+        peaks, history, curves = view.peaks, view.history, view.curves
+        rate, wall_rate = (peaks[1], peaks[3]) if static.rate_dependent else (None, None)
+        bond_peak = contact_force(peaks[0], history[0], history[1], bond, law, approach_speed=rate, curve=curves[0])
+        per_particle = _bond_max(static, arrays, bond_peak)
+        if static.n_walls:
+            wall_peak = contact_force(peaks[2], history[2], history[3], wall, law, approach_speed=wall_rate,
+                                      curve=curves[1])
+            per_particle = per_particle.at[arrays["wall_particle"]].max(wall_peak)
+        return jnp.maximum(peak, per_particle), None
+
+    return _Observer(lambda n, dtype: jnp.zeros(n, dtype), update)
+
+
+def _series_observer(record):
+    """A per-step record ``record(view)`` and no carry."""
+    return _Observer(lambda n, dtype: (), lambda carry, view: (carry, record(view)), lambda carry: None)
+
+
+def _observers(static, arrays, params, thresholds) -> dict:
+    """The observers a rollout compiles: only those :class:`Observe` asks for (and the peak speeds the
+    arrival pass needs)."""
+    obs = static.observe
+    observers = {}
+    if obs.peak_speed or thresholds is not None:
+        observers["peak_speed"] = _peak_speed_observer()
+    if thresholds is not None:
+        observers["arrival_time"] = _arrival_observer(thresholds, arrays["dt"])
+    if obs.peak_force:
+        observers["peak_force"] = _peak_force_observer(static, arrays, params)
+    if obs.flat_force and static.n_flats:
+        observers["flat_force"] = _series_observer(lambda view: view.forces[2])
+    if obs.layer_speed:
+        observers["layer_speed"] = _series_observer(
+            lambda view: jax.ops.segment_sum(view.speed, arrays["layer"], num_segments=static.n_layers)
+            / arrays["layer_count"])
+    if obs.energy:
+        observers["energy"] = _series_observer(
+            lambda view: _energies(static, arrays, params, view.state, view.history, view.kin, view.work))
+    return observers
+
+
+class _Guard(NamedTuple):
+    error: jnp.ndarray  # (3,) int: step (-1 if none), code, index
+    overlap: jnp.ndarray  # max over time and contacts of delta / (0.5 r*)
+    work: jnp.ndarray  # work done by the loads, J
+
+
+def _energy_given(static, arrays, params, state0):
+    """Energy the scene is given at the start: kinetic and the loading work of initial overlaps, J."""
+    history0 = _empty_history(static, state0.displacement.dtype)
     kin0 = _kinematics(static, arrays, state0)
-    history_at0 = history0
-    if law.has_history:
-        history_at0 = _grown_history(static, params, history0, (kin0[0], 2.0 * kin0[3]),
-                                     (kin0[2], None if kin0[4] is None else 2.0 * kin0[4]))
-    energy0 = jnp.sum(_energies(static, arrays, params, state0, history_at0, kin0, jnp.zeros((), dtype))[:3])
-    tracked = law.has_history or obs.peak_force  # in-step peaks of the overlaps are needed
-    previous0 = (zeros_b, zeros_b, zeros_w, zeros_w) if tracked else None
+    if static.law.has_history:
+        history0 = _grown_history(static, params, history0, (kin0[0], 2.0 * kin0[3]),
+                                  (kin0[2], None if kin0[4] is None else 2.0 * kin0[4]))
+    return jnp.sum(_energies(static, arrays, params, state0, history0, kin0, jnp.zeros((), kin0[0].dtype))[:3])
 
-    def step(carry, n):
-        state, history, previous, rec, error = carry
-        kin = _kinematics(static, arrays, state)
-        if tracked:
-            rates = (kin[2], kin[4]) if static.rate_dependent else _overlap_rates(static, arrays, state, kin[1])
-            peaks, previous = _step_peaks(kin, rates, previous, n, dt)
-            peak_rate, wall_peak_rate = (peaks[1], peaks[3]) if static.rate_dependent else (None, None)
-        if law.has_history:
-            history = _grown_history(static, params, history, (peaks[0], peaks[2]), (peak_rate, wall_peak_rate))
-        curves = _curves(static, params, history)
-        external = _external_force(static, arrays, n, dtype)
-        k1, (bond_force, wall_force, flat_force, _) = _forces(static, arrays, params, state, history, external, kin,
-                                                              curves)
 
-        outputs = {}
-        rec = dict(rec)
-        speed = jnp.sum(state.velocity * arrays["axis"], axis=-1)
-        if rec["peak_speed"] is not None:
-            rec["peak_speed"] = jnp.maximum(rec["peak_speed"], speed)
-        if thresholds is not None:
-            crossed = jnp.isnan(rec["arrival"]) & (speed >= thresholds)
-            rise = speed - rec["previous_speed"]
-            # a rise below sqrt(tiny) (a precursor of ~1e-200 m/s) crosses at the step itself: dividing
-            # by it would overflow the derivative
-            resolved = crossed & (rise > jnp.sqrt(jnp.finfo(dtype).tiny))
-            fraction = jnp.where(resolved, (speed - thresholds) / jnp.where(resolved, rise, 1.0), 0.0)
-            t_cross = jnp.maximum((n - jnp.clip(fraction, 0.0, 1.0)) * dt, 0.0)
-            rec["arrival"] = jnp.where(crossed, t_cross, rec["arrival"])
-            rec["previous_speed"] = speed
-        if rec["peak_force"] is not None:  # the force is monotone in delta for a fixed history
-            bond_peak = contact_force(peaks[0], history[0], history[1], bond_params, law, approach_speed=peak_rate,
-                                      curve=None if curves is None else curves[0])
-            per_particle = _bond_max(static, arrays, bond_peak)
-            if static.n_walls:
-                wall_peak = contact_force(peaks[2], history[2], history[3], wall_params, law,
-                                          approach_speed=wall_peak_rate, curve=None if curves is None else curves[1])
-                per_particle = per_particle.at[arrays["wall_particle"]].max(wall_peak)
-            rec["peak_force"] = jnp.maximum(rec["peak_force"], per_particle)
-        if obs.flat_force and static.n_flats:
-            outputs["flat_force"] = flat_force
-        if obs.layer_speed:
-            total = jax.ops.segment_sum(speed, arrays["layer"], num_segments=static.n_layers)
-            outputs["layer_speed"] = total / arrays["layer_count"]
-        if obs.energy:
-            outputs["energy"] = _energies(static, arrays, params, state, history, kin, rec["work"])
+def _guard_update(static, arrays, params, energy0):
+    """The run's guards: the first non-finite state, overlap beyond the law's range or kinetic energy
+    above 1.1 x (energy given + work of the loads) sets (step, code, index) and freezes the state."""
+    bond, wall, mass = params
+    limit_b = MAX_OVERLAP_RATIO * bond.effective_radius
+    limit_w = MAX_OVERLAP_RATIO * wall.effective_radius
 
-        def derivative(s):
-            return _forces(static, arrays, params, s, history, external, _kinematics(static, arrays, s), curves)[0]
-
-        if static.integrator == "rk4":
-            new_state, _ = rk4_step(derivative, state, dt, k1=k1)
-        else:  # velocity Verlet (kick-drift-kick): the start-of-step forces are k1, one more evaluation
-            half = state.velocity + 0.5 * dt * k1.velocity
-            flat_half = state.flat_velocity + 0.5 * dt * k1.flat_velocity
-            drifted = _State(state.displacement + dt * half, half, state.flat_displacement + dt * flat_half,
-                             flat_half)
-            end = derivative(drifted)
-            new_state = drifted._replace(velocity=half + 0.5 * dt * end.velocity,
-                                         flat_velocity=flat_half + 0.5 * dt * end.flat_velocity)
+    def update(guard: _Guard, view: _StepView, external, new_state: _State):
+        state, kin, n = view.state, view.kin, view.n
+        work = guard.work
         if external is not None:
-            rec["work"] = rec["work"] + jnp.sum(external * (new_state.displacement - state.displacement))
-
+            work = work + jnp.sum(external * (new_state.displacement - state.displacement))
+        error = guard.error
         finite = jnp.all(jnp.isfinite(new_state.displacement) & jnp.isfinite(new_state.velocity), axis=-1)
         flats_finite = jnp.all(jnp.isfinite(new_state.flat_displacement) & jnp.isfinite(new_state.flat_velocity))
         over_b = kin[0] > limit_b
         over_w = 2.0 * kin[3] > limit_w
-        ratios = jnp.concatenate([kin[0] / limit_b, 2.0 * kin[3] / limit_w, jnp.zeros(1, dtype)])
-        rec["overlap"] = jnp.where(error[1] == 0, jnp.maximum(rec["overlap"], jnp.max(ratios)), rec["overlap"])
+        ratios = jnp.concatenate([kin[0] / limit_b, 2.0 * kin[3] / limit_w, jnp.zeros(1, kin[0].dtype)])
+        overlap = jnp.where(error[1] == 0, jnp.maximum(guard.overlap, jnp.max(ratios)), guard.overlap)
         bad_state = ~jnp.all(finite) | ~flats_finite
         bad_overlap = jnp.any(over_b) | jnp.any(over_w)
         particle_kinetic, kinetic = _kinetic_energy(arrays, mass, new_state)
-        bad_energy = kinetic > KINETIC_BOUND * (energy0 + rec["work"])
+        bad_energy = kinetic > KINETIC_BOUND * (energy0 + work)
         wall_index = arrays["wall_particle"][jnp.argmax(over_w)] if static.n_walls else 0
         bond_index = jnp.argmax(over_b) if static.n_bonds else 0
         index = jnp.where(bad_state, jnp.argmax(~finite), jnp.where(
@@ -542,7 +569,78 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
         error = jnp.where(fresh, jnp.stack([n + 1, code, index]).astype(jnp.int32), error)
         stopped = error[1] != 0
         new_state = jax.tree_util.tree_map(lambda a, b: jnp.where(stopped, a, b), state, new_state)
-        return (new_state, history, previous, rec, error), outputs
+        return _Guard(error, overlap, work), new_state
+
+    return update
+
+
+def _integrate(static, derivative, state: _State, k1: _State, dt) -> _State:
+    """One step of classic RK4 (the seed's), or of velocity Verlet (kick-drift-kick: the start-of-step
+    forces are k1, one more evaluation)."""
+    if static.integrator == "rk4":
+        return rk4_step(derivative, state, dt, k1=k1)[0]
+    half = state.velocity + 0.5 * dt * k1.velocity
+    flat_half = state.flat_velocity + 0.5 * dt * k1.flat_velocity
+    drifted = _State(state.displacement + dt * half, half, state.flat_displacement + dt * flat_half, flat_half)
+    end = derivative(drifted)
+    return drifted._replace(velocity=half + 0.5 * dt * end.velocity,
+                            flat_velocity=flat_half + 0.5 * dt * end.flat_velocity)
+
+
+def _empty_history(static, dtype):
+    zeros_b, zeros_w = jnp.zeros(static.n_bonds, dtype), jnp.zeros(static.n_walls, dtype)
+    return (zeros_b, zeros_b, zeros_w, zeros_w)
+
+
+def _contact_history(static, arrays, params, state, history, previous, n):
+    """Kinematics at t_n, the in-step peaks of the step just taken, the history grown to them and its
+    unloading curves: (kin, peaks, history, previous, curves)."""
+    kin = _kinematics(static, arrays, state)
+    peaks = None
+    if previous is not None:  # in-step peaks are tracked (history or peak-force observer)
+        rates = (kin[2], kin[4]) if static.rate_dependent else _overlap_rates(static, arrays, state, kin[1])
+        peaks, previous = _step_peaks(kin, rates, previous, n, arrays["dt"])
+    if static.law.has_history:
+        peak_rates = (peaks[1], peaks[3]) if static.rate_dependent else (None, None)
+        history = _grown_history(static, params, history, (peaks[0], peaks[2]), peak_rates)
+    return kin, peaks, history, previous, _curves(static, params, history)
+
+
+def _pass(static: _Static, arrays, mat: Material, thresholds):
+    """One rollout over ``static.steps`` steps of ``arrays["dt"]``; ``thresholds`` (N,) for arrival
+    crossings or None. Each step reads as: contacts (kinematics, peaks, history), forces, observers,
+    integrator, guards."""
+    params = _parameters(static, arrays, mat)
+    obs = static.observe
+    dtype = arrays["d0"].dtype
+    dt = arrays["dt"]
+    history0 = _empty_history(static, dtype)
+    state0 = _State(arrays["displacement"], arrays["velocity"], jnp.zeros(static.n_flats, dtype),
+                    arrays["flat_velocity"])
+    observers = _observers(static, arrays, params, thresholds)
+    records0 = {name: o.init(static.n_particles, dtype) for name, o in observers.items()}
+    guard = _guard_update(static, arrays, params, _energy_given(static, arrays, params, state0))
+    guard0 = _Guard(jnp.array([-1, 0, -1], dtype=jnp.int32), jnp.zeros((), dtype), jnp.zeros((), dtype))
+    tracked = static.law.has_history or obs.peak_force  # in-step peaks of the overlaps are needed
+    previous0 = history0 if tracked else None
+
+    def step(carry, n):
+        state, history, previous, records, checks = carry
+        kin, peaks, history, previous, curves = _contact_history(static, arrays, params, state, history, previous,
+                                                                 n)
+        external = _external_force(static, arrays, n, dtype)
+        k1, forces = _forces(static, arrays, params, state, history, external, kin, curves)
+        view = _StepView(n, state, history, kin, peaks, curves, forces,
+                         jnp.sum(state.velocity * arrays["axis"], axis=-1), checks.work)
+        updates = {name: observers[name].update(records[name], view) for name in observers}
+        records = {name: carry_ for name, (carry_, _) in updates.items()}
+        outputs = {name: out for name, (_, out) in updates.items() if out is not None}
+
+        def derivative(s):
+            return _forces(static, arrays, params, s, history, external, _kinematics(static, arrays, s), curves)[0]
+
+        checks, new_state = guard(checks, view, external, _integrate(static, derivative, state, k1, dt))
+        return (new_state, history, previous, records, checks), outputs
 
     def block(carry, first):
         body = jax.checkpoint(step, policy=jax.checkpoint_policies.nothing_saveable) \
@@ -550,33 +648,33 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
         carry, outputs = jax.lax.scan(body, carry, first + jnp.arange(static.block, dtype=jnp.int32))
         frame = None
         if obs.frames_every:
-            state, history = carry[0], carry[1]
-            kin = _kinematics(static, arrays, state)
-            external = _external_force(static, arrays, first + static.block, dtype)
-            _, (bond_force, *_rest) = _forces(static, arrays, params, state, history, external, kin,
-                                              _curves(static, params, history))
-            summed = _bond_sum(static, arrays, bond_force, signed=False)
-            frame = Frames(first + static.block, state.displacement, state.velocity, summed)
+            frame = _frame(static, arrays, params, carry[0], carry[1], first + static.block)
         return carry, (outputs, frame)
 
     if static.checkpoint == "sqrt":
         block = jax.checkpoint(block)
     n_blocks = static.steps // static.block
     starts = jnp.arange(n_blocks, dtype=jnp.int32) * static.block
-    carry, (outputs, frames) = jax.lax.scan(block, (state0, history0, previous0, recorders0, error0), starts)
-    state, history, _, rec, error = carry
+    carry, (outputs, frames) = jax.lax.scan(block, (state0, history0, previous0, records0, guard0), starts)
+    state, history, _, records, checks = carry
     series = {k: v.reshape((static.steps,) + v.shape[2:]) for k, v in outputs.items()}
+    final = {name: observers[name].result(records[name]) for name in observers}
     return Observables(
-        peak_speed=rec["peak_speed"] if obs.peak_speed or thresholds is not None else None,
-        arrival_time=rec["arrival"],
-        peak_force=rec["peak_force"],
-        flat_force=series.get("flat_force"),
-        energy=series.get("energy"),
-        layer_speed=series.get("layer_speed"),
-        frames=frames,
+        peak_speed=final.get("peak_speed"), arrival_time=final.get("arrival_time"),
+        peak_force=final.get("peak_force"), flat_force=series.get("flat_force"), energy=series.get("energy"),
+        layer_speed=series.get("layer_speed"), frames=frames,
         displacement=state.displacement, velocity=state.velocity,
         flat_displacement=state.flat_displacement, flat_velocity=state.flat_velocity,
-        history=history, peak_overlap_ratio=rec["overlap"], error=error)
+        history=history, peak_overlap_ratio=checks.overlap, error=checks.error)
+
+
+def _frame(static, arrays, params, state, history, n) -> Frames:
+    """A stored frame at step n: displacement, velocity and the summed contact-force magnitude per particle."""
+    kin = _kinematics(static, arrays, state)
+    external = _external_force(static, arrays, n, state.displacement.dtype)
+    _, (bond_force, *_rest) = _forces(static, arrays, params, state, history, external, kin,
+                                      _curves(static, params, history))
+    return Frames(n, state.displacement, state.velocity, _bond_sum(static, arrays, bond_force, signed=False))
 
 
 def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Observe(), dtype=jnp.float64,

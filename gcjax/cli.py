@@ -342,7 +342,8 @@ def _parser():
     p.add_argument("--out", default="results/bench")
     p.add_argument("--only", default=None, metavar="SECTION[,SECTION]",
                    help="run only these sections (work_precision, throughput, gradients, batching, step_cost, "
-                        "specialisation, wave_front_window, stability, peers), merged into an existing bench.json")
+                        "specialisation, symmetry, wave_front_window, stability, peers), merged into an existing "
+                        "bench.json")
     p.add_argument("--json", action="store_true")
     p.set_defaults(run=_cmd_bench)
 

@@ -177,7 +177,9 @@ ROLLOUTS = [
 
 # the free-sided impacts (smoothed 2D, rate-dependent 3D) compile for ~40 s each: in the slow run (CI runs both;
 # the smoothed law's gradient is also compared with central differences in test_design.py's default run)
-ROLLOUTS = [pytest.param(*r, marks=pytest.mark.slow) if not r[1] else r for r in ROLLOUTS]
+# so do the periodic 3D crystal and the Hertz case (~30-40 s each; the default run keeps the 1D and 2D repro)
+ROLLOUTS = [pytest.param(*r, marks=pytest.mark.slow) if not r[1] or r[0] == "hcp" or r[4].kind == "hertz" else r
+            for r in ROLLOUTS]
 
 
 @pytest.mark.parametrize("kind,periodic,flats,loads,law,size,steps", ROLLOUTS,

@@ -64,7 +64,9 @@ SMOOTH_RATE = gcjax.ContactLaw(smoothing=0.02, rate_dependent=True)
 CASES = [("impact", PLASTIC, jnp.float64), ("load", HERTZ, jnp.float64), ("striker", SMOOTH_RATE, jnp.float64),
          ("impact", HERTZ, jnp.float32), ("load", PLASTIC, jnp.float32), ("cell2d", PLASTIC, jnp.float64),
          ("cell3d", HERTZ, jnp.float32)]
-SLOW_CASES = {("load", PLASTIC, jnp.float32)}  # ~20 s: in the slow run (float32 is also compared in impact-hertz and cell3d-hertz)
+# ~20-30 s each: in the slow run (float32 is also compared in impact-hertz and cell3d-hertz, n_c-link chains in
+# cell3d-hertz)
+SLOW_CASES = {("load", PLASTIC, jnp.float32), ("cell2d", PLASTIC, jnp.float64)}
 
 
 @pytest.mark.parametrize("case,law,dtype", [
