@@ -402,16 +402,24 @@ def _plot_symmetry(rows, path):
             count = r["particles"] if name == "full" else r["reduced_particles"]
             labels.append(f"{r['dim']}D {name} cell ({count} spheres)")
             times.append(r[f"{name}_seconds_per_step"] * 1e6)
-    ax.barh(range(len(times)), times, color=["tab:blue", "tab:green"] * len(rows))
-    for k, r in enumerate(rows):
-        ax.text(times[2 * k + 1], 2 * k + 1, f"  {r['speedup']:.1f}x faster, layer speeds equal to "
-                f"{r['max_layer_speed_difference']:.0e}", va="center", fontsize=7)
+    notes = []
+    for r in rows:
+        notes += ["", f"  {r['speedup']:.1f}x faster, layer speeds equal to {r['max_layer_speed_difference']:.0e}"]
+    _step_bars(ax, labels, times, ["tab:blue", "tab:green"] * len(rows), notes,
+               "time per RK4 step (us, median), wave-speed scene, SS302, plastic law")
+    _save(fig, path)
+
+
+def _step_bars(ax, labels, times, colours, notes, xlabel):
+    """Horizontal log-scale bars of per-step times (us) with a note at the end of each bar."""
+    ax.barh(range(len(times)), times, color=colours)
+    for k, note in enumerate(notes):
+        ax.text(times[k], k, note, va="center", fontsize=7)
     ax.set_yticks(range(len(times)), labels, fontsize=7)
     ax.invert_yaxis()
     ax.set_xscale("log")
     ax.set_xlim(right=max(times) * 30)
-    ax.set_xlabel("time per RK4 step (us, median), wave-speed scene, SS302, plastic law")
-    _save(fig, path)
+    ax.set_xlabel(xlabel)
 
 
 def _plot_step_cost(rows, path):
@@ -421,13 +429,8 @@ def _plot_step_cost(rows, path):
     times = [r["seconds_per_step"] * 1e6 for r in rows]
     colours = ["tab:gray" if "peer" in r["case"] else "tab:green" if "slices" in r["case"] else "tab:blue"
                for r in rows]
-    ax.barh(range(len(rows)), times, color=colours)
-    for k, r in enumerate(rows):
-        ax.text(times[k], k, f"  {times[k]:.0f} us, {r['ratio_to_stencil']:.1f}x, {r['fusions_per_step']} fusions,"
-                f" compile {r['compile_s']:.1f} s", va="center", fontsize=7)
-    ax.set_yticks(range(len(rows)), labels, fontsize=7)
-    ax.invert_yaxis()
-    ax.set_xscale("log")
-    ax.set_xlim(right=max(times) * 30)
-    ax.set_xlabel("time per RK4 step (us, median; ratio to the bare stencil of the same run)")
+    notes = [f"  {t:.0f} us, {r['ratio_to_stencil']:.1f}x, {r['fusions_per_step']} fusions, "
+             f"compile {r['compile_s']:.1f} s" for t, r in zip(times, rows)]
+    _step_bars(ax, labels, times, colours, notes,
+               "time per RK4 step (us, median; ratio to the bare stencil of the same run)")
     _save(fig, path)

@@ -177,7 +177,8 @@ def run_scene_file(path, out_dir) -> dict:
     summary = dict(scene=dict(file=str(path), lattice=lat.kind, particles=lat.n_particles, layers=lat.n_layers,
                               bonds=len(scene.bonds[0]), materials=[m.name for m in scene.materials],
                               law=scene.law.kind, flats=[f.name for f in scene.flats], loads=len(scene.loads)),
-                   steps=result.steps, dt=result.dt, duration=result.steps * result.dt, wall_time=wall)
+                   steps=result.steps, dt=result.dt, duration=result.steps * result.dt, wall_time=wall,
+                   simulated_particles=result.simulated_particles)
     arrays = dict(time=result.times, displacement=np.asarray(obs.displacement), velocity=np.asarray(obs.velocity),
                   positions=lat.positions, layer=lat.layer)
     if obs.peak_force is not None:

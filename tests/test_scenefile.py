@@ -66,6 +66,7 @@ def test_run_command_writes_outputs(tmp_path, capsys):
     assert main(["run", str(write(tmp_path, SMALL)), "--out", str(out)]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["scene"]["particles"] == 72
+    assert summary["simulated_particles"] == 72  # free sides and a footprint: the whole crystal runs
     assert summary["flats"]["impactor"]["peak_force"] > 0
     assert summary["energy"]["balance_error"] < 1e-6
     data = np.load(out / "observables.npz")
