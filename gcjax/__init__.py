@@ -62,6 +62,7 @@ from ._scene import Flat as Flat
 from ._scene import Load as Load
 from ._scene import Scene as Scene
 from ._scene import base_flat as base_flat
+from ._scene import flat_contacts as flat_contacts
 from ._scene import hexagon as hexagon
 from ._scene import impactor as impactor
 from ._scene import make_scene as make_scene

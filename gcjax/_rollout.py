@@ -67,6 +67,10 @@ class Observe:
       frames_every: store displacement, velocity and summed contact force of every particle every k steps.
       layer_speed: the mean speed along the drive axis of each layer at every step, m/s (T, n_layers): a
         bounded record from which layer arrival times follow in one pass (used by the wave-speed protocol).
+      flat_contacts: what each sphere transmits to each flat, without storing frames: the peak force (N, at
+        the in-step peak overlap) and the impulse (N s, the step-start forces times dt: the trapezoid rule for a
+        pulse that starts and ends at zero force; 1.6e-5 of m v (1 + e) for a Hertz bounce at the default dt)
+        of every sphere-flat contact, in the order of :func:`gcjax.flat_contacts` (particle, flat).
     """
 
     arrival_fraction: float | None = None
@@ -76,6 +80,7 @@ class Observe:
     energy: bool = False
     frames_every: int = 0
     layer_speed: bool = False
+    flat_contacts: bool = False
 
 
 class Frames(NamedTuple):
@@ -92,6 +97,8 @@ class Observables(NamedTuple):
     flat_force: jnp.ndarray | None  # (T, n_flats)
     energy: jnp.ndarray | None  # (T, 4): kinetic, elastic, dissipated, work of loads
     layer_speed: jnp.ndarray | None  # (T, n_layers) mean speed along the drive axis, m/s
+    flat_contact_peak_force: jnp.ndarray | None  # (W,) N, each sphere-flat contact (order of flat_contacts)
+    flat_contact_impulse: jnp.ndarray | None  # (W,) N s
     frames: Frames | None
     displacement: jnp.ndarray  # (N, 3) final
     velocity: jnp.ndarray  # (N, 3) final
@@ -493,6 +500,21 @@ def _peak_force_observer(static, arrays, params):
     return _Observer(lambda n, dtype: jnp.zeros(n, dtype), update)
 
 
+def _flat_contact_observer(static, arrays, params):
+    """Peak force (at the in-step peak overlaps) and impulse of every sphere-flat contact."""
+    wall = params[1]
+
+    def update(carry, view):
+        peak, impulse = carry
+        peaks, history = view.peaks, view.history
+        rate = peaks[3] if static.rate_dependent else None
+        at_peak = contact_force(peaks[2], history[2], history[3], wall, static.law, approach_speed=rate,
+                                curve=view.curves[1])
+        return (jnp.maximum(peak, at_peak), impulse + view.forces[1] * arrays["dt"]), None
+
+    return _Observer(lambda n, dtype: (jnp.zeros(static.n_walls, dtype), jnp.zeros(static.n_walls, dtype)), update)
+
+
 def _series_observer(record):
     """A per-step record ``record(view)`` and no carry."""
     return _Observer(lambda n, dtype: (), lambda carry, view: (carry, record(view)), lambda carry: None)
@@ -511,6 +533,8 @@ def _observers(static, arrays, params, thresholds) -> dict:
         observers["peak_force"] = _peak_force_observer(static, arrays, params)
     if obs.flat_force and static.n_flats:
         observers["flat_force"] = _series_observer(lambda view: view.forces[2])
+    if obs.flat_contacts:
+        observers["flat_contacts"] = _flat_contact_observer(static, arrays, params)
     if obs.layer_speed:
         observers["layer_speed"] = _series_observer(
             lambda view: jax.ops.segment_sum(view.speed, arrays["layer"], num_segments=static.n_layers)
@@ -621,7 +645,7 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
     records0 = {name: o.init(static.n_particles, dtype) for name, o in observers.items()}
     guard = _guard_update(static, arrays, params, _energy_given(static, arrays, params, state0))
     guard0 = _Guard(jnp.array([-1, 0, -1], dtype=jnp.int32), jnp.zeros((), dtype), jnp.zeros((), dtype))
-    tracked = static.law.has_history or obs.peak_force  # in-step peaks of the overlaps are needed
+    tracked = static.law.has_history or obs.peak_force or obs.flat_contacts  # in-step peaks are needed
     previous0 = history0 if tracked else None
 
     def step(carry, n):
@@ -663,6 +687,8 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
         peak_speed=final.get("peak_speed"), arrival_time=final.get("arrival_time"),
         peak_force=final.get("peak_force"), flat_force=series.get("flat_force"), energy=series.get("energy"),
         layer_speed=series.get("layer_speed"), frames=frames,
+        flat_contact_peak_force=final["flat_contacts"][0] if "flat_contacts" in final else None,
+        flat_contact_impulse=final["flat_contacts"][1] if "flat_contacts" in final else None,
         displacement=state.displacement, velocity=state.velocity,
         flat_displacement=state.flat_displacement, flat_velocity=state.flat_velocity,
         history=history, peak_overlap_ratio=checks.overlap, error=checks.error)

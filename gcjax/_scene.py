@@ -19,7 +19,7 @@ from ._contact import ContactLaw, check_law_validity, contact_parameters
 from ._lattice import Lattice, find_bonds
 from ._materials import Material, material, mix_materials
 
-__all__ = ["Flat", "Load", "Scene", "make_scene", "base_flat", "impactor", "hexagon", "wave_drive"]
+__all__ = ["Flat", "Load", "Scene", "make_scene", "base_flat", "impactor", "hexagon", "wave_drive", "flat_contacts"]
 
 
 @dataclasses.dataclass(frozen=True)

@@ -151,7 +151,10 @@ def expand_observables(observables, reduction: Reduction):
         index = int(reduction.bond_representative[index])
     elif code:
         index = int(reduction.representative[index])
+    walls = (lambda x: None if x is None else per_bond(x, reduction.wall_orbit))  # noqa: E731
     return observables._replace(
+        flat_contact_peak_force=walls(observables.flat_contact_peak_force),
+        flat_contact_impulse=walls(observables.flat_contact_impulse),
         peak_speed=particles(observables.peak_speed), arrival_time=particles(observables.arrival_time),
         peak_force=particles(observables.peak_force), flat_force=scaled(observables.flat_force),
         energy=scaled(observables.energy), frames=frames,

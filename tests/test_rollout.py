@@ -219,3 +219,31 @@ def test_frames_every_k_steps():
     assert frames.displacement.shape == (4, 5, 3)
     np.testing.assert_array_equal(np.asarray(frames.step), [25, 50, 75, 100])
     np.testing.assert_allclose(frames.displacement[-1], result.observables.displacement)
+
+
+@pytest.mark.parametrize("law", [gcjax.ContactLaw(), gcjax.ContactLaw(kind="hertz")], ids=["plastic", "hertz"])
+def test_flat_contact_records_match_a_sphere_bouncing_on_a_flat(law):
+    """Observe(flat_contacts=True): a sphere at 1 m/s on a fixed flat receives the impulse m v (1 + e) and
+    the peak force of the independent head-on collision (gcjax.collide, dt = t_c / 4000), both to 5e-5 at the
+    default dt (measured for Hertz: peak 1.1e-5, impulse 1.6e-5, a quadrature of the step-start forces);
+    the per-contact impulses of a struck chain add up to the flat-force record."""
+    result = gcjax.collide("ss302", velocity=1.0, wall=True, law=law)
+    lattice = gcjax.chain(1)
+    scene = gcjax.make_scene(lattice, "ss302", law=law, flats=[gcjax.base_flat(lattice)], velocity=(0.0, 0.0, -1.0))
+    run = gcjax.simulate(scene, duration=3 * float(result.contact_time),
+                         observe=gcjax.Observe(flat_contacts=True, peak_force=False))
+    mass = float(gcjax.sphere_mass(gcjax.material("ss302").density, lattice.radius[0]))
+    obs = run.observables
+    np.testing.assert_allclose(float(obs.flat_contact_impulse[0]), mass * (1 + float(result.restitution)), rtol=5e-5)
+    np.testing.assert_allclose(float(obs.flat_contact_peak_force[0]), float(result.peak_force), rtol=5e-5)
+
+    chain = gcjax.chain(6)
+    flats = [gcjax.base_flat(chain), gcjax.impactor(chain, mass=0.02, speed=1.0)]
+    struck = gcjax.simulate(gcjax.make_scene(chain, "al2017", law=law, flats=flats), duration=1e-4,
+                            observe=gcjax.Observe(flat_contacts=True, flat_force=True))
+    particle, flat, _ = gcjax.flat_contacts(struck.scene)
+    o = struck.observables
+    for k in range(2):
+        np.testing.assert_allclose(np.sum(np.asarray(o.flat_contact_impulse)[flat == k]),
+                                   np.sum(np.asarray(o.flat_force)[:, k]) * struck.dt, rtol=1e-12)
+        assert float(np.max(np.asarray(o.flat_contact_peak_force)[flat == k])) >= np.max(o.flat_force[:, k])

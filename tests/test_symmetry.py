@@ -7,7 +7,7 @@ import gcjax
 from gcjax._symmetry import reduce_scene
 
 OBSERVE = gcjax.Observe(peak_speed=True, peak_force=True, flat_force=True, energy=True, layer_speed=True,
-                        frames_every=40)
+                        frames_every=40, flat_contacts=True)
 
 
 def _scenes():
@@ -47,6 +47,8 @@ def test_reduced_cell_equals_full_cell(name, scene):
                  velocity=(a.velocity, b.velocity), flat_velocity=(a.flat_velocity, b.flat_velocity),
                  frame_velocity=(a.frames.velocity, b.frames.velocity),
                  frame_force=(a.frames.contact_force, b.frames.contact_force),
+                 flat_contact_peak_force=(a.flat_contact_peak_force, b.flat_contact_peak_force),
+                 flat_contact_impulse=(a.flat_contact_impulse, b.flat_contact_impulse),
                  **{f"history{k}": (a.history[k], b.history[k]) for k in range(4)})
     for field, (x, y) in pairs.items():
         assert (x is None) == (y is None), field
