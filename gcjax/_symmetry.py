@@ -22,7 +22,6 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ._lattice import Lattice
 from ._scene import Load, Scene, flat_contacts
 
 __all__ = ["Reduction", "reduce_scene", "expand_observables"]
@@ -161,10 +160,3 @@ def expand_observables(observables, reduction: Reduction):
         displacement=particles(observables.displacement), velocity=particles(observables.velocity),
         history=history, error=np.array([step, code, index], dtype=np.int32))
 
-
-def describe(reduction: Reduction | None, lattice: Lattice) -> str:
-    """One line for a result: how many particles were simulated for how many."""
-    if reduction is None:
-        return f"{lattice.n_particles} particles simulated (full cell)"
-    return (f"{len(reduction.representative)} particles simulated for {lattice.n_particles} "
-            f"(one per layer: the layer-uniform scene repeats {reduction.copies} times across the periodic cell)")
