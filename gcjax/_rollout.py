@@ -448,7 +448,8 @@ class _StepView(NamedTuple):
 
 
 class _Observer(NamedTuple):
-    """An on-the-fly record, optax-style: ``init() -> carry``; ``update(carry, view) -> (carry, output)``
+    """An on-the-fly record, optax-style: ``init(n_particles, dtype) -> carry``; ``update(carry, view) ->
+    (carry, output)``
     with ``output`` a per-step record (stacked over the steps) or None; ``result(carry)`` the final value."""
 
     init: object
@@ -480,20 +481,24 @@ def _arrival_observer(thresholds, dt):
                      lambda carry: carry[0])
 
 
-def _peak_force_observer(static, arrays, params):
-    """Largest contact force on each particle, at the in-step peak overlaps (the force is monotone in
-    delta for a fixed history)."""
+def _peak_contact_forces(static, params, view):
+    """Forces of the bonds and of the sphere-flat contacts at their in-step peak overlaps (the force is
+    monotone in delta for a fixed history)."""
     bond, wall, _ = params
-    law = static.law
+    peaks, history, curves = view.peaks, view.history, view.curves
+    rate, wall_rate = (peaks[1], peaks[3]) if static.rate_dependent else (None, None)
+    return (contact_force(peaks[0], history[0], history[1], bond, static.law, approach_speed=rate, curve=curves[0]),
+            contact_force(peaks[2], history[2], history[3], wall, static.law, approach_speed=wall_rate,
+                          curve=curves[1]))
+
+
+def _peak_force_observer(static, arrays, params):
+    """Largest contact force on each particle, at the in-step peak overlaps."""
 
     def update(peak, view):
-        peaks, history, curves = view.peaks, view.history, view.curves
-        rate, wall_rate = (peaks[1], peaks[3]) if static.rate_dependent else (None, None)
-        bond_peak = contact_force(peaks[0], history[0], history[1], bond, law, approach_speed=rate, curve=curves[0])
+        bond_peak, wall_peak = _peak_contact_forces(static, params, view)
         per_particle = _bond_max(static, arrays, bond_peak)
         if static.n_walls:
-            wall_peak = contact_force(peaks[2], history[2], history[3], wall, law, approach_speed=wall_rate,
-                                      curve=curves[1])
             per_particle = per_particle.at[arrays["wall_particle"]].max(wall_peak)
         return jnp.maximum(peak, per_particle), None
 
@@ -502,15 +507,11 @@ def _peak_force_observer(static, arrays, params):
 
 def _flat_contact_observer(static, arrays, params):
     """Peak force (at the in-step peak overlaps) and impulse of every sphere-flat contact."""
-    wall = params[1]
 
     def update(carry, view):
         peak, impulse = carry
-        peaks, history = view.peaks, view.history
-        rate = peaks[3] if static.rate_dependent else None
-        at_peak = contact_force(peaks[2], history[2], history[3], wall, static.law, approach_speed=rate,
-                                curve=view.curves[1])
-        return (jnp.maximum(peak, at_peak), impulse + view.forces[1] * arrays["dt"]), None
+        wall_peak = _peak_contact_forces(static, params, view)[1]
+        return (jnp.maximum(peak, wall_peak), impulse + view.forces[1] * arrays["dt"]), None
 
     return _Observer(lambda n, dtype: (jnp.zeros(static.n_walls, dtype), jnp.zeros(static.n_walls, dtype)), update)
 

@@ -55,8 +55,8 @@ def batch_wave_speeds(dim: int, members: list[WaveMember], *, layers: int = 50, 
         durations.append(wave_duration(lattice, probe, m.force_per_contact, drive_duration=drive_duration,
                                        stiffness=m.stiffness, radius=radius))
     steps = int(np.max(np.ceil(np.array(durations) / dts)))
-    reduced = [reduce_scene(s)[0] for s in scenes] if symmetry else [None]
-    if any(r is None for r in reduced):
+    reduced = [reduce_scene(s)[0] for s in scenes] if symmetry else []
+    if not reduced or any(r is None for r in reduced):  # the smallest cell only where every member has it
         reduced = scenes
     run = make_rollout(reduced[0], steps=steps, dt=float(dts[0]), observe=WAVE_OBSERVE)
     particles = reduced[0].n_particles
