@@ -69,6 +69,15 @@ from ._scene import make_scene as make_scene
 from ._scene import wave_drive as wave_drive
 from ._scenefile import load_scene_file as load_scene_file
 from ._scenefile import run_scene_file as run_scene_file
+from ._export import frame_fields as frame_fields
+from ._export import write_frames as write_frames
+from ._progress import set_progress as set_progress
+from ._results import load_result as load_result
+from ._results import save_result as save_result
+from ._results import to_dataset as to_dataset
+from ._validity import ValidityWarning as ValidityWarning
+from ._validity import validity_limits as validity_limits
+from ._validity import validity_problems as validity_problems
 from ._wavespeed import wave_lattice as wave_lattice
 from ._wavespeed import analyse_wave as analyse_wave
 from ._wavespeed import wave_scene as wave_scene

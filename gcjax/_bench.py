@@ -294,6 +294,33 @@ def step_cost(quick: bool) -> list[dict]:
     return rows
 
 
+def progress_cost(quick: bool) -> list[dict]:
+    """Seconds per step with the progress reports on and off (``make_rollout(progress=...)``: the steps
+    in chunks of 1 %, a ``jax.debug.callback`` after each), timed alternately in one run, for the cheapest
+    step (1000-bead Hertz chain, observers off) and a 3D crystal (960-sphere HCP, plastic, default
+    observers); and the implied cost of one report."""
+    from ._progress import REPORTS
+
+    off = Observe(peak_speed=False, peak_force=False, flat_force=False)
+    velocity = np.zeros((1000, 3))
+    velocity[0, 2] = -1.0
+    cases = [("1000-bead chain, hertz, observers off",
+              make_scene(chain(1000), "ss440c", law=ContactLaw(kind="hertz"), velocity=velocity), off,
+              2000 if quick else 8000),
+             ("960-sphere HCP, plastic, default observers", _drive_scene(hcp(12, 10, 8), name="ss302"), Observe(),
+              200 if quick else 800)]
+    rows = []
+    for label, scene, observe, steps in cases:
+        times = {True: [], False: []}
+        for _ in range(3):
+            for progress in (False, True):
+                times[progress].append(_timed_rollout(scene, steps, observe, progress=progress)[0])
+        on, off_ = float(np.median(times[True])), float(np.median(times[False]))
+        rows.append(dict(scene=label, steps=steps, seconds_per_step_off=off_, seconds_per_step_on=on,
+                         ratio_on_to_off=on / off_, seconds_per_report=(on - off_) * steps / REPORTS))
+    return rows
+
+
 # ------------------------------------------------------------------------------------ specialisation
 
 def specialisation(quick: bool) -> dict:
@@ -643,7 +670,8 @@ def peers(quick: bool) -> dict:
 # ------------------------------------------------------------------------------------------- driver
 
 SECTIONS = {"work_precision": work_precision, "throughput": throughput, "gradients": gradients,
-            "batching": batching, "step_cost": step_cost, "specialisation": specialisation, "symmetry": symmetry,
+            "batching": batching, "step_cost": step_cost, "progress_cost": progress_cost,
+            "specialisation": specialisation, "symmetry": symmetry,
             "wave_front_window": wave_front_window, "stability": stability, "peers": peers}
 
 

@@ -32,6 +32,7 @@ import numpy as np
 import optax
 
 from ._materials import Material, mix_materials, sphere_mass
+from ._progress import progress_bar
 from ._scene import Scene
 
 __all__ = ["Design", "smooth_max", "steering_angle", "side_momentum", "flat_peak_force", "particle_peak_force",
@@ -254,7 +255,7 @@ def optimize(loss: Callable, logits, *, iterations: int, optimizer=None, sharpne
         progress(f"resumed from {checkpoint} after iteration {start}")
     began = time.perf_counter()
     last_finite = logits  # the logits of the last iteration whose objective and gradient were finite
-    for it in range(start, iterations):
+    for it in progress_bar(range(start, iterations), total=iterations - start, desc="design", unit="iteration"):
         beta = sharpness[0] * (sharpness[1] / sharpness[0]) ** (it / max(iterations - 1, 1))
         t0 = time.perf_counter()
         value, grad = value_and_grad(logits, beta)

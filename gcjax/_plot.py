@@ -1,12 +1,11 @@
-"""Figures (matplotlib only here, Agg backend: files, never windows)."""
+"""Figures (matplotlib only here): every function writes a file and closes its figure. The backend is
+matplotlib's choice (Agg on a machine without a display; a notebook's inline backend is left alone)."""
 
 from __future__ import annotations
 
 import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
 __all__ = ["plot_contact_curve"]
 
@@ -163,6 +162,51 @@ def animate_guide(result, path, *, fps: int = 12):
 
     animation = FuncAnimation(fig, draw, frames=len(result["frame_time"]))
     animation.save(path, writer=PillowWriter(fps=fps))
+    plt.close(fig)
+    return path
+
+
+def animate_frames(result, path, *, title: str = "", fps: int = 12, dpi: int = 80):
+    """Animated GIF of the stored frames of a :class:`gcjax.SimulationResult`: the crystal seen from the
+    side (x-z; in 3D every sphere projected, the most loaded drawn on top), each sphere coloured by the sum
+    of the contact-force magnitudes on it at that frame (one colour scale for the whole run)."""
+    from matplotlib.animation import FuncAnimation, PillowWriter
+    from matplotlib.collections import PatchCollection
+    from matplotlib.patches import Circle
+
+    from ._export import frame_fields
+
+    times, fields = frame_fields(result)
+    lat = result.scene.lattice
+    radius = lat.radius * 1e3
+    vmax = max(max(float(f["contact_force"].max()) for f in fields), 1e-30)
+    fig, ax = plt.subplots(figsize=(5.5, 5))
+    pos = lat.positions * 1e3
+    ax.set_xlim(pos[:, 0].min() - 1.5 * radius.max(), pos[:, 0].max() + 1.5 * radius.max())
+    ax.set_ylim(pos[:, 2].min() - 1.5 * radius.max(), pos[:, 2].max() + 1.5 * radius.max())
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (mm)")
+    ax.set_ylabel("z (mm)")
+    norm = matplotlib.colors.Normalize(0.0, vmax)
+    fig.colorbar(matplotlib.cm.ScalarMappable(norm, "inferno"), ax=ax, label="contact force on the sphere (N)",
+                 shrink=0.8)
+    drawn = []
+
+    def draw(k):
+        force = fields[k]["contact_force"]
+        order = np.argsort(force)
+        centre = fields[k]["position"] * 1e3
+        collection = PatchCollection([Circle((centre[p, 0], centre[p, 2]), radius[p]) for p in order],
+                                     cmap="inferno", norm=norm, edgecolor="0.3", linewidth=0.3)
+        collection.set_array(force[order])
+        while drawn:
+            drawn.pop().remove()
+        drawn.append(ax.add_collection(collection))
+        ax.set_title(f"{title}  t = {times[k] * 1e6:.1f} µs".strip())
+        return (collection,)
+
+    animation = FuncAnimation(fig, draw, frames=len(times))
+    animation.save(path, writer=PillowWriter(fps=fps), dpi=dpi)
     plt.close(fig)
     return path
 

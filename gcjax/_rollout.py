@@ -33,8 +33,11 @@ from ._contact import (ContactLaw, ContactParameters, _pow25, contact_force, con
                        dissipated_energy, stored_energy, unloading_curve, update_history)
 from ._integrate import hermite_peak, rk4_step
 from ._materials import Material, sphere_mass
+from . import _progress
+from ._progress import REPORTS, progress_enabled, report_step, rollout_progress
 from ._scene import Scene, flat_contacts
 from ._symmetry import expand_observables, reduce_scene
+from ._validity import warn_validity
 
 __all__ = ["Observe", "Observables", "Frames", "SimulationResult", "SimulationError", "make_rollout", "simulate",
            "run_batch", "use_host_cores",
@@ -81,6 +84,16 @@ class Observe:
     frames_every: int = 0
     layer_speed: bool = False
     flat_contacts: bool = False
+
+    def __post_init__(self):
+        if isinstance(self.frames_every, bool) or int(self.frames_every) != self.frames_every \
+                or self.frames_every < 0:
+            raise ValueError(f"frames_every: got {self.frames_every!r}; use an integer number of steps >= 1, "
+                             "or 0 for no frames")
+        fraction = self.arrival_fraction
+        if fraction is not None and not (math.isfinite(fraction) and 0 < fraction < 1):
+            raise ValueError(f"arrival_fraction: got {fraction!r}; use a fraction of the peak speed in (0, 1), "
+                             "e.g. the seed's 0.005")
 
 
 class Frames(NamedTuple):
@@ -161,6 +174,7 @@ class _Static:
     integrator: str = "rk4"
     topology: str = "table"  # how bonds reach particles: "table" (gathers, any bonds) or "chain" (slices)
     bonds_per_link: int = 0  # chain topology: the bonds joining each particle k to k + 1
+    progress: bool = False  # report the step reached to gcjax._progress about every 1 % of the run
 
 
 def _neighbour_table(n, i, j):
@@ -670,7 +684,7 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
     def block(carry, first):
         body = jax.checkpoint(step, policy=jax.checkpoint_policies.nothing_saveable) \
             if static.checkpoint == "step" else step
-        carry, outputs = jax.lax.scan(body, carry, first + jnp.arange(static.block, dtype=jnp.int32))
+        carry, outputs = _scan_steps(static, body, carry, first, static.block)
         frame = None
         if obs.frames_every:
             frame = _frame(static, arrays, params, carry[0], carry[1], first + static.block)
@@ -695,6 +709,53 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
         history=history, peak_overlap_ratio=checks.overlap, error=checks.error)
 
 
+def _report_interval(length: int) -> tuple[int, bool]:
+    """(steps between progress reports, whether they divide ``length``): the divisor of ``length`` nearest
+    to 1 % of it among those giving 50-200 reports, else 1 % (then a ``lax.cond`` per step decides)."""
+    target = max(1, length // REPORTS)
+    divisors = [d for d in range(max(1, length // 200), max(1, length // 50) + 1) if length % d == 0]
+    if divisors:
+        return min(divisors, key=lambda d: abs(d - target)), True
+    return target, False
+
+
+def _scan_steps(static, body, carry, first, length):
+    """``lax.scan`` of the step ``body`` over steps first ... first + length - 1, with progress on
+    reporting the step reached to the open bar (gcjax._progress) about every 1 % of the run: after the
+    blocks that cross a multiple of 1 % where blocks (frames) are shorter; else, where a divisor of
+    ``length`` allows, as an outer scan over chunks, each followed by a ``jax.debug.callback`` (no
+    per-step work: within noise of progress off, ``gcjax bench --only progress_cost``), else by a
+    ``lax.cond`` in each step. The same steps in the same order on every path (bit-identical, tested),
+    and one copy of the step in the program (a remainder scan would compile the step twice)."""
+    def steps(c, start, count, step=body):
+        return jax.lax.scan(step, c, start + jnp.arange(count, dtype=jnp.int32))
+
+    if not static.progress:
+        return steps(carry, first, length)
+    percent = max(1, static.steps // REPORTS)
+    if length <= percent:  # short blocks (frames)
+        carry, outputs = steps(carry, first, length)
+        end = first + length
+        jax.lax.cond(end // percent > first // percent, lambda: jax.debug.callback(report_step, end), lambda: None)
+        return carry, outputs
+    every, divides = _report_interval(length)
+    if not divides:
+        def reporting(c, n):
+            c, out = body(c, n)
+            jax.lax.cond((n + 1) % every == 0, lambda: jax.debug.callback(report_step, n + 1), lambda: None)
+            return c, out
+
+        return steps(carry, first, length, reporting)
+
+    def chunk(c, start):
+        c, out = steps(c, start, every)
+        jax.debug.callback(report_step, start + every)
+        return c, out
+
+    carry, outputs = jax.lax.scan(chunk, carry, first + every * jnp.arange(length // every, dtype=jnp.int32))
+    return carry, jax.tree_util.tree_map(lambda x: x.reshape((length,) + x.shape[2:]), outputs)
+
+
 def _frame(static, arrays, params, state, history, n) -> Frames:
     """A stored frame at step n: displacement, velocity and the summed contact-force magnitude per particle."""
     kin = _kinematics(static, arrays, state)
@@ -705,7 +766,8 @@ def _frame(static, arrays, params, state, history, n) -> Frames:
 
 
 def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Observe(), dtype=jnp.float64,
-                 checkpoint: str = "none", integrator: str = "rk4", structured: bool = True):
+                 checkpoint: str = "none", integrator: str = "rk4", structured: bool = True,
+                 progress: bool = False):
     """A pure function ``run(particle_material, dt=None, load_scale=None) -> Observables`` of the
     per-particle materials (a :class:`Material` with (N,) fields) and optionally the time step and a
     factor on every load (traced scalars, so each member of a sweep can have its own dt and drive with
@@ -724,7 +786,10 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
     ``structured`` lets the step use the crystal's own indexing where it applies: a 1D chain (bond b joins
     particles b and b + 1) takes its bond differences and per-particle force sums as shifted slices
     instead of gathers (measured 1.9x faster per step on a 1000-bead Hertz chain). ``False`` forces the
-    general bond-table path, the reference the fast path is tested equal to."""
+    general bond-table path, the reference the fast path is tested equal to.
+
+    ``progress`` reports the step reached every 1 % of the steps to the bar of
+    :func:`gcjax._progress.rollout_progress` (``jax.debug.callback``; forward runs only)."""
     steps = int(steps)
     if steps < 1:
         raise ValueError(f"steps: got {steps}; at least one step is needed")
@@ -732,7 +797,7 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
         raise ValueError(f"integrator: got {integrator!r}; use 'rk4' (the seed's) or 'verlet' (velocity Verlet)")
     static, arrays = _prepare(scene, steps, dt, observe, dtype, checkpoint, structured)
     steps = -(-steps // static.block) * static.block
-    static = dataclasses.replace(static, steps=steps, integrator=integrator)
+    static = dataclasses.replace(static, steps=steps, integrator=integrator, progress=progress)
     fraction = observe.arrival_fraction
 
     def run(particle_material: Material, dt=None, load_scale=None) -> Observables:
@@ -830,7 +895,8 @@ def default_time_step(scene: Scene, *, safety: float = DEFAULT_SAFETY) -> float:
 
 def simulate(scene: Scene, *, duration: float | None = None, steps: int | None = None, dt: float | None = None,
              observe: Observe = Observe(), dtype=jnp.float64, checkpoint: str = "none",
-             check_time_step: bool = True, integrator: str = "rk4", symmetry: bool = True) -> SimulationResult:
+             check_time_step: bool = True, integrator: str = "rk4", symmetry: bool = True,
+             progress: bool | None = None) -> SimulationResult:
     """Run ``scene`` for ``duration`` seconds (or ``steps`` steps) with RK4, compiled; raise
     :class:`SimulationError` (with the partial result) if the run went non-finite or out of range.
 
@@ -838,7 +904,13 @@ def simulate(scene: Scene, *, duration: float | None = None, steps: int | None =
     footprints: the wave-speed protocol) runs on its smallest periodic cell, one particle per layer
     (:func:`gcjax._symmetry.reduce_scene`), and its records are expanded to the full scene
     (``result.reduction`` says so, ``result.simulated_particles`` how many ran); ``symmetry=False``
-    runs the full cell."""
+    runs the full cell.
+
+    A scene beyond the contact law's range of validity (:mod:`gcjax._validity`: impact speeds or loads
+    whose estimated overlap exceeds 0.1 r*) warns (:class:`gcjax.ValidityWarning`) before compiling.
+    ``progress`` shows a bar on stderr once the compiled run has lasted 2 s; by default (None) for runs of
+    at least ``gcjax._progress.MIN_WORK`` particle-steps unless :func:`gcjax.set_progress` or
+    ``GCJAX_PROGRESS=0`` turned bars off."""
     if (duration is None) == (steps is None):
         raise ValueError("simulate: give exactly one of duration (s) or steps")
     limit = stability_limit(scene)
@@ -855,11 +927,17 @@ def simulate(scene: Scene, *, duration: float | None = None, steps: int | None =
         if not (math.isfinite(duration) and duration > 0):
             raise ValueError(f"duration: got {duration!r}; it must be positive (s)")
         steps = int(math.ceil(duration / dt - 1e-9))
+    warn_validity(scene)
     reduced, reduction = reduce_scene(scene) if symmetry else (None, None)
     target = scene if reduced is None else reduced
+    if progress is None:
+        progress = progress_enabled() and steps * target.n_particles >= _progress.MIN_WORK
     run = make_rollout(target, steps=steps, dt=dt, observe=observe, dtype=dtype, checkpoint=checkpoint,
-                       integrator=integrator)
-    observables = jax.jit(run)(target.particle_material())
+                       integrator=integrator, progress=progress)
+    materials = target.particle_material()
+    compiled = jax.jit(run).lower(materials).compile()
+    with rollout_progress(run.steps, desc=f"{scene.n_particles} spheres"):
+        observables = jax.block_until_ready(compiled(materials))
     if reduced is not None:
         observables = expand_observables(observables, reduction)
     result = SimulationResult(observables, float(dt), run.steps, scene, reduction if reduced is not None else None)

@@ -20,25 +20,61 @@ from ._scene import base_flat, hexagon, impactor, make_scene, wave_drive, Load
 
 __all__ = ["load_scene_file"]
 
-_SECTIONS = {
-    "lattice": {"kind", "layers", "width", "nx", "ny", "radius", "periodic"},
-    "materials": {"names", "custom", "layers"},
-    "law": {"kind", "energy_guard", "rate_dependent", "smoothing", "constants"},
-    "flats": {"kind", "mass", "speed", "hexagon_side", "center"},
-    "loads": {"layers", "particles", "force", "duration", "start"},
-    "drive": {"force_per_contact", "duration"},
-    "velocities": {"layers", "particles", "velocity"},
-    "run": {"duration", "dt", "dtype"},
-    "observe": {"arrival_fraction", "energy", "frames_every", "peak_force", "flat_force"},
+_NUMBER, _INT, _BOOL, _STR, _VECTOR, _INTS, _STRS, _TABLES = ("a number", "an integer", "true or false", "a string",
+                                                           "a list of 3 numbers", "a list of integers",
+                                                           "a list of strings", "a list of tables")
+_SCHEMA = {  # section -> key -> the TOML type its value must have (ranges are checked where the value is used)
+    "lattice": {"kind": _STR, "layers": _INT, "width": _INT, "nx": _INT, "ny": _INT, "radius": _NUMBER,
+                "periodic": _BOOL},
+    "materials": {"names": _STRS, "custom": _TABLES, "layers": _INTS},
+    "law": {"kind": _STR, "energy_guard": _BOOL, "rate_dependent": _BOOL, "smoothing": _NUMBER, "constants": _STR},
+    "flats": {"kind": _STR, "mass": _NUMBER, "speed": _NUMBER, "hexagon_side": _NUMBER, "center": _NUMBER + "s"},
+    "loads": {"layers": _INTS, "particles": _INTS, "force": _VECTOR, "duration": _NUMBER, "start": _NUMBER},
+    "drive": {"force_per_contact": _NUMBER, "duration": _NUMBER},
+    "velocities": {"layers": _INTS, "particles": _INTS, "velocity": _VECTOR},
+    "run": {"duration": _NUMBER, "dt": _NUMBER, "dtype": _STR},
+    "observe": {"arrival_fraction": _NUMBER, "energy": _BOOL, "frames_every": _INT, "peak_force": _BOOL,
+                "flat_force": _BOOL},
+    "custom": {"name": _STR, "youngs_modulus": _NUMBER, "poisson_ratio": _NUMBER, "density": _NUMBER,
+               "yield_stress": _NUMBER, "rate_constant": _NUMBER},
 }
+_SECTIONS = {name: set(keys) for name, keys in _SCHEMA.items()}
 
 
-def _check_keys(where, table, allowed):
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _has_type(value, kind) -> bool:
+    if kind == _NUMBER:
+        return _is_number(value)
+    if kind == _INT:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if kind == _BOOL:
+        return isinstance(value, bool)
+    if kind == _STR:
+        return isinstance(value, str)
+    if not isinstance(value, list):
+        return False
+    if kind == _VECTOR:
+        return len(value) == 3 and all(_is_number(v) for v in value)
+    item = {_INTS: _INT, _STRS: _STR, _NUMBER + "s": _NUMBER}.get(kind)
+    return all(isinstance(v, dict) for v in value) if kind == _TABLES else all(_has_type(v, item) for v in value)
+
+
+def _check_keys(where, table, allowed, schema=None):
     if not isinstance(table, dict):
         raise ValueError(f"{where}: expected a table")
     unknown = set(table) - allowed
     if unknown:
         raise ValueError(f"{where}: unknown key {sorted(unknown)[0]!r}; allowed: {', '.join(sorted(allowed))}")
+    for key, value in table.items():
+        kind = (schema or {}).get(key)
+        if kind == _NUMBER and key == "force_per_contact" and value == "2Fp":
+            continue
+        if kind is not None and not _has_type(value, kind):
+            raise ValueError(f"{where} {key}: got {value!r}; it must be {kind}"
+                             + (" (finite)" if kind == _NUMBER else ""))
 
 
 def _select(lattice, entry, where):
@@ -62,15 +98,20 @@ def load_scene_file(path):
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as error:
         raise ValueError(f"{path}: not valid TOML ({error})") from None
-    unknown = set(data) - set(_SECTIONS)
+    sections = [name for name in _SECTIONS if name != "custom"]
+    unknown = set(data) - set(sections)
     if unknown:
-        raise ValueError(f"{path}: unknown section [{sorted(unknown)[0]}]; allowed: {', '.join(_SECTIONS)}")
+        raise ValueError(f"{path}: unknown section [{sorted(unknown)[0]}]; allowed: {', '.join(sections)}")
     for name in ("lattice", "materials", "law", "drive", "run", "observe"):
         if name in data:
-            _check_keys(f"[{name}]", data[name], _SECTIONS[name])
+            _check_keys(f"[{name}]", data[name], _SECTIONS[name], _SCHEMA[name])
     for name in ("flats", "loads", "velocities"):
+        if not isinstance(data.get(name, []), list):
+            raise ValueError(f"[[{name}]]: expected an array of tables (write [[{name}]], not [{name}])")
         for k, entry in enumerate(data.get(name, [])):
-            _check_keys(f"[[{name}]] #{k + 1}", entry, _SECTIONS[name])
+            _check_keys(f"[[{name}]] #{k + 1}", entry, _SECTIONS[name], _SCHEMA[name])
+    for k, entry in enumerate(data.get("materials", {}).get("custom", [])):
+        _check_keys(f"[[materials.custom]] #{k + 1}", entry, _SECTIONS["custom"], _SCHEMA["custom"])
 
     lat = data.get("lattice", {})
     kind = lat.get("kind", "chain")
@@ -88,9 +129,7 @@ def load_scene_file(path):
 
     mats_table = data.get("materials", {})
     mats = [material(name) for name in mats_table.get("names", [] if mats_table.get("custom") else ["ss302"])]
-    for k, entry in enumerate(mats_table.get("custom", [])):
-        _check_keys(f"[[materials.custom]] #{k + 1}", entry,
-                    {"name", "youngs_modulus", "poisson_ratio", "density", "yield_stress", "rate_constant"})
+    for entry in mats_table.get("custom", []):
         mats.append(custom_material(**entry))
     layout = None
     if "layers" in mats_table:
@@ -154,24 +193,27 @@ def load_scene_file(path):
     return scene, options, observe
 
 
-def run_scene_file(path, out_dir) -> dict:
-    """Run a scene file; write ``summary.json``, ``observables.npz`` and figures into ``out_dir``."""
-    import json
-    import time
+def _frame_interval(scene, options) -> int:
+    """Steps between stored frames for about 100 frames over the run (``--frames`` or ``--movie`` on a
+    scene file without ``[observe] frames_every``)."""
+    from ._rollout import default_time_step
 
-    import jax.numpy as jnp
+    dt = options["dt"] or default_time_step(scene)
+    return max(1, int(options["duration"] / dt / 100))
 
+
+def _stopped_mark(error, dt) -> dict:
+    from ._rollout import ERROR_CODES
+
+    return dict(step=error.step, time=error.step * dt, code=error.code, cause=ERROR_CODES[error.code],
+                index=error.index, message=str(error))
+
+
+def _summary(path, scene, result, wall, out: Path) -> tuple[dict, dict]:
+    """summary.json's content and observables.npz's arrays of a run; draws peak_force.png, flat_force.png."""
     from ._analysis import layer_arrival_times, local_wave_speeds, mean_wave_speed, pulse_duration
     from ._plot import plot_crystal, plot_flat_force
-    from ._rollout import simulate
 
-    scene, options, observe = load_scene_file(path)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    start = time.perf_counter()
-    result = simulate(scene, duration=options["duration"], dt=options["dt"], observe=observe,
-                      dtype=jnp.float32 if options["dtype"] == "float32" else jnp.float64)
-    wall = time.perf_counter() - start
     obs = result.observables
     lat = scene.lattice
     summary = dict(scene=dict(file=str(path), lattice=lat.kind, particles=lat.n_particles, layers=lat.n_layers,
@@ -218,6 +260,57 @@ def run_scene_file(path, out_dir) -> dict:
                 summary["wave_speed"] = mean_wave_speed(local)
             except ValueError as error:
                 summary["wave_speed_error"] = str(error)
+    return summary, arrays
+
+
+def run_scene_file(path, out_dir, *, frames: str | None = None, movie: bool = False) -> dict:
+    """Run a scene file; write ``summary.json``, ``observables.npz``, ``results.nc`` (the labelled dataset of
+    :func:`gcjax.load_result`) and figures into ``out_dir``; with ``frames`` ("extxyz" or "vtk") the stored
+    frames for OVITO / ParaView (:func:`gcjax.write_frames`), with ``movie`` ``movie.gif``.
+
+    A run that stops (:class:`gcjax.SimulationError`) still writes everything it computed, marked
+    ``stopped`` (step, time, cause, particle or bond) in summary.json and results.nc, then raises the error
+    with the folder named in its message."""
+    import dataclasses
+    import json
+    import time
+
+    import jax.numpy as jnp
+
+    from ._export import FRAME_FORMATS, write_frames
+    from ._plot import animate_frames
+    from ._results import RESULT_FILE, save_result
+    from ._rollout import SimulationError, simulate
+
+    if frames is not None and frames not in FRAME_FORMATS:
+        raise ValueError(f"--frames: got {frames!r}; use one of {', '.join(FRAME_FORMATS)}")
+    scene, options, observe = load_scene_file(path)
+    if (frames or movie) and not observe.frames_every:
+        observe = dataclasses.replace(observe, frames_every=_frame_interval(scene, options))
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    stopped = None
+    try:
+        result = simulate(scene, duration=options["duration"], dt=options["dt"], observe=observe,
+                          dtype=jnp.float32 if options["dtype"] == "float32" else jnp.float64)
+    except SimulationError as error:
+        result, stopped, failure = error.result, _stopped_mark(error, error.result.dt), error
+    summary, arrays = _summary(path, scene, result, time.perf_counter() - start, out)
+    if stopped:
+        summary["stopped"] = stopped
     np.savez_compressed(out / "observables.npz", **arrays)
+    save_result(result, out / RESULT_FILE, stopped=stopped)
+    if frames:
+        written = write_frames(result, out / ("frames.extxyz" if frames == "extxyz" else "frames.pvd"),
+                               format=frames)
+        summary["frames"] = [str(p.name) for p in written[:1]] + ([f"{len(written) - 1} .vtu files"]
+                                                                 if frames == "vtk" else [])
+    if movie:
+        animate_frames(result, out / "movie.gif", title=Path(path).stem)
+        summary["movie"] = "movie.gif"
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
+    if stopped:
+        raise SimulationError(f"{failure}; what it computed up to then is in {out}/ (summary.json: stopped)",
+                              step=failure.step, code=failure.code, index=failure.index, result=result)
     return summary

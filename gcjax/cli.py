@@ -51,6 +51,20 @@ def _emit(result: dict, as_json: bool, table_title: str):
             print(f"  {key:<22s} {value}")
 
 
+def _progress_lines(args):
+    """Where a study's progress lines go: stderr, or nowhere under --quiet."""
+    if args.quiet:
+        return lambda line: None
+    from tqdm import tqdm
+
+    return lambda line: tqdm.write(line, file=sys.stderr)  # between the lines of an open bar
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    """Warnings as one line on stderr, without the source line."""
+    print(f"gcjax: warning: {message}", file=sys.stderr)
+
+
 def _law(args):
     from ._contact import ContactLaw
 
@@ -128,7 +142,7 @@ def _cmd_run(args):
     from ._scenefile import run_scene_file
 
     out = args.out or str(Path("results") / Path(args.scene).stem)
-    summary = run_scene_file(args.scene, out)
+    summary = run_scene_file(args.scene, out, frames=args.frames, movie=args.movie)
     print(f"{args.scene}: {summary['scene']['particles']} particles, {summary['steps']} steps of "
           f"{summary['dt']:.3g} s ({summary['wall_time']:.1f} s wall)")
     if "peak_contact_force" in summary:
@@ -141,7 +155,10 @@ def _cmd_run(args):
               f"{e['dissipated']:.4g} J, work {e['work_of_loads']:.4g} J (balance error {e['balance_error']:.1e})")
     if "wave_speed" in summary:
         print(f"  wave speed (layers 5-25)  {summary['wave_speed']:.1f} m/s")
-    print(f"  written to {out}/ (summary.json, observables.npz, peak_force.png)")
+    extras = [summary["frames"][0]] if "frames" in summary else []
+    extras += ["movie.gif"] if "movie" in summary else []
+    print(f"  written to {out}/ (summary.json, observables.npz, results.nc, peak_force.png"
+          + "".join(f", {name}" for name in extras) + ")")
 
 
 def _cmd_sweep(args):
@@ -196,7 +213,7 @@ def _cmd_guide(args):
 def _cmd_paper(args):
     from .studies.paper import run_paper
 
-    summary = run_paper(args.out, progress=lambda line: print(line, file=sys.stderr, flush=True))
+    summary = run_paper(args.out, progress=_progress_lines(args))
     print(f"all studies done in {summary['wall_time_s']:.0f} s; figures and summary.json in {args.out}/")
 
 
@@ -204,7 +221,7 @@ def _cmd_design(args):
     from .studies.design import run_study
 
     summary = run_study(args.study, args.out, resume=args.resume,
-                        progress=lambda line: print(line, file=sys.stderr, flush=True))
+                        progress=_progress_lines(args))
     keys = ("objective_initial", "objective_final", "objective_baseline", "hard_objective_final",
             "hard_objective_baseline", "iterations", "wall_time")
     out = {k: summary[k] for k in keys}
@@ -222,11 +239,11 @@ def _cmd_bench(args):
     from ._bench import run_bench
 
     sections = None if args.only is None else [name.strip() for name in args.only.split(",") if name.strip()]
-    report = run_bench(args.out, quick=args.quick, sections=sections,
-                       progress=lambda line: print(line, file=sys.stderr, flush=True))
+    report = run_bench(args.out, quick=args.quick, sections=sections, progress=_progress_lines(args))
     if args.json:
         _emit({k: report[k] for k in ("work_precision_summary", "cost_exponents", "specialisation", "peers",
-                                      "gradients", "batching", "step_cost", "wave_front_window", "wall_time_s",
+                                      "gradients", "batching", "step_cost", "progress_cost", "wave_front_window",
+                                      "wall_time_s",
                                       "section_wall_time_s")
                if k in report}, True, "")
         return
@@ -238,6 +255,9 @@ def _cmd_bench(args):
         print(f"  {row['scene']}, {row['case']}: {row['seconds_per_step'] * 1e6:.1f} us/step "
               f"({row['ratio_to_stencil']:.1f}x the bare stencil), {row['fusions_per_step']} fusions per step, "
               f"compile {row['compile_s']:.1f} s")
+    for row in report.get("progress_cost", []):
+        print(f"  progress reports on/off, {row['scene']}: {row['ratio_on_to_off']:.3f}x "
+              f"({row['seconds_per_step_on'] * 1e6:.1f} vs {row['seconds_per_step_off'] * 1e6:.1f} us/step)")
     for name, row in report.get("specialisation", {}).items():
         print(f"  {name:<56s} {row['speedup']:.2f}x")
     if "wave_front_window" in report:
@@ -350,7 +370,13 @@ def _parser():
     p = sub.add_parser("run", help="run a scene file (TOML; format in the README)")
     p.add_argument("scene")
     p.add_argument("--out", help="output folder (default results/<scene name>)")
+    p.add_argument("--frames", choices=("extxyz", "vtk"), default=None,
+                   help="also write the stored frames for OVITO (extxyz, via ase) or ParaView (vtk: .vtu + .pvd, "
+                        "via meshio); about 100 frames unless the scene sets [observe] frames_every")
+    p.add_argument("--movie", action="store_true", help="also write movie.gif, the crystal coloured by contact force")
     p.set_defaults(run=_cmd_run)
+    for command in sub.choices.values():
+        command.add_argument("--quiet", action="store_true", help="no progress bars or progress lines (stderr)")
     return parser
 
 
@@ -380,14 +406,26 @@ def _enable_compilation_cache() -> None:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
+def _run(args) -> None:
+    import warnings
+
+    from ._progress import set_progress
+    from ._rollout import use_host_cores
+
+    use_host_cores()  # one XLA device per core, before the first computation: batches use both
+    _enable_compilation_cache()
+    with warnings.catch_warnings():  # restores the warning display and the progress setting afterwards
+        warnings.showwarning = _show_warning
+        set_progress(False if args.quiet else None)
+        try:
+            args.run(args)
+        finally:
+            set_progress(None)
+
+
 def main(argv=None) -> int:
     try:
-        args = _parser().parse_args(argv)
-        from ._rollout import use_host_cores
-
-        use_host_cores()  # one XLA device per core, before the first computation: batches use both
-        _enable_compilation_cache()
-        args.run(args)
+        _run(_parser().parse_args(argv))
     except _UsageError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

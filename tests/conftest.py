@@ -7,3 +7,53 @@ os.environ.pop("GCJAX_CACHE", None)
 os.environ["GCJAX_HOST_DEVICES"] = "1"
 
 import gcjax  # noqa: E402,F401  (enables float64 before any test builds arrays)
+
+
+import pytest  # noqa: E402
+
+# Compile-bound tests moved to the slow set (CI runs it) to keep the default run under five minutes on this
+# 2-core machine: every one took >= 17 s in the default run of 2026-12-16 (15 min in all that day; the same
+# suite took 5 min on 2026-12-15). Most keep siblings in the default run (other parameters, cheaper scenes).
+SLOW = {
+    "test_gradients.py::test_contact_functions_have_finite_values_and_gradients_everywhere[smoothed]",
+    "test_design.py::test_gradient_matches_central_differences[plastic-smoothed]",
+    "test_gradients.py::test_rollout_gradients_are_finite_and_match_central_differences[chain-periodic-flat-load-plastic0-small-20]",
+    "test_design.py::test_every_design_study_has_a_finite_loss_and_gradient_at_its_initial_logits[stripe_guide-parameters0]",
+    "test_gradients.py::test_rollout_gradients_are_finite_and_match_central_differences[hexagonal-periodic-noflat-load-plastic0-large-20]",
+    "test_cli.py::test_repeated_command_reuses_the_persistent_compilation_cache",
+    "test_fast_accurate.py::test_plastic_chain_converges_with_a_drive_ending_inside_a_step",
+    "test_structured.py::test_chain_slices_give_the_bond_table_gradient[load]",
+    "test_fast_accurate.py::test_sharded_batch_equals_single_device",
+    "test_lattice.py::test_jax_md_loaded_lightly_and_full_import_still_works",
+    "test_rollout.py::test_vmap_over_materials_equals_loop",
+    "test_scenefile.py::test_run_command_writes_outputs",
+    "test_studies.py::test_batched_wave_speeds_equal_single_runs",
+    "test_symmetry.py::test_reduced_cell_equals_full_cell[hexagonal, plastic, drive, base, layered]",
+    "test_structured.py::test_chain_slices_equal_the_bond_table[impact-plastic0-float64]",
+    "test_structured.py::test_chain_slices_equal_the_bond_table[striker-plastic0.02-float64]",
+    "test_gradients.py::test_contact_functions_have_finite_values_and_gradients_everywhere[plastic]",
+    "test_studies.py::test_study_commands_json",
+    "test_rollout.py::test_flat_contact_records_match_a_sphere_bouncing_on_a_flat[plastic]",
+    "test_fast_accurate.py::test_no_flats_equals_a_flat_that_never_touches",
+    "test_rollout.py::test_energy_balance_closes_with_plasticity_flats_and_loads[hcp]",
+    "test_collision.py::test_peak_force_gradient_wrt_yield_stress",
+    "test_rollout.py::test_rk4_fourth_order_on_a_precompressed_chain",
+    "test_studies.py::test_guide_reduced_runs_both_laws",
+    "test_fast_accurate.py::test_rate_path_with_zero_constant_equals_rate_free_path",
+    "test_rollout.py::test_float32_close_to_float64[hcp]",
+    "test_rollout.py::test_momentum_conserved_with_periodic_sides",
+    "test_rollout.py::test_float32_close_to_float64[chain]",
+    "test_fast_accurate.py::test_observers_off_do_not_change_the_dynamics",
+    "test_rollout.py::test_energy_balance_closes_with_plasticity_flats_and_loads[chain]",
+    "test_structured.py::test_chain_slices_equal_the_bond_table[load-hertz0-float64]",
+    "test_fast_accurate.py::test_small_strain_equals_exact_on_a_chain",
+    "test_structured.py::test_chain_slices_equal_the_bond_table[cell3d-hertz0-float32]",
+    "test_gradients.py::test_contact_functions_have_finite_values_and_gradients_everywhere[rate]",
+}
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.nodeid.removeprefix("tests/") in SLOW:
+            item.add_marker(pytest.mark.slow)

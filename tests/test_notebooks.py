@@ -7,6 +7,8 @@ import pytest
 from nbclient import NotebookClient
 
 NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
+# what each notebook must print when it ran through (its own checks are asserts in its cells)
+EXPECTED = {"gradient_studies": "relative difference", "after_a_run": "VTU files; point data"}
 
 
 @pytest.mark.slow  # ~75 s of compiles: in the slow run (CI runs both)
@@ -18,4 +20,5 @@ def test_notebook_executes(path, monkeypatch):
                    ).execute()
     outputs = [o for cell in notebook.cells if cell.cell_type == "code" for o in cell.get("outputs", [])]
     assert not [o for o in outputs if o.get("output_type") == "error"]
-    assert any("relative difference" in o.get("text", "") for o in outputs)
+    assert any(EXPECTED[path.stem] in o.get("text", "") for o in outputs)
+    assert any("image/png" in o.get("data", {}) for o in outputs)  # figures inline

@@ -9,6 +9,7 @@ import numpy as np
 from .._analysis import fit_power_law
 from .._contact import contact_parameters
 from .._materials import custom_material
+from .._progress import progress_bar
 from ._waves import WaveMember, batch_wave_speeds
 
 __all__ = ["sweep", "sweeps", "sweep_values", "YOUNGS_MODULUS"]
@@ -59,7 +60,7 @@ def sweeps(dims=(1, 2, 3), varies=("density", "yield"), *, layers: int = 50, val
     grids = {vary: sweep_values(vary) if values is None else np.asarray(values, float) for vary in varies}
     plans = {vary: _members(vary, grid) for vary, grid in grids.items()}
     out = {}
-    for dim in dims:
+    for dim in progress_bar(dims, desc="sweep", unit="dimension"):
         members = [m for vary in varies for m in plans[vary]]
         results = batch_wave_speeds(dim, members, layers=layers, symmetry=symmetry)
         offset = 0
