@@ -175,6 +175,7 @@ class _Static:
     topology: str = "table"  # how bonds reach particles: "table" (gathers, any bonds) or "chain" (slices)
     bonds_per_link: int = 0  # chain topology: the bonds joining each particle k to k + 1
     progress: bool = False  # report the step reached to gcjax._progress about every 1 % of the run
+    chunked: bool = False  # steps in chunks of ~1 %, those after a stop skipped (on whenever progress is)
 
 
 def _neighbour_table(n, i, j):
@@ -684,7 +685,8 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
     def block(carry, first):
         body = jax.checkpoint(step, policy=jax.checkpoint_policies.nothing_saveable) \
             if static.checkpoint == "step" else step
-        carry, outputs = _scan_steps(static, body, carry, first, static.block)
+        carry, outputs = _scan_steps(static, body, carry, first, static.block,
+                                     stopped=lambda c: c[4].error[0] >= 0)
         frame = None
         if obs.frames_every:
             frame = _frame(static, arrays, params, carry[0], carry[1], first + static.block)
@@ -719,27 +721,41 @@ def _report_interval(length: int) -> tuple[int, bool]:
     return target, False
 
 
-def _scan_steps(static, body, carry, first, length):
+def _scan_steps(static, body, carry, first, length, *, stopped):
     """``lax.scan`` of the step ``body`` over steps first ... first + length - 1, with progress on
     reporting the step reached to the open bar (gcjax._progress) about every 1 % of the run: after the
     blocks that cross a multiple of 1 % where blocks (frames) are shorter; else, where a divisor of
     ``length`` allows, as an outer scan over chunks, each followed by a ``jax.debug.callback`` (no
     per-step work: within noise of progress off, ``gcjax bench --only progress_cost``), else by a
     ``lax.cond`` in each step. The same steps in the same order on every path (bit-identical, tested),
-    and one copy of the step in the program (a remainder scan would compile the step twice)."""
+    and one copy of the step in the program (a remainder scan would compile the step twice).
+
+    Chunked (``static.chunked``, on with progress), a chunk or short block that starts after the run has
+    ``stopped`` (an error: the state is frozen) is skipped, its per-step outputs left 0, so that a run
+    that fails early returns early; :func:`simulate` holds every series at its value at the stop."""
     def steps(c, start, count, step=body):
         return jax.lax.scan(step, c, start + jnp.arange(count, dtype=jnp.int32))
 
-    if not static.progress:
+    def unless_stopped(c, start, count):
+        shapes = jax.eval_shape(lambda c: steps(c, start, count)[1], c)
+        return jax.lax.cond(stopped(c), lambda c: (c, jax.tree_util.tree_map(
+            lambda x: jnp.zeros(x.shape, x.dtype), shapes)), lambda c: steps(c, start, count), c)
+
+    if not (static.progress or static.chunked):
         return steps(carry, first, length)
     percent = max(1, static.steps // REPORTS)
     if length <= percent:  # short blocks (frames)
-        carry, outputs = steps(carry, first, length)
+        carry, outputs = unless_stopped(carry, first, length)
         end = first + length
-        jax.lax.cond(end // percent > first // percent, lambda: jax.debug.callback(report_step, end), lambda: None)
+        if static.progress:
+            jax.lax.cond(end // percent > first // percent, lambda: jax.debug.callback(report_step, end),
+                         lambda: None)
         return carry, outputs
     every, divides = _report_interval(length)
     if not divides:
+        if not static.progress:
+            return steps(carry, first, length)  # no chunks fit: nothing is skipped
+
         def reporting(c, n):
             c, out = body(c, n)
             jax.lax.cond((n + 1) % every == 0, lambda: jax.debug.callback(report_step, n + 1), lambda: None)
@@ -748,8 +764,9 @@ def _scan_steps(static, body, carry, first, length):
         return steps(carry, first, length, reporting)
 
     def chunk(c, start):
-        c, out = steps(c, start, every)
-        jax.debug.callback(report_step, start + every)
+        c, out = unless_stopped(c, start, every)
+        if static.progress:
+            jax.debug.callback(report_step, start + every)
         return c, out
 
     carry, outputs = jax.lax.scan(chunk, carry, first + every * jnp.arange(length // every, dtype=jnp.int32))
@@ -767,7 +784,7 @@ def _frame(static, arrays, params, state, history, n) -> Frames:
 
 def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Observe(), dtype=jnp.float64,
                  checkpoint: str = "none", integrator: str = "rk4", structured: bool = True,
-                 progress: bool = False):
+                 progress: bool = False, chunked: bool | None = None):
     """A pure function ``run(particle_material, dt=None, load_scale=None) -> Observables`` of the
     per-particle materials (a :class:`Material` with (N,) fields) and optionally the time step and a
     factor on every load (traced scalars, so each member of a sweep can have its own dt and drive with
@@ -789,7 +806,9 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
     general bond-table path, the reference the fast path is tested equal to.
 
     ``progress`` reports the step reached every 1 % of the steps to the bar of
-    :func:`gcjax._progress.rollout_progress` (``jax.debug.callback``; forward runs only)."""
+    :func:`gcjax._progress.rollout_progress` (``jax.debug.callback``; forward runs only); in its chunked
+    loop the chunks after a stop are skipped, their per-step series left 0 (:func:`simulate` holds them at
+    the stopping step). ``chunked`` (default: as ``progress``) runs that loop without the reports."""
     steps = int(steps)
     if steps < 1:
         raise ValueError(f"steps: got {steps}; at least one step is needed")
@@ -797,7 +816,8 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
         raise ValueError(f"integrator: got {integrator!r}; use 'rk4' (the seed's) or 'verlet' (velocity Verlet)")
     static, arrays = _prepare(scene, steps, dt, observe, dtype, checkpoint, structured)
     steps = -(-steps // static.block) * static.block
-    static = dataclasses.replace(static, steps=steps, integrator=integrator, progress=progress)
+    static = dataclasses.replace(static, steps=steps, integrator=integrator, progress=progress,
+                                 chunked=progress if chunked is None else chunked)
     fraction = observe.arrival_fraction
 
     def run(particle_material: Material, dt=None, load_scale=None) -> Observables:
@@ -930,10 +950,11 @@ def simulate(scene: Scene, *, duration: float | None = None, steps: int | None =
     warn_validity(scene)
     reduced, reduction = reduce_scene(scene) if symmetry else (None, None)
     target = scene if reduced is None else reduced
+    long_run = steps * target.n_particles >= _progress.MIN_WORK  # chunked: a stop returns early
     if progress is None:
-        progress = progress_enabled() and steps * target.n_particles >= _progress.MIN_WORK
+        progress = progress_enabled() and long_run
     run = make_rollout(target, steps=steps, dt=dt, observe=observe, dtype=dtype, checkpoint=checkpoint,
-                       integrator=integrator, progress=progress)
+                       integrator=integrator, progress=progress, chunked=progress or long_run)
     materials = target.particle_material()
     compiled = jax.jit(run).lower(materials).compile()
     with rollout_progress(run.steps, desc=f"{scene.n_particles} spheres"):
@@ -943,6 +964,8 @@ def simulate(scene: Scene, *, duration: float | None = None, steps: int | None =
     result = SimulationResult(observables, float(dt), run.steps, scene, reduction if reduced is not None else None)
     step, code, index = (int(x) for x in np.asarray(observables.error))
     if code:
+        observables = _hold_after(observables, step)
+        result = dataclasses.replace(result, observables=observables)
         if code == 2:
             where = f"bond {index} (particles {scene.bonds[0][index]}-{scene.bonds[1][index]})"
         else:
@@ -951,6 +974,19 @@ def simulate(scene: Scene, *, duration: float | None = None, steps: int | None =
             f"simulation stopped at step {step} (t = {step * dt:.6g} s): {ERROR_CODES[code]} at {where}; "
             f"reduce dt (now {dt:.4g} s) or the impact energy", step=step, code=code, index=index, result=result)
     return result
+
+
+def _hold_after(observables: Observables, step: int) -> Observables:
+    """Per-step series of a run that stopped at ``step`` held at their value there (the state froze)."""
+    def hold(series):
+        if series is None:
+            return None
+        series = np.array(series)
+        series[step + 1:] = series[step]
+        return series
+
+    return observables._replace(flat_force=hold(observables.flat_force), energy=hold(observables.energy),
+                                layer_speed=hold(observables.layer_speed))
 
 
 def run_batch(run, batch, *extra, devices=None):

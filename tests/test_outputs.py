@@ -235,3 +235,46 @@ def test_cli_progress_goes_to_stderr_and_quiet_silences_it(capsys, monkeypatch):
     assert main(argv + ["--quiet"]) == 0
     out, err = capsys.readouterr()
     assert json.loads(out)["speed"] > 0 and err == ""
+
+
+def test_a_stopped_run_skips_its_remaining_chunks_and_keeps_the_same_records():
+    """With progress on (the chunked loop) the chunks after a stop are not computed; the error and every
+    record equal those of the plain loop, whose frozen state gives the values held after the stop."""
+    velocity = np.zeros((4, 3))
+    velocity[0, 2] = -3000.0
+    scene = gcjax.make_scene(gcjax.chain(4), "ss302", law=gcjax.ContactLaw(kind="hertz"), velocity=velocity)
+    errors = {}
+    for progress in (False, True):
+        with pytest.warns(gcjax.ValidityWarning), pytest.raises(gcjax.SimulationError) as info:
+            gcjax.simulate(scene, steps=4000, dt=1e-9, observe=gcjax.Observe(energy=True), progress=progress)
+        errors[progress] = info.value
+    plain, chunked = errors[False], errors[True]
+    assert (plain.step, plain.code, plain.index) == (chunked.step, chunked.code, chunked.index)
+    assert plain.step < 4000 - 80  # it stopped chunks before the end
+    raw = jax.jit(gcjax.make_rollout(scene, steps=4000, dt=1e-9, observe=gcjax.Observe(energy=True)))(
+        scene.particle_material())  # the plain loop's own records after the stop: the frozen state's
+    np.testing.assert_array_equal(np.asarray(raw.energy), np.asarray(plain.result.observables.energy))
+    skipping = jax.jit(gcjax.make_rollout(scene, steps=4000, dt=1e-9, observe=gcjax.Observe(energy=True),
+                                          chunked=True))(scene.particle_material())  # no reports
+    np.testing.assert_array_equal(np.asarray(skipping.error), np.asarray(raw.error))
+    computed = slice(0, plain.step + 1)
+    np.testing.assert_array_equal(np.asarray(skipping.energy)[computed], np.asarray(raw.energy)[computed])
+    assert np.all(np.asarray(skipping.energy)[-40:] == 0)  # the last chunk was skipped, not computed
+    for name in ("flat_force", "energy", "peak_force", "displacement", "velocity"):
+        np.testing.assert_array_equal(np.asarray(getattr(plain.result.observables, name)),
+                                      np.asarray(getattr(chunked.result.observables, name)), err_msg=name)
+
+
+def test_a_stopped_run_with_frames_skips_its_remaining_blocks():
+    velocity = np.zeros((4, 3))
+    velocity[0, 2] = -3000.0
+    scene = gcjax.make_scene(gcjax.chain(4), "ss302", law=gcjax.ContactLaw(kind="hertz"), velocity=velocity)
+    observe = gcjax.Observe(energy=True, frames_every=10)
+    runs = [jax.jit(gcjax.make_rollout(scene, steps=4000, dt=1e-9, observe=observe, chunked=chunked))(
+        scene.particle_material()) for chunked in (False, True)]
+    plain, skipping = runs
+    step = int(plain.error[0])
+    np.testing.assert_array_equal(np.asarray(skipping.error), np.asarray(plain.error))
+    np.testing.assert_array_equal(np.asarray(skipping.energy)[:step + 1], np.asarray(plain.energy)[:step + 1])
+    np.testing.assert_array_equal(np.asarray(skipping.frames.displacement), np.asarray(plain.frames.displacement))
+    assert np.all(np.asarray(skipping.energy)[-10:] == 0)  # the last block was skipped
