@@ -61,6 +61,8 @@ from ._rollout import stability_limit as stability_limit
 from ._scene import Flat as Flat
 from ._scene import Load as Load
 from ._scene import Scene as Scene
+from ._scene import Striker as Striker
+from ._scene import striker_position as striker_position
 from ._scene import base_flat as base_flat
 from ._scene import flat_contacts as flat_contacts
 from ._scene import hexagon as hexagon
@@ -99,3 +101,7 @@ from ._design import transmitted_impulse as transmitted_impulse
 from ._design import weighted_sum as weighted_sum
 
 __version__ = "0.1.0"
+from ._design import transmitted_angle as transmitted_angle
+from ._design import base_patch as base_patch
+from ._design import patch_peak_force as patch_peak_force
+from ._design import patch_impulse as patch_impulse

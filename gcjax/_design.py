@@ -33,10 +33,10 @@ import optax
 
 from ._materials import Material, mix_materials, sphere_mass
 from ._progress import progress_bar
-from ._scene import Scene
+from ._scene import Scene, flat_contacts
 
 __all__ = ["Design", "smooth_max", "steering_angle", "side_momentum", "flat_peak_force", "particle_peak_force",
-           "transmitted_impulse", "weighted_sum", "mass_penalty", "fraction_penalty", "optimize",
+           "transmitted_impulse", "transmitted_angle", "patch_peak_force", "patch_impulse", "base_patch", "weighted_sum", "mass_penalty", "fraction_penalty", "optimize",
            "OptimizationResult", "OptimizationError"]
 
 
@@ -162,6 +162,90 @@ def transmitted_impulse(flat: int):
     return objective
 
 
+def _flat_contact_weights(observables, weight):
+    if observables.flat_contact_peak_force is None:
+        raise ValueError("this objective needs Observe(flat_contacts=True): the per-sphere peak force and impulse "
+                         "on each flat")
+    if weight == "peak":
+        return observables.flat_contact_peak_force
+    return observables.flat_contact_impulse
+
+
+def _check_weight(weight):
+    if weight not in ("peak", "impulse"):
+        raise ValueError(f"weight: got {weight!r}; use 'peak' (per-sphere peak force) or 'impulse'")
+
+
+def transmitted_angle(scene: Scene, *, flat: int = 0, weight: str = "peak", impact=None, lateral=(1.0, 0.0)):
+    """The steering angle (rad) of what reaches flat ``flat``: atan(offset / depth), with offset the
+    ``weight``-weighted centroid of the sphere-flat contacts ('peak': each sphere's peak force on the flat;
+    'impulse': its impulse) from the impact point along ``lateral`` (x-y), and depth the distance along z
+    from the impact point to the centres of the spheres on the flat. ``impact`` (x, y, z) defaults to the
+    striker's starting centre, or the centroid of the top layer. Positive towards ``lateral``. Needs
+    ``Observe(flat_contacts=True)``; a differentiable function of the layout (the centroid is a ratio of
+    sums of per-contact maxima or integrals)."""
+    _check_weight(weight)
+    particle, owner, _ = flat_contacts(scene)
+    mine = owner == flat
+    if not np.any(mine):
+        raise ValueError(f"flat {flat}: no sphere touches it; the steering angle needs spheres on the flat")
+    positions = scene.lattice.positions
+    if impact is None:
+        top = scene.lattice.layer == 0
+        impact = positions[-1] if scene.striker is not None else positions[top].mean(axis=0)
+    impact = np.asarray(impact, float)
+    on_flat = positions[particle[mine]]
+    direction = np.asarray(lateral, float) / np.linalg.norm(lateral)
+    offset = jnp.asarray((on_flat[:, :2] - impact[:2]) @ direction)
+    depth = float(abs(impact[2] - on_flat[:, 2].mean()))
+    contacts = np.flatnonzero(mine)
+
+    def angle(observables, mass, dt):
+        w = _flat_contact_weights(observables, weight)[contacts]
+        total = jnp.sum(w)
+        centroid = jnp.sum(w * offset) / jnp.where(total > 0, total, 1.0)  # nothing arrived: angle 0
+        return jnp.arctan(centroid / depth)
+
+    return angle
+
+
+def base_patch(scene: Scene, *, half_width: float, flat: int = 0, center=None) -> np.ndarray:
+    """Boolean mask over :func:`gcjax.flat_contacts` of the contacts with flat ``flat`` whose sphere centres lie
+    within ``half_width`` (m, laterally) of ``center`` (x, y; default: under the striker or the top layer's
+    centroid): the protected patch of a base."""
+    particle, owner, _ = flat_contacts(scene)
+    positions = scene.lattice.positions
+    if center is None:
+        center = positions[-1] if scene.striker is not None else positions[scene.lattice.layer == 0].mean(axis=0)
+    distance = np.linalg.norm(positions[particle][:, :2] - np.asarray(center, float)[:2], axis=1)
+    patch = (owner == flat) & (distance <= half_width)
+    if not np.any(patch):
+        raise ValueError(f"base_patch: no sphere on flat {flat} lies within half_width {half_width!r} m of "
+                         f"{np.asarray(center)[:2].tolist()}; widen the patch")
+    return patch
+
+
+def patch_peak_force(patch, *, temperature: float):
+    """Smooth maximum (N; ``temperature`` in N) over the contacts in ``patch`` (a mask over
+    :func:`gcjax.flat_contacts`) of the peak force each sphere delivered to the flat."""
+    patch = np.flatnonzero(np.asarray(patch))
+
+    def objective(observables, mass, dt):
+        return smooth_max(_flat_contact_weights(observables, "peak")[patch], temperature)
+
+    return objective
+
+
+def patch_impulse(patch):
+    """Impulse (N s) delivered through the contacts in ``patch`` (a mask over :func:`gcjax.flat_contacts`)."""
+    patch = np.flatnonzero(np.asarray(patch))
+
+    def objective(observables, mass, dt):
+        return jnp.sum(_flat_contact_weights(observables, "impulse")[patch])
+
+    return objective
+
+
 def weighted_sum(*terms):
     """sum_k w_k f_k for terms (w_k, f_k) of objectives."""
     def objective(observables, mass, dt):
@@ -236,15 +320,36 @@ def _check_finite(value, grad, iteration, checkpoint, result) -> None:
         "and that every run stays in the contact law's range", iteration=iteration, result=result)
 
 
+def _converged(history, iterations, tolerance, patience) -> bool:
+    """The objective changed by less than ``tolerance`` (relative) over the last ``patience`` iterations at
+    the final sharpness."""
+    if tolerance is None or len(history) < max(iterations, patience + 1):
+        return False
+    now, before = history[-1]["objective"], history[-1 - patience]["objective"]
+    return abs(now - before) <= tolerance * max(abs(now), 1e-300)
+
+
 def optimize(loss: Callable, logits, *, iterations: int, optimizer=None, sharpness=(1.0, 1.0),
-             checkpoint: str | Path | None = None, resume: bool = False, progress=print) -> OptimizationResult:
+             checkpoint: str | Path | None = None, resume: bool = False, progress=print,
+             max_iterations: int | None = None, tolerance: float | None = None, patience: int = 5,
+             value_and_grad=None, on_iteration=None) -> OptimizationResult:
     """Minimise ``loss(logits, sharpness)`` with optax; sharpness goes geometrically from ``sharpness[0]``
-    to ``sharpness[1]``. After every iteration the logits, optimiser state and history are written
-    atomically to ``checkpoint``; with ``resume`` the loop continues from it and loses no completed
-    iteration. A non-finite objective or gradient stops the loop at once with :class:`OptimizationError`
-    (the checkpoint keeps the last finite iteration)."""
+    to ``sharpness[1]`` over ``iterations``. ``loss`` may return ``(total, per_start)`` for several starts
+    stacked along the first axis of ``logits`` (e.g. a vmapped loss summed): each start then follows its own
+    gradient (Adam is elementwise), the history keeps every start's objective and ``objective`` is the best.
+    With ``tolerance`` the loop goes on at the final sharpness, up to ``max_iterations``, until the objective
+    changed by less than ``tolerance`` (relative) over the last ``patience`` iterations.
+    ``value_and_grad`` replaces ``jax.jit(jax.value_and_grad(loss))`` (to share one compiled gradient);
+    ``on_iteration(logits)`` returns a dict added to each iteration's history entry (e.g. hard objectives).
+
+    After every iteration the logits, optimiser state and history are written atomically to ``checkpoint``;
+    with ``resume`` the loop continues from it and loses no completed iteration. A non-finite objective or
+    gradient stops the loop at once with :class:`OptimizationError` (the checkpoint keeps the last finite
+    iteration)."""
     optimizer = optax.adam(0.1) if optimizer is None else optimizer
-    value_and_grad = jax.jit(jax.value_and_grad(loss))
+    per_start = isinstance(jax.eval_shape(loss, logits, float(sharpness[0])), tuple)
+    if value_and_grad is None:
+        value_and_grad = jax.jit(jax.value_and_grad(loss, has_aux=per_start))
     state, history, start = optimizer.init(logits), [], 0
     checkpoint = None if checkpoint is None else Path(checkpoint)
     if resume and checkpoint is not None and checkpoint.exists():
@@ -253,21 +358,30 @@ def optimize(loss: Callable, logits, *, iterations: int, optimizer=None, sharpne
         logits, state, history = jnp.asarray(saved["logits"]), saved["state"], saved["history"]
         start = len(history)
         progress(f"resumed from {checkpoint} after iteration {start}")
+    last = max(iterations, max_iterations or 0) if tolerance is not None else iterations
     began = time.perf_counter()
     last_finite = logits  # the logits of the last iteration whose objective and gradient were finite
-    for it in progress_bar(range(start, iterations), total=iterations - start, desc="design", unit="iteration"):
-        beta = sharpness[0] * (sharpness[1] / sharpness[0]) ** (it / max(iterations - 1, 1))
+    for it in progress_bar(range(start, last), total=last - start, desc="design", unit="iteration"):
+        if _converged(history, iterations, tolerance, patience):
+            break
+        beta = sharpness[0] * (sharpness[1] / sharpness[0]) ** (min(it, iterations - 1) / max(iterations - 1, 1))
         t0 = time.perf_counter()
         value, grad = value_and_grad(logits, beta)
+        value, starts = value if per_start else (value, None)
         _check_finite(value, grad, it + 1, checkpoint,
                       OptimizationResult(last_finite, history, it, time.perf_counter() - began))
         last_finite = logits
         updates, state = optimizer.update(grad, state, logits)
         logits = optax.apply_updates(logits, updates)
-        history.append(dict(iteration=it + 1, objective=float(value), sharpness=float(beta),
-                            seconds=time.perf_counter() - t0))
-        progress(f"iteration {it + 1}/{iterations}: objective {float(value):.6g} (sharpness {beta:.3g}, "
-                 f"{history[-1]['seconds']:.1f} s)")
+        entry = dict(iteration=it + 1, objective=float(value if starts is None else jnp.min(starts)),
+                     sharpness=float(beta), seconds=time.perf_counter() - t0)
+        if starts is not None:
+            entry["objectives"] = np.asarray(starts).tolist()
+        if on_iteration is not None:
+            entry.update(on_iteration(logits))
+        history.append(entry)
+        progress(f"iteration {it + 1}/{last}: objective {entry['objective']:.6g} (sharpness {beta:.3g}, "
+                 f"{entry['seconds']:.1f} s)")
         if checkpoint is not None:
             _save_atomic(checkpoint, dict(logits=np.asarray(logits), state=jax.device_get(state), history=history))
-    return OptimizationResult(logits, history, iterations, time.perf_counter() - began)
+    return OptimizationResult(logits, history, len(history), time.perf_counter() - began)

@@ -275,14 +275,12 @@ def plot_drop_tower(results, path):
     return _save(fig, path)
 
 
-def plot_design(lattice, layout, history, hard, path, *, materials, title=""):
-    """A design study at a glance: the hard layout, the objective history, and the hard objectives."""
+def _draw_layout(ax, lattice, layout, materials, title):
+    """The spheres of ``lattice`` coloured by material index (one colour per candidate material)."""
     from matplotlib.collections import PatchCollection
     from matplotlib.colors import ListedColormap
     from matplotlib.patches import Circle
 
-    fig, axes = plt.subplots(1, 3, figsize=(13, 4.6), gridspec_kw=dict(width_ratios=[1.1, 1, 1.2]))
-    ax = axes[0]
     pos, r = lattice.positions * 1e3, lattice.radius * 1e3
     horizontal = 0 if lattice.kind != "chain" else 2
     vertical = 2 if lattice.kind != "chain" else 0
@@ -295,9 +293,15 @@ def plot_design(lattice, layout, history, hard, path, *, materials, title=""):
     ax.set_xlim(pos[:, horizontal].min() - 2 * r.max(), pos[:, horizontal].max() + 2 * r.max())
     ax.set_ylim(pos[:, vertical].min() - 2 * r.max(), pos[:, vertical].max() + 2 * r.max())
     ax.set_aspect("equal")
-    ax.set_title(f"{title}: optimised layout")
-    bar = fig.colorbar(patches, ax=ax, ticks=range(len(materials)), shrink=0.7)
+    ax.set_title(title)
+    bar = ax.figure.colorbar(patches, ax=ax, ticks=range(len(materials)), shrink=0.7)
     bar.ax.set_yticklabels(materials)
+
+
+def plot_design(lattice, layout, history, hard, path, *, materials, title=""):
+    """A design study at a glance: the hard layout, the objective history, and the hard objectives."""
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4.6), gridspec_kw=dict(width_ratios=[1.1, 1, 1.2]))
+    _draw_layout(axes[0], lattice, layout, materials, f"{title}: optimised layout")
     axes[1].plot([h["iteration"] for h in history], [h["objective"] for h in history], "o-")
     axes[1].set_xlabel("iteration")
     axes[1].set_ylabel("soft objective")
@@ -307,6 +311,96 @@ def plot_design(lattice, layout, history, hard, path, *, materials, title=""):
                  color=["tab:green"] + ["0.6"] * (len(names) - 1))
     axes[2].invert_yaxis()
     axes[2].set_xlabel("objective, hard materials, exact law (lower is better)")
+    return _save(fig, path)
+
+
+def _search_curves(ax, summary, history, *, against):
+    """Best hard objective so far against wall time or simulations: gradient (multi-start Adam, then the
+    polish), CMA-ES and random search; the baselines as horizontal lines."""
+    starts = summary["starts"]
+    best = np.minimum.accumulate([h["hard_best"] for h in history])
+    x = [h["elapsed"] for h in history] if against == "seconds" else starts * np.arange(1, len(history) + 1)
+    polish = summary.get("polish", [])
+    if polish:
+        x = list(x) + ([p["elapsed"] for p in polish] if against == "seconds" else
+                       [x[-1] + summary.get("population", 16) * (k + 1) for k in range(len(polish))])
+        best = np.minimum.accumulate(list(best) + [p["objective"] for p in polish])
+    ax.step(x, best, where="post", color="tab:green", lw=2, label="gradient (Adam, starts, polish)")
+    for name, colour in (("cma_es", "tab:purple"), ("random_search", "tab:brown")):
+        trace = summary.get("gradient_free", {}).get(name, {}).get("trace", [])
+        if trace:
+            ax.step([t[against] for t in trace], [t["best"] for t in trace], where="post", color=colour,
+                    label=name.replace("_", " ").replace("cma es", "CMA-ES"))
+    ax.set_xscale("log")
+    hard = summary["hard_objectives"]
+    feasible = {name: row["feasible"] for name, row in summary.get("metrics", {}).items()}
+    shown = [n for n in hard if n != "optimised" and hard[n] is not None and feasible.get(n, True)]
+    best = min(shown, key=lambda n: hard[n]) if shown else None
+    for name in shown:
+        if name in ("uniform SS440c", "30 deg stripes", best):
+            ax.axhline(hard[name], color="0.5", lw=0.8, ls="--")
+            ax.annotate(name, (ax.get_xlim()[0], hard[name]), fontsize=7, color="0.4", va="bottom")
+    ax.set_xlabel("wall time, s (compilation included)" if against == "seconds" else
+                  "simulations (a gradient counts one per start)")
+    ax.set_ylabel("best hard objective (exact law)")
+    ax.legend(fontsize=7)
+
+
+def plot_search_design(scene, layout, history, summary, path):
+    """A multi-start design study: the optimised layout, the convergence of every start, the gradient against
+    CMA-ES and random search (wall time and simulations), and where the study has impact metrics the peak
+    force along the base and the study's measure for every layout (else the hard objectives)."""
+    from ._scene import flat_contacts
+
+    fig, axes = plt.subplots(2, 3, figsize=(16, 8.5))
+    _draw_layout(axes[0, 0], scene.lattice, layout, summary["materials"],
+                 f"{summary['study']}: optimised layout (striker on top)")
+    ax = axes[0, 1]
+    for k in range(summary["starts"]):
+        ax.plot([h["iteration"] for h in history], [h["objectives"][k] for h in history], lw=1,
+                label=f"start {k} (soft)")
+    ax.plot([h["iteration"] for h in history], [h["hard_best"] for h in history], "k.-", lw=1.5,
+            label="best hard projection")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("objective")
+    ax.set_title("convergence (sharpness raised over the iterations)")
+    ax.legend(fontsize=6)
+    _search_curves(axes[0, 2], summary, history, against="seconds")
+    axes[0, 2].set_title("gradient against gradient-free, same wall time")
+    _search_curves(axes[1, 0], summary, history, against="simulations")
+    if "metrics" not in summary or "base_peak_forces" not in summary["metrics"]["optimised"]:
+        hard = summary["hard_objectives"]
+        names = list(hard)
+        for ax in axes[1, 1:]:
+            ax.axis("off")
+        ax = fig.add_subplot(2, 3, (5, 6))
+        ax.barh(names, [hard[n] if hard[n] is not None else 0.0 for n in names],
+                color=["tab:green"] + ["0.6"] * (len(names) - 1))
+        ax.invert_yaxis()
+        ax.set_xlabel("objective, hard materials, exact law (lower is better)")
+        return _save(fig, path)
+    particle, _, _ = flat_contacts(scene)
+    x = scene.lattice.positions[particle, 0] * 1e3
+    order = np.argsort(x)
+    ax = axes[1, 1]
+    for name, colour in (("optimised", "tab:green"), ("uniform SS440c", "k"), ("30 deg stripes", "tab:blue"),
+                         ("uniform Al2017", "0.6")):
+        row = summary["metrics"].get(name)
+        if row is not None and row["base_peak_forces"] is not None:
+            ax.plot(x[order], np.asarray(row["base_peak_forces"])[order], ".-", color=colour, label=name)
+    ax.axvline(scene.lattice.positions[-1, 0] * 1e3, color="0.5", lw=0.8, ls=":")
+    ax.set_xlabel("x of the base sphere, mm (dotted: the impact)")
+    ax.set_ylabel("peak force on the base, N")
+    ax.legend(fontsize=7)
+    ax = axes[1, 2]
+    rows = summary["metrics"]
+    names = list(rows)
+    key = "steering_angle_deg" if summary["kind"] == "steer" else "protected_peak_force"
+    ax.barh(names, [rows[n][key] if rows[n]["ok"] else 0.0 for n in names],
+            color=["tab:green"] + ["0.6"] * (len(names) - 1))
+    ax.invert_yaxis()
+    ax.set_xlabel({"steering_angle_deg": "steering angle, deg", "protected_peak_force": "protected peak force, N"}[key])
+    ax.set_title("hard layouts, exact law")
     return _save(fig, path)
 
 
@@ -478,3 +572,4 @@ def _plot_step_cost(rows, path):
     _step_bars(ax, labels, times, colours, notes,
                "time per RK4 step (us, median; ratio to the bare stencil of the same run)")
     _save(fig, path)
+

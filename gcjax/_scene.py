@@ -6,6 +6,9 @@ Flats are rigid planes normal to z (seed section 2): ``normal = +1`` is a flat b
 A sphere-flat contact uses F_wall(delta_w) = F_pair(2 delta_w) with the sphere's own material
 (PHYSICS.md section 1b). A flat with a footprint polygon touches only the spheres whose centres lie
 inside it (in x-y), fixed when the scene is built.
+
+A :class:`Striker` is one more sphere, placed touching the crystal from above at a chosen lateral position
+and launched at a chosen speed and direction (a localized impact, seed sections 4.3 and 5).
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ from ._contact import ContactLaw, check_law_validity, contact_parameters
 from ._lattice import Lattice, find_bonds
 from ._materials import Material, material, mix_materials
 
-__all__ = ["Flat", "Load", "Scene", "make_scene", "base_flat", "impactor", "hexagon", "wave_drive", "flat_contacts"]
+__all__ = ["Flat", "Load", "Striker", "striker_position", "Scene", "make_scene", "base_flat", "impactor", "hexagon", "wave_drive", "flat_contacts"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,6 +53,33 @@ class Load:
     start: float = 0.0
 
 
+@dataclasses.dataclass(frozen=True)
+class Striker:
+    """A striker sphere: centre above the crystal at lateral position (``x``, ``y``) (m), lowered until it
+    touches the nearest top sphere, moving at ``speed`` (m/s) at ``angle_deg`` to the drive axis (-z), tilted
+    towards the lateral direction at ``azimuth_deg`` from +x (0: towards +x). ``material`` is an index into
+    the scene's materials or a name among them; ``radius`` (m) defaults to the crystal's. The striker is
+    appended as the last particle, in layer 0 (the crystal's layers shift down by one). It gets static
+    contacts with every sphere whose gap to it is at most ``capture`` (R_s + R) at the start, so that an
+    oblique strike meets the spheres on its way (static bonds: the striker must not travel further than that
+    before it rebounds; contacts that form during a run are issue 13)."""
+
+    x: float
+    speed: float
+    y: float = 0.0
+    angle_deg: float = 0.0
+    azimuth_deg: float = 0.0
+    radius: float | None = None
+    material: int | str = 0
+    capture: float = 0.5
+
+    def direction(self) -> np.ndarray:
+        """Unit vector of the striker's velocity."""
+        angle, azimuth = math.radians(self.angle_deg), math.radians(self.azimuth_deg)
+        return np.array([math.sin(angle) * math.cos(azimuth), math.sin(angle) * math.sin(azimuth),
+                         -math.cos(angle)])
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Scene:
     lattice: Lattice
@@ -63,6 +93,7 @@ class Scene:
     displacement: np.ndarray | None = None  # (N, 3) initial displacements from the lattice sites, m
     drive_axis: tuple[float, float, float] = (0.0, 0.0, -1.0)
     small_strain: bool = False  # linearised kinematics: delta = -gap0 - n0 . du, fixed normals n0
+    striker: Striker | None = None  # the striker sphere, if any: the last particle
 
     @property
     def n_particles(self) -> int:
@@ -97,7 +128,7 @@ def _layout_weights(layout, n_particles, n_materials):
 
 def make_scene(lattice: Lattice, materials="ss302", layout=None, *, law: ContactLaw = ContactLaw(),
                flats=(), loads=(), velocity=None, displacement=None, small_strain: bool = False,
-               bond_margin: float = 1e-3) -> Scene:
+               bond_margin: float = 1e-3, striker: Striker | None = None) -> Scene:
     """Assemble and validate a scene (before anything is compiled).
 
     ``materials`` is a name, a Material or a list of them; ``layout`` is None (all the first material),
@@ -106,6 +137,9 @@ def make_scene(lattice: Lattice, materials="ss302", layout=None, *, law: Contact
     the bond list is built from the lattice sites. ``small_strain=True`` linearises the contact
     kinematics (overlap from the displacement projected on the reference normal, fixed normals): exact
     for a 1D chain, an O(delta/d) approximation in 2D/3D (see the README), and cheaper.
+    ``striker`` adds a :class:`Striker` sphere as particle N; ``layout``, ``velocity`` and ``displacement``
+    then describe the N crystal particles (or N + 1 with the striker's row last) and the returned scene's
+    lattice has N + 1.
     """
     if lattice.n_particles == 0:
         raise ValueError("scene: the lattice has no particles; use layers >= 1")
@@ -114,7 +148,10 @@ def make_scene(lattice: Lattice, materials="ss302", layout=None, *, law: Contact
     materials = tuple(material(m) for m in materials)
     if not materials:
         raise ValueError("materials: the list is empty; give at least one material")
-    weights = _layout_weights(layout, lattice.n_particles, len(materials))
+    rows = lattice.n_particles
+    if striker is not None and layout is not None and len(np.asarray(layout)) == rows + 1:
+        rows += 1  # the striker's row given with the crystal's
+    weights = _layout_weights(layout, rows, len(materials))
     for a, ma in enumerate(materials):
         for mb in materials[a:]:
             if law.kind == "plastic":
@@ -136,6 +173,9 @@ def make_scene(lattice: Lattice, materials="ss302", layout=None, *, law: Contact
             k = int(np.argmax(coordination != expected))
             raise ValueError(f"scene: particle {k} has {coordination[k]} contacts, the lattice implies "
                              f"{expected[k]}; check the periodic cell and the radii")
+    if striker is not None:
+        lattice, weights, (i, j, d0), velocity, displacement = _add_striker(
+            striker, lattice, materials, weights, (i, j, d0), velocity, displacement)
     initial = {}
     for name, value in (("velocity", velocity), ("displacement", displacement)):
         if value is not None:
@@ -157,7 +197,85 @@ def make_scene(lattice: Lattice, materials="ss302", layout=None, *, law: Contact
         if np.any(np.asarray(load.particles) >= lattice.n_particles) or len(load.particles) == 0:
             raise ValueError("load: particle indices must be non-empty and within the scene")
     return Scene(lattice, materials, weights, law, (i, j, d0), tuple(flats), tuple(loads), **initial,
-                 small_strain=small_strain)
+                 small_strain=small_strain, striker=striker)
+
+
+def _minimum_image(vectors, lattice):
+    periodic = np.asarray(lattice.periodic)
+    box = np.where(periodic, lattice.box, 1.0)
+    return np.where(periodic, vectors - box * np.round(vectors / box), vectors)
+
+
+def _striker_material(striker: Striker, materials) -> int:
+    names = [m.name for m in materials]
+    if isinstance(striker.material, str):
+        if striker.material not in names:
+            raise ValueError(f"striker material: {striker.material!r} is not among the scene's materials "
+                             f"{names}; add it to materials")
+        return names.index(striker.material)
+    if int(striker.material) != striker.material or not 0 <= striker.material < len(materials):
+        raise ValueError(f"striker material: index {striker.material!r} is outside 0..{len(materials) - 1}")
+    return int(striker.material)
+
+
+def striker_position(striker: Striker, lattice: Lattice) -> np.ndarray:
+    """Where the striker's centre starts: above (x, y), touching the highest sphere it would land on."""
+    radius = float(np.median(lattice.radius)) if striker.radius is None else float(striker.radius)
+    lateral = _minimum_image(np.array([striker.x, striker.y, 0.0]) - lattice.positions, lattice)[:, :2]
+    reach = radius + lattice.radius
+    under = np.sum(lateral ** 2, axis=1) < reach ** 2
+    if lattice.kind == "hexagonal":  # 2D: the striker moves in the x-z plane
+        under = np.abs(lateral[:, 0]) < reach
+        lateral = lateral[:, :1]
+    if not np.any(under):
+        lo, hi = lattice.positions[:, 0].min(), lattice.positions[:, 0].max()
+        raise ValueError(f"striker x: {striker.x!r} m (y {striker.y!r} m) is not above any sphere; the crystal spans "
+                         f"x = {lo:.4g} .. {hi:.4g} m")
+    height = lattice.positions[under, 2] + np.sqrt(reach[under] ** 2 - np.sum(lateral[under] ** 2, axis=1))
+    return np.array([striker.x, striker.y, float(height.max())])
+
+
+def _add_striker(striker, lattice, materials, weights, bonds, velocity, displacement):
+    """The scene's parts with the striker appended as particle N (layer 0; the crystal's layers + 1)."""
+    n = lattice.n_particles
+    for name, value, low, high in (("speed", striker.speed, 0.0, math.inf), ("angle_deg", striker.angle_deg, 0.0, 90.0),
+                                   ("capture", striker.capture, 0.0, 2.0)):
+        if not (math.isfinite(value) and low <= value and (value < high or high == math.inf)):
+            raise ValueError(f"striker {name}: got {value!r}; use a value in [{low:g}, {high:g})")
+    if striker.radius is not None and not (math.isfinite(striker.radius) and striker.radius > 0):
+        raise ValueError(f"striker radius: got {striker.radius!r}; use a positive radius in m (None: the crystal's)")
+    if lattice.kind == "hexagonal" and (striker.y != 0 or striker.azimuth_deg % 180 != 0):
+        raise ValueError(f"striker: a 2D crystal lies in the x-z plane; use y = 0 and azimuth_deg 0 (towards +x) or "
+                         f"180 (towards -x), got y = {striker.y!r}, azimuth_deg = {striker.azimuth_deg!r}")
+    index = _striker_material(striker, materials)
+    position = striker_position(striker, lattice)
+    radius = float(np.median(lattice.radius)) if striker.radius is None else float(striker.radius)
+    grown = dataclasses.replace(lattice, positions=np.vstack([lattice.positions, position]),
+                                radius=np.append(lattice.radius, radius), layer=np.append(lattice.layer + 1, 0))
+    d0_new = _minimum_image(position - lattice.positions, lattice)
+    gap = np.linalg.norm(d0_new, axis=1) - (radius + lattice.radius)
+    near = np.flatnonzero(gap <= striker.capture * (radius + lattice.radius))
+    i, j, d0 = bonds
+    bonds = (np.concatenate([i, near]).astype(i.dtype), np.concatenate([j, np.full(len(near), n)]).astype(j.dtype),
+             np.concatenate([d0, d0_new[near]]))
+    weights = np.vstack([weights, np.eye(len(materials))[index]]) if len(weights) == n else weights
+    start = striker.speed * striker.direction()
+    grown_velocity = _with_row(velocity, n, start, "velocity")
+    grown_displacement = None if displacement is None else _with_row(displacement, n, np.zeros(3), "displacement")
+    return grown, weights, bonds, grown_velocity, grown_displacement
+
+
+def _with_row(values, n, row, name):
+    """Per-particle (n, 3) values of the crystal (or n + 1 with the striker's) with the striker's row."""
+    values = np.zeros((n, 3)) if values is None else np.asarray(values, float)
+    if values.shape == (3,):
+        values = np.broadcast_to(values, (n, 3))
+    if values.shape == (n + 1, 3):
+        return values
+    if values.shape != (n, 3):
+        raise ValueError(f"{name}: expected shape ({n}, 3) for the crystal or ({n + 1}, 3) with the striker, "
+                         f"got {values.shape}")
+    return np.vstack([values, row])
 
 
 def hexagon(side: float, center=(0.0, 0.0), rotation: float = 0.0) -> np.ndarray:

@@ -16,7 +16,7 @@ from ._contact import ContactLaw, contact_parameters
 from ._lattice import chain, hcp, hexagonal
 from ._materials import custom_material, material
 from ._rollout import Observe
-from ._scene import base_flat, hexagon, impactor, make_scene, wave_drive, Load
+from ._scene import Load, Striker, base_flat, hexagon, impactor, make_scene, wave_drive
 
 __all__ = ["load_scene_file"]
 
@@ -32,9 +32,11 @@ _SCHEMA = {  # section -> key -> the TOML type its value must have (ranges are c
     "loads": {"layers": _INTS, "particles": _INTS, "force": _VECTOR, "duration": _NUMBER, "start": _NUMBER},
     "drive": {"force_per_contact": _NUMBER, "duration": _NUMBER},
     "velocities": {"layers": _INTS, "particles": _INTS, "velocity": _VECTOR},
+    "striker": {"x": _NUMBER, "y": _NUMBER, "speed": _NUMBER, "angle_deg": _NUMBER, "azimuth_deg": _NUMBER,
+                "radius": _NUMBER, "material": _STR, "capture": _NUMBER},
     "run": {"duration": _NUMBER, "dt": _NUMBER, "dtype": _STR},
     "observe": {"arrival_fraction": _NUMBER, "energy": _BOOL, "frames_every": _INT, "peak_force": _BOOL,
-                "flat_force": _BOOL},
+                "flat_force": _BOOL, "flat_contacts": _BOOL},
     "custom": {"name": _STR, "youngs_modulus": _NUMBER, "poisson_ratio": _NUMBER, "density": _NUMBER,
                "yield_stress": _NUMBER, "rate_constant": _NUMBER},
 }
@@ -102,7 +104,7 @@ def load_scene_file(path):
     unknown = set(data) - set(sections)
     if unknown:
         raise ValueError(f"{path}: unknown section [{sorted(unknown)[0]}]; allowed: {', '.join(sections)}")
-    for name in ("lattice", "materials", "law", "drive", "run", "observe"):
+    for name in ("lattice", "materials", "law", "drive", "run", "observe", "striker"):
         if name in data:
             _check_keys(f"[{name}]", data[name], _SECTIONS[name], _SCHEMA[name])
     for name in ("flats", "loads", "velocities"):
@@ -177,7 +179,8 @@ def load_scene_file(path):
         velocity = np.zeros((lattice.n_particles, 3)) if velocity is None else velocity
         velocity[_select(lattice, entry, f"[[velocities]] #{k + 1}")] = np.asarray(entry["velocity"], float)
 
-    scene = make_scene(lattice, mats, layout, law=law, flats=flats, loads=loads, velocity=velocity)
+    striker = _striker(data["striker"], lattice, mats) if "striker" in data else None
+    scene = make_scene(lattice, mats, layout, law=law, flats=flats, loads=loads, velocity=velocity, striker=striker)
     run = data.get("run", {})
     if "duration" not in run:
         raise ValueError("[run] duration: missing; give the simulated time in s")
@@ -189,8 +192,19 @@ def load_scene_file(path):
     obs = data.get("observe", {})
     observe = Observe(arrival_fraction=obs.get("arrival_fraction"), energy=bool(obs.get("energy", True)),
                       frames_every=int(obs.get("frames_every", 0)), peak_force=bool(obs.get("peak_force", True)),
-                      flat_force=bool(obs.get("flat_force", True)))
+                      flat_force=bool(obs.get("flat_force", True)), flat_contacts=bool(obs.get("flat_contacts", False)))
     return scene, options, observe
+
+
+def _striker(entry, lattice, materials) -> Striker:
+    """[striker]: speed (m/s) required; x (m) defaults to the centre sphere of the top layer."""
+    if "speed" not in entry:
+        raise ValueError("[striker] speed: missing; give the striker's speed in m/s")
+    top = np.flatnonzero(lattice.layer == 0)
+    centre = top[np.argsort(lattice.positions[top, 0])[len(top) // 2]]
+    options = {k: float(v) for k, v in entry.items() if k != "material"}
+    options.setdefault("x", float(lattice.positions[centre, 0]))
+    return Striker(**options, material=entry.get("material", materials[0].name))
 
 
 def _frame_interval(scene, options) -> int:
@@ -240,6 +254,11 @@ def _summary(path, scene, result, wall, out: Path) -> tuple[dict, dict]:
                 peak_force=float(f.max()), impulse=float(np.sum(f) * result.dt),
                 contact_duration=pulse_duration(f, result.dt))
         plot_flat_force(result.times, force, [f.name for f in scene.flats], out / "flat_force.png")
+    if obs.flat_contact_peak_force is not None:
+        _flat_contact_summary(scene, obs, summary, arrays)
+    if scene.striker is not None:
+        summary["striker"] = dict(particle=lat.n_particles - 1, position=lat.positions[-1].tolist(),
+                                  velocity=np.asarray(scene.velocity[-1]).tolist(), radius=float(lat.radius[-1]))
     if obs.energy is not None:
         energy = np.asarray(obs.energy)
         arrays["energy"] = energy
@@ -261,6 +280,27 @@ def _summary(path, scene, result, wall, out: Path) -> tuple[dict, dict]:
             except ValueError as error:
                 summary["wave_speed_error"] = str(error)
     return summary, arrays
+
+
+def _flat_contact_summary(scene, obs, summary, arrays) -> None:
+    """Per flat: the largest peak force one sphere delivered and which sphere; under a striker, the steering
+    angle of the peak-force-weighted centroid on a base (:func:`gcjax.transmitted_angle`)."""
+    from ._design import transmitted_angle
+    from ._scene import flat_contacts
+
+    particle, owner, _ = flat_contacts(scene)
+    peak, impulse = np.asarray(obs.flat_contact_peak_force), np.asarray(obs.flat_contact_impulse)
+    arrays.update(flat_contact_particle=particle, flat_contact_flat=owner, flat_contact_peak_force=peak,
+                  flat_contact_impulse=impulse)
+    for k, flat in enumerate(scene.flats):
+        mine = np.flatnonzero(owner == k)
+        if not mine.size:
+            continue
+        entry = summary.setdefault("flats", {}).setdefault(flat.name, {})
+        strongest = mine[np.argmax(peak[mine])]
+        entry.update(largest_sphere_peak_force=float(peak[strongest]), largest_sphere=int(particle[strongest]))
+        if scene.striker is not None and flat.normal == 1:
+            entry["steering_angle_deg"] = math.degrees(float(transmitted_angle(scene, flat=k)(obs, None, None)))
 
 
 def run_scene_file(path, out_dir, *, frames: str | None = None, movie: bool = False) -> dict:

@@ -148,7 +148,12 @@ def _cmd_run(args):
     if "peak_contact_force" in summary:
         print(f"  peak contact force        {summary['peak_contact_force']:.1f} N")
     for name, flat in summary.get("flats", {}).items():
-        print(f"  {name:<12s} peak force {flat['peak_force']:.1f} N, contact {flat['contact_duration'] * 1e6:.1f} µs")
+        if "peak_force" in flat:
+            print(f"  {name:<12s} peak force {flat['peak_force']:.1f} N, contact {flat['contact_duration'] * 1e6:.1f} µs")
+        if "largest_sphere_peak_force" in flat:
+            angle = (f", steering angle {flat['steering_angle_deg']:.2f} deg" if "steering_angle_deg" in flat else "")
+            print(f"  {name:<12s} largest force from one sphere {flat['largest_sphere_peak_force']:.1f} N "
+                  f"(particle {flat['largest_sphere']}){angle}")
     if "energy" in summary:
         e = summary["energy"]
         print(f"  energy: kinetic {e['kinetic']:.4g} J, elastic {e['elastic']:.4g} J, dissipated "
@@ -218,13 +223,11 @@ def _cmd_paper(args):
 
 
 def _cmd_design(args):
-    from .studies.design import run_study
+    from .studies.design import cli_summary, run_study
 
     summary = run_study(args.study, args.out, resume=args.resume,
                         progress=_progress_lines(args))
-    keys = ("objective_initial", "objective_final", "objective_baseline", "hard_objective_final",
-            "hard_objective_baseline", "iterations", "wall_time")
-    out = {k: summary[k] for k in keys}
+    out = cli_summary(summary)
     if args.json:
         _emit(out, True, "")
         return
@@ -233,6 +236,12 @@ def _cmd_design(args):
     for name, value in summary["hard_objectives"].items():
         shown = "the run left the contact law's range" if value is None else f"{value:.6g}"
         print(f"  {name:<24s} hard objective {shown}")
+    for name, row in out.get("gradient_free", {}).items():
+        print(f"  {name:<24s} best hard objective {row['best']:.6g} ({row['simulations']} simulations, "
+              f"{row['seconds']:.0f} s)")
+    if "robustness" in out:
+        print("  robustness (spread over speed +-20 %, impact +-1 sphere, dt/2): "
+              + ", ".join(f"{k} {v:.4g}" for k, v in out["robustness"]["spread"].items()))
 
 
 def _cmd_bench(args):

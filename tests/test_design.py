@@ -110,6 +110,29 @@ def test_optimize_resume_loses_nothing(tmp_path):
     assert resumed.history[-1]["objective"] < resumed.history[0]["objective"]
 
 
+def test_optimize_several_starts_and_stop_at_convergence():
+    """A loss returning (total, per start): every start follows its own gradient, the history keeps each start's
+    objective and the best; with a tolerance the loop stops once the best changed by < 1e-6 over 5 iterations."""
+    target = jnp.array([[1.0], [-3.0], [0.25]])
+
+    def loss(logits, sharpness):
+        values = jnp.sum((logits - target) ** 2, axis=1) + jnp.arange(1.0, 4.0)
+        return jnp.sum(values), values
+
+    def on_iteration(logits):
+        return {"largest_logit": float(jnp.max(jnp.abs(logits)))}
+
+    result = optimize(loss, jnp.zeros((3, 1)), iterations=5, max_iterations=2000, tolerance=1e-6,
+                      optimizer=optax.adam(0.05), progress=lambda _: None, on_iteration=on_iteration)
+    history = result.history
+    assert all(h["objective"] == min(h["objectives"]) and "largest_logit" in h for h in history)
+    assert 5 < len(history) < 2000
+    assert abs(history[-1]["objective"] - history[-6]["objective"]) <= 1e-6 * history[-1]["objective"]
+    assert float(result.logits[0, 0]) == pytest.approx(1.0, abs=2e-2)  # the best start reached its minimum
+    assert history[-1]["objective"] == pytest.approx(1.0, abs=1e-3)  # start 0 is the best (offset 1)
+    assert all(h < s for h, s in zip(history[-1]["objectives"], history[0]["objectives"]))  # every start moved
+
+
 @pytest.mark.slow  # the whole study end to end through the CLI: ~45 s of compiles
 def test_design_command_small_study(tmp_path, capsys, monkeypatch):
     study = tmp_path / "config.toml"
@@ -181,6 +204,8 @@ def test_design_command_exits_2_on_a_non_finite_objective(tmp_path, capsys, monk
     # ~35 s of compiles each: in the slow run (CI runs both)
     pytest.param("protect", dict(layers=8, width=4, duration=4e-5), marks=pytest.mark.slow),
     pytest.param("graded_chain", dict(beads=10, duration=1e-4), marks=pytest.mark.slow),
+    pytest.param("steer", dict(rows=4, width=7, duration=3e-5), marks=pytest.mark.slow),
+    pytest.param("shield", dict(rows=5, width=7, duration=3e-5), marks=pytest.mark.slow),
 ])
 def test_every_design_study_has_a_finite_loss_and_gradient_at_its_initial_logits(kind, parameters):
     from gcjax.studies.design import STUDY_KINDS
@@ -191,3 +216,54 @@ def test_every_design_study_has_a_finite_loss_and_gradient_at_its_initial_logits
     value, gradient = jax.jit(jax.value_and_grad(problem.loss(design.scene.law)))(logits, 1.0)
     assert np.isfinite(float(value))
     assert np.all(np.isfinite(np.asarray(gradient))) and float(jnp.max(jnp.abs(gradient))) > 0
+
+
+@pytest.mark.slow  # ~2 min of compiles: the multi-start gradient, three evaluator batches, five variants
+def test_impact_study_end_to_end(tmp_path, capsys):
+    """design/steer's pipeline at reduced size through the CLI: the named metrics of every layout, the polish
+    never worse than the best start's projection, CMA-ES and random search with the gradient's wall time, the
+    robustness re-runs (the nominal case equals the reported optimum exactly)."""
+    pytest.importorskip("evosax")
+    study = tmp_path / "config.toml"
+    study.write_text("[study]\nkind='steer'\niterations=3\nlearning_rate=0.5\nsharpness=[1.0, 4.0]\nstarts=2\n"
+                     "polish_rounds=2\npopulation=4\ngradient_free=true\nrobustness=true\n"
+                     "[parameters]\nrows=5\nwidth=7\nduration=5e-5\n")
+    out = tmp_path / "out"
+    assert main(["design", str(study), "--out", str(out), "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    metrics = data["metrics"]
+    assert {"optimised", "uniform SS440c", "30 deg stripes"} <= set(metrics)
+    assert metrics["optimised"]["steering_angle_deg"] == pytest.approx(-data["hard_objective_final"], rel=1e-12)
+    assert all(0.0 < row["mass"] < 0.2 for row in metrics.values())
+    history = json.loads((out / "history.json").read_text())
+    assert len(history) == 3 and all(len(h["objectives"]) == 2 and len(h["hard"]) == 2 for h in history)
+    assert data["hard_objective_final"] <= min(history[-1]["hard"])  # the polish accepts only improvements
+    for name in ("cma_es", "random_search"):
+        assert data["gradient_free"][name]["simulations"] >= 4 and np.isfinite(data["gradient_free"][name]["best"])
+    cases = data["robustness"]["cases"]
+    assert len(cases) == 6 and cases["nominal"]["objective"] == pytest.approx(data["hard_objective_final"], rel=1e-12)
+    assert all(v >= 0 for v in data["robustness"]["spread"].values())
+    assert (out / "design.png").stat().st_size > 50_000
+
+
+@pytest.mark.slow  # ~40 s of compiles
+def test_steering_angle_gradient_matches_central_differences():
+    """d(steering angle)/d(logit) through a striker scene (Hertz law, exact) against central differences."""
+    from gcjax.studies.design import steer_problem
+
+    problem = steer_problem(rows=4, width=7, duration=4e-5, smoothing=0.0)
+    design = problem.design
+    scene = design.scene.replace(law=ContactLaw(kind="hertz"))
+    run = gcjax.make_rollout(scene, steps=problem.steps, dt=problem.dt, observe=problem.observe)
+    angle = gcjax.transmitted_angle(scene)
+
+    def f(logits):
+        return angle(run(design.material(logits, 1.0)), None, None)
+
+    logits = design.initial_logits(None, seed=2) + 0.3 * jax.random.normal(jax.random.PRNGKey(0), (design.n_free, 2))
+    gradient = np.asarray(jax.jit(jax.grad(f))(logits))
+    k = np.unravel_index(np.argmax(np.abs(gradient)), gradient.shape)
+    h = 1e-4
+    step = jnp.zeros_like(logits).at[k].set(h)
+    central = (float(jax.jit(f)(logits + step)) - float(jax.jit(f)(logits - step))) / (2 * h)
+    assert abs(gradient[k]) > 1e-4 and gradient[k] == pytest.approx(central, rel=1e-5)

@@ -8,7 +8,8 @@ from nbclient import NotebookClient
 
 NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
 # what each notebook must print when it ran through (its own checks are asserts in its cells)
-EXPECTED = {"gradient_studies": "relative difference", "after_a_run": "VTU files; point data"}
+EXPECTED = {"gradient_studies": "relative difference", "after_a_run": "VTU files; point data",
+            "design_walkthrough": "verified: the optimised hard layout steers"}
 
 
 @pytest.mark.slow  # ~75 s of compiles: in the slow run (CI runs both)

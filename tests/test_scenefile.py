@@ -75,8 +75,49 @@ def test_run_command_writes_outputs(tmp_path, capsys):
     assert "peak force" in capsys.readouterr().out
 
 
+STRIKER = """
+[lattice]
+kind = "hexagonal"
+layers = 4
+width = 7
+periodic = false
+[materials]
+names = ["ss440c", "al2017"]
+[[flats]]
+kind = "base"
+[striker]
+speed = 2.0
+material = "al2017"
+[run]
+duration = 4e-5
+[observe]
+flat_contacts = true
+flat_force = false
+"""
+
+
+def test_scene_file_striker_and_per_sphere_base_forces(tmp_path, capsys):
+    """[striker] over the top-centre sphere by default; [observe] flat_contacts gives each base sphere's peak
+    force and impulse, summarised per flat with the steering angle (near 0 for this nearly symmetric strike)."""
+    path = write(tmp_path, STRIKER)
+    scene, _, observe = gcjax.load_scene_file(path)
+    assert scene.n_particles == 29 and scene.striker.material == "al2017" and observe.flat_contacts
+    np.testing.assert_allclose(scene.lattice.positions[-1], [6 * 3.175e-3, 0.0, 2 * 3.175e-3], rtol=1e-12)
+    out = tmp_path / "out"
+    assert main(["run", str(path), "--out", str(out), "--quiet"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    base = summary["flats"]["base"]
+    data = np.load(out / "observables.npz")
+    assert base["largest_sphere_peak_force"] == pytest.approx(data["flat_contact_peak_force"].max())
+    assert data["flat_contact_impulse"].sum() > 0 and abs(base["steering_angle_deg"]) < 1.0  # a symmetric strike
+    assert summary["striker"]["particle"] == 28 and summary["striker"]["velocity"] == [0.0, 0.0, -2.0]
+    assert "largest force from one sphere" in capsys.readouterr().out
+    with pytest.raises(ValueError, match=r"\[striker\] speed: missing"):
+        gcjax.load_scene_file(write(tmp_path, STRIKER.replace("speed = 2.0", ""), "bad.toml"))
+
+
 def test_examples_parse():
-    for name in ("drop_tower", "wave_2d"):
+    for name in ("drop_tower", "wave_2d", "striker_2d"):
         scene, options, _ = gcjax.load_scene_file(f"examples/{name}.toml")
         assert scene.n_particles > 0 and options["duration"] > 0
 

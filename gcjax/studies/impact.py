@@ -1,0 +1,84 @@
+"""Localized impacts on finite crystals (seed sections 4.3 and 5: direct an impact "away from sensitive
+areas of materials and towards less sensitive areas"): a free-sided 2D hexagonal crystal on a fixed base
+flat, struck at the top centre by a :class:`gcjax.Striker` sphere; the first ``frozen_rows`` rows stay
+SS440c (the impact zone), the rows below are designed.
+
+What reaches the base is read per sphere from ``Observe(flat_contacts=True)`` (peak force and impulse of
+every sphere-base contact), and the studies' physical measures (:func:`impact_metrics`) are
+
+* ``steering_angle_deg``: atan(offset / depth) of the peak-force-weighted centroid of the base contacts
+  from the impact point (positive towards +x; ``steering_angle_impulse_deg`` with impulse weights);
+* ``protected_peak_force``: the largest peak force on the protected patch of the base, the base spheres
+  within ``patch_half_width`` of the point under the impact (N);
+* ``base_peak_force``: the largest peak force anywhere on the base (N); ``transmitted_impulse`` (N s);
+* ``mass``: the crystal's mass without the striker (kg); ``base_peak_forces``: every base sphere's peak force (N).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax.numpy as jnp
+import numpy as np
+
+from .._contact import ContactLaw
+from .._design import base_patch, transmitted_angle
+from .._lattice import hexagonal
+from .._scene import Striker, base_flat, make_scene
+from .guide import stripe_layout
+
+__all__ = ["impact_scene", "impact_metrics", "hand_layouts", "RADIUS"]
+
+RADIUS = 3.175e-3
+
+
+def impact_scene(*, rows: int = 13, width: int = 25, materials=("ss440c", "al2017"), layout=None,
+                 striker_speed: float = 5.0, striker_material: str = "ss440c", striker_radius: float | None = None,
+                 shift: int = 0, law: ContactLaw = ContactLaw()):
+    """``rows`` x ``width`` free-sided hexagonal crystal of 6.35 mm spheres on a fixed base, a striker sphere
+    (the last particle) on the top-row sphere ``width // 2 + shift`` moving down at ``striker_speed`` (m/s)."""
+    lattice = hexagonal(rows, width, radius=RADIUS, periodic=False)
+    top = np.flatnonzero(lattice.layer == 0)
+    centre = width // 2 + shift
+    if not 0 <= centre < width:
+        raise ValueError(f"shift: got {shift!r}; the impact must stay on the top row (|shift| <= {width // 2})")
+    striker = Striker(x=float(lattice.positions[top[centre], 0]), speed=striker_speed, material=striker_material,
+                      radius=striker_radius)
+    return make_scene(lattice, list(materials), layout, law=law, flats=[base_flat(lattice)], striker=striker)
+
+
+def impact_metrics(scene, *, patch_half_width: float):
+    """``metrics(observables, mass, dt) -> dict`` of the physical measures in the module docstring."""
+    angle_peak = transmitted_angle(scene, weight="peak")
+    angle_impulse = transmitted_angle(scene, weight="impulse")
+    patch = np.flatnonzero(base_patch(scene, half_width=patch_half_width))
+    crystal = slice(None, -1) if scene.striker is not None else slice(None)
+
+    def metrics(observables, mass, dt):
+        peak = observables.flat_contact_peak_force
+        return dict(steering_angle_deg=jnp.degrees(angle_peak(observables, mass, dt)),
+                    steering_angle_impulse_deg=jnp.degrees(angle_impulse(observables, mass, dt)),
+                    protected_peak_force=jnp.max(peak[patch]), base_peak_force=jnp.max(peak),
+                    transmitted_impulse=jnp.sum(observables.flat_contact_impulse), mass=jnp.sum(mass[crystal]),
+                    base_peak_forces=peak)
+
+    return metrics
+
+
+def hand_layouts(scene, free) -> dict:
+    """Simple hand-made baselines (material 0 SS440c, 1 Al2017 on the ``free`` spheres; the striker, last,
+    SS440c): uniform, all soft, the seed's 30 degree stripes, the half at x < impact soft, a stiff 30 degree
+    band (5 spheres wide) from the impact point in soft material, and a soft band in stiff material."""
+    lattice = scene.lattice
+    crystal = dataclasses.replace(lattice, positions=lattice.positions[:-1], radius=lattice.radius[:-1],
+                                  layer=lattice.layer[:-1] - 1,
+                                  box=np.array([2 * RADIUS * np.count_nonzero(lattice.layer == 1), 0.0, 0.0]))
+    stripes = np.append(stripe_layout(crystal, first_row=0), 0).astype(bool)
+    x, depth = lattice.positions[:, 0], -lattice.positions[:, 2]
+    impact = lattice.positions[-1, 0]
+    band = np.abs(x - impact - math.tan(math.radians(30.0)) * depth) <= 2.5 * RADIUS
+    soft = {"uniform SS440c": np.zeros_like(free), "uniform Al2017": free, "30 deg stripes": free & stripes,
+            "soft half x < impact": free & (x < impact), "stiff 30 deg band": free & ~band,
+            "soft 30 deg band": free & band}
+    return {name: mask.astype(int) for name, mask in soft.items()}
