@@ -49,6 +49,11 @@ SLOW = {
     "test_fast_accurate.py::test_small_strain_equals_exact_on_a_chain",
     "test_structured.py::test_chain_slices_equal_the_bond_table[cell3d-hertz0-float32]",
     "test_gradients.py::test_contact_functions_have_finite_values_and_gradients_everywhere[rate]",
+    # issue 12 (2026-12-16: the default run reached 5m16s with them)
+    "test_scenefile.py::test_scene_file_striker_and_per_sphere_base_forces",
+    "test_impact.py::test_striker_on_a_chain_equals_a_moving_first_bead",
+    "test_impact.py::test_random_search_and_cma_es_find_a_hidden_layout",
+    "test_impact.py::test_oblique_striker_conserves_momentum_and_energy",
 }
 
 
