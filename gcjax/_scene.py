@@ -218,9 +218,14 @@ def _striker_material(striker: Striker, materials) -> int:
     return int(striker.material)
 
 
+def _striker_radius(striker: Striker, lattice: Lattice) -> float:
+    """The striker's radius, m (default: the crystal's median radius)."""
+    return float(np.median(lattice.radius)) if striker.radius is None else float(striker.radius)
+
+
 def striker_position(striker: Striker, lattice: Lattice) -> np.ndarray:
     """Where the striker's centre starts: above (x, y), touching the highest sphere it would land on."""
-    radius = float(np.median(lattice.radius)) if striker.radius is None else float(striker.radius)
+    radius = _striker_radius(striker, lattice)
     lateral = _minimum_image(np.array([striker.x, striker.y, 0.0]) - lattice.positions, lattice)[:, :2]
     reach = radius + lattice.radius
     under = np.sum(lateral ** 2, axis=1) < reach ** 2
@@ -249,7 +254,7 @@ def _add_striker(striker, lattice, materials, weights, bonds, velocity, displace
                          f"180 (towards -x), got y = {striker.y!r}, azimuth_deg = {striker.azimuth_deg!r}")
     index = _striker_material(striker, materials)
     position = striker_position(striker, lattice)
-    radius = float(np.median(lattice.radius)) if striker.radius is None else float(striker.radius)
+    radius = _striker_radius(striker, lattice)
     grown = dataclasses.replace(lattice, positions=np.vstack([lattice.positions, position]),
                                 radius=np.append(lattice.radius, radius), layer=np.append(lattice.layer + 1, 0))
     d0_new = _minimum_image(position - lattice.positions, lattice)
