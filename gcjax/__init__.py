@@ -105,3 +105,4 @@ from ._design import transmitted_angle as transmitted_angle
 from ._design import base_patch as base_patch
 from ._design import patch_peak_force as patch_peak_force
 from ._design import patch_impulse as patch_impulse
+from ._design import region_kinetic_energy as region_kinetic_energy

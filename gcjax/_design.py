@@ -36,7 +36,8 @@ from ._progress import progress_bar
 from ._scene import Scene, flat_contacts
 
 __all__ = ["Design", "smooth_max", "steering_angle", "side_momentum", "flat_peak_force", "particle_peak_force",
-           "transmitted_impulse", "transmitted_angle", "patch_peak_force", "patch_impulse", "base_patch", "weighted_sum", "mass_penalty", "fraction_penalty", "optimize",
+           "transmitted_impulse", "transmitted_angle", "patch_peak_force", "patch_impulse", "base_patch",
+           "region_kinetic_energy", "weighted_sum", "mass_penalty", "fraction_penalty", "optimize",
            "OptimizationResult", "OptimizationError"]
 
 
@@ -158,6 +159,25 @@ def transmitted_impulse(flat: int):
     """Impulse delivered to flat ``flat``, N s (sum of force x dt)."""
     def objective(observables, mass, dt):
         return jnp.sum(observables.flat_force[:, flat]) * dt
+
+    return objective
+
+
+def region_kinetic_energy(region):
+    """The energy reaching a region, J: sum over its spheres of m_i v_i^2 / 2 with v_i the peak speed along the
+    drive axis (``Observe(peak_speed=True)``, forward motion only). It bounds from above the forward kinetic
+    energy the region holds at any one time, and is differentiable in the layout through the masses and the
+    peak speeds. ``region``: a boolean mask or the indices of the particles."""
+    region = np.asarray(region)
+    region = np.flatnonzero(region) if region.dtype == bool else region.astype(int)
+    if region.size == 0:
+        raise ValueError("region: no particle selected; the energy reaching a region needs at least one")
+
+    def objective(observables, mass, dt):
+        if observables.peak_speed is None:
+            raise ValueError("region_kinetic_energy needs Observe(peak_speed=True)")
+        speed = jnp.maximum(observables.peak_speed[region], 0.0)
+        return 0.5 * jnp.sum(mass[region] * speed ** 2)
 
     return objective
 

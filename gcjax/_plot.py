@@ -276,12 +276,17 @@ def plot_drop_tower(results, path):
 
 
 def _draw_layout(ax, lattice, layout, materials, title):
-    """The spheres of ``lattice`` coloured by material index (one colour per candidate material)."""
+    """The spheres of ``lattice`` coloured by material index (one colour per candidate material); of a 3D
+    crystal, the section |y - y_last| < 0.8 R through the last particle (the striker, if any)."""
     from matplotlib.collections import PatchCollection
     from matplotlib.colors import ListedColormap
     from matplotlib.patches import Circle
 
-    pos, r = lattice.positions * 1e3, lattice.radius * 1e3
+    pos, r, layout = lattice.positions * 1e3, lattice.radius * 1e3, np.asarray(layout)
+    if lattice.kind == "hcp":
+        section = np.abs(pos[:, 1] - pos[-1, 1]) < 0.8 * r
+        pos, r, layout = pos[section], r[section], layout[section]
+        title = f"{title}\nsection y = {pos[-1, 1]:.1f} mm"
     horizontal = 0 if lattice.kind != "chain" else 2
     vertical = 2 if lattice.kind != "chain" else 0
     cmap = ListedColormap(["0.25", "0.85", "tab:orange", "tab:cyan"][: len(materials)])
@@ -332,6 +337,7 @@ def _search_curves(ax, summary, history, *, against):
             ax.step([t[against] for t in trace], [t["best"] for t in trace], where="post", color=colour,
                     label=name.replace("_", " ").replace("cma es", "CMA-ES"))
     ax.set_xscale("log")
+    ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())  # spans under two decades: no crowded labels
     hard = summary["hard_objectives"]
     feasible = {name: row["feasible"] for name, row in summary.get("metrics", {}).items()}
     shown = [n for n in hard if n != "optimised" and hard[n] is not None and feasible.get(n, True)]
@@ -353,8 +359,9 @@ def plot_search_design(scene, layout, history, summary, path):
     from ._scene import flat_contacts
 
     fig, axes = plt.subplots(2, 3, figsize=(16, 8.5))
+    where = "at 0 mm" if scene.lattice.kind == "chain" else "on top"
     _draw_layout(axes[0, 0], scene.lattice, layout, summary["materials"],
-                 f"{summary['study']}: optimised layout (striker on top)")
+                 f"{summary['study']}: optimised layout\n(the striker {where})")
     ax = axes[0, 1]
     for k in range(summary["starts"]):
         ax.plot([h["iteration"] for h in history], [h["objectives"][k] for h in history], lw=1,
@@ -380,16 +387,20 @@ def plot_search_design(scene, layout, history, summary, path):
         ax.set_xlabel("objective, hard materials, exact law (lower is better)")
         return _save(fig, path)
     particle, _, _ = flat_contacts(scene)
-    x = scene.lattice.positions[particle, 0] * 1e3
+    positions = scene.lattice.positions
+    radial = scene.lattice.kind == "hcp"  # a 3D plate: force against the distance from the impact axis
+    x = (np.linalg.norm(positions[particle, :2] - positions[-1, :2], axis=1) if radial else positions[particle, 0]) * 1e3
     order = np.argsort(x)
     ax = axes[1, 1]
     for name, colour in (("optimised", "tab:green"), ("uniform SS440c", "k"), ("30 deg stripes", "tab:blue"),
-                         ("uniform Al2017", "0.6")):
+                         ("30 deg slabs", "tab:blue"), ("uniform Al2017", "0.6")):
         row = summary["metrics"].get(name)
         if row is not None and row["base_peak_forces"] is not None:
-            ax.plot(x[order], np.asarray(row["base_peak_forces"])[order], ".-", color=colour, label=name)
-    ax.axvline(scene.lattice.positions[-1, 0] * 1e3, color="0.5", lw=0.8, ls=":")
-    ax.set_xlabel("x of the base sphere, mm (dotted: the impact)")
+            ax.plot(x[order], np.asarray(row["base_peak_forces"])[order], "." if radial else ".-", color=colour,
+                    label=name)
+    ax.axvline(0.0 if radial else positions[-1, 0] * 1e3, color="0.5", lw=0.8, ls=":")
+    ax.set_xlabel("distance of the base sphere from the impact axis, mm" if radial
+                  else "x of the base sphere, mm (dotted: the impact)")
     ax.set_ylabel("peak force on the base, N")
     ax.legend(fontsize=7)
     ax = axes[1, 2]

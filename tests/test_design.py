@@ -110,6 +110,35 @@ def test_optimize_resume_loses_nothing(tmp_path):
     assert resumed.history[-1]["objective"] < resumed.history[0]["objective"]
 
 
+def test_optimize_resume_of_several_starts_loses_nothing(tmp_path):
+    """A multi-start loss ((total, per start)) with a convergence stop and per-iteration records: interrupted
+    and resumed, it ends where the uninterrupted run ends, every start's history kept."""
+    target = jnp.array([[1.0, -2.0], [0.5, 3.0]])
+
+    def loss(logits, sharpness):
+        per_start = jnp.sum((sharpness * logits - target) ** 2, axis=(1, 2))
+        return jnp.sum(per_start), per_start
+
+    start = jnp.stack([jnp.zeros((2, 2)), jnp.ones((2, 2))])
+    options = dict(iterations=4, max_iterations=9, tolerance=1e-9, optimizer=optax.adam(0.1), sharpness=(1.0, 2.0),
+                   on_iteration=lambda logits: dict(norm=float(jnp.sum(logits ** 2))))
+    full = optimize(loss, start, progress=lambda _: None, **options)
+    path = tmp_path / "checkpoint.pkl"
+
+    def interrupt(line):
+        if line.startswith("iteration 6/"):
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        optimize(loss, start, checkpoint=path, progress=interrupt, **options)
+    resumed = optimize(loss, start, checkpoint=path, resume=True, progress=lambda _: None, **options)
+    assert [h["iteration"] for h in resumed.history] == list(range(1, 10))
+    np.testing.assert_allclose(resumed.logits, full.logits, rtol=1e-12)
+    for a, b in zip(resumed.history, full.history):
+        np.testing.assert_allclose(a["objectives"], b["objectives"], rtol=1e-12)
+        assert a["norm"] == pytest.approx(b["norm"], rel=1e-12)
+
+
 def test_optimize_several_starts_and_stop_at_convergence():
     """A loss returning (total, per start): every start follows its own gradient, the history keeps each start's
     objective and the best; with a tolerance the loop stops once the best changed by < 1e-6 over 5 iterations."""
@@ -206,6 +235,7 @@ def test_design_command_exits_2_on_a_non_finite_objective(tmp_path, capsys, monk
     pytest.param("graded_chain", dict(beads=10, duration=1e-4), marks=pytest.mark.slow),
     pytest.param("steer", dict(rows=4, width=7, duration=3e-5), marks=pytest.mark.slow),
     pytest.param("shield", dict(rows=5, width=7, duration=3e-5), marks=pytest.mark.slow),
+    pytest.param("plate", dict(layers=3, nx=5, ny=4, duration=2e-5), marks=pytest.mark.slow),
 ])
 def test_every_design_study_has_a_finite_loss_and_gradient_at_its_initial_logits(kind, parameters):
     from gcjax.studies.design import STUDY_KINDS

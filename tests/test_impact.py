@@ -180,3 +180,70 @@ def test_random_search_and_cma_es_find_a_hidden_layout():
     np.testing.assert_array_equal(decode_logits(np.array([[0.5, -1.0, 2.0, 3.0]]), 2, 3), [[1, 2]])
     with pytest.raises(ValueError, match="give a budget"):
         random_search(evaluate, None, batch=4)
+
+
+@pytest.mark.parametrize("dimension", [2, 3])
+def test_plate_scene_strikes_the_centre_and_its_shift_moves_one_sphere(dimension):
+    from gcjax.studies.impact import plate_scene
+
+    scene = plate_scene(dimension=dimension, layers=3, nx=7, ny=6)
+    lattice = scene.lattice
+    top = lattice.positions[lattice.layer == 1]
+    striker = lattice.positions[-1]
+    struck = top[np.argmin(np.linalg.norm(top[:, :2] - striker[:2], axis=1))]
+    np.testing.assert_allclose(striker[:2], struck[:2], atol=1e-15)  # straight over a top sphere
+    assert np.linalg.norm(striker - struck) == pytest.approx(2 * R, rel=1e-12)  # touching it
+    centre = top[:, :2].mean(axis=0)
+    assert np.linalg.norm(struck[:2] - centre) <= np.min(np.linalg.norm(top[:, :2] - centre, axis=1)) + 1e-15
+    moved = plate_scene(dimension=dimension, layers=3, nx=7, ny=6, shift=1).lattice.positions[-1]
+    np.testing.assert_allclose(moved - striker, [2 * R, 0.0, 0.0], atol=1e-15)
+    assert lattice.kind == {2: "hexagonal", 3: "hcp"}[dimension] and not any(lattice.periodic)
+    with pytest.raises(ValueError, match="shift: got 9"):
+        plate_scene(dimension=dimension, layers=3, nx=7, ny=6, shift=9)
+
+
+def test_plate_layouts_mean_the_same_in_2d_as_the_seed_stripes():
+    """The 30 degree slabs, defined by distance from the impact axis, are in 2D the seed's stripes of close-packed
+    lines (one line per slab, alternating), up to which family is soft; the cone and column are symmetric."""
+    from gcjax.studies.guide import stripe_layout
+    from gcjax.studies.impact import plate_layouts, plate_scene
+
+    scene = plate_scene(dimension=2, layers=6, nx=12)  # even: stripe_layout wraps lines modulo the width
+    n = scene.n_particles
+    free = (scene.lattice.layer > 1) & (np.arange(n) < n - 1)
+    layouts = plate_layouts(scene, free)
+    crystal = g.hexagonal(6, 12, periodic=False)
+    stripes = stripe_layout(crystal, first_row=0)[free[:-1]]
+    slabs = layouts["30 deg slabs"][:-1][free[:-1]]
+    assert np.all(slabs == stripes) or np.all(slabs == 1 - stripes)
+    assert 0.3 < slabs.mean() < 0.7
+    offset = scene.lattice.positions[:-1] - scene.lattice.positions[-1]
+    keys = list(zip(np.round(np.abs(offset[:, 0]) / R, 6), np.round(offset[:, 2] / R, 6)))
+    for name in ("stiff 30 deg cone", "soft column"):
+        groups = {}
+        for key, soft, is_free in zip(keys, layouts[name][:-1], free[:-1]):
+            if is_free:
+                groups.setdefault(key, set()).add(int(soft))
+        assert all(len(v) == 1 for v in groups.values())  # a function of |x| and depth: mirror-symmetric
+    assert len(set(keys)) < 0.7 * len(keys)  # most spheres have a mirror image in the crystal
+    assert not np.any(layouts["uniform Al2017"][~free]) and np.all(layouts["uniform Al2017"][free] == 1)
+
+
+def test_region_kinetic_energy_of_an_equal_mass_collision():
+    """Closed form: a Hertz collision of two equal free spheres hands all the striker's velocity to the
+    struck one, so the energy reaching it is m v^2 / 2 (to 1e-6: 3e-7 measured at dt/4, where the onset of the
+    delta^(3/2) contact limits RK4's order) and the striker's
+    peak forward speed is its initial one; a mask and an index array select the same region."""
+    velocity = np.zeros((2, 3))
+    velocity[0, 2] = -1.5
+    scene = g.make_scene(g.chain(2), "ss440c", law=g.ContactLaw(kind="hertz"), velocity=velocity)
+    dt = g.default_time_step(scene) / 4
+    result = g.simulate(scene, steps=int(4e-5 / dt), dt=dt)
+    mass = g.sphere_mass(g.material("ss440c").density, scene.lattice.radius)
+    expected = 0.5 * mass[1] * 1.5 ** 2
+    energy = g.region_kinetic_energy(np.array([False, True]))(result.observables, jnp.asarray(mass), dt)
+    assert float(energy) == pytest.approx(expected, rel=1e-6)
+    both = g.region_kinetic_energy([0, 1])(result.observables, jnp.asarray(mass), dt)
+    assert float(both) == pytest.approx(2 * expected, rel=1e-6)
+    with pytest.raises(ValueError, match="region: no particle selected"):
+        g.region_kinetic_energy(np.zeros(2, bool))

@@ -5,7 +5,7 @@ hard materials and the exact (unsmoothed) law.
 Study files (TOML)::
 
     [study]
-    kind = "stripe_guide"     # | "protect" | "graded_chain"
+    kind = "stripe_guide"     # | "protect" | "graded_chain" | "steer" | "shield" | "plate"
     iterations = 12
     learning_rate = 0.3
     sharpness = [1.0, 8.0]    # projection sharpness, raised geometrically over the iterations
@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import pickle
 import time
 import tomllib
 from pathlib import Path
@@ -36,7 +37,7 @@ from .._materials import material, mix_materials, sphere_mass
 from .._rollout import Observe, default_time_step, make_rollout
 from .._scene import base_flat, make_scene, wave_drive
 from .guide import FIRST_STRIPED_ROW, guide_scene, stripe_layout
-from .impact import RADIUS, hand_layouts, impact_metrics, impact_scene
+from .impact import RADIUS, hand_layouts, impact_metrics, impact_scene, plate_layouts, plate_scene
 
 __all__ = ["Problem", "load_study", "run_study", "cli_summary", "STUDY_KINDS"]
 
@@ -217,17 +218,18 @@ def graded_chain_problem(*, beads: int = 50, materials=("ss440c", "ss302", "bras
                    notes=dict(striker_speed=striker_speed, objective="peak"), barrier=1e5, metrics=metrics)
 
 
-def _impact_problem(objective_of, *, rows, width, frozen_rows, duration, striker_speed, smoothing, shift, dt_factor,
-                    patch_half_width, mass_budget: str | None, barrier, notes, builder, parameters):
-    """The common part of the localized-impact studies (:mod:`gcjax.studies.impact`)."""
-    scene = impact_scene(rows=rows, width=width, striker_speed=striker_speed, shift=shift,
-                         law=ContactLaw(smoothing=smoothing))
+def _impact_problem(objective_of, *, scene, frozen_rows, duration, striker_speed, shift, dt_factor,
+                    patch_half_width, mass_budget: str | None, barrier, notes, builder, parameters,
+                    layouts=hand_layouts, initial="30 deg stripes"):
+    """The common part of the localized-impact studies (:mod:`gcjax.studies.impact`): ``scene`` has its
+    striker last; the layers below ``frozen_rows`` are free; ``layouts(scene, free)`` gives the baselines,
+    ``initial`` names the one start 0 leans to, ``mass_budget`` the one whose mass bounds the design."""
     n = scene.n_particles
     free = (scene.lattice.layer > frozen_rows) & (np.arange(n) < n - 1)  # layer 0 is the striker
     design = Design(scene, free)
     dt = default_time_step(scene) * dt_factor
     steps = int(math.ceil(duration / dt))
-    baselines = hand_layouts(scene, free)
+    baselines = layouts(scene, free)
     budget = None if mass_budget is None else float(design.mass(design.logits_of(baselines[mass_budget])))
     penalties = () if budget is None else (mass_penalty(design, budget, weight=1e4, upper=True),)
 
@@ -238,9 +240,10 @@ def _impact_problem(objective_of, *, rows, width, frozen_rows, duration, striker
         return {name: builder(**{**parameters, **change}) for name, change in changed.items()}
 
     observe = Observe(peak_force=False, peak_speed=False, flat_force=False, flat_contacts=True)
-    return Problem(design, objective_of(scene), steps, dt, observe, baselines, penalties=penalties, baseline="uniform SS440c", initial=baselines["30 deg stripes"],
-                   notes=dict(notes, mass_budget_kg=budget, striker_speed=striker_speed, rows=rows, width=width,
-                              frozen_rows=frozen_rows, duration=duration),
+    return Problem(design, objective_of(scene), steps, dt, observe, baselines, penalties=penalties,
+                   baseline="uniform SS440c", initial=baselines[initial],
+                   notes=dict(notes, mass_budget_kg=budget, striker_speed=striker_speed, frozen_rows=frozen_rows,
+                              duration=duration, particles=n - 1, steps=steps),
                    barrier=barrier, metrics=impact_metrics(scene, patch_half_width=patch_half_width),
                    mass_budget=budget, variants=variants)
 
@@ -259,10 +262,13 @@ def steer_problem(*, rows: int = 13, width: int = 25, frozen_rows: int = 2, dura
         angle = transmitted_angle(scene, weight=weight)
         return lambda observables, mass, dt: -jnp.degrees(angle(observables, mass, dt))
 
-    return _impact_problem(objective_of, rows=rows, width=width, frozen_rows=frozen_rows, duration=duration,
-                           striker_speed=striker_speed, smoothing=smoothing, shift=shift, dt_factor=dt_factor,
+    scene = impact_scene(rows=rows, width=width, striker_speed=striker_speed, shift=shift,
+                         law=ContactLaw(smoothing=smoothing))
+    return _impact_problem(objective_of, scene=scene, frozen_rows=frozen_rows, duration=duration,
+                           striker_speed=striker_speed, shift=shift, dt_factor=dt_factor,
                            patch_half_width=4.5 * RADIUS, mass_budget=None, barrier=1e3,
-                           notes=dict(target_deg=30.0, weight=weight), builder=steer_problem, parameters=parameters)
+                           notes=dict(target_deg=30.0, weight=weight, rows=rows, width=width), builder=steer_problem,
+                           parameters=parameters)
 
 
 def shield_problem(*, rows: int = 13, width: int = 25, frozen_rows: int = 2, duration: float = 1.5e-4,
@@ -279,15 +285,45 @@ def shield_problem(*, rows: int = 13, width: int = 25, frozen_rows: int = 2, dur
     def objective_of(scene):
         return patch_peak_force(base_patch(scene, half_width=patch_half_width), temperature=temperature)
 
-    return _impact_problem(objective_of, rows=rows, width=width, frozen_rows=frozen_rows, duration=duration,
-                           striker_speed=striker_speed, smoothing=smoothing, shift=shift, dt_factor=dt_factor,
+    scene = impact_scene(rows=rows, width=width, striker_speed=striker_speed, shift=shift,
+                         law=ContactLaw(smoothing=smoothing))
+    return _impact_problem(objective_of, scene=scene, frozen_rows=frozen_rows, duration=duration,
+                           striker_speed=striker_speed, shift=shift, dt_factor=dt_factor,
                            patch_half_width=patch_half_width, mass_budget="30 deg stripes", barrier=1e4,
-                           notes=dict(target_ratio=0.5, temperature_N=temperature), builder=shield_problem,
-                           parameters=parameters)
+                           notes=dict(target_ratio=0.5, temperature_N=temperature, rows=rows, width=width),
+                           builder=shield_problem, parameters=parameters)
+
+
+def plate_problem(*, dimension: int = 3, layers: int = 7, nx: int = 9, ny: int = 10, frozen_layers: int = 1,
+                  duration: float = 8e-5, striker_speed: float = 5.0, smoothing: float = 0.02, shift: int = 0,
+                  dt_factor: float = 1.0, patch_half_width: float = 4.5 * RADIUS, temperature: float = 2.0) -> Problem:
+    """Shield the centre of the base of a plate (:func:`gcjax.studies.impact.plate_scene`: an HCP plate with
+    free sides, ``dimension`` 3, or its 2D hexagonal analogue, ``dimension`` 2) struck by an SS440c sphere at
+    ``striker_speed`` over the centre: minimise the smooth maximum (``temperature``, N) of the peak forces on
+    the base spheres within ``patch_half_width`` (m, radially) of the point under the impact, the layers below
+    ``frozen_layers`` free between SS440c and Al2017, no heavier than the 30 degree slabs
+    (:func:`gcjax.studies.impact.plate_layouts`)."""
+    parameters = dict(dimension=dimension, layers=layers, nx=nx, ny=ny, frozen_layers=frozen_layers, duration=duration,
+                      striker_speed=striker_speed, smoothing=smoothing, shift=shift, dt_factor=dt_factor,
+                      patch_half_width=patch_half_width, temperature=temperature)
+    scene = plate_scene(dimension=dimension, layers=layers, nx=nx, ny=ny, striker_speed=striker_speed, shift=shift,
+                        law=ContactLaw(smoothing=smoothing))
+
+    def objective_of(scene):
+        return patch_peak_force(base_patch(scene, half_width=patch_half_width), temperature=temperature)
+
+    return _impact_problem(objective_of, scene=scene, frozen_rows=frozen_layers, duration=duration,
+                           striker_speed=striker_speed, shift=shift, dt_factor=dt_factor,
+                           patch_half_width=patch_half_width, mass_budget="30 deg slabs", barrier=1e4,
+                           notes=dict(target_ratio=0.5, temperature_N=temperature, dimension=dimension,
+                                      layers=layers, nx=nx, ny=ny if dimension == 3 else None),
+                           builder=plate_problem, parameters=parameters, layouts=plate_layouts,
+                           initial="30 deg slabs")
 
 
 STUDY_KINDS = {"stripe_guide": stripe_guide_problem, "protect": protect_problem,
-               "graded_chain": graded_chain_problem, "steer": steer_problem, "shield": shield_problem}
+               "graded_chain": graded_chain_problem, "steer": steer_problem, "shield": shield_problem,
+               "plate": plate_problem}
 
 
 _STUDY_KEYS = {"kind": str, "name": str, "iterations": int, "learning_rate": float, "sharpness": list,
@@ -375,6 +411,15 @@ def _polish(problem, layout, grad_at, evaluate, *, rounds: int, candidates: int,
     return layout, trace
 
 
+def _elapsed_before(checkpoint) -> float:
+    """Seconds of optimisation recorded in ``checkpoint``'s history (0 without one)."""
+    if checkpoint is None or not checkpoint.exists():
+        return 0.0
+    with open(checkpoint, "rb") as handle:
+        history = pickle.load(handle)["history"]
+    return float(history[-1].get("elapsed", 0.0)) if history else 0.0
+
+
 def _optimise_multi_start(problem, settings, out, resume, progress):
     """Several starts in one vmapped program, the sharpness continuation, the hard objective of every start's
     projection after each iteration; then the discrete polish of the best hard layout."""
@@ -388,7 +433,8 @@ def _optimise_multi_start(problem, settings, out, resume, progress):
 
     value_and_grad = jax.jit(jax.value_and_grad(loss_all, has_aux=True))
     evaluate_starts = problem.evaluator(starts)
-    began = time.perf_counter()
+    # a resumed run counts the wall time of the iterations before it (the gradient-free baselines get the total)
+    began = time.perf_counter() - _elapsed_before(out / "checkpoint.pkl" if resume else None)
 
     def on_iteration(logits):
         hard = evaluate_starts(np.stack([design.hard_layout(theta) for theta in logits]))["search"]
