@@ -228,6 +228,19 @@ def test_design_command_exits_2_on_a_non_finite_objective(tmp_path, capsys, monk
     assert "Traceback" not in captured.err and not (tmp_path / "out" / "result.json").exists()
 
 
+def test_graded_chain_robustness_variants_change_one_thing_each():
+    from gcjax.studies.design import graded_chain_problem
+
+    problem = graded_chain_problem(beads=4, duration=1e-4, striker_speed=0.1, objective="peak")
+    variants = problem.variants()
+    assert set(variants) == {"speed x0.8", "speed x1.2", "dt / 2"}
+    assert variants["dt / 2"].dt == pytest.approx(problem.dt / 2, rel=1e-15)
+    assert variants["dt / 2"].steps == pytest.approx(2 * problem.steps, abs=1)
+    for name, factor in (("speed x0.8", 0.8), ("speed x1.2", 1.2)):
+        assert variants[name].design.scene.velocity[0, 2] == pytest.approx(-0.1 * factor, rel=1e-15)
+        assert variants[name].dt == problem.dt and variants[name].steps == problem.steps
+
+
 @pytest.mark.parametrize("kind,parameters", [
     ("stripe_guide", dict(layers=14, width=6, duration=4e-5, window=(1e-5, 4e-5), frames=8)),
     # ~35 s of compiles each: in the slow run (CI runs both)

@@ -180,14 +180,15 @@ def protect_problem(*, layers: int = 16, width: int = 8, duration: float = 3e-4,
 
 def graded_chain_problem(*, beads: int = 50, materials=("ss440c", "ss302", "brass260", "al2017"),
                          striker_speed: float = 2.0, duration: float = 1.5e-3, smoothing: float = 0.02,
-                         temperature: float = 20.0, objective: str = "smooth_max") -> Problem:
+                         temperature: float = 20.0, objective: str = "smooth_max", dt_factor: float = 1.0) -> Problem:
     """A chain of ``beads`` spheres on a wall (fixed flat at the far end), struck at ``striker_speed`` by an
     SS440c sphere moving into bead 0; beads 1.. free over ``materials``; minimise the peak force on the wall:
     ``objective = "peak"`` the largest force of the wall contact (at the in-step peak overlap, from
     ``Observe(flat_contacts=True)``), ``"smooth_max"`` the smooth maximum over the steps of the wall force
     (temperature in N; it exceeds the maximum by up to temperature x log(steps), which dominates when the
     peak is not far above the temperature). Baselines: each uniform chain (bead 0 SS440c), graded stiff to
-    soft. Metrics: ``wall_peak_force`` (N) and the chain's ``mass`` (kg, striker excluded)."""
+    soft. Metrics: ``wall_peak_force`` (N) and the chain's ``mass`` (kg, striker excluded). Robustness variants
+    (``objective = "peak"``): striker speed x0.8 and x1.2, dt / 2 (a chain has no other impact point)."""
     if objective not in ("peak", "smooth_max"):
         raise ValueError(f"objective: got {objective!r}; use 'peak' or 'smooth_max'")
     lattice = chain(beads + 1)  # bead 0 is the striker
@@ -196,7 +197,7 @@ def graded_chain_problem(*, beads: int = 50, materials=("ss440c", "ss302", "bras
     scene = make_scene(lattice, list(materials), np.zeros(beads + 1, int), law=ContactLaw(smoothing=smoothing),
                        flats=[base_flat(lattice)], velocity=velocity)
     free = np.arange(beads + 1) >= 1
-    dt = default_time_step(scene)
+    dt = default_time_step(scene) * dt_factor
     steps = int(math.ceil(duration / dt))
     baselines = {f"uniform {name}": np.where(free, k, 0) for k, name in enumerate(materials)}
     graded = np.zeros(beads + 1, int)  # stiff, heavy near the impact; soft, light near the wall
@@ -214,8 +215,17 @@ def graded_chain_problem(*, beads: int = 50, materials=("ss440c", "ss302", "bras
     def metrics(observables, mass, dt):
         return dict(wall_peak_force=wall_peak(observables, mass, dt), mass=jnp.sum(mass[1:]))
 
+    parameters = dict(beads=beads, materials=materials, striker_speed=striker_speed, duration=duration,
+                      smoothing=smoothing, objective=objective, dt_factor=dt_factor)
+
+    def variants():
+        changed = {f"speed x{f:g}": dict(striker_speed=striker_speed * f) for f in (0.8, 1.2)}
+        changed["dt / 2"] = dict(dt_factor=dt_factor / 2)
+        return {name: graded_chain_problem(**{**parameters, **change}) for name, change in changed.items()}
+
     return Problem(Design(scene, free), wall_peak, steps, dt, observe, baselines, baseline="uniform ss440c",
-                   notes=dict(striker_speed=striker_speed, objective="peak"), barrier=1e5, metrics=metrics)
+                   notes=dict(striker_speed=striker_speed, objective="peak"), barrier=1e5, metrics=metrics,
+                   variants=variants)
 
 
 def _impact_problem(objective_of, *, scene, frozen_rows, duration, striker_speed, shift, dt_factor,
