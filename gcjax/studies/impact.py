@@ -105,7 +105,7 @@ def plate_scene(*, dimension: int = 3, layers: int = 7, nx: int = 9, ny: int = 1
     target = centre[:2] + np.array([2.0 * RADIUS * shift, 0.0])
     struck = top[np.argmin(np.linalg.norm(top[:, :2] - target, axis=1))]
     if np.linalg.norm(struck[:2] - target) > 0.5 * RADIUS:
-        raise ValueError(f"shift: got {shift!r}; the impact must stay on the top layer (|shift| <= {nx // 2 - 1})")
+        raise ValueError(f"shift: got {shift!r}; the impact must stay on the top layer ({nx} spheres along x)")
     striker = Striker(x=float(struck[0]), y=float(struck[1]), speed=striker_speed, material=striker_material)
     return make_scene(lattice, list(materials), layout, law=law, flats=[base_flat(lattice)], striker=striker)
 
