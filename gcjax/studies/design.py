@@ -258,6 +258,11 @@ def _impact_problem(objective_of, *, scene, frozen_rows, duration, striker_speed
                    mass_budget=budget, variants=variants)
 
 
+def _patch_objective(patch_half_width, temperature):
+    """``objective_of(scene)``: the smooth maximum of the peak forces on the base patch under the impact."""
+    return lambda scene: patch_peak_force(base_patch(scene, half_width=patch_half_width), temperature=temperature)
+
+
 def steer_problem(*, rows: int = 13, width: int = 25, frozen_rows: int = 2, duration: float = 1.5e-4,
                   striker_speed: float = 5.0, smoothing: float = 0.02, shift: int = 0, dt_factor: float = 1.0,
                   weight: str = "peak") -> Problem:
@@ -292,13 +297,10 @@ def shield_problem(*, rows: int = 13, width: int = 25, frozen_rows: int = 2, dur
                       smoothing=smoothing, shift=shift, dt_factor=dt_factor, patch_half_width=patch_half_width,
                       temperature=temperature)
 
-    def objective_of(scene):
-        return patch_peak_force(base_patch(scene, half_width=patch_half_width), temperature=temperature)
-
     scene = impact_scene(rows=rows, width=width, striker_speed=striker_speed, shift=shift,
                          law=ContactLaw(smoothing=smoothing))
-    return _impact_problem(objective_of, scene=scene, frozen_rows=frozen_rows, duration=duration,
-                           striker_speed=striker_speed, shift=shift, dt_factor=dt_factor,
+    return _impact_problem(_patch_objective(patch_half_width, temperature), scene=scene, frozen_rows=frozen_rows,
+                           duration=duration, striker_speed=striker_speed, shift=shift, dt_factor=dt_factor,
                            patch_half_width=patch_half_width, mass_budget="30 deg stripes", barrier=1e4,
                            notes=dict(target_ratio=0.5, temperature_N=temperature, rows=rows, width=width),
                            builder=shield_problem, parameters=parameters)
@@ -319,11 +321,8 @@ def plate_problem(*, dimension: int = 3, layers: int = 7, nx: int = 9, ny: int =
     scene = plate_scene(dimension=dimension, layers=layers, nx=nx, ny=ny, striker_speed=striker_speed, shift=shift,
                         law=ContactLaw(smoothing=smoothing))
 
-    def objective_of(scene):
-        return patch_peak_force(base_patch(scene, half_width=patch_half_width), temperature=temperature)
-
-    return _impact_problem(objective_of, scene=scene, frozen_rows=frozen_layers, duration=duration,
-                           striker_speed=striker_speed, shift=shift, dt_factor=dt_factor,
+    return _impact_problem(_patch_objective(patch_half_width, temperature), scene=scene, frozen_rows=frozen_layers,
+                           duration=duration, striker_speed=striker_speed, shift=shift, dt_factor=dt_factor,
                            patch_half_width=patch_half_width, mass_budget="30 deg slabs", barrier=1e4,
                            notes=dict(target_ratio=0.5, temperature_N=temperature, dimension=dimension,
                                       layers=layers, nx=nx, ny=ny if dimension == 3 else None),
