@@ -226,9 +226,10 @@ def _bare_hertz_chain(n, steps, dt, k_hertz, mass):
     return lambda u, v: jax.lax.scan(step, (u, v), None, length=steps)[0]
 
 
-def _step_passes(compiled) -> int:
+def _step_passes(compiled, *, branches=min) -> int:
     """Fusions (separate passes over memory) in the body of the innermost loop of a compiled rollout, the
-    step: parsed from the optimised HLO."""
+    step, parsed from the optimised HLO; each conditional in it (the plastic law's branches) adds the
+    fusions of the branch that ``branches`` (min: the elastic step, max: a step where contacts yield) picks."""
     import re
 
     text = compiled.as_text()
@@ -241,7 +242,19 @@ def _step_passes(compiled) -> int:
             current.append(line)
     loops = [name.lstrip("%") for name in re.findall(r"body=(%?[\w.\-]+)", text)]
     inner = [b for b in loops if not any(" while(" in line for line in bodies.get(b, []))]
-    return max((sum(" fusion(" in line for line in bodies.get(b, [])) for b in inner), default=0)
+
+    def passes(name):
+        lines = bodies.get(name, [])
+        count = sum(" fusion(" in line for line in lines)
+        for line in lines:
+            if " conditional(" in line:
+                called = re.findall(r"(?:true_computation|false_computation)=%?([\w.\-]+)", line)
+                listed = re.search(r"branch_computations=\{([^}]*)\}", line)
+                called += [c.strip().lstrip("%") for c in listed.group(1).split(",")] if listed else []
+                count += branches(passes(c) for c in called) if called else 0
+        return count
+
+    return max((passes(b) for b in inner), default=0)
 
 
 def _timed_rollout(scene, steps, observe, *, dt=None, **options):
@@ -257,8 +270,9 @@ def _timed_rollout(scene, steps, observe, *, dt=None, **options):
 
 def step_cost(quick: bool) -> list[dict]:
     """Per-step time, passes over memory (fusions) per step and compile time of the 1000-bead chain on
-    its structured path (shifted slices) and on the general bond table, beside the bare plain-JAX stencil
-    of issue 11, all in one run; and of the 960-sphere periodic HCP crystal (general path)."""
+    its structured path (z component only, shifted slices, no square root) and on the general bond table,
+    beside the bare plain-JAX stencil of issue 11, all in one run; and of the 960-sphere periodic HCP
+    crystal (general path)."""
     off = Observe(peak_speed=False, peak_force=False, flat_force=False)
     n, steps = 1000, 1000 if quick else 4000
     velocity = np.zeros((n, 3))
@@ -279,7 +293,7 @@ def step_cost(quick: bool) -> list[dict]:
     cases = [("hertz, observers off", hertz_chain, off),
              ("plastic, default observers", make_scene(chain(n), "ss440c", velocity=velocity), Observe())]
     for label, scene, observe in cases:
-        for structured, path in ((True, "shifted slices"), (False, "bond table")):
+        for structured, path in ((True, "axial slices"), (False, "bond table")):
             seconds, fusions, compile_s = _timed_rollout(scene, steps, observe, structured=structured)
             rows.append(dict(scene="1000-bead chain", case=f"gcjax {label}, {path}", seconds_per_step=seconds,
                              fusions_per_step=fusions, compile_s=compile_s))

@@ -28,6 +28,7 @@ import dataclasses
 import math
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -324,9 +325,25 @@ def _exact_force(delta, delta_max, k_un, delta_r, params: ContactParameters):
     k = jnp.where(unloading, k_un, params.hertz_coefficient)
     elastic_force = k * _pow15(jnp.where(unloading, delta - delta_r, delta))
     positive, safe = _positive(delta)
-    transition, linear = _plastic_branches(delta, safe, params)
-    force = jnp.where(elastic, elastic_force, jnp.where(delta < params.delta_p, transition, linear))
+
+    def with_plastic_loading():
+        transition, linear = _plastic_branches(delta, safe, params)
+        return jnp.where(elastic, elastic_force, jnp.where(delta < params.delta_p, transition, linear))
+
+    # the logarithm of the transition branch only where some contact loads beyond first yield (XLA:CPU's
+    # float64 log costs ~5 sqrt: measured 23 % of a plastic chain step, gcjax bench --only step_cost)
+    force = _unless_all(elastic | ~positive, lambda: elastic_force, with_plastic_loading)
     return jnp.where(positive, force, 0.0)
+
+
+def _unless_all(mask, cheap, full):
+    """``cheap()`` if every entry of ``mask`` holds (``cheap`` and ``full`` agree there), else ``full()``:
+    one ``lax.cond`` on the whole array, so the expensive branch runs only on steps that need it (under
+    ``vmap`` both run and are selected). Called eagerly (not traced), ``full()``: a cond would compile its
+    branches at every call."""
+    if not isinstance(mask, jax.core.Tracer):
+        return full()
+    return jax.lax.cond(jnp.all(mask), cheap, full)
 
 
 def update_history(delta, delta_max, force_max, params: ContactParameters, law: ContactLaw = ContactLaw(), *,
@@ -334,7 +351,14 @@ def update_history(delta, delta_max, force_max, params: ContactParameters, law: 
     """History after a step: delta_max <- max(delta_max, delta), F_max <- F_load(delta) where it grew."""
     load_params = _dynamic(params, approach_speed, law.constants) if law.rate_dependent else params
     grew = delta > delta_max
-    force = loading_force(delta, load_params, smoothing=law.smoothing)
+
+    def loading():
+        return loading_force(delta, load_params, smoothing=law.smoothing)
+
+    if law.smoothing or law.rate_dependent:
+        force = loading()
+    else:  # below first yield the loading curve is Hertz: no logarithm unless a contact grew past it
+        force = _unless_all(~grew | (delta < params.delta_y), lambda: hertz_force(delta, params), loading)
     return jnp.where(grew, delta, delta_max), jnp.where(grew, force, force_max)
 
 

@@ -174,6 +174,9 @@ class _Static:
     integrator: str = "rk4"
     topology: str = "table"  # how bonds reach particles: "table" (gathers, any bonds) or "chain" (slices)
     bonds_per_link: int = 0  # chain topology: the bonds joining each particle k to k + 1
+    axial: str = ""  # motion along z only (_axial_kind): "" off, "collinear" or "oblique" bonds
+    bond_copies: int = 1  # axial path: the identical bonds of the scene each simulated bond stands for
+    axial_sign: float = 0.0  # collinear axial path: the sign of every bond's d0_z
     progress: bool = False  # report the step reached to gcjax._progress about every 1 % of the run
     chunked: bool = False  # steps in chunks of ~1 %, those after a stop skipped (on whenever progress is)
 
@@ -210,6 +213,45 @@ def _topology(n, i, j, *, structured: bool = True) -> tuple[str, int]:
     return "table", 0
 
 
+def _axial_kind(scene: Scene, i, j, d0, topology, copies, load_force) -> str:
+    """How a chain-topology scene can run with one component per particle, along z: ``"collinear"`` where
+    every bond lies along z (a 1D chain), ``"oblique"`` where the ``copies`` bonds of each link share d0_z
+    and |d0| and their lateral parts sum to zero (the smallest periodic cell of a layer-uniform crystal: their
+    lateral forces cancel for every axial motion), else ``""`` (the 3D path). Initial displacements and
+    velocities and the loads must have no x or y component: then x and y stay exactly at rest (forces are
+    along the bonds, flats push along z), and only the z component is integrated."""
+    if topology != "chain" or not len(i):
+        return ""
+    for field in (scene.displacement, scene.velocity, load_force.reshape(-1, 3)):
+        if field is not None and np.any(np.asarray(field)[..., :2]):
+            return ""
+    links = np.asarray(d0, float).reshape(-1, copies, 3)
+    scale = np.linalg.norm(links, axis=-1)
+    if np.ptp(scale, axis=1).max() > 1e-12 * scale.max() or np.ptp(links[..., 2], axis=1).max() > 1e-12 * scale.max():
+        return ""
+    if np.abs(links[..., :2].sum(axis=1)).max() > 1e-12 * scale.max():
+        return ""
+    lateral = np.abs(links[..., :2]).max()
+    signs = np.sign(links[:, 0, 2])
+    return "collinear" if lateral == 0 and copies == 1 and np.all(signs == signs[0]) else "oblique"
+
+
+def _axial_arrays(arrays, copies, f):
+    """The arrays of the axial path: one bond per link (the first of its copies), z components only."""
+    pick = slice(None, None, copies)
+    d0 = np.asarray(arrays["d0"])[pick]
+    z = lambda x: x[..., 2:3]  # noqa: E731
+    return dict(arrays, bond_i=arrays["bond_i"][pick], bond_j=arrays["bond_j"][pick], d0=f(d0[:, 2:3]),
+                d0_norm=arrays["d0_norm"][pick], gap0=arrays["gap0"][pick], d0_lateral2=f(np.sum(d0[:, :2] ** 2, 1)),
+                velocity=z(arrays["velocity"]), displacement=z(arrays["displacement"]),
+                load_force=z(arrays["load_force"]), axis=z(arrays["axis"]))
+
+
+def _z(static):
+    """Index of the z component of the state (the flats' axis): 0 on the axial path, else 2."""
+    return 0 if static.axial else 2
+
+
 def _bond_difference(static, arrays, x):
     """x[j] - x[i] for every bond, (B, ...)."""
     if static.topology == "chain":
@@ -229,6 +271,8 @@ def _bond_sum(static, arrays, values, *, signed: bool):
     """Per-particle sum over its bonds of ``values`` (B, ...), with sign +1 at j and -1 at i if ``signed``."""
     if static.topology == "chain":
         values = _per_link(static, values, jnp.sum)
+        if static.bond_copies > 1:
+            values = values * static.bond_copies
         pad = jnp.zeros((1,) + values.shape[1:], values.dtype)
         head, tail = jnp.concatenate([pad, values]), jnp.concatenate([values, pad])
         return head - tail if signed else head + tail
@@ -299,9 +343,16 @@ def _prepare(scene: Scene, steps, dt, observe, dtype, checkpoint, structured=Tru
     else:
         block = steps
     topology, bonds_per_link = _topology(lat.n_particles, i, j, structured=structured)
-    static = _Static(scene.law, observe, steps, block, checkpoint, lat.n_particles, len(i),
+    axial = _axial_kind(scene, i, j, d0, topology, bonds_per_link, load_force) if structured else ""
+    copies, sign = 1, 0.0
+    if axial:
+        copies, bonds_per_link = bonds_per_link, 1
+        arrays = _axial_arrays(arrays, copies, f)
+        sign = float(np.sign(d0[0, 2])) if axial == "collinear" else 0.0
+    static = _Static(scene.law, observe, steps, block, checkpoint, lat.n_particles, len(i) // copies,
                      len(wall_particle), n_flats, len(loads), lat.n_layers, scene.law.rate_dependent,
-                     scene.small_strain, topology=topology, bonds_per_link=bonds_per_link)
+                     scene.small_strain, topology=topology, bonds_per_link=bonds_per_link, axial=axial,
+                     bond_copies=copies, axial_sign=sign)
     return static, arrays
 
 
@@ -327,14 +378,17 @@ def _kinematics(static: _Static, arrays, state: _State):
     if static.small_strain:
         normal = d0 / arrays["d0_norm"][:, None]
         delta = -arrays["gap0"] - jnp.sum(normal * du, axis=-1)
+    elif static.axial == "collinear":  # d0 and du along z: |d| = sign d_z, the stretch is sign du_z
+        normal = static.axial_sign
+        delta = -arrays["gap0"] - normal * du[:, 0]
     else:
         d = d0 + du
-        dist = jnp.sqrt(jnp.sum(d * d, axis=-1))
+        dist = jnp.sqrt(jnp.sum(d * d, axis=-1) + (arrays["d0_lateral2"] if static.axial else 0.0))
         stretch = (2.0 * jnp.sum(d0 * du, axis=-1) + jnp.sum(du * du, axis=-1)) / (arrays["d0_norm"] + dist)
         delta = -arrays["gap0"] - stretch
         normal = d / dist[:, None]
     p, k, s = arrays["wall_particle"], arrays["wall_flat"], arrays["wall_normal"]
-    wall_delta = -arrays["wall_gap"] - s * (u[p, 2] - state.flat_displacement[k])
+    wall_delta = -arrays["wall_gap"] - s * (u[p, _z(static)] - state.flat_displacement[k])
     rate = wall_rate = None
     if static.rate_dependent:
         rate, wall_rate = _overlap_rates(static, arrays, state, normal)
@@ -346,7 +400,7 @@ def _overlap_rates(static, arrays, state: _State, normal):
     v = state.velocity
     p, k, s = arrays["wall_particle"], arrays["wall_flat"], arrays["wall_normal"]
     return (-jnp.sum(_bond_difference(static, arrays, v) * normal, axis=-1),
-            -s * (v[p, 2] - state.flat_velocity[k]))
+            -s * (v[p, _z(static)] - state.flat_velocity[k]))
 
 
 def _step_peaks(kin, rates, previous, n, dt):
@@ -403,7 +457,7 @@ def _forces(static, arrays, params, state, history, external, kin, curves):
         wall_force = contact_force(2.0 * wall_delta, history[2], history[3], wall, law, approach_speed=wall_rate2,
                                    curve=curves[1])
         s = arrays["wall_normal"]
-        force = force.at[arrays["wall_particle"], 2].add(s * wall_force)
+        force = force.at[arrays["wall_particle"], _z(static)].add(s * wall_force)
         flat_force = jax.ops.segment_sum(wall_force, arrays["wall_flat"], num_segments=static.n_flats)
         flat_push = jax.ops.segment_sum(-s * wall_force, arrays["wall_flat"], num_segments=static.n_flats)
     if external is not None:
@@ -435,15 +489,16 @@ def _energies(static, arrays, params, state, history, kin, work):
     delta, wall_delta = kin[0], kin[3]
     guard = static.law.energy_guard
     kinetic = _kinetic_energy(arrays, mass, state)[1]
+    copies = static.bond_copies  # each simulated bond stands for this many of the scene's
     if static.law.kind == "hertz":
-        elastic = jnp.sum(0.4 * bond.hertz_coefficient * _pow25(delta))
+        elastic = copies * jnp.sum(0.4 * bond.hertz_coefficient * _pow25(delta))
         elastic = elastic + jnp.sum(0.2 * wall.hertz_coefficient * _pow25(2.0 * wall_delta))
         dissipated = jnp.zeros((), elastic.dtype)
     else:
-        elastic = jnp.sum(stored_energy(delta, history[0], history[1], bond, energy_guard=guard))
+        elastic = copies * jnp.sum(stored_energy(delta, history[0], history[1], bond, energy_guard=guard))
         elastic = elastic + 0.5 * jnp.sum(stored_energy(2.0 * wall_delta, history[2], history[3], wall,
                                                         energy_guard=guard))
-        dissipated = jnp.sum(dissipated_energy(history[0], history[1], bond, energy_guard=guard))
+        dissipated = copies * jnp.sum(dissipated_energy(history[0], history[1], bond, energy_guard=guard))
         dissipated = dissipated + 0.5 * jnp.sum(dissipated_energy(history[2], history[3], wall, energy_guard=guard))
     return jnp.stack([kinetic, elastic, dissipated, work])
 
@@ -601,7 +656,7 @@ def _guard_update(static, arrays, params, energy0):
         particle_kinetic, kinetic = _kinetic_energy(arrays, mass, new_state)
         bad_energy = kinetic > KINETIC_BOUND * (energy0 + work)
         wall_index = arrays["wall_particle"][jnp.argmax(over_w)] if static.n_walls else 0
-        bond_index = jnp.argmax(over_b) if static.n_bonds else 0
+        bond_index = jnp.argmax(over_b) * static.bond_copies if static.n_bonds else 0  # the scene's bond
         index = jnp.where(bad_state, jnp.argmax(~finite), jnp.where(
             jnp.any(over_b), bond_index, jnp.where(jnp.any(over_w), wall_index, jnp.argmax(particle_kinetic))))
         fresh = (error[1] == 0) & (bad_state | bad_overlap | bad_energy)
@@ -632,9 +687,20 @@ def _empty_history(static, dtype):
     return (zeros_b, zeros_b, zeros_w, zeros_w)
 
 
-def _contact_history(static, arrays, params, state, history, previous, n):
+def _updated_curves(static, params, before, after, curves):
+    """The unloading curves of the history ``after``: ``curves`` (those of ``before``) unless a contact's
+    history grew beyond first yield in this step; a history that grows below it keeps the Hertz curve."""
+    if not static.law.has_history:
+        return curves
+    bond, wall, _ = params
+    yielded = jnp.any((after[0] > before[0]) & (after[0] > bond.delta_y)) | \
+        jnp.any((after[2] > before[2]) & (after[2] > wall.delta_y))
+    return jax.lax.cond(yielded, lambda: _curves(static, params, after), lambda: curves)
+
+
+def _contact_history(static, arrays, params, state, history, curves, previous, n):
     """Kinematics at t_n, the in-step peaks of the step just taken, the history grown to them and its
-    unloading curves: (kin, peaks, history, previous, curves)."""
+    unloading curves (``curves``: those of ``history``): (kin, peaks, history, previous, curves)."""
     kin = _kinematics(static, arrays, state)
     peaks = None
     if previous is not None:  # in-step peaks are tracked (history or peak-force observer)
@@ -642,8 +708,9 @@ def _contact_history(static, arrays, params, state, history, previous, n):
         peaks, previous = _step_peaks(kin, rates, previous, n, arrays["dt"])
     if static.law.has_history:
         peak_rates = (peaks[1], peaks[3]) if static.rate_dependent else (None, None)
-        history = _grown_history(static, params, history, (peaks[0], peaks[2]), peak_rates)
-    return kin, peaks, history, previous, _curves(static, params, history)
+        grown = _grown_history(static, params, history, (peaks[0], peaks[2]), peak_rates)
+        history, curves = grown, _updated_curves(static, params, history, grown, curves)
+    return kin, peaks, history, previous, curves
 
 
 def _pass(static: _Static, arrays, mat: Material, thresholds):
@@ -665,9 +732,9 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
     previous0 = history0 if tracked else None
 
     def step(carry, n):
-        state, history, previous, records, checks = carry
-        kin, peaks, history, previous, curves = _contact_history(static, arrays, params, state, history, previous,
-                                                                 n)
+        state, history, curves, previous, records, checks = carry
+        kin, peaks, history, previous, curves = _contact_history(static, arrays, params, state, history, curves,
+                                                                 previous, n)
         external = _external_force(static, arrays, n, dtype)
         k1, forces = _forces(static, arrays, params, state, history, external, kin, curves)
         view = _StepView(n, state, history, kin, peaks, curves, forces,
@@ -680,13 +747,13 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
             return _forces(static, arrays, params, s, history, external, _kinematics(static, arrays, s), curves)[0]
 
         checks, new_state = guard(checks, view, external, _integrate(static, derivative, state, k1, dt))
-        return (new_state, history, previous, records, checks), outputs
+        return (new_state, history, curves, previous, records, checks), outputs
 
     def block(carry, first):
         body = jax.checkpoint(step, policy=jax.checkpoint_policies.nothing_saveable) \
             if static.checkpoint == "step" else step
         carry, outputs = _scan_steps(static, body, carry, first, static.block,
-                                     stopped=lambda c: c[4].error[0] >= 0)
+                                     stopped=lambda c: c[5].error[0] >= 0)
         frame = None
         if obs.frames_every:
             frame = _frame(static, arrays, params, carry[0], carry[1], first + static.block)
@@ -696,8 +763,10 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
         block = jax.checkpoint(block)
     n_blocks = static.steps // static.block
     starts = jnp.arange(n_blocks, dtype=jnp.int32) * static.block
-    carry, (outputs, frames) = jax.lax.scan(block, (state0, history0, previous0, records0, guard0), starts)
-    state, history, _, records, checks = carry
+    carry0 = (state0, history0, _curves(static, params, history0), previous0, records0, guard0)
+    carry, (outputs, frames) = jax.lax.scan(block, carry0, starts)
+    state, history, _, _, records, checks = carry
+    state, history, frames = _scene_components(static, state, history, frames)
     series = {k: v.reshape((static.steps,) + v.shape[2:]) for k, v in outputs.items()}
     final = {name: observers[name].result(records[name]) for name in observers}
     return Observables(
@@ -709,6 +778,24 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
         displacement=state.displacement, velocity=state.velocity,
         flat_displacement=state.flat_displacement, flat_velocity=state.flat_velocity,
         history=history, peak_overlap_ratio=checks.overlap, error=checks.error)
+
+
+def _scene_components(static, state: _State, history, frames):
+    """The axial path's state (N, 1), bond history (one per link) and frames back in the scene's shapes:
+    (N, 3) with x = y = 0, every bond of the scene (each copy has its link's history)."""
+    if not static.axial:
+        return state, history, frames
+
+    def full(x):
+        return jnp.concatenate([jnp.zeros(x.shape[:-1] + (2,), x.dtype), x], axis=-1)
+
+    state = state._replace(displacement=full(state.displacement), velocity=full(state.velocity))
+    if static.bond_copies > 1:
+        history = (jnp.repeat(history[0], static.bond_copies), jnp.repeat(history[1], static.bond_copies),
+                   *history[2:])
+    if frames is not None:
+        frames = frames._replace(displacement=full(frames.displacement), velocity=full(frames.velocity))
+    return state, history, frames
 
 
 def _report_interval(length: int) -> tuple[int, bool]:
@@ -802,8 +889,12 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
 
     ``structured`` lets the step use the crystal's own indexing where it applies: a 1D chain (bond b joins
     particles b and b + 1) takes its bond differences and per-particle force sums as shifted slices
-    instead of gathers (measured 1.9x faster per step on a 1000-bead Hertz chain). ``False`` forces the
-    general bond-table path, the reference the fast path is tested equal to.
+    instead of gathers; where moreover nothing moves sideways (:func:`_axial_kind`: a chain driven along
+    z, or the one-particle-per-layer cell of a layer-uniform crystal, whose n_c bonds per link then count
+    as one) only the z component is integrated (a collinear chain's overlap is then -gap0 - sign du_z,
+    no square root). Together 2.6x faster per step than the bond table on a 1000-bead Hertz chain
+    (``gcjax bench --only step_cost``). ``False`` forces the general bond-table path, the reference the
+    fast paths are tested equal to.
 
     ``progress`` reports the step reached every 1 % of the steps to the bar of
     :func:`gcjax._progress.rollout_progress` (``jax.debug.callback``; forward runs only); in its chunked

@@ -257,7 +257,8 @@ def test_parameters_differentiable_in_material():
 
 def test_one_root_exact_law_equals_the_composed_curves():
     """contact_force's exact (unsmoothed) path evaluates one square root per contact; it must equal the
-    law as composed from its parts, where(delta < delta_max, unloading curve, loading curve), everywhere."""
+    law as composed from its parts, where(delta < delta_max, unloading curve, loading curve), everywhere
+    (to 1e-15: the plastic branch runs inside a lax.cond, compiled)."""
     from gcjax import unloading_curve
 
     for law in (ContactLaw(), ContactLaw(energy_guard=False), ContactLaw(rate_dependent=True)):
@@ -275,7 +276,8 @@ def test_one_root_exact_law_equals_the_composed_curves():
                                       loading_force(delta, load_params))
                 reference = jnp.where(delta > 0, reference, 0.0)
                 got = contact_force(delta, dm, fm, p, law, approach_speed=speed)
-                np.testing.assert_array_equal(np.asarray(got), np.asarray(reference))
+                # to round-off: a lax.cond runs its branch compiled (fused), the reference op by op
+                np.testing.assert_allclose(np.asarray(got), np.asarray(reference), rtol=1e-15, atol=0)
 
 
 def test_virgin_contacts_hold_exactly_no_energy():
@@ -290,3 +292,34 @@ def test_virgin_contacts_hold_exactly_no_energy():
             force = loading_force(history, p)
             assert np.all(np.asarray(jax.jit(lambda d, f: dissipated_energy(d, f, p))(history, force)) == 0.0)
             assert float(jax.jit(lambda d: loading_work(d, p))(jnp.zeros(()))) == 0.0
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_elastic_shortcuts_equal_the_full_law(name):
+    """contact_force and update_history skip the logarithm of the transition branch with one lax.cond when
+    no contact loads beyond first yield: compiled, arrays that are all elastic (virgin below delta_y, or
+    unloading) and the same arrays with one contact pushed into the transition or linear branch (the full
+    branch) equal the law composed from its parts to round-off (1e-15; the cond's branches are fused
+    differently from the composed reference)."""
+    from gcjax import unloading_curve, update_history
+
+    m = material(name)
+    p = contact_parameters(m, m, R, R)
+    dy, dp = float(p.delta_y), float(p.delta_p)
+    rng = np.random.default_rng(3)
+    dm = jnp.asarray(np.where(rng.random(300) < 0.5, rng.uniform(0, 0.99, 300) * dy, rng.uniform(1, 3, 300) * dp))
+    fm = loading_force(dm, p)
+    curve = unloading_curve(dm, fm, p)
+    elastic = jnp.asarray(rng.uniform(-0.2, 0.99, 300)) * jnp.where(dm < dy, dy, dm)  # below delta_y or dm
+    force = jax.jit(lambda d: contact_force(d, dm, fm, p))
+    grow = jax.jit(lambda d: update_history(d, dm, fm, p))
+    for beyond in (None, 0.5 * (dy + dp), 2 * dp):
+        delta = elastic if beyond is None else elastic.at[7].set(max(beyond, float(dm[7]) * 1.01))
+        composed = jnp.where(delta < dm, curve[0] * gcjax._contact._pow15(delta - curve[1]), loading_force(delta, p))
+        exact = dict(rtol=1e-15, atol=0)
+        np.testing.assert_allclose(np.asarray(force(delta)), np.asarray(jnp.where(delta > 0, composed, 0.0)), **exact)
+        grew = delta > dm
+        history = grow(delta)
+        np.testing.assert_array_equal(np.asarray(history[0]), np.asarray(jnp.where(grew, delta, dm)))
+        np.testing.assert_allclose(np.asarray(history[1]), np.asarray(jnp.where(grew, loading_force(delta, p), fm)),
+                                   **exact)

@@ -152,4 +152,6 @@ def test_valid_scene_files_run_or_stop_cleanly(tmp_path, capsys, data):
     else:
         assert code == 0 and "stopped" not in summary
         assert all(math.isfinite(v) for v in summary["energy"].values())
-        assert summary["energy"]["balance_error"] < 1e-6
+        # 1e-5 as in test_rollout's ledger tests: RK4 loses its order at contact onset (F ~ delta^1.5), and a
+        # 2-bead plastic chain at 1 m/s run for 4 default steps closes its ledger to 1.2e-6 (found by hypothesis)
+        assert summary["energy"]["balance_error"] < 1e-5

@@ -21,17 +21,22 @@ FP = float(gcjax.contact_parameters(STEEL, STEEL, R, R).force_p)
 def test_the_step_chooses_slices_for_chains_only():
     def topology(scene, **kw):
         static = _prepare(scene, 10, 1e-8, gcjax.Observe(), jnp.float64, "none", **kw)[0]
-        return static.topology, static.bonds_per_link
+        return static.topology, static.bonds_per_link, static.axial, static.bond_copies
 
-    def plain(lattice):
-        return gcjax.make_scene(lattice, "ss440c")
+    def plain(lattice, **kw):
+        return gcjax.make_scene(lattice, "ss440c", **kw)
 
-    assert topology(plain(gcjax.chain(7))) == ("chain", 1)
-    assert topology(plain(gcjax.chain(7)), structured=False) == ("table", 0)
+    # a chain moving along z integrates z only: one component, bond differences without a square root
+    assert topology(plain(gcjax.chain(7))) == ("chain", 1, "collinear", 1)
+    assert topology(plain(gcjax.chain(7)), structured=False) == ("table", 0, "", 1)
+    sideways = np.zeros((7, 3))
+    sideways[0] = (0.1, 0.0, -1.0)
+    assert topology(plain(gcjax.chain(7), velocity=sideways)) == ("chain", 1, "", 1)
     assert topology(plain(gcjax.hexagonal(4, 3)))[0] == "table" and topology(plain(gcjax.hcp(2, 3, 4)))[0] == "table"
-    # the smallest periodic cell of a layer-uniform crystal is a chain with n_c bonds per link
-    assert topology(reduce_scene(plain(gcjax.hexagonal(4, 3)))[0]) == ("chain", 2)
-    assert topology(reduce_scene(plain(gcjax.hcp(3, 3, 4)))[0]) == ("chain", 3)
+    # the smallest periodic cell of a layer-uniform crystal is a chain with n_c bonds per link; their lateral
+    # forces cancel, so one bond per link stands for its n_c copies
+    assert topology(reduce_scene(plain(gcjax.hexagonal(4, 3)))[0]) == ("chain", 1, "oblique", 2)
+    assert topology(reduce_scene(plain(gcjax.hcp(3, 3, 4)))[0]) == ("chain", 1, "oblique", 3)
 
 
 def _chain_scene(case, law):
