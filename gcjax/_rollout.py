@@ -632,12 +632,24 @@ def _energy_given(static, arrays, params, state0):
     return jnp.sum(_energies(static, arrays, params, state0, history0, kin0, jnp.zeros((), kin0[0].dtype))[:3])
 
 
+def _offender(static, arrays, mass, limits, kin, new_state, code):
+    """The particle (codes 1, 3, 4) or the scene's bond (code 2) that set error ``code``: evaluated only on
+    the step that stops a run (a ``lax.cond`` in the guard), so the search costs the other steps nothing."""
+    finite = jnp.all(jnp.isfinite(new_state.displacement) & jnp.isfinite(new_state.velocity), axis=-1)
+    bond = jnp.argmax(kin[0] / limits[0]) * static.bond_copies if static.n_bonds else 0
+    wall = arrays["wall_particle"][jnp.argmax(2.0 * kin[3] / limits[1])] if static.n_walls else 0
+    hottest = jnp.argmax(_kinetic_energy(arrays, mass, new_state)[0])
+    return jnp.select([code == 1, code == 2, code == 3], [jnp.argmax(~finite), bond, wall], hottest).astype(jnp.int32)
+
+
 def _guard_update(static, arrays, params, energy0):
     """The run's guards: the first non-finite state, overlap beyond the law's range or kinetic energy
-    above 1.1 x (energy given + work of the loads) sets (step, code, index) and freezes the state."""
+    above 1.1 x (energy given + work of the loads) sets (step, code, index) and freezes the state. Each step
+    costs a few reductions to scalars (the largest overlap ratios, the kinetic energy, a sum that is
+    non-finite where any displacement is); the offending particle or bond is searched for only on the step
+    that stops the run."""
     bond, wall, mass = params
-    limit_b = MAX_OVERLAP_RATIO * bond.effective_radius
-    limit_w = MAX_OVERLAP_RATIO * wall.effective_radius
+    limits = (MAX_OVERLAP_RATIO * bond.effective_radius, MAX_OVERLAP_RATIO * wall.effective_radius)
 
     def update(guard: _Guard, view: _StepView, external, new_state: _State):
         state, kin, n = view.state, view.kin, view.n
@@ -645,22 +657,17 @@ def _guard_update(static, arrays, params, energy0):
         if external is not None:
             work = work + jnp.sum(external * (new_state.displacement - state.displacement))
         error = guard.error
-        finite = jnp.all(jnp.isfinite(new_state.displacement) & jnp.isfinite(new_state.velocity), axis=-1)
-        flats_finite = jnp.all(jnp.isfinite(new_state.flat_displacement) & jnp.isfinite(new_state.flat_velocity))
-        over_b = kin[0] > limit_b
-        over_w = 2.0 * kin[3] > limit_w
-        ratios = jnp.concatenate([kin[0] / limit_b, 2.0 * kin[3] / limit_w, jnp.zeros(1, kin[0].dtype)])
-        overlap = jnp.where(error[1] == 0, jnp.maximum(guard.overlap, jnp.max(ratios)), guard.overlap)
-        bad_state = ~jnp.all(finite) | ~flats_finite
-        bad_overlap = jnp.any(over_b) | jnp.any(over_w)
-        particle_kinetic, kinetic = _kinetic_energy(arrays, mass, new_state)
-        bad_energy = kinetic > KINETIC_BOUND * (energy0 + work)
-        wall_index = arrays["wall_particle"][jnp.argmax(over_w)] if static.n_walls else 0
-        bond_index = jnp.argmax(over_b) * static.bond_copies if static.n_bonds else 0  # the scene's bond
-        index = jnp.where(bad_state, jnp.argmax(~finite), jnp.where(
-            jnp.any(over_b), bond_index, jnp.where(jnp.any(over_w), wall_index, jnp.argmax(particle_kinetic))))
-        fresh = (error[1] == 0) & (bad_state | bad_overlap | bad_energy)
-        code = jnp.where(bad_state, 1, jnp.where(jnp.any(over_b), 2, jnp.where(jnp.any(over_w), 3, 4)))
+        bond_ratio = jnp.max(kin[0] / limits[0], initial=0.0)
+        wall_ratio = jnp.max(2.0 * kin[3] / limits[1], initial=0.0)
+        overlap = jnp.where(error[1] == 0, jnp.maximum(guard.overlap, jnp.maximum(bond_ratio, wall_ratio)),
+                            guard.overlap)
+        kinetic = _kinetic_energy(arrays, mass, new_state)[1]  # NaN or inf where any velocity is
+        bad_state = ~jnp.isfinite(kinetic + jnp.sum(new_state.displacement) + jnp.sum(new_state.flat_displacement))
+        code = jnp.where(bad_state, 1, jnp.where(bond_ratio > 1.0, 2, jnp.where(wall_ratio > 1.0, 3, 4)))
+        fresh = (error[1] == 0) & (bad_state | (bond_ratio > 1.0) | (wall_ratio > 1.0)
+                                   | (kinetic > KINETIC_BOUND * (energy0 + work)))
+        index = jax.lax.cond(fresh, lambda: _offender(static, arrays, mass, limits, kin, new_state, code),
+                             lambda: jnp.zeros((), jnp.int32))
         error = jnp.where(fresh, jnp.stack([n + 1, code, index]).astype(jnp.int32), error)
         stopped = error[1] != 0
         new_state = jax.tree_util.tree_map(lambda a, b: jnp.where(stopped, a, b), state, new_state)
