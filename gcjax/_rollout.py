@@ -213,23 +213,23 @@ def _topology(n, i, j, *, structured: bool = True) -> tuple[str, int]:
     return "table", 0
 
 
-def _axial_kind(scene: Scene, i, j, d0, topology, copies, load_force) -> str:
+def _axial_kind(scene: Scene, d0, topology, copies, load_force) -> str:
     """How a chain-topology scene can run with one component per particle, along z: ``"collinear"`` where
     every bond lies along z (a 1D chain), ``"oblique"`` where the ``copies`` bonds of each link share d0_z
     and |d0| and their lateral parts sum to zero (the smallest periodic cell of a layer-uniform crystal: their
     lateral forces cancel for every axial motion), else ``""`` (the 3D path). Initial displacements and
     velocities and the loads must have no x or y component: then x and y stay exactly at rest (forces are
     along the bonds, flats push along z), and only the z component is integrated."""
-    if topology != "chain" or not len(i):
+    if topology != "chain" or not len(d0):
         return ""
     for field in (scene.displacement, scene.velocity, load_force.reshape(-1, 3)):
         if field is not None and np.any(np.asarray(field)[..., :2]):
             return ""
     links = np.asarray(d0, float).reshape(-1, copies, 3)
-    scale = np.linalg.norm(links, axis=-1)
-    if np.ptp(scale, axis=1).max() > 1e-12 * scale.max() or np.ptp(links[..., 2], axis=1).max() > 1e-12 * scale.max():
-        return ""
-    if np.abs(links[..., :2].sum(axis=1)).max() > 1e-12 * scale.max():
+    length = np.linalg.norm(links, axis=-1)
+    tolerance = 1e-12 * length.max()
+    same = np.ptp(length, axis=1).max() <= tolerance and np.ptp(links[..., 2], axis=1).max() <= tolerance
+    if not same or np.abs(links[..., :2].sum(axis=1)).max() > tolerance:
         return ""
     lateral = np.abs(links[..., :2]).max()
     signs = np.sign(links[:, 0, 2])
@@ -343,7 +343,7 @@ def _prepare(scene: Scene, steps, dt, observe, dtype, checkpoint, structured=Tru
     else:
         block = steps
     topology, bonds_per_link = _topology(lat.n_particles, i, j, structured=structured)
-    axial = _axial_kind(scene, i, j, d0, topology, bonds_per_link, load_force) if structured else ""
+    axial = _axial_kind(scene, d0, topology, bonds_per_link, load_force) if structured else ""
     copies, sign = 1, 0.0
     if axial:
         copies, bonds_per_link = bonds_per_link, 1
@@ -899,8 +899,8 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
     instead of gathers; where moreover nothing moves sideways (:func:`_axial_kind`: a chain driven along
     z, or the one-particle-per-layer cell of a layer-uniform crystal, whose n_c bonds per link then count
     as one) only the z component is integrated (a collinear chain's overlap is then -gap0 - sign du_z,
-    no square root). Together 2.6x faster per step than the bond table on a 1000-bead Hertz chain
-    (``gcjax bench --only step_cost``). ``False`` forces the general bond-table path, the reference the
+    no square root): 63 against 313 us per step on the bond table for a 1000-bead Hertz chain, observers
+    off (``gcjax bench --only step_cost``, 2026-12-17). ``False`` forces the general bond-table path, the reference the
     fast paths are tested equal to.
 
     ``progress`` reports the step reached every 1 % of the steps to the bar of
