@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._contact import (ContactLaw, ContactParameters, _pow25, contact_force, contact_parameters,
+from ._contact import (ContactLaw, ContactParameters, _pow15, _pow25, contact_force, contact_parameters,
                        dissipated_energy, stored_energy, unloading_curve, update_history)
 from ._integrate import hermite_peak, rk4_step
 from ._materials import Material, sphere_mass
@@ -551,11 +551,23 @@ def _arrival_observer(thresholds, dt):
                      lambda carry: carry[0])
 
 
+def _force_at_peak(peak, delta_max, force_max, curve):
+    """The exact law's force at an in-step peak overlap once the history has grown to it: F_max where the
+    peak set the history (peak = delta_max), else the unloading curve there; no loading branch, so no
+    logarithm (equal to :func:`contact_force`, tested). Not for the smoothed or rate-dependent law."""
+    k_un, delta_r = curve
+    return jnp.where(peak >= delta_max, force_max, jnp.where(peak > 0, k_un * _pow15(peak - delta_r), 0.0))
+
+
 def _peak_contact_forces(static, params, view):
     """Forces of the bonds and of the sphere-flat contacts at their in-step peak overlaps (the force is
     monotone in delta for a fixed history)."""
     bond, wall, _ = params
     peaks, history, curves = view.peaks, view.history, view.curves
+    law = static.law
+    if law.has_history and not law.smoothing and not law.rate_dependent:
+        return (_force_at_peak(peaks[0], history[0], history[1], curves[0]),
+                _force_at_peak(peaks[2], history[2], history[3], curves[1]))
     rate, wall_rate = (peaks[1], peaks[3]) if static.rate_dependent else (None, None)
     return (contact_force(peaks[0], history[0], history[1], bond, static.law, approach_speed=rate, curve=curves[0]),
             contact_force(peaks[2], history[2], history[3], wall, static.law, approach_speed=wall_rate,

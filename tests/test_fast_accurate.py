@@ -202,3 +202,26 @@ def test_spheres_ahead_of_the_wave_stay_exactly_at_rest():
     scene = make_scene(chain(400), "ss302", law=ContactLaw(kind="hertz"), velocity=velocity)
     v = np.asarray(simulate(scene, steps=100).observables.velocity)
     assert np.any(v[:10] != 0) and np.all(v[40:] == 0)
+
+
+@pytest.mark.parametrize("name", ["ss440c", "al2017", "brass260"])
+def test_force_at_a_peak_equals_the_law_there(name):
+    """The peak-force observer's shortcut (_force_at_peak: F_max where the peak set the history, else the
+    unloading curve) equals contact_force at the peak with the history grown to it, for peaks above and
+    below delta_y and delta_p, unloading, reloading and not touching."""
+    from gcjax._contact import unloading_curve, update_history
+    from gcjax._rollout import _force_at_peak
+
+    m = gcjax.material(name)
+    p = gcjax.contact_parameters(m, m, 3.175e-3, 3.175e-3)
+    dy, dp = float(p.delta_y), float(p.delta_p)
+    rng = np.random.default_rng(5)
+    old = jnp.asarray(np.concatenate([np.zeros(50), rng.uniform(0, 3 * dp, 450)]))
+    peak = jnp.asarray(np.concatenate([rng.uniform(-0.5 * dy, 4 * dp, 400), np.asarray(old[-100:])]))
+    history = update_history(old, jnp.zeros_like(old), gcjax.loading_force(old, p), p)
+    grown = update_history(peak, *history, p)
+    curve = unloading_curve(*grown, p)
+    expected = gcjax.contact_force(peak, *grown, p, curve=curve)
+    got = _force_at_peak(peak, *grown, curve)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(expected), rtol=1e-15, atol=0)
+    assert np.any(np.asarray(peak) < 0) and np.any(np.asarray(peak) > dp) and np.any(np.asarray(peak) < old)
