@@ -290,13 +290,19 @@ def step_cost(quick: bool) -> list[dict]:
     stencil = _median_time(compiled, u0, v0, repeats=5) / steps
     rows.append(dict(scene="1000-bead chain", case="bare plain-JAX Hertz stencil (the peer)",
                      seconds_per_step=stencil, fusions_per_step=_step_passes(compiled), compile_s=bare_compile))
-    cases = [("hertz, observers off", hertz_chain, off),
-             ("plastic, default observers", make_scene(chain(n), "ss440c", velocity=velocity), Observe())]
+    plastic_chain = make_scene(chain(n), "ss440c", velocity=velocity)
+    cases = [("hertz, observers off", hertz_chain, off), ("plastic, default observers", plastic_chain, Observe())]
     for label, scene, observe in cases:
         for structured, path in ((True, "axial slices"), (False, "bond table")):
             seconds, fusions, compile_s = _timed_rollout(scene, steps, observe, structured=structured)
             rows.append(dict(scene="1000-bead chain", case=f"gcjax {label}, {path}", seconds_per_step=seconds,
                              fusions_per_step=fusions, compile_s=compile_s))
+    # the measurement behind the law's lax.conds: at 0.1 m/s no contact yields, so every step takes the branches
+    # without logarithms; at 1 m/s (above) the wave front yields at every step
+    slow = make_scene(chain(n), "ss440c", velocity=0.1 * velocity)
+    seconds, fusions, compile_s = _timed_rollout(slow, steps, Observe(),
+                                                 dt=stability_limit(plastic_chain) / DEFAULT_SAFETY)
+    rows.append(dict(scene="1000-bead chain", case="gcjax plastic at 0.1 m/s (never yields), axial slices", seconds_per_step=seconds, fusions_per_step=fusions, compile_s=compile_s))
     crystal = hcp(12, 10, 8)
     for label, law in (("hertz", ContactLaw(kind="hertz")), ("plastic", ContactLaw())):
         seconds, fusions, compile_s = _timed_rollout(_drive_scene(crystal, law=law, name="ss302"),

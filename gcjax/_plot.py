@@ -573,7 +573,7 @@ def _step_bars(ax, labels, times, colours, notes, xlabel):
 
 def _plot_step_cost(rows, path):
     """Per-step time against the bare stencil, with the passes over memory (fusions) of each step."""
-    fig, ax = plt.subplots(figsize=(8.5, 0.42 * len(rows) + 1.4))
+    fig, ax = plt.subplots(figsize=(9.5, 0.42 * len(rows) + 1.4))
     labels = [f"{r['scene']}: {r['case']}" for r in rows]
     times = [r["seconds_per_step"] * 1e6 for r in rows]
     colours = ["tab:gray" if "peer" in r["case"] else "tab:green" if "slices" in r["case"] else "tab:blue"
