@@ -54,6 +54,18 @@ SLOW = {
     "test_impact.py::test_striker_on_a_chain_equals_a_moving_first_bead",
     "test_impact.py::test_random_search_and_cma_es_find_a_hidden_layout",
     "test_impact.py::test_oblique_striker_conserves_momentum_and_energy",
+    # 2026-12-17: the default run took 5m46s from a fresh clone on a slow day; the ten slowest default tests
+    # (8-21 s each in a serial run) move here, each with siblings left in the default run
+    "test_gradients.py::test_contact_functions_have_finite_values_and_gradients_everywhere[hertz]",
+    "test_cli.py::test_cli_gives_batches_one_device_per_core",
+    "test_scenefile_properties.py::test_valid_scene_files_run_or_stop_cleanly",
+    "test_impact.py::test_a_striker_on_a_periodic_crystal_runs_the_whole_cell",
+    "test_outputs.py::test_cli_progress_goes_to_stderr_and_quiet_silences_it",
+    "test_symmetry.py::test_reduction_reports_why_not",
+    "test_fast_accurate.py::test_time_steps_up_to_and_past_the_limit",
+    "test_studies.py::test_yield_sweep_reduced_3d",
+    "test_fast_accurate.py::test_radius_contrast_and_float32_run",
+    "test_fast_accurate.py::test_verlet_is_second_order",
 }
 
 
