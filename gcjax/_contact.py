@@ -331,7 +331,7 @@ def _exact_force(delta, delta_max, k_un, delta_r, params: ContactParameters):
         return jnp.where(elastic, elastic_force, jnp.where(delta < params.delta_p, transition, linear))
 
     # the logarithm of the transition branch only where some contact loads beyond first yield (XLA:CPU's
-    # float64 log costs ~5 sqrt: measured 23 % of a plastic chain step, gcjax bench --only step_cost)
+    # float64 log costs ~5 sqrt; the law's logs were half of a plastic chain step: README, Performance)
     force = _unless_all(elastic | ~positive, lambda: elastic_force, with_plastic_loading)
     return jnp.where(positive, force, 0.0)
 

@@ -29,8 +29,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._contact import (ContactLaw, ContactParameters, _pow15, _pow25, contact_force, contact_parameters,
-                       dissipated_energy, stored_energy, unloading_curve, update_history)
+from ._contact import (ContactLaw, ContactParameters, _pow15, _pow25, _unless_all, contact_force,
+                       contact_parameters, dissipated_energy, stored_energy, unloading_curve, update_history)
 from ._integrate import hermite_peak, rk4_step
 from ._materials import Material, sphere_mass
 from . import _progress
@@ -714,7 +714,7 @@ def _updated_curves(static, params, before, after, curves):
     bond, wall, _ = params
     yielded = jnp.any((after[0] > before[0]) & (after[0] > bond.delta_y)) | \
         jnp.any((after[2] > before[2]) & (after[2] > wall.delta_y))
-    return jax.lax.cond(yielded, lambda: _curves(static, params, after), lambda: curves)
+    return _unless_all(~yielded, lambda: curves, lambda: _curves(static, params, after))
 
 
 def _contact_history(static, arrays, params, state, history, curves, previous, n):
