@@ -66,6 +66,7 @@ from ._scene import striker_position as striker_position
 from ._scene import base_flat as base_flat
 from ._scene import flat_contacts as flat_contacts
 from ._scene import hexagon as hexagon
+from ._scene import central_sphere as central_sphere
 from ._scene import impactor as impactor
 from ._scene import make_scene as make_scene
 from ._scene import wave_drive as wave_drive

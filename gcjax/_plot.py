@@ -271,6 +271,9 @@ def plot_drop_tower(results, path):
         ax.set_xlabel("time (µs)")
         ax.set_title(name)
         ax.legend(fontsize=8)
+    last = max(r["time"][np.flatnonzero(r["force"] > 0.01 * r["force"].max())[-1]] for r in results)
+    for ax in axes[0]:
+        ax.set_xlim(0, 1.15e6 * last)
     axes[0][0].set_ylabel("force on the impactor (kN)")
     return _save(fig, path)
 
@@ -584,3 +587,65 @@ def _plot_step_cost(rows, path):
                "time per RK4 step (us, median; ratio to the bare stencil of the same run)")
     _save(fig, path)
 
+
+
+def plot_drop_tower_extent(series, path):
+    """The drop tower against the sample's lateral extent: force traces (left), peak force and rebound
+    speed against spheres a side (right), the converged size marked."""
+    rows = series["rows"]
+    fig, (traces, values) = plt.subplots(1, 2, figsize=(11, 4))
+    colours = plt.cm.viridis(np.linspace(0.0, 0.9, len(rows)))
+    for row, colour in zip(rows, colours):
+        traces.plot(row["time"] * 1e6, row["force"] / 1e3, color=colour,
+                    label=f"{row['cells']} x {row['cells']} ({row['particles']} spheres)")
+    traces.set_xlabel("time (µs)")
+    traces.set_ylabel("force on the impactor (kN)")
+    traces.set_xlim(0, 1e6 * max(row["time"][np.flatnonzero(row["force"] > 0)[-1]] for row in rows) * 1.1)
+    traces.legend(fontsize=7)
+    traces.set_title(f"{series['material']}, {series['velocity']:g} m/s, {series['law']}, free edges")
+    cells = [row["cells"] for row in rows]
+    values.plot(cells, [row["peak_force"] / 1e3 for row in rows], "o-", color="tab:blue")
+    values.set_xlabel("spheres a side")
+    values.set_ylabel("peak force (kN)", color="tab:blue")
+    rebound = values.twinx()
+    rebound.plot(cells, [row["rebound_speed"] for row in rows], "s--", color="tab:red")
+    rebound.set_ylabel("rebound speed (m/s)", color="tab:red")
+    if series["converged"] is not None:
+        values.axvline(series["converged"], color="0.5", lw=0.8)
+        values.set_title(f"converged at {series['converged']} a side: the next size changes both by "
+                         f"< {100 * series['tolerance']:g} %", fontsize=9)
+    return _save(fig, path)
+
+
+def plot_oblique(rows, path):
+    """Oblique impacts against the angle from the surface normal: the striker's peak contact force, the
+    impact duration, the normal impulse delivered and the impulse on the base, and the direction of the
+    delivered impulse and of the base centroid; one line per target and law."""
+    fig, axes = plt.subplots(1, 4, figsize=(15, 3.6))
+    styles = {("valley", "plastic"): ("tab:blue", "-"), ("valley", "hertz"): ("tab:blue", "--"),
+              ("sphere", "plastic"): ("tab:red", "-"), ("sphere", "hertz"): ("tab:red", "--")}
+    for (target, law), (colour, line) in styles.items():
+        mine = [r for r in rows if r["target"] == target and r["law"] == law]
+        if not mine:
+            continue
+        angle = [r["angle_deg"] for r in mine]
+        label = f"on a {target}, {law}"
+        axes[0].plot(angle, [r["peak_force"] for r in mine], line, color=colour, marker="o", label=label)
+        axes[1].plot(angle, [r["duration"] * 1e6 for r in mine], line, color=colour, marker="o")
+        again = [r for r in mine if r["contacts"] > 1]
+        axes[1].plot([r["angle_deg"] for r in again], [r["duration"] * 1e6 for r in again], "o", ms=12,
+                     mfc="none", color=colour)
+        axes[2].plot(angle, [r["normal_impulse"] * 1e3 for r in mine], line, color=colour, marker="o")
+        axes[2].plot(angle, [r["base_impulse"] * 1e3 for r in mine], line, color=colour, marker="s", alpha=0.5)
+        axes[3].plot(angle, [r["impulse_angle_deg"] for r in mine], line, color=colour, marker="o")
+        axes[3].plot(angle, [r["base_angle_deg"] for r in mine], line, color=colour, marker="s", alpha=0.5)
+    angles = sorted({r["angle_deg"] for r in rows})
+    axes[3].plot(angles, angles, ":", color="0.5", label="incidence")
+    titles = ("striker: largest contact force (N)", "first touch to last separation (µs); ring: 2 contacts",
+              "impulse (mN s): delivered J_z (o), on the base (s)", "direction (deg): delivered J (o), base centroid (s)")
+    for ax, title in zip(axes, titles):
+        ax.set_xlabel("impact angle from the normal (deg)")
+        ax.set_title(title, fontsize=9)
+    axes[0].legend(fontsize=7)
+    axes[3].legend(fontsize=7)
+    return _save(fig, path)

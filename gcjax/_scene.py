@@ -5,7 +5,8 @@ Flats are rigid planes normal to z (seed section 2): ``normal = +1`` is a flat b
 (pushing particles up, e.g. the fixed base), ``normal = -1`` a flat above it (e.g. the impactor).
 A sphere-flat contact uses F_wall(delta_w) = F_pair(2 delta_w) with the sphere's own material
 (PHYSICS.md section 1b). A flat with a footprint polygon touches only the spheres whose centres lie
-inside it (in x-y), fixed when the scene is built.
+inside it or on its boundary (in x-y; within ``footprint_tolerance`` sphere radii of an edge, so that a
+centre on the boundary counts whatever the round-off), fixed when the scene is built.
 
 A :class:`Striker` is one more sphere, placed touching the crystal from above at a chosen lateral position
 and launched at a chosen speed and direction (a localized impact, seed sections 4.3 and 5).
@@ -22,7 +23,7 @@ from ._contact import ContactLaw, check_law_validity, contact_parameters
 from ._lattice import Lattice, find_bonds
 from ._materials import Material, material, mix_materials
 
-__all__ = ["Flat", "Load", "Striker", "striker_position", "Scene", "make_scene", "base_flat", "impactor", "hexagon", "wave_drive", "flat_contacts"]
+__all__ = ["Flat", "Load", "Striker", "striker_position", "Scene", "make_scene", "base_flat", "impactor", "hexagon", "central_sphere", "wave_drive", "flat_contacts"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,6 +36,7 @@ class Flat:
     velocity: float = 0.0
     footprint: np.ndarray | None = None  # (K, 2) polygon in x-y, m; None: unbounded
     name: str = "flat"
+    footprint_tolerance: float = 1e-3  # sphere radii: a centre this close to the footprint's edge is under it
 
     @property
     def moving(self) -> bool:
@@ -284,7 +286,11 @@ def _with_row(values, n, row, name):
 
 
 def hexagon(side: float, center=(0.0, 0.0), rotation: float = 0.0) -> np.ndarray:
-    """Vertices (6, 2) of a regular hexagon with side ``side`` (m), e.g. the drop-tower tip (12.7 mm)."""
+    """Vertices (6, 2) of a regular hexagon with side ``side`` (m), e.g. the drop-tower tip (12.7 mm).
+
+    ``rotation`` 0 puts a vertex along +x, so the edges run along the close-packed rows of :func:`hcp`
+    and :func:`hexagonal` (rows along x): centred on a sphere with a side of k diameters, the vertices
+    and the edges pass through sphere centres (seed Fig. 1b: 12.7 mm = 2 diameters, 19 spheres)."""
     angles = rotation + np.arange(6) * np.pi / 3
     return np.asarray(center, float) + side * np.stack([np.cos(angles), np.sin(angles)], axis=1)
 
@@ -295,15 +301,21 @@ def base_flat(lattice: Lattice, *, name: str = "base") -> Flat:
     return Flat(z=bottom, normal=1, name=name)
 
 
-def impactor(lattice: Lattice, *, mass: float, speed: float, footprint=None, name: str = "impactor") -> Flat:
-    """A rigid flat of ``mass`` (kg) touching the top layer and moving down at ``speed`` (m/s)."""
+def impactor(lattice: Lattice, *, mass: float, speed: float, footprint=None, footprint_tolerance: float = 1e-3,
+             name: str = "impactor") -> Flat:
+    """A rigid flat of ``mass`` (kg) touching the top layer and moving down at ``speed`` (m/s); with a
+    ``footprint`` polygon it strikes the spheres whose centres lie inside it or within
+    ``footprint_tolerance`` sphere radii of its edges."""
+    if not (math.isfinite(footprint_tolerance) and footprint_tolerance >= 0):
+        raise ValueError(f"impactor footprint_tolerance: got {footprint_tolerance!r}; it must be >= 0 (sphere radii)")
     if not (math.isfinite(mass) and mass > 0):
         raise ValueError(f"impactor mass: got {mass!r}; it must be positive and finite (kg)")
     if not (math.isfinite(speed) and speed >= 0):
         raise ValueError(f"impactor speed: got {speed!r}; it must be >= 0 (m/s, towards the crystal)")
     top = float(np.max(lattice.positions[:, 2] + lattice.radius))
     return Flat(z=top, normal=-1, mass=mass, velocity=-speed,
-                footprint=None if footprint is None else np.asarray(footprint, float), name=name)
+                footprint=None if footprint is None else np.asarray(footprint, float), name=name,
+                footprint_tolerance=footprint_tolerance)
 
 
 def wave_drive(lattice: Lattice, force_per_contact: float, *, duration: float = 100e-6) -> Load:
@@ -315,26 +327,40 @@ def wave_drive(lattice: Lattice, force_per_contact: float, *, duration: float = 
     return Load(particles=top, force=np.array([0.0, 0.0, -per_particle]), duration=duration)
 
 
-def _inside(points, polygon):
-    """Even-odd point-in-polygon test for (P, 2) points."""
+def central_sphere(lattice: Lattice) -> int:
+    """Index of the top-layer sphere nearest the middle of the sample's x-y extent (where the drop
+    tower's tip is centred, seed Fig. 1b)."""
+    top = np.flatnonzero(lattice.layer == 0)
+    xy = lattice.positions[:, :2]
+    middle = 0.5 * (xy.min(axis=0) + xy.max(axis=0))
+    return int(top[np.argmin(np.linalg.norm(xy[top] - middle, axis=1))])
+
+
+def _inside(points, polygon, tolerance):
+    """(P,) booleans: points (P, 2) inside the closed polygon (K, 2) (even-odd test) or within
+    ``tolerance`` (P,) of one of its edges."""
     x, y = points[:, 0][:, None], points[:, 1][:, None]
     x0, y0 = polygon[:, 0][None, :], polygon[:, 1][None, :]
     x1, y1 = np.roll(polygon[:, 0], -1)[None, :], np.roll(polygon[:, 1], -1)[None, :]
     crosses = (y0 > y) != (y1 > y)
     at = x0 + (y - y0) * (x1 - x0) / np.where(y1 != y0, y1 - y0, 1.0)
-    return np.sum(crosses & (x < at), axis=1) % 2 == 1
+    interior = np.sum(crosses & (x < at), axis=1) % 2 == 1
+    ex, ey = x1 - x0, y1 - y0
+    along = np.clip(((x - x0) * ex + (y - y0) * ey) / (ex * ex + ey * ey), 0.0, 1.0)
+    distance = np.hypot(x - x0 - along * ex, y - y0 - along * ey).min(axis=1)
+    return interior | (distance <= tolerance)
 
 
 def flat_contacts(scene: Scene, *, margin: float = 1e-3):
     """Static sphere-flat contacts: (particle, flat, gap0) for spheres within ``margin`` 2R of a flat
-    (and under its footprint)."""
+    (and under its footprint, edges included)."""
     lat = scene.lattice
     particles, owners, gaps = [], [], []
     for k, flat in enumerate(scene.flats):
         gap = flat.normal * (lat.positions[:, 2] - flat.z) - lat.radius
         near = gap <= margin * 2.0 * lat.radius
         if flat.footprint is not None:
-            near &= _inside(lat.positions[:, :2], flat.footprint)
+            near &= _inside(lat.positions[:, :2], flat.footprint, flat.footprint_tolerance * lat.radius)
         if np.any(gap[near] < -1e-9 * lat.radius[near]):
             p = int(np.flatnonzero(near)[np.argmin(gap[near])])
             raise ValueError(f"flat {flat.name!r}: particle {p} overlaps it by {-gap[p]:.4g} m; move the flat")

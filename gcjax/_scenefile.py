@@ -16,7 +16,7 @@ from ._contact import ContactLaw, contact_parameters
 from ._lattice import chain, hcp, hexagonal
 from ._materials import custom_material, material
 from ._rollout import Observe
-from ._scene import Load, Striker, base_flat, hexagon, impactor, make_scene, wave_drive
+from ._scene import Load, Striker, base_flat, central_sphere, flat_contacts, hexagon, impactor, make_scene, wave_drive
 
 __all__ = ["load_scene_file"]
 
@@ -28,7 +28,8 @@ _SCHEMA = {  # section -> key -> the TOML type its value must have (ranges are c
                 "periodic": _BOOL},
     "materials": {"names": _STRS, "custom": _TABLES, "layers": _INTS},
     "law": {"kind": _STR, "energy_guard": _BOOL, "rate_dependent": _BOOL, "smoothing": _NUMBER, "constants": _STR},
-    "flats": {"kind": _STR, "mass": _NUMBER, "speed": _NUMBER, "hexagon_side": _NUMBER, "center": _NUMBER + "s"},
+    "flats": {"kind": _STR, "mass": _NUMBER, "speed": _NUMBER, "hexagon_side": _NUMBER, "center": _NUMBER + "s",
+              "footprint_tolerance": _NUMBER},
     "loads": {"layers": _INTS, "particles": _INTS, "force": _VECTOR, "duration": _NUMBER, "start": _NUMBER},
     "drive": {"force_per_contact": _NUMBER, "duration": _NUMBER},
     "velocities": {"layers": _INTS, "particles": _INTS, "velocity": _VECTOR},
@@ -149,13 +150,13 @@ def load_scene_file(path):
         elif flat_kind == "impactor":
             footprint = None
             if "hexagon_side" in entry:
-                center = entry.get("center", list(0.5 * (lattice.positions[:, :2].min(0)
-                                                         + lattice.positions[:, :2].max(0))))
+                center = entry.get("center", list(lattice.positions[central_sphere(lattice), :2]))
                 footprint = hexagon(float(entry["hexagon_side"]), center)
             if "mass" not in entry or "speed" not in entry:
                 raise ValueError(f"[[flats]] #{k + 1}: an impactor needs mass (kg) and speed (m/s)")
             flats.append(impactor(lattice, mass=float(entry["mass"]), speed=float(entry["speed"]),
-                                  footprint=footprint))
+                                  footprint=footprint,
+                                  footprint_tolerance=float(entry.get("footprint_tolerance", 1e-3))))
         else:
             raise ValueError(f"[[flats]] #{k + 1} kind: got {flat_kind!r}; use 'base' or 'impactor'")
 
@@ -248,11 +249,13 @@ def _summary(path, scene, result, wall, out: Path) -> tuple[dict, dict]:
         force = np.asarray(obs.flat_force)
         arrays["flat_force"] = force
         summary["flats"] = {}
+        owners = flat_contacts(scene)[1]
         for k, flat in enumerate(scene.flats):
             f = force[:, k]
             summary["flats"][flat.name] = dict(  # contact_duration: the force above 1 % of its peak
                 peak_force=float(f.max()), impulse=float(np.sum(f) * result.dt),
-                contact_duration=pulse_duration(f, result.dt))
+                contact_duration=pulse_duration(f, result.dt), spheres=int(np.sum(owners == k)),
+                final_velocity=float(obs.flat_velocity[k]))
         plot_flat_force(result.times, force, [f.name for f in scene.flats], out / "flat_force.png")
     if obs.flat_contact_peak_force is not None:
         _flat_contact_summary(scene, obs, summary, arrays)

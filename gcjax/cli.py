@@ -149,7 +149,8 @@ def _cmd_run(args):
         print(f"  peak contact force        {summary['peak_contact_force']:.1f} N")
     for name, flat in summary.get("flats", {}).items():
         if "peak_force" in flat:
-            print(f"  {name:<12s} peak force {flat['peak_force']:.1f} N, contact {flat['contact_duration'] * 1e6:.1f} µs")
+            print(f"  {name:<12s} peak force {flat['peak_force']:.1f} N, contact {flat['contact_duration'] * 1e6:.1f} µs, "
+                  f"{flat['spheres']} spheres touching it, final velocity {flat['final_velocity']:.4g} m/s")
         if "largest_sphere_peak_force" in flat:
             angle = (f", steering angle {flat['steering_angle_deg']:.2f} deg" if "steering_angle_deg" in flat else "")
             print(f"  {name:<12s} largest force from one sphere {flat['largest_sphere_peak_force']:.1f} N "
@@ -187,17 +188,91 @@ def _cmd_sweep(args):
 
 def _cmd_droptower(args):
     from ._contact import ContactLaw
-    from .studies.droptower import drop_tower
+    from .studies import droptower
 
-    r = drop_tower(args.material, args.velocity, law=ContactLaw(kind=args.law))
-    out = dict(peak_force=r["peak_force"], duration=r["duration"], time=r["time"], force=r["force"])
+    from pathlib import Path
+
+    law = ContactLaw(kind=args.law)
+    if args.all:
+        from . import _plot
+
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        cases = droptower.seed_cases(cells=args.cells or droptower.CELLS)
+        _plot.plot_drop_tower(cases, out / "fig2_drop_tower.png")
+        rows = [{k: r[k] for k in droptower.SUMMARY_KEYS} for r in cases]
+        (out / "drop_tower.json").write_text(json.dumps(rows, indent=1, default=_json_default))
+        if args.json:
+            _emit(dict(cases=rows), True, "")
+            return
+        print("drop tower, seed Fig. 2: material  v (m/s)  law  peak (kN)  duration (µs)  rebound (m/s)")
+        for r in rows:
+            print(f"  {r['material']:9s} {r['velocity']:4g}  {r['law']:7s} {r['peak_force'] / 1e3:8.2f}"
+                  f"  {r['duration'] * 1e6:8.1f}  {r['rebound_speed']:8.4f}")
+        print(f"  figure {out / 'fig2_drop_tower.png'}")
+        return
+    if args.extent:
+        series = droptower.extent_series(args.material, args.velocity, law=law)
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        from . import _plot
+
+        _plot.plot_drop_tower_extent(series, out / "drop_tower_extent.png")
+        rows = [{k: v for k, v in row.items() if k not in ("time", "force")} for row in series["rows"]]
+        summary = dict(material=series["material"], velocity=series["velocity"], law=series["law"],
+                       tolerance=series["tolerance"], converged=series["converged"], rows=rows)
+        (out / "drop_tower_extent.json").write_text(json.dumps(summary, indent=1, default=_json_default))
+        if args.json:
+            _emit(summary, True, "")
+            return
+        print(f"drop tower against lateral extent: {series['material']}, {args.velocity} m/s, {args.law} law, "
+              "free edges")
+        print("  side  spheres  struck  peak (kN)  duration (µs)  rebound (m/s)  run (s)")
+        for row in rows:
+            print(f"  {row['cells']:4d}  {row['particles']:7d}  {row['struck']:6d}  {row['peak_force'] / 1e3:9.2f}"
+                  f"  {row['duration'] * 1e6:13.1f}  {row['rebound_speed']:13.4f}  {row['wall_time']:7.1f}")
+        print(f"  converged (peak and rebound within {100 * series['tolerance']:g} %): "
+              f"{series['converged'] or 'not within these sizes'}; figure {out / 'drop_tower_extent.png'}")
+        return
+    r = droptower.drop_tower(args.material, args.velocity, law=law, cells=args.cells or droptower.CELLS)
+    out = dict(peak_force=r["peak_force"], duration=r["duration"], rebound_speed=r["rebound_speed"],
+               struck=r["struck"], particles=r["particles"], time=r["time"], force=r["force"])
     if args.json:
         _emit(out, True, "")
         return
-    print(f"drop tower: {r['material']}, {args.velocity} m/s, {args.law} law, {r['particles']} spheres")
+    print(f"drop tower: {r['material']}, {args.velocity} m/s, {args.law} law, {r['cells']} x {r['cells']} x 2 = "
+          f"{r['particles']} spheres, {r['struck']} under the tip")
     print(f"  peak force on the impactor  {r['peak_force']:.1f} N")
     print(f"  impact duration             {r['duration'] * 1e6:.1f} µs (force above 1 % of its peak)")
+    print(f"  rebound speed               {r['rebound_speed']:.4f} m/s"
+          + ("" if r["separated"] else " (still in contact at the end of the run)"))
     print(f"  dissipated in the spheres   {r['dissipated']:.3f} J")
+
+
+def _cmd_oblique(args):
+    from pathlib import Path
+
+    from . import _plot
+    from .studies import oblique
+
+    rows = oblique.oblique_series(tuple(args.angles), speed=args.velocity)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    _plot.plot_oblique(rows, out / "oblique.png")
+    keys = ("target", "law", "angle_deg", "peak_force", "duration", "contacts", "normal_impulse", "impulse_angle_deg",
+            "base_impulse", "base_angle_deg", "rebound_velocity", "separated", "striker_travel")
+    table = [{k: r[k] for k in keys} for r in rows]
+    (out / "oblique.json").write_text(json.dumps(table, indent=1, default=_json_default))
+    if args.json:
+        _emit(dict(rows=table), True, "")
+        return
+    print(f"oblique impacts: SS440c sphere at {args.velocity} m/s on a 13 x 25 SS440c hexagonal crystal on a base")
+    print("  target  law      angle  peak (N)  duration (µs)  contacts  J_z (mN s)  J angle  base (mN s)  base angle")
+    for r in table:
+        print(f"  {r['target']:6s}  {r['law']:7s}  {r['angle_deg']:5.1f}  {r['peak_force']:8.1f}  "
+              f"{r['duration'] * 1e6:13.1f}  {r['contacts']:8d}  {r['normal_impulse'] * 1e3:10.3f}  {r['impulse_angle_deg']:7.2f}  "
+              f"{r['base_impulse'] * 1e3:11.3f}  {r['base_angle_deg']:10.2f}")
+    print(f"  figure {out / 'oblique.png'}")
 
 
 def _cmd_guide(args):
@@ -344,11 +419,28 @@ def _parser():
     p.set_defaults(run=_cmd_sweep)
 
     p = sub.add_parser("droptower", help="seed Fig. 2: two HCP layers struck by a 2.3 kg flat")
-    p.add_argument("--material", required=True)
-    p.add_argument("--velocity", type=_positive_float("--velocity"), required=True, help="m/s")
+    p.add_argument("--material", default="brass260")
+    p.add_argument("--velocity", type=_positive_float("--velocity"), default=3.0, help="m/s")
     p.add_argument("--law", choices=("plastic", "hertz"), default="plastic")
+    p.add_argument("--all", action="store_true",
+                   help="the seed's eight cases (2 materials x 3, 4 m/s x plastic, hertz): fig2_drop_tower.png "
+                        "and drop_tower.json under --out")
+    p.add_argument("--cells", type=int, default=None,
+                   help="spheres a side (default: the converged extent, gcjax.studies.droptower.CELLS)")
+    p.add_argument("--extent", action="store_true",
+                   help="grow the sample through droptower.EXTENTS until the peak force and rebound speed "
+                        "change by < 1 %%; writes drop_tower_extent.png/.json under --out")
+    p.add_argument("--out", default="results/drop_tower")
     p.add_argument("--json", action="store_true")
     p.set_defaults(run=_cmd_droptower)
+
+    p = sub.add_parser("oblique", help="oblique sphere impacts on a 2D crystal against the impact angle")
+    p.add_argument("--angles", type=float, nargs="+", default=[0.0, 15.0, 30.0, 45.0, 60.0],
+                   help="degrees from the surface normal, each in [0, 90)")
+    p.add_argument("--velocity", type=_positive_float("--velocity"), default=5.0, help="m/s")
+    p.add_argument("--out", default="results/oblique")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(run=_cmd_oblique)
 
     p = sub.add_parser("guide", help="seed Fig. 4: the 30 degree stripe guide")
     p.add_argument("--law", choices=("plastic", "hertz"), default="plastic")

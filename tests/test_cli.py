@@ -109,3 +109,11 @@ def test_cli_gives_batches_one_device_per_core():
 
     assert devices() == min(os.cpu_count(), 8)
     assert devices(GCJAX_HOST_DEVICES="1") == 1
+
+
+@pytest.mark.slow  # ~15 s: one small drop tower
+def test_droptower_command_reports_the_struck_spheres(capsys):
+    code, out, _ = run(capsys, "droptower", "--cells", "6", "--json")
+    data = json.loads(out)
+    assert code == 0 and data["struck"] == 19 and data["particles"] == 72
+    assert len(data["force"]) == len(data["time"]) and max(data["force"]) == pytest.approx(data["peak_force"])

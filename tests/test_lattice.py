@@ -82,6 +82,34 @@ def test_impactor_footprint_selects_particles():
     np.testing.assert_allclose(gaps, 0.0, atol=1e-15)
 
 
+@pytest.mark.parametrize("cells", [9, 10, 14])
+def test_drop_tower_tip_strikes_the_19_spheres_on_and_inside_its_hexagon(cells):
+    """Seed Fig. 1b: a hexagon of 2-diameter sides centred on a top sphere, edges along the rows, covers
+    1 + 6 + 12 sphere centres, 12 of them on its boundary (where the even-odd test alone decides by
+    round-off); the tolerance admits all of them, at any sample size and centre."""
+    from gcjax._scene import flat_contacts
+    lattice = hcp(2, cells, cells, periodic=False)
+    centre = lattice.positions[gcjax.central_sphere(lattice)]
+    assert lattice.layer[gcjax.central_sphere(lattice)] == 0
+    tip = gcjax.impactor(lattice, mass=2.3, speed=3.0, footprint=gcjax.hexagon(4 * 3.175e-3, centre[:2]))
+    particles, _, _ = flat_contacts(make_scene(lattice, "brass260", flats=[tip]))
+    assert len(particles) == 19 and np.all(lattice.layer[particles] == 0)
+    distance = np.linalg.norm(lattice.positions[particles, :2] - centre[:2], axis=1) / (2 * 3.175e-3)
+    np.testing.assert_allclose(np.sort(distance), np.sort([0] + [1] * 6 + [2] * 6 + [np.sqrt(3)] * 6), atol=1e-12)
+
+
+def test_footprint_tolerance_is_a_distance_to_the_edge_in_radii():
+    from gcjax._scene import flat_contacts
+    lattice = chain(1)
+    square = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]) * 1e-2
+    for offset, tolerance, struck in [(-1e-6, 0.0, 1), (0.0, 1e-3, 1), (0.5e-3, 1e-3, 1), (2e-3, 1e-3, 0)]:
+        footprint = square + np.array([offset * 3.175e-3, -0.5e-2])  # the sphere at x = 0: offset radii outside
+        tip = gcjax.impactor(lattice, mass=1.0, speed=1.0, footprint=footprint, footprint_tolerance=tolerance)
+        assert len(flat_contacts(make_scene(lattice, "ss302", flats=[tip]))[0]) == struck, (offset, tolerance)
+    with pytest.raises(ValueError, match="footprint_tolerance: got -1"):
+        gcjax.impactor(lattice, mass=1.0, speed=1.0, footprint=square, footprint_tolerance=-1.0)
+
+
 def test_jax_md_loaded_lightly_and_full_import_still_works():
     import subprocess
     import sys

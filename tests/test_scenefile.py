@@ -68,6 +68,9 @@ def test_run_command_writes_outputs(tmp_path, capsys):
     assert summary["scene"]["particles"] == 72
     assert summary["simulated_particles"] == 72  # free sides and a footprint: the whole crystal runs
     assert summary["flats"]["impactor"]["peak_force"] > 0
+    # the 8 mm hexagon centred on the middle top sphere covers it and its 6 neighbours (6.35 mm < inradius 6.93)
+    assert summary["flats"]["impactor"]["spheres"] == 7 and summary["flats"]["base"]["spheres"] == 36
+    assert -1.0 < summary["flats"]["impactor"]["final_velocity"] < 1.0
     assert summary["energy"]["balance_error"] < 1e-6
     data = np.load(out / "observables.npz")
     assert data["flat_force"].shape == (summary["steps"], 2)

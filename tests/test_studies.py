@@ -45,12 +45,30 @@ def test_real_materials_reduced():
 
 @pytest.mark.slow  # ~30 s; the drop tower also runs in test_paper_quick (slow) and in the notebook
 def test_drop_tower_reduced():
-    plastic = droptower.drop_tower("brass260", 3.0, cells=6, duration=3e-4)
-    hertz = droptower.drop_tower("brass260", 3.0, cells=6, duration=3e-4, law=gcjax.ContactLaw(kind="hertz"))
+    plastic = droptower.drop_tower("brass260", 3.0, cells=6)
+    hertz = droptower.drop_tower("brass260", 3.0, cells=6, law=gcjax.ContactLaw(kind="hertz"))
     assert 0 < plastic["peak_force"] < hertz["peak_force"]  # plasticity softens the impact
     assert 5e-5 < plastic["duration"] < 3e-4
     assert plastic["dissipated"] > 0 and hertz["dissipated"] == 0
     assert plastic["force"].shape == plastic["time"].shape
+    assert plastic["struck"] == hertz["struck"] == 19  # seed Fig. 1b: the tip's hexagon, edges included
+    # a separated impactor keeps the momentum it left with: v_out = impulse / M - v_in (the flat's ledger,
+    # independent of the sphere dynamics), slower than it came (energy); on this 6 x 6 sample the free
+    # edges let the spheres spread and the impactor leaves still moving down (README: extent series)
+    impulse = np.sum(hertz["force"]) * hertz["dt"]
+    assert hertz["separated"]
+    assert hertz["rebound_speed"] == pytest.approx(impulse / droptower.IMPACTOR_MASS - 3.0, rel=2e-3)
+    assert abs(hertz["rebound_speed"]) < 3.0
+
+
+@pytest.mark.slow  # ~40 s: two small samples
+def test_extent_series_reports_the_change_between_sizes():
+    series = droptower.extent_series("brass260", 3.0, extents=(6, 8), tolerance=1.0)
+    small, large = series["rows"]
+    assert (small["cells"], large["cells"]) == (6, 8) and small["struck"] == large["struck"] == 19
+    assert large["peak_change"] == pytest.approx(abs(large["peak_force"] / small["peak_force"] - 1), rel=1e-12)
+    assert series["converged"] == 6  # the next size changes it by less than 100 %
+    assert droptower._first_converged(series["rows"], large["peak_change"]) is None  # strictly below
 
 
 def test_stripe_layout_follows_30_degree_lines():

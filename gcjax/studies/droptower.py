@@ -1,17 +1,24 @@
 """Seed sections 2-3 and 4.1, Fig. 2: the drop tower. Two HCP layers of 6.35 mm spheres on a fixed
-rigid base, struck by a 2.3 kg rigid flat with a regular-hexagon tip of 12.7 mm sides centred on the
-sample, at 3 and 4 m/s; the force on the impactor against time, its peak and the impact duration.
+rigid base, struck by a 2.3 kg rigid flat with a regular-hexagon tip of 12.7 mm sides, at 3 and 4 m/s; the
+force on the impactor against time, its peak, the impact duration and the rebound speed.
 
-Lateral extent: the seed simulates one quarter of its sample by symmetry (Fig. 1b) and gives no sample
-size. gcjax simulates a whole finite sample (free lateral edges, no symmetry plane), 14 x 14 spheres a
-layer by default (88.9 x 77.0 mm, about 3.5 times the tip's 25.4 mm width). With free edges the sample
-spreads sideways under the tip, so the peak force grows with the sample's size; ``extent_series`` runs
-10, 14 and 18 spheres a side with free edges and 14 with periodic sides (an unbounded sample) and reports
-the peak forces. Contacts are the static bonds of the initial packing (DESIGN.md), so the result is
-meaningful while the largest displacement stays well below a radius; ``max_displacement`` reports it.
+The tip (seed Fig. 1b) is centred on the top-layer sphere nearest the middle of the sample, its edges along
+the close-packed rows: it strikes the 19 spheres whose centres lie inside it or on its boundary (12 lie on
+it; ``footprint_tolerance`` decides them, not round-off) and reports the count as ``struck``.
+
+Lateral extent: the seed simulates one quarter of its sample by symmetry and gives no sample size. gcjax
+simulates a whole finite sample with free lateral edges, ``cells`` x ``cells`` spheres a layer. The
+response of a small sample departs from that of a large one when the lateral waves reflected by its free
+edges return to the tip, so :func:`extent_series` grows the sample until the peak force and the rebound
+speed change by less than 1 %; the default ``CELLS`` is the size that the next one changes by less than
+that (README: the series). Contacts
+are the static bonds of the initial packing (DESIGN.md), meaningful while the largest displacement stays
+well below a radius; ``max_displacement`` reports it.
 """
 
 from __future__ import annotations
+
+import time
 
 import numpy as np
 
@@ -20,28 +27,37 @@ from .._contact import ContactLaw
 from .._lattice import hcp
 from .._materials import material
 from .._rollout import Observe, simulate
-from .._scene import base_flat, hexagon, impactor, make_scene
+from .._scene import base_flat, central_sphere, flat_contacts, hexagon, impactor, make_scene
 
-__all__ = ["drop_tower", "extent_series", "IMPACTOR_MASS", "TIP_SIDE"]
+__all__ = ["drop_tower", "seed_cases", "extent_series", "IMPACTOR_MASS", "TIP_SIDE", "CELLS", "EXTENTS"]
 
 IMPACTOR_MASS = 2.3  # kg
 TIP_SIDE = 12.7e-3  # m
-DURATION = 4e-4  # s simulated (the impact lasts about 0.2-0.3 ms)
+DURATION = 5e-4  # s simulated (the impactor leaves the sample after about 0.28 ms)
+CELLS = 36  # spheres a side: the converged extent (brass, 3 m/s, plastic; README "Drop tower")
+EXTENTS = (10, 14, 20, 28, 36, 44)  # the sizes extent_series grows through
+SUMMARY_KEYS = ("material", "velocity", "law", "cells", "particles", "struck", "peak_force", "duration",
+                "rebound_speed", "separated", "dissipated", "max_displacement", "wall_time")
 
 
-def drop_tower(mat, velocity: float, *, law: ContactLaw = ContactLaw(), cells: int = 14,
-               periodic: bool = False, duration: float = DURATION) -> dict:
+def drop_tower(mat, velocity: float, *, law: ContactLaw = ContactLaw(), cells: int = CELLS,
+               periodic: bool = False, duration: float = DURATION, footprint_tolerance: float = 1e-3) -> dict:
     """Force on the impactor (N) at every step; peak force (N); duration (s) while the force exceeds
-    1 % of its peak; energy dissipated in the spheres (J)."""
+    1 % of its peak; rebound speed (m/s, upwards; the impactor's velocity at the end, ``separated`` when
+    the force is zero over the last tenth of the run); energy dissipated in the spheres (J); the number of
+    spheres under the tip (``struck``); wall time of the run including compilation (s)."""
     mat = material(mat)
     lattice = hcp(2, cells, cells, periodic=periodic)
-    center = 0.5 * (lattice.positions[:, :2].min(axis=0) + lattice.positions[:, :2].max(axis=0))
-    flats = [base_flat(lattice),
-             impactor(lattice, mass=IMPACTOR_MASS, speed=velocity, footprint=hexagon(TIP_SIDE, center))]
-    scene = make_scene(lattice, mat, law=law, flats=flats)
+    center = lattice.positions[central_sphere(lattice), :2]
+    tip = impactor(lattice, mass=IMPACTOR_MASS, speed=velocity, footprint=hexagon(TIP_SIDE, center),
+                   footprint_tolerance=footprint_tolerance)
+    scene = make_scene(lattice, mat, law=law, flats=[base_flat(lattice), tip])
+    struck = int(np.sum(flat_contacts(scene)[1] == 1))
     every = 200
+    start = time.perf_counter()
     result = simulate(scene, duration=duration, observe=Observe(peak_force=True, energy=True, frames_every=every))
     force = np.asarray(result.observables.flat_force)[:, 1]
+    wall_time = time.perf_counter() - start
     above = np.flatnonzero(force > 0.01 * force.max())
     energy = np.asarray(result.observables.energy)
     frames = result.observables.frames
@@ -50,16 +66,40 @@ def drop_tower(mat, velocity: float, *, law: ContactLaw = ContactLaw(), cells: i
     return dict(material=mat.name, velocity=velocity, law=law.kind, time=result.times, force=force,
                 peak_force=float(force.max()), duration=pulse_duration(force, result.dt),
                 dissipated=float(energy[-1, 2]), rebound_speed=float(result.observables.flat_velocity[1]),
-                particles=lattice.n_particles, dt=result.dt, steps=result.steps,
+                separated=bool(np.all(force[-max(1, force.size // 10):] == 0.0)),
+                particles=lattice.n_particles, cells=cells, periodic=periodic, struck=struck, dt=result.dt,
+                steps=result.steps, wall_time=wall_time,
                 max_displacement=float(displacement / lattice.radius.max()),
                 peak_force_map=np.asarray(result.observables.peak_force), lattice=lattice)
 
 
-def extent_series(mat="brass260", velocity: float = 3.0) -> list[dict]:
-    """Peak force and duration against the sample's lateral extent (plastic law)."""
-    rows = []
-    for cells, periodic in ((10, False), (14, False), (18, False), (14, True)):
-        r = drop_tower(mat, velocity, cells=cells, periodic=periodic)
-        rows.append(dict(cells=cells, periodic=periodic, peak_force=r["peak_force"], duration=r["duration"],
-                         max_displacement=r["max_displacement"]))
-    return rows
+def seed_cases(*, cells: int = CELLS) -> list[dict]:
+    """Seed Fig. 2: Brass 260 and SS302 at 3 and 4 m/s, the plastic law and Hertz."""
+    return [drop_tower(name, velocity, law=ContactLaw(kind=kind), cells=cells)
+            for name in ("brass260", "ss302") for velocity in (3.0, 4.0) for kind in ("plastic", "hertz")]
+
+
+def extent_series(mat="brass260", velocity: float = 3.0, *, law: ContactLaw = ContactLaw(),
+                  extents=EXTENTS, tolerance: float = 0.01) -> dict:
+    """The drop tower on free-edged samples of growing size ``extents`` (spheres a side): per size the
+    peak force, duration, rebound speed, struck spheres, run time and the relative change of the peak
+    and of the rebound speed from the previous size; ``converged``: the first size that the next one
+    changes by less than ``tolerance`` in both (None if none), with the force traces for the figure."""
+    rows, previous = [], None
+    for cells in extents:
+        r = drop_tower(mat, velocity, law=law, cells=cells)
+        row = {k: r[k] for k in SUMMARY_KEYS[3:]}
+        row["time"], row["force"] = r["time"], r["force"]
+        if previous is not None:
+            row["peak_change"] = abs(r["peak_force"] / previous["peak_force"] - 1.0)
+            row["rebound_change"] = abs(r["rebound_speed"] / previous["rebound_speed"] - 1.0)
+        rows.append(row)
+        previous = row
+    return dict(material=material(mat).name, velocity=velocity, law=law.kind, tolerance=tolerance,
+                rows=rows, converged=_first_converged(rows, tolerance))
+
+
+def _first_converged(rows, tolerance):
+    """The first size that the next size changes by less than ``tolerance`` in peak force and rebound speed."""
+    return next((before["cells"] for before, row in zip(rows, rows[1:])
+                 if row["peak_change"] < tolerance and row["rebound_change"] < tolerance), None)

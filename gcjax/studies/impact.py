@@ -40,16 +40,20 @@ RADIUS = 3.175e-3
 
 def impact_scene(*, rows: int = 13, width: int = 25, materials=("ss440c", "al2017"), layout=None,
                  striker_speed: float = 5.0, striker_material: str = "ss440c", striker_radius: float | None = None,
-                 shift: int = 0, law: ContactLaw = ContactLaw()):
+                 shift: int = 0, striker_angle_deg: float = 0.0, striker_offset: float = 0.0,
+                 law: ContactLaw = ContactLaw()):
     """``rows`` x ``width`` free-sided hexagonal crystal of 6.35 mm spheres on a fixed base, a striker sphere
-    (the last particle) on the top-row sphere ``width // 2 + shift`` moving down at ``striker_speed`` (m/s)."""
+    (the last particle) on the top-row sphere ``width // 2 + shift`` moving at ``striker_speed`` (m/s),
+    ``striker_angle_deg`` from straight down, tilted towards +x, its centre ``striker_offset`` (m) along +x
+    from that sphere's (R: over the valley between it and its +x neighbour, touching both)."""
     lattice = hexagonal(rows, width, radius=RADIUS, periodic=False)
     top = np.flatnonzero(lattice.layer == 0)
     centre = width // 2 + shift
     if not 0 <= centre < width:
         raise ValueError(f"shift: got {shift!r}; the impact must stay on the top row (|shift| <= {width // 2})")
-    striker = Striker(x=float(lattice.positions[top[centre], 0]), speed=striker_speed, material=striker_material,
-                      radius=striker_radius)
+    striker = Striker(x=float(lattice.positions[top[centre], 0]) + striker_offset, speed=striker_speed,
+                      material=striker_material,
+                      radius=striker_radius, angle_deg=striker_angle_deg)
     return make_scene(lattice, list(materials), layout, law=law, flats=[base_flat(lattice)], striker=striker)
 
 

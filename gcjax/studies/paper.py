@@ -63,19 +63,16 @@ def run_paper(out_dir="results/paper", *, layers: int = 50, progress=print, quic
     _plot.plot_real_materials(real, out / "fig3c_real_materials.png", normalized=False)
     _plot.plot_real_materials(real, out / "fig3d_real_materials_normalized.png", normalized=True)
 
-    drops = []
-    cells = 8 if quick else 14
-    for name in ("brass260", "ss302"):
-        for velocity in (3.0, 4.0):
-            for kind in ("plastic", "hertz"):
-                step(f"drop tower {name} {velocity:g} m/s {kind}")
-                drops.append(droptower.drop_tower(name, velocity, law=ContactLaw(kind=kind), cells=cells))
-    summary["drop_tower"] = [{k: r[k] for k in ("material", "velocity", "law", "peak_force", "duration",
-                                                 "dissipated", "max_displacement", "particles")} for r in drops]
+    step("drop tower: brass260 and ss302 at 3 and 4 m/s, plastic and hertz")
+    drops = droptower.seed_cases(cells=8 if quick else droptower.CELLS)
+    summary["drop_tower"] = [{k: r[k] for k in droptower.SUMMARY_KEYS} for r in drops]
     _plot.plot_drop_tower(drops, out / "fig2_drop_tower.png")
     if not quick:
         step("drop tower lateral extent")
-        summary["drop_tower_extent"] = droptower.extent_series()
+        series = droptower.extent_series()
+        _plot.plot_drop_tower_extent(series, out / "drop_tower_extent.png")
+        summary["drop_tower_extent"] = dict(converged=series["converged"], rows=[
+            {k: v for k, v in row.items() if k not in ("time", "force")} for row in series["rows"]])
 
     guides = []
     for kind in ("plastic", "hertz"):
