@@ -32,6 +32,17 @@ def _positive_float(name):
     return parse
 
 
+def _tip_fits(text):
+    """--cells: spheres a side, at least 6 so that the drop tower's tip (2 diameters from its centre) fits."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--cells must be an integer, got {text!r}") from None
+    if value < 6:
+        raise argparse.ArgumentTypeError(f"--cells must be >= 6 so that the tip's 19 spheres fit, got {text!r}")
+    return value
+
+
 def _json_default(value):
     import numpy as np
 
@@ -188,52 +199,67 @@ def _cmd_sweep(args):
 
 def _cmd_droptower(args):
     from ._contact import ContactLaw
-    from .studies import droptower
-
-    from pathlib import Path
 
     law = ContactLaw(kind=args.law)
     if args.all:
-        from . import _plot
+        _droptower_seed_cases(args)
+    elif args.extent:
+        _droptower_extent(args, law)
+    else:
+        _droptower_one(args, law)
 
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        cases = droptower.seed_cases(cells=args.cells or droptower.CELLS)
-        _plot.plot_drop_tower(cases, out / "fig2_drop_tower.png")
-        rows = [{k: r[k] for k in droptower.SUMMARY_KEYS} for r in cases]
-        (out / "drop_tower.json").write_text(json.dumps(rows, indent=1, default=_json_default))
-        if args.json:
-            _emit(dict(cases=rows), True, "")
-            return
-        print("drop tower, seed Fig. 2: material  v (m/s)  law  peak (kN)  duration (µs)  rebound (m/s)")
-        for r in rows:
-            print(f"  {r['material']:9s} {r['velocity']:4g}  {r['law']:7s} {r['peak_force'] / 1e3:8.2f}"
-                  f"  {r['duration'] * 1e6:8.1f}  {r['rebound_speed']:8.4f}")
-        print(f"  figure {out / 'fig2_drop_tower.png'}")
-        return
-    if args.extent:
-        series = droptower.extent_series(args.material, args.velocity, law=law)
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        from . import _plot
 
-        _plot.plot_drop_tower_extent(series, out / "drop_tower_extent.png")
-        rows = [{k: v for k, v in row.items() if k not in ("time", "force")} for row in series["rows"]]
-        summary = dict(material=series["material"], velocity=series["velocity"], law=series["law"],
-                       tolerance=series["tolerance"], converged=series["converged"], rows=rows)
-        (out / "drop_tower_extent.json").write_text(json.dumps(summary, indent=1, default=_json_default))
-        if args.json:
-            _emit(summary, True, "")
-            return
-        print(f"drop tower against lateral extent: {series['material']}, {args.velocity} m/s, {args.law} law, "
-              "free edges")
-        print("  side  spheres  struck  peak (kN)  duration (µs)  rebound (m/s)  run (s)")
-        for row in rows:
-            print(f"  {row['cells']:4d}  {row['particles']:7d}  {row['struck']:6d}  {row['peak_force'] / 1e3:9.2f}"
-                  f"  {row['duration'] * 1e6:13.1f}  {row['rebound_speed']:13.4f}  {row['wall_time']:7.1f}")
-        print(f"  converged (peak and rebound within {100 * series['tolerance']:g} %): "
-              f"{series['converged'] or 'not within these sizes'}; figure {out / 'drop_tower_extent.png'}")
+def _droptower_seed_cases(args):
+    from pathlib import Path
+
+    from . import _plot
+    from .studies import droptower
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cases = droptower.seed_cases(cells=args.cells or droptower.CELLS)
+    _plot.plot_drop_tower(cases, out / "fig2_drop_tower.png")
+    rows = [{k: r[k] for k in droptower.SUMMARY_KEYS} for r in cases]
+    (out / "drop_tower.json").write_text(json.dumps(rows, indent=1, default=_json_default))
+    if args.json:
+        _emit(dict(cases=rows), True, "")
         return
+    print("drop tower, seed Fig. 2: material  v (m/s)  law  peak (kN)  duration (µs)  rebound (m/s)")
+    for r in rows:
+        print(f"  {r['material']:9s} {r['velocity']:4g}  {r['law']:7s} {r['peak_force'] / 1e3:8.2f}"
+              f"  {r['duration'] * 1e6:8.1f}  {r['rebound_speed']:8.4f}")
+    print(f"  figure {out / 'fig2_drop_tower.png'}")
+
+
+def _droptower_extent(args, law):
+    from pathlib import Path
+
+    from . import _plot
+    from .studies import droptower
+
+    series = droptower.extent_series(args.material, args.velocity, law=law)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    _plot.plot_drop_tower_extent(series, out / "drop_tower_extent.png")
+    rows = [{k: v for k, v in row.items() if k not in ("time", "force")} for row in series["rows"]]
+    summary = dict(material=series["material"], velocity=series["velocity"], law=series["law"],
+                   tolerance=series["tolerance"], converged=series["converged"], rows=rows)
+    (out / "drop_tower_extent.json").write_text(json.dumps(summary, indent=1, default=_json_default))
+    if args.json:
+        _emit(summary, True, "")
+        return
+    print(f"drop tower against lateral extent: {series['material']}, {args.velocity} m/s, {args.law} law, free edges")
+    print("  side  spheres  struck  peak (kN)  duration (µs)  rebound (m/s)  run (s)")
+    for row in rows:
+        print(f"  {row['cells']:4d}  {row['particles']:7d}  {row['struck']:6d}  {row['peak_force'] / 1e3:9.2f}"
+              f"  {row['duration'] * 1e6:13.1f}  {row['rebound_speed']:13.4f}  {row['wall_time']:7.1f}")
+    print(f"  converged at {series['converged'] or 'none of these sizes'} (the next size changes the peak and the "
+          f"rebound by < {100 * series['tolerance']:g} %); figure {out / 'drop_tower_extent.png'}")
+
+
+def _droptower_one(args, law):
+    from .studies import droptower
+
     r = droptower.drop_tower(args.material, args.velocity, law=law, cells=args.cells or droptower.CELLS)
     out = dict(peak_force=r["peak_force"], duration=r["duration"], rebound_speed=r["rebound_speed"],
                struck=r["struck"], particles=r["particles"], time=r["time"], force=r["force"])
@@ -425,7 +451,7 @@ def _parser():
     p.add_argument("--all", action="store_true",
                    help="the seed's eight cases (2 materials x 3, 4 m/s x plastic, hertz): fig2_drop_tower.png "
                         "and drop_tower.json under --out")
-    p.add_argument("--cells", type=int, default=None,
+    p.add_argument("--cells", type=_tip_fits, default=None,
                    help="spheres a side (default: the converged extent, gcjax.studies.droptower.CELLS)")
     p.add_argument("--extent", action="store_true",
                    help="grow the sample through droptower.EXTENTS until the peak force and rebound speed "

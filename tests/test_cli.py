@@ -49,6 +49,7 @@ def test_collide_json(capsys):
     (["collide", "ss302"], "--velocity"),
     (["contact", "ss302", "--radius", "0"], "--radius"),
     (["nonsense"], "invalid choice"),
+    (["droptower", "--cells", "5"], "--cells must be >= 6"),
 ])
 def test_bad_arguments_one_line_exit_2(capsys, argv, word):
     code, out, err = run(capsys, *argv)

@@ -61,6 +61,11 @@ def test_drop_tower_reduced():
     assert abs(hertz["rebound_speed"]) < 3.0
 
 
+def test_drop_tower_rejects_a_sample_smaller_than_its_tip():
+    with pytest.raises(ValueError, match="cells: got 5; the tip covers 19 spheres"):
+        droptower.drop_tower("brass260", 3.0, cells=5)
+
+
 @pytest.mark.slow  # ~40 s: two small samples
 def test_extent_series_reports_the_change_between_sizes():
     series = droptower.extent_series("brass260", 3.0, extents=(6, 8), tolerance=1.0)

@@ -47,6 +47,9 @@ def drop_tower(mat, velocity: float, *, law: ContactLaw = ContactLaw(), cells: i
     the force is zero over the last tenth of the run); energy dissipated in the spheres (J); the number of
     spheres under the tip (``struck``); wall time of the run including compilation (s)."""
     mat = material(mat)
+    if isinstance(cells, bool) or int(cells) != cells or cells < 6:
+        raise ValueError(f"cells: got {cells!r}; the tip covers 19 spheres up to 2 diameters from its centre, "
+                         "so the sample needs at least 6 spheres a side (default CELLS = 36, converged)")
     lattice = hcp(2, cells, cells, periodic=periodic)
     center = lattice.positions[central_sphere(lattice), :2]
     tip = impactor(lattice, mass=IMPACTOR_MASS, speed=velocity, footprint=hexagon(TIP_SIDE, center),
