@@ -241,9 +241,8 @@ def _droptower_extent(args, law):
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     _plot.plot_drop_tower_extent(series, out / "drop_tower_extent.png")
-    rows = [{k: v for k, v in row.items() if k not in ("time", "force")} for row in series["rows"]]
-    summary = dict(material=series["material"], velocity=series["velocity"], law=series["law"],
-                   tolerance=series["tolerance"], converged=series["converged"], rows=rows)
+    summary = droptower.extent_table(series)
+    rows = summary["rows"]
     (out / "drop_tower_extent.json").write_text(json.dumps(summary, indent=1, default=_json_default))
     if args.json:
         _emit(summary, True, "")

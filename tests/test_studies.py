@@ -74,6 +74,8 @@ def test_extent_series_reports_the_change_between_sizes():
     assert large["peak_change"] == pytest.approx(abs(large["peak_force"] / small["peak_force"] - 1), rel=1e-12)
     assert series["converged"] == 6  # the next size changes it by less than 100 %
     assert droptower._first_converged(series["rows"], large["peak_change"]) is None  # strictly below
+    table = droptower.extent_table(series)
+    assert table["converged"] == 6 and "force" not in table["rows"][1] and table["rows"][1]["struck"] == 19
 
 
 def test_stripe_layout_follows_30_degree_lines():

@@ -29,7 +29,7 @@ from .._materials import material
 from .._rollout import Observe, simulate
 from .._scene import base_flat, central_sphere, flat_contacts, hexagon, impactor, make_scene
 
-__all__ = ["drop_tower", "seed_cases", "extent_series", "IMPACTOR_MASS", "TIP_SIDE", "CELLS", "EXTENTS"]
+__all__ = ["drop_tower", "seed_cases", "extent_series", "extent_table", "IMPACTOR_MASS", "TIP_SIDE", "CELLS", "EXTENTS"]
 
 IMPACTOR_MASS = 2.3  # kg
 TIP_SIDE = 12.7e-3  # m
@@ -100,6 +100,12 @@ def extent_series(mat="brass260", velocity: float = 3.0, *, law: ContactLaw = Co
         previous = row
     return dict(material=material(mat).name, velocity=velocity, law=law.kind, tolerance=tolerance,
                 rows=rows, converged=_first_converged(rows, tolerance))
+
+
+def extent_table(series) -> dict:
+    """:func:`extent_series` without the force traces (what its JSON files hold)."""
+    rows = [{k: v for k, v in row.items() if k not in ("time", "force")} for row in series["rows"]]
+    return {**{k: v for k, v in series.items() if k != "rows"}, "rows": rows}
 
 
 def _first_converged(rows, tolerance):

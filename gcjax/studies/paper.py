@@ -71,8 +71,7 @@ def run_paper(out_dir="results/paper", *, layers: int = 50, progress=print, quic
         step("drop tower lateral extent")
         series = droptower.extent_series()
         _plot.plot_drop_tower_extent(series, out / "drop_tower_extent.png")
-        summary["drop_tower_extent"] = dict(converged=series["converged"], rows=[
-            {k: v for k, v in row.items() if k not in ("time", "force")} for row in series["rows"]])
+        summary["drop_tower_extent"] = droptower.extent_table(series)
 
     guides = []
     for kind in ("plastic", "hertz"):
