@@ -66,6 +66,12 @@ SLOW = {
     "test_studies.py::test_yield_sweep_reduced_3d",
     "test_fast_accurate.py::test_radius_contrast_and_float32_run",
     "test_fast_accurate.py::test_verlet_is_second_order",
+    # 2026-12-17 evening: 5m41s from a fresh clone (4m40s for the same tests an hour before); four 12-16 s
+    # tests move here, each with siblings left in the default run
+    "test_structured.py::test_chain_slices_equal_the_bond_table[impact-hertz0-float32]",
+    "test_symmetry.py::test_reduced_error_names_a_full_particle",
+    "test_studies.py::test_density_sweep_reduced",
+    "test_outputs.py::test_a_stopped_run_skips_its_remaining_chunks_and_keeps_the_same_records",
 }
 
 
