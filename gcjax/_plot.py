@@ -642,7 +642,8 @@ def plot_oblique(rows, path):
     angles = sorted({r["angle_deg"] for r in rows})
     axes[3].plot(angles, angles, ":", color="0.5", label="incidence")
     titles = ("striker: largest contact force (N)", "first touch to last separation (µs); ring: 2 contacts",
-              "impulse (mN s): delivered J_z (o), on the base (s)", "direction (deg): delivered J (o), base centroid (s)")
+              "impulse (mN s): delivered J_z (o), on the base (s)",
+              "direction (deg): delivered J (o), base centroid (s)")
     for ax, title in zip(axes, titles):
         ax.set_xlabel("impact angle from the normal (deg)")
         ax.set_title(title, fontsize=9)

@@ -26,6 +26,9 @@ from ._materials import Material, material, mix_materials
 __all__ = ["Flat", "Load", "Striker", "striker_position", "Scene", "make_scene", "base_flat", "impactor", "hexagon", "central_sphere", "wave_drive", "flat_contacts"]
 
 
+FOOTPRINT_TOLERANCE = 1e-3  # sphere radii: a centre this close to a footprint's edge is under it
+
+
 @dataclasses.dataclass(frozen=True)
 class Flat:
     """A rigid flat normal to z at height ``z`` (m); ``mass`` in kg (inf: fixed); ``velocity`` along z (m/s)."""
@@ -36,7 +39,7 @@ class Flat:
     velocity: float = 0.0
     footprint: np.ndarray | None = None  # (K, 2) polygon in x-y, m; None: unbounded
     name: str = "flat"
-    footprint_tolerance: float = 1e-3  # sphere radii: a centre this close to the footprint's edge is under it
+    footprint_tolerance: float = FOOTPRINT_TOLERANCE
 
     @property
     def moving(self) -> bool:
@@ -301,8 +304,8 @@ def base_flat(lattice: Lattice, *, name: str = "base") -> Flat:
     return Flat(z=bottom, normal=1, name=name)
 
 
-def impactor(lattice: Lattice, *, mass: float, speed: float, footprint=None, footprint_tolerance: float = 1e-3,
-             name: str = "impactor") -> Flat:
+def impactor(lattice: Lattice, *, mass: float, speed: float, footprint=None,
+             footprint_tolerance: float = FOOTPRINT_TOLERANCE, name: str = "impactor") -> Flat:
     """A rigid flat of ``mass`` (kg) touching the top layer and moving down at ``speed`` (m/s); with a
     ``footprint`` polygon it strikes the spheres whose centres lie inside it or within
     ``footprint_tolerance`` sphere radii of its edges."""

@@ -16,7 +16,8 @@ from ._contact import ContactLaw, contact_parameters
 from ._lattice import chain, hcp, hexagonal
 from ._materials import custom_material, material
 from ._rollout import Observe
-from ._scene import Load, Striker, base_flat, central_sphere, flat_contacts, hexagon, impactor, make_scene, wave_drive
+from ._scene import (FOOTPRINT_TOLERANCE, Load, Striker, base_flat, central_sphere, flat_contacts, hexagon, impactor,
+                     make_scene, wave_drive)
 
 __all__ = ["load_scene_file"]
 
@@ -156,7 +157,7 @@ def load_scene_file(path):
                 raise ValueError(f"[[flats]] #{k + 1}: an impactor needs mass (kg) and speed (m/s)")
             flats.append(impactor(lattice, mass=float(entry["mass"]), speed=float(entry["speed"]),
                                   footprint=footprint,
-                                  footprint_tolerance=float(entry.get("footprint_tolerance", 1e-3))))
+                                  footprint_tolerance=float(entry.get("footprint_tolerance", FOOTPRINT_TOLERANCE))))
         else:
             raise ValueError(f"[[flats]] #{k + 1} kind: got {flat_kind!r}; use 'base' or 'impactor'")
 

@@ -160,7 +160,8 @@ def _cmd_run(args):
         print(f"  peak contact force        {summary['peak_contact_force']:.1f} N")
     for name, flat in summary.get("flats", {}).items():
         if "peak_force" in flat:
-            print(f"  {name:<12s} peak force {flat['peak_force']:.1f} N, contact {flat['contact_duration'] * 1e6:.1f} µs, "
+            print(f"  {name:<12s} peak force {flat['peak_force']:.1f} N, "
+                  f"contact {flat['contact_duration'] * 1e6:.1f} µs, "
                   f"{flat['spheres']} spheres touching it, final velocity {flat['final_velocity']:.4g} m/s")
         if "largest_sphere_peak_force" in flat:
             angle = (f", steering angle {flat['steering_angle_deg']:.2f} deg" if "steering_angle_deg" in flat else "")
@@ -295,7 +296,8 @@ def _cmd_oblique(args):
     print("  target  law      angle  peak (N)  duration (µs)  contacts  J_z (mN s)  J angle  base (mN s)  base angle")
     for r in table:
         print(f"  {r['target']:6s}  {r['law']:7s}  {r['angle_deg']:5.1f}  {r['peak_force']:8.1f}  "
-              f"{r['duration'] * 1e6:13.1f}  {r['contacts']:8d}  {r['normal_impulse'] * 1e3:10.3f}  {r['impulse_angle_deg']:7.2f}  "
+              f"{r['duration'] * 1e6:13.1f}  {r['contacts']:8d}  {r['normal_impulse'] * 1e3:10.3f}  "
+              f"{r['impulse_angle_deg']:7.2f}  "
               f"{r['base_impulse'] * 1e3:11.3f}  {r['base_angle_deg']:10.2f}")
     print(f"  figure {out / 'oblique.png'}")
 

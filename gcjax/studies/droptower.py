@@ -27,7 +27,7 @@ from .._contact import ContactLaw
 from .._lattice import hcp
 from .._materials import material
 from .._rollout import Observe, simulate
-from .._scene import base_flat, central_sphere, flat_contacts, hexagon, impactor, make_scene
+from .._scene import FOOTPRINT_TOLERANCE, base_flat, central_sphere, flat_contacts, hexagon, impactor, make_scene
 
 __all__ = ["drop_tower", "seed_cases", "extent_series", "extent_table", "IMPACTOR_MASS", "TIP_SIDE", "CELLS", "EXTENTS"]
 
@@ -36,12 +36,14 @@ TIP_SIDE = 12.7e-3  # m
 DURATION = 5e-4  # s simulated (the impactor leaves the sample after about 0.28 ms)
 CELLS = 36  # spheres a side: the converged extent (brass, 3 m/s, plastic; README "Drop tower")
 EXTENTS = (10, 14, 20, 28, 36, 44)  # the sizes extent_series grows through
-SUMMARY_KEYS = ("material", "velocity", "law", "cells", "particles", "struck", "peak_force", "duration",
-                "rebound_speed", "separated", "dissipated", "max_displacement", "wall_time")
+_SIZE_KEYS = ("cells", "particles", "struck", "peak_force", "duration", "rebound_speed", "separated", "dissipated",
+              "max_displacement", "wall_time")  # what extent_series keeps of each size
+SUMMARY_KEYS = ("material", "velocity", "law") + _SIZE_KEYS
 
 
 def drop_tower(mat, velocity: float, *, law: ContactLaw = ContactLaw(), cells: int = CELLS,
-               periodic: bool = False, duration: float = DURATION, footprint_tolerance: float = 1e-3) -> dict:
+               periodic: bool = False, duration: float = DURATION,
+               footprint_tolerance: float = FOOTPRINT_TOLERANCE) -> dict:
     """Force on the impactor (N) at every step; peak force (N); duration (s) while the force exceeds
     1 % of its peak; rebound speed (m/s, upwards; the impactor's velocity at the end, ``separated`` when
     the force is zero over the last tenth of the run); energy dissipated in the spheres (J); the number of
@@ -91,7 +93,7 @@ def extent_series(mat="brass260", velocity: float = 3.0, *, law: ContactLaw = Co
     rows, previous = [], None
     for cells in extents:
         r = drop_tower(mat, velocity, law=law, cells=cells)
-        row = {k: r[k] for k in SUMMARY_KEYS[3:]}
+        row = {k: r[k] for k in _SIZE_KEYS}
         row["time"], row["force"] = r["time"], r["force"]
         if previous is not None:
             row["peak_change"] = abs(r["peak_force"] / previous["peak_force"] - 1.0)

@@ -55,7 +55,8 @@ def oblique_impact(angle_deg: float, *, target: str = "valley", law: ContactLaw 
     in_contact = np.flatnonzero(force > 0.01 * force.max())
     lateral = np.asarray(obs.frames.displacement)[in_contact[0]:in_contact[-1] + 1, -1, 0]
     base_angle = transmitted_angle(scene, weight="peak")
-    return dict(angle_deg=float(angle_deg), target=target, law=law.kind, speed=speed, time=np.asarray(obs.frames.step) * result.dt,
+    return dict(angle_deg=float(angle_deg), target=target, law=law.kind, speed=speed,
+                time=np.asarray(obs.frames.step) * result.dt,
                 striker_force=force, peak_force=float(np.asarray(obs.peak_force)[-1]),
                 **_contact_episodes(force, EVERY * result.dt),
                 normal_impulse=float(-delivered[2]), delivered_impulse=delivered,
