@@ -18,6 +18,7 @@ import numpy as np
 from ._contact import ContactLaw, contact_parameters
 from ._lattice import chain, hcp, hexagonal
 from ._materials import material, sphere_mass
+from ._neighbours import NeighbourList
 from ._rollout import CHECKPOINTS, DEFAULT_SAFETY, ERROR_CODES, Observe, make_rollout, stability_limit
 from ._scene import Flat, Load, base_flat, make_scene, wave_drive
 
@@ -368,6 +369,30 @@ def specialisation(quick: bool) -> dict:
     return {name: dict(seconds_per_step=t, speedup=general / t) for name, t in rows.items()}
 
 
+def neighbour_list(quick: bool) -> list[dict]:
+    """What contacts that form during a run cost: the 960-sphere periodic HCP crystal (SS302, plastic, the
+    wave drive, observers off) on its static bonds and on a neighbour list, with the default skin (rebuilt
+    as rarely as the motion allows) and with a skin so small that it is rebuilt at every step (the cost of
+    one rebuild: jax-md's search, the pair matching, the contact parameters)."""
+    crystal = hcp(12, 10, 8)
+    off = Observe(peak_speed=False, peak_force=False, flat_force=False)
+    steps = 100 if quick else 400
+    rows = []
+    for label, option in (("static bonds (bond table)", None), ("neighbour list, skin 0.2 R", NeighbourList()),
+                          ("neighbour list rebuilt every step (skin 1e-9 R)", NeighbourList(skin=1e-9))):
+        scene = _drive_scene(crystal, name="ss302", neighbour_list=option)
+        seconds, fusions, compile_s = _timed_rollout(scene, steps, off)
+        rebuilds = None
+        if option is not None:
+            run = jax.jit(make_rollout(scene, steps=steps, dt=stability_limit(scene) / DEFAULT_SAFETY, observe=off))
+            rebuilds = int(run(scene.particle_material()).rebuilds)
+        rows.append(dict(scene="960-sphere HCP, plastic", case=label, seconds_per_step=seconds,
+                         fusions_per_step=fusions, compile_s=compile_s, rebuilds=rebuilds, steps=steps))
+    for row in rows:
+        row["ratio_to_static"] = row["seconds_per_step"] / rows[0]["seconds_per_step"]
+    return rows
+
+
 # -------------------------------------------------------------------------------------- wave-front window
 
 def symmetry(quick: bool) -> list[dict]:
@@ -691,7 +716,7 @@ def peers(quick: bool) -> dict:
 
 SECTIONS = {"work_precision": work_precision, "throughput": throughput, "gradients": gradients,
             "batching": batching, "step_cost": step_cost, "progress_cost": progress_cost,
-            "specialisation": specialisation, "symmetry": symmetry,
+            "specialisation": specialisation, "symmetry": symmetry, "neighbour_list": neighbour_list,
             "wave_front_window": wave_front_window, "stability": stability, "peers": peers}
 
 

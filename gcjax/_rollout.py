@@ -33,6 +33,7 @@ from ._contact import (ContactLaw, ContactParameters, _pow15, _pow25, _unless_al
                        contact_parameters, dissipated_energy, stored_energy, unloading_curve, update_history)
 from ._integrate import hermite_peak, rk4_step
 from ._materials import Material, sphere_mass
+from ._neighbours import carried, make_search
 from . import _progress
 from ._progress import REPORTS, progress_enabled, report_step, rollout_progress
 from ._scene import Scene, flat_contacts
@@ -51,7 +52,8 @@ KINETIC_BOUND = 1.1  # kinetic energy above 1.1 x the energy given (10 % margin)
 
 ERROR_CODES = {1: "non-finite state", 2: "overlap beyond the contact law's range (delta > 0.5 r*)",
                3: "sphere-flat overlap beyond the contact law's range (2 delta_w > 0.5 r*)",
-               4: "kinetic energy above 1.1 x the energy the scene was given (the integration is unstable)"}
+               4: "kinetic energy above 1.1 x the energy the scene was given (the integration is unstable)",
+               5: "more contact pairs within reach than the neighbour list's capacity"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,6 +122,8 @@ class Observables(NamedTuple):
     history: tuple  # final (delta_max, force_max) of bonds and of sphere-flat contacts (pair units)
     peak_overlap_ratio: jnp.ndarray  # max over time and contacts of delta / (0.5 r*): >= 1 stops the run
     error: jnp.ndarray  # (3,) int: step (-1 if none), code, index
+    contact_pairs: jnp.ndarray | None = None  # neighbour list: (2, C) final pairs of the history's slots, -1 empty
+    rebuilds: jnp.ndarray | None = None  # neighbour list: how many times it was rebuilt after the start
 
 
 class SimulationError(RuntimeError):
@@ -172,13 +176,15 @@ class _Static:
     rate_dependent: bool
     small_strain: bool
     integrator: str = "rk4"
-    topology: str = "table"  # how bonds reach particles: "table" (gathers, any bonds) or "chain" (slices)
+    topology: str = "table"  # how bonds reach particles: "table" (gathers, any bonds), "chain" (slices) or
+    # "pairs" (a neighbour list's contacts, rebuilt in the loop: segment sums)
     bonds_per_link: int = 0  # chain topology: the bonds joining each particle k to k + 1
     axial: str = ""  # motion along z only (_axial_kind): "" off, "collinear" or "oblique" bonds
     bond_copies: int = 1  # axial path: the identical bonds of the scene each simulated bond stands for
     axial_sign: float = 0.0  # collinear axial path: the sign of every bond's d0_z
     progress: bool = False  # report the step reached to gcjax._progress about every 1 % of the run
     chunked: bool = False  # steps in chunks of ~1 %, those after a stop skipped (on whenever progress is)
+    neighbours: object = None  # a gcjax._neighbours.NeighbourSearch where contacts form during the run
 
 
 def _neighbour_table(n, i, j):
@@ -269,6 +275,10 @@ def _per_link(static, values, reduce):
 
 def _bond_sum(static, arrays, values, *, signed: bool):
     """Per-particle sum over its bonds of ``values`` (B, ...), with sign +1 at j and -1 at i if ``signed``."""
+    if static.topology == "pairs":
+        at_j = jax.ops.segment_sum(values, arrays["bond_j"], num_segments=static.n_particles)
+        at_i = jax.ops.segment_sum(values, arrays["bond_i"], num_segments=static.n_particles)
+        return at_j - at_i if signed else at_j + at_i
     if static.topology == "chain":
         values = _per_link(static, values, jnp.sum)
         if static.bond_copies > 1:
@@ -285,6 +295,10 @@ def _bond_sum(static, arrays, values, *, signed: bool):
 def _bond_max(static, arrays, values):
     """Per-particle maximum over its bonds of non-negative ``values`` (B,), 0 for a particle without bonds."""
     pad = jnp.zeros(1, values.dtype)
+    if static.topology == "pairs":
+        return jnp.maximum(jnp.maximum(jax.ops.segment_max(values, arrays["bond_i"], num_segments=static.n_particles),
+                                       jax.ops.segment_max(values, arrays["bond_j"], num_segments=static.n_particles)),
+                           0.0)
     if static.topology == "chain":
         values = _per_link(static, values, jnp.max)
         return jnp.maximum(jnp.concatenate([pad, values]), jnp.concatenate([values, pad]))
@@ -342,27 +356,34 @@ def _prepare(scene: Scene, steps, dt, observe, dtype, checkpoint, structured=Tru
         block = max(1, int(math.ceil(math.sqrt(steps))))
     else:
         block = steps
-    topology, bonds_per_link = _topology(lat.n_particles, i, j, structured=structured)
+    search = None
+    if scene.neighbour_list is not None:
+        search = make_search(scene, scene.neighbour_list, constants=scene.law.constants)
+        topology, bonds_per_link, structured = "pairs", 0, False
+    else:
+        topology, bonds_per_link = _topology(lat.n_particles, i, j, structured=structured)
     axial = _axial_kind(scene, d0, topology, bonds_per_link, load_force) if structured else ""
     copies, sign = 1, 0.0
     if axial:
         copies, bonds_per_link = bonds_per_link, 1
         arrays = _axial_arrays(arrays, copies, f)
         sign = float(np.sign(d0[0, 2])) if axial == "collinear" else 0.0
-    static = _Static(scene.law, observe, steps, block, checkpoint, lat.n_particles, len(i) // copies,
+    n_bonds = len(i) // copies if search is None else search.capacity
+    static = _Static(scene.law, observe, steps, block, checkpoint, lat.n_particles, n_bonds,
                      len(wall_particle), n_flats, len(loads), lat.n_layers, scene.law.rate_dependent,
                      scene.small_strain, topology=topology, bonds_per_link=bonds_per_link, axial=axial,
-                     bond_copies=copies, axial_sign=sign)
+                     bond_copies=copies, axial_sign=sign, neighbours=search)
     return static, arrays
 
 
 def _parameters(static: _Static, arrays, mat: Material):
-    """Bond and sphere-flat parameters gathered from per-particle materials (differentiable)."""
+    """Bond and sphere-flat parameters gathered from per-particle materials (differentiable); with a
+    neighbour list the bonds' come with its contacts (:func:`_with_contacts`)."""
     radius = arrays["radius"]
     i, j = arrays["bond_i"], arrays["bond_j"]
     constants = static.law.constants
-    bond = contact_parameters(_gather_material(mat, i), _gather_material(mat, j), radius[i], radius[j],
-                              constants=constants)
+    bond = None if static.neighbours is not None else contact_parameters(
+        _gather_material(mat, i), _gather_material(mat, j), radius[i], radius[j], constants=constants)
     p = arrays["wall_particle"]
     wall_mat = _gather_material(mat, p)
     wall = contact_parameters(wall_mat, wall_mat, radius[p], radius[p], constants=constants)
@@ -515,6 +536,9 @@ class _StepView(NamedTuple):
     forces: tuple  # (bond_force, wall_force, flat_force, particle force)
     speed: jnp.ndarray  # (N,) speed along the drive axis
     work: jnp.ndarray  # work done by the loads up to t_n, J
+    arrays: dict  # the bond arrays of this step (:func:`_with_contacts`)
+    params: tuple  # (bond, sphere-flat, mass) parameters of this step
+    contacts: object  # the neighbour list's contacts, or None
 
 
 class _Observer(NamedTuple):
@@ -559,10 +583,10 @@ def _force_at_peak(peak, delta_max, force_max, curve):
     return jnp.where(peak >= delta_max, force_max, jnp.where(peak > 0, k_un * _pow15(peak - delta_r), 0.0))
 
 
-def _peak_contact_forces(static, params, view):
+def _peak_contact_forces(static, view):
     """Forces of the bonds and of the sphere-flat contacts at their in-step peak overlaps (the force is
     monotone in delta for a fixed history)."""
-    bond, wall, _ = params
+    bond, wall, _ = view.params
     peaks, history, curves = view.peaks, view.history, view.curves
     law = static.law
     if law.has_history and not law.smoothing and not law.rate_dependent:
@@ -574,25 +598,25 @@ def _peak_contact_forces(static, params, view):
                           curve=curves[1]))
 
 
-def _peak_force_observer(static, arrays, params):
+def _peak_force_observer(static):
     """Largest contact force on each particle, at the in-step peak overlaps."""
 
     def update(peak, view):
-        bond_peak, wall_peak = _peak_contact_forces(static, params, view)
-        per_particle = _bond_max(static, arrays, bond_peak)
+        bond_peak, wall_peak = _peak_contact_forces(static, view)
+        per_particle = _bond_max(static, view.arrays, bond_peak)
         if static.n_walls:
-            per_particle = per_particle.at[arrays["wall_particle"]].max(wall_peak)
+            per_particle = per_particle.at[view.arrays["wall_particle"]].max(wall_peak)
         return jnp.maximum(peak, per_particle), None
 
     return _Observer(lambda n, dtype: jnp.zeros(n, dtype), update)
 
 
-def _flat_contact_observer(static, arrays, params):
+def _flat_contact_observer(static, arrays):
     """Peak force (at the in-step peak overlaps) and impulse of every sphere-flat contact."""
 
     def update(carry, view):
         peak, impulse = carry
-        wall_peak = _peak_contact_forces(static, params, view)[1]
+        wall_peak = _peak_contact_forces(static, view)[1]
         return (jnp.maximum(peak, wall_peak), impulse + view.forces[1] * arrays["dt"]), None
 
     return _Observer(lambda n, dtype: (jnp.zeros(static.n_walls, dtype), jnp.zeros(static.n_walls, dtype)), update)
@@ -603,7 +627,7 @@ def _series_observer(record):
     return _Observer(lambda n, dtype: (), lambda carry, view: (carry, record(view)), lambda carry: None)
 
 
-def _observers(static, arrays, params, thresholds) -> dict:
+def _observers(static, arrays, thresholds) -> dict:
     """The observers a rollout compiles: only those :class:`Observe` asks for (and the peak speeds the
     arrival pass needs)."""
     obs = static.observe
@@ -613,18 +637,18 @@ def _observers(static, arrays, params, thresholds) -> dict:
     if thresholds is not None:
         observers["arrival_time"] = _arrival_observer(thresholds, arrays["dt"])
     if obs.peak_force:
-        observers["peak_force"] = _peak_force_observer(static, arrays, params)
+        observers["peak_force"] = _peak_force_observer(static)
     if obs.flat_force and static.n_flats:
         observers["flat_force"] = _series_observer(lambda view: view.forces[2])
     if obs.flat_contacts:
-        observers["flat_contacts"] = _flat_contact_observer(static, arrays, params)
+        observers["flat_contacts"] = _flat_contact_observer(static, arrays)
     if obs.layer_speed:
         observers["layer_speed"] = _series_observer(
             lambda view: jax.ops.segment_sum(view.speed, arrays["layer"], num_segments=static.n_layers)
             / arrays["layer_count"])
     if obs.energy:
         observers["energy"] = _series_observer(
-            lambda view: _energies(static, arrays, params, view.state, view.history, view.kin, view.work))
+            lambda view: _energies(static, view.arrays, view.params, view.state, view.history, view.kin, view.work))
     return observers
 
 
@@ -651,20 +675,23 @@ def _offender(static, arrays, mass, limits, kin, new_state, code):
     bond = jnp.argmax(kin[0] / limits[0]) * static.bond_copies if static.n_bonds else 0
     wall = arrays["wall_particle"][jnp.argmax(2.0 * kin[3] / limits[1])] if static.n_walls else 0
     hottest = jnp.argmax(_kinetic_energy(arrays, mass, new_state)[0])
-    return jnp.select([code == 1, code == 2, code == 3], [jnp.argmax(~finite), bond, wall], hottest).astype(jnp.int32)
+    return jnp.select([code == 1, code == 2, code == 3, code == 5], [jnp.argmax(~finite), bond, wall, static.n_bonds],
+                      hottest).astype(jnp.int32)
 
 
-def _guard_update(static, arrays, params, energy0):
-    """The run's guards: the first non-finite state, overlap beyond the law's range or kinetic energy
-    above 1.1 x (energy given + work of the loads) sets (step, code, index) and freezes the state. Each step
+def _guard_update(static, energy0):
+    """The run's guards: the first non-finite state, overlap beyond the law's range, kinetic energy
+    above 1.1 x (energy given + work of the loads) or a neighbour list that overflowed sets (step, code,
+    index) and freezes the state. Each step
     costs a few reductions to scalars (the largest overlap ratios, the kinetic energy, a sum that is
     non-finite where any displacement is); the offending particle or bond is searched for only on the step
     that stops the run."""
-    bond, wall, mass = params
-    limits = (MAX_OVERLAP_RATIO * bond.effective_radius, MAX_OVERLAP_RATIO * wall.effective_radius)
 
     def update(guard: _Guard, view: _StepView, external, new_state: _State):
-        state, kin, n = view.state, view.kin, view.n
+        state, kin, n, arrays = view.state, view.kin, view.n, view.arrays
+        bond, wall, mass = view.params
+        limits = (MAX_OVERLAP_RATIO * bond.effective_radius, MAX_OVERLAP_RATIO * wall.effective_radius)
+        overflow = False if view.contacts is None else view.contacts.overflow
         work = guard.work
         if external is not None:
             work = work + jnp.sum(external * (new_state.displacement - state.displacement))
@@ -675,8 +702,9 @@ def _guard_update(static, arrays, params, energy0):
                             guard.overlap)
         kinetic = _kinetic_energy(arrays, mass, new_state)[1]  # NaN or inf where any velocity is
         bad_state = ~jnp.isfinite(kinetic + jnp.sum(new_state.displacement) + jnp.sum(new_state.flat_displacement))
-        code = jnp.where(bad_state, 1, jnp.where(bond_ratio > 1.0, 2, jnp.where(wall_ratio > 1.0, 3, 4)))
-        fresh = (error[1] == 0) & (bad_state | (bond_ratio > 1.0) | (wall_ratio > 1.0)
+        code = jnp.where(overflow, 5, jnp.where(bad_state, 1, jnp.where(bond_ratio > 1.0, 2,
+                                                                         jnp.where(wall_ratio > 1.0, 3, 4))))
+        fresh = (error[1] == 0) & (overflow | bad_state | (bond_ratio > 1.0) | (wall_ratio > 1.0)
                                    | (kinetic > KINETIC_BOUND * (energy0 + work)))
         index = jax.lax.cond(fresh, lambda: _offender(static, arrays, mass, limits, kin, new_state, code),
                              lambda: jnp.zeros((), jnp.int32))
@@ -732,59 +760,96 @@ def _contact_history(static, arrays, params, state, history, curves, previous, n
     return kin, peaks, history, previous, curves
 
 
+def _with_contacts(arrays, params, contacts):
+    """The bond arrays and parameters of a step: the scene's static bonds, or the neighbour list's contacts."""
+    if contacts is None:
+        return arrays, params
+    here = dict(arrays, bond_i=contacts.bond_i, bond_j=contacts.bond_j, d0=contacts.d0, d0_norm=contacts.d0_norm,
+                gap0=contacts.gap0)
+    return here, (contacts.params, *params[1:])
+
+
+def _refresh_contacts(static, arrays, params, mat, state, contacts, history, curves, previous):
+    """The neighbour list rebuilt where a particle moved more than half the skin since the last build (a
+    ``lax.cond``: the other steps pay one reduction), each contact's history and in-step peak record moved
+    to its pair's new slot; a new pair starts with no history and its current overlap as the record."""
+    search = static.neighbours
+
+    def rebuild():
+        fresh, slots = search.rebuilt(contacts, state.displacement, mat)
+        here, fresh_params = _with_contacts(arrays, params, fresh)
+        grown = (carried(history[0], slots, 0.0), carried(history[1], slots, 0.0), *history[2:])
+        record = previous
+        if previous is not None:
+            kin = _kinematics(static, here, state)
+            rate = kin[2] if static.rate_dependent else _overlap_rates(static, here, state, kin[1])[0]
+            record = (carried(previous[0], slots, kin[0]), carried(previous[1], slots, rate), *previous[2:])
+        return fresh, grown, _curves(static, fresh_params, grown) if static.law.has_history else curves, record
+
+    return jax.lax.cond(search.moved(contacts, state.displacement), rebuild,
+                        lambda: (contacts, history, curves, previous))
+
+
 def _pass(static: _Static, arrays, mat: Material, thresholds):
     """One rollout over ``static.steps`` steps of ``arrays["dt"]``; ``thresholds`` (N,) for arrival
-    crossings or None. Each step reads as: contacts (kinematics, peaks, history), forces, observers,
-    integrator, guards."""
-    params = _parameters(static, arrays, mat)
+    crossings or None. Each step reads as: contacts (the neighbour list, kinematics, peaks, history),
+    forces, observers, integrator, guards."""
+    base_params = _parameters(static, arrays, mat)
     obs = static.observe
     dtype = arrays["d0"].dtype
     dt = arrays["dt"]
     history0 = _empty_history(static, dtype)
     state0 = _State(arrays["displacement"], arrays["velocity"], jnp.zeros(static.n_flats, dtype),
                     arrays["flat_velocity"])
-    observers = _observers(static, arrays, params, thresholds)
+    contacts0 = None if static.neighbours is None else static.neighbours.initial(state0.displacement, mat, dtype)
+    arrays0, params0 = _with_contacts(arrays, base_params, contacts0)
+    observers = _observers(static, arrays, thresholds)
     records0 = {name: o.init(static.n_particles, dtype) for name, o in observers.items()}
-    guard = _guard_update(static, arrays, params, _energy_given(static, arrays, params, state0))
+    guard = _guard_update(static, _energy_given(static, arrays0, params0, state0))
     guard0 = _Guard(jnp.array([-1, 0, -1], dtype=jnp.int32), jnp.zeros((), dtype), jnp.zeros((), dtype))
     tracked = static.law.has_history or obs.peak_force or obs.flat_contacts  # in-step peaks are needed
     previous0 = history0 if tracked else None
 
     def step(carry, n):
-        state, history, curves, previous, records, checks = carry
-        kin, peaks, history, previous, curves = _contact_history(static, arrays, params, state, history, curves,
+        state, contacts, history, curves, previous, records, checks = carry
+        if contacts is not None:
+            contacts, history, curves, previous = _refresh_contacts(static, arrays, base_params, mat, state,
+                                                                    contacts, history, curves, previous)
+        here, params = _with_contacts(arrays, base_params, contacts)
+        kin, peaks, history, previous, curves = _contact_history(static, here, params, state, history, curves,
                                                                  previous, n)
-        external = _external_force(static, arrays, n, dtype)
-        k1, forces = _forces(static, arrays, params, state, history, external, kin, curves)
+        external = _external_force(static, here, n, dtype)
+        k1, forces = _forces(static, here, params, state, history, external, kin, curves)
         view = _StepView(n, state, history, kin, peaks, curves, forces,
-                         jnp.sum(state.velocity * arrays["axis"], axis=-1), checks.work)
+                         jnp.sum(state.velocity * arrays["axis"], axis=-1), checks.work, here, params, contacts)
         updates = {name: observers[name].update(records[name], view) for name in observers}
         records = {name: carry_ for name, (carry_, _) in updates.items()}
         outputs = {name: out for name, (_, out) in updates.items() if out is not None}
 
         def derivative(s):
-            return _forces(static, arrays, params, s, history, external, _kinematics(static, arrays, s), curves)[0]
+            return _forces(static, here, params, s, history, external, _kinematics(static, here, s), curves)[0]
 
         checks, new_state = guard(checks, view, external, _integrate(static, derivative, state, k1, dt))
-        return (new_state, history, curves, previous, records, checks), outputs
+        return (new_state, contacts, history, curves, previous, records, checks), outputs
 
     def block(carry, first):
         body = jax.checkpoint(step, policy=jax.checkpoint_policies.nothing_saveable) \
             if static.checkpoint == "step" else step
         carry, outputs = _scan_steps(static, body, carry, first, static.block,
-                                     stopped=lambda c: c[5].error[0] >= 0)
+                                     stopped=lambda c: c[6].error[0] >= 0)
         frame = None
         if obs.frames_every:
-            frame = _frame(static, arrays, params, carry[0], carry[1], first + static.block)
+            here, params = _with_contacts(arrays, base_params, carry[1])
+            frame = _frame(static, here, params, carry[0], carry[2], first + static.block)
         return carry, (outputs, frame)
 
     if static.checkpoint == "sqrt":
         block = jax.checkpoint(block)
     n_blocks = static.steps // static.block
     starts = jnp.arange(n_blocks, dtype=jnp.int32) * static.block
-    carry0 = (state0, history0, _curves(static, params, history0), previous0, records0, guard0)
+    carry0 = (state0, contacts0, history0, _curves(static, params0, history0), previous0, records0, guard0)
     carry, (outputs, frames) = jax.lax.scan(block, carry0, starts)
-    state, history, _, _, records, checks = carry
+    state, contacts, history, _, _, records, checks = carry
     state, history, frames = _scene_components(static, state, history, frames)
     series = {k: v.reshape((static.steps,) + v.shape[2:]) for k, v in outputs.items()}
     final = {name: observers[name].result(records[name]) for name in observers}
@@ -796,7 +861,16 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
         flat_contact_impulse=final["flat_contacts"][1] if "flat_contacts" in final else None,
         displacement=state.displacement, velocity=state.velocity,
         flat_displacement=state.flat_displacement, flat_velocity=state.flat_velocity,
-        history=history, peak_overlap_ratio=checks.overlap, error=checks.error)
+        history=history, peak_overlap_ratio=checks.overlap, error=checks.error,
+        contact_pairs=None if contacts is None else _listed_pairs(contacts),
+        rebuilds=None if contacts is None else contacts.rebuilds)
+
+
+def _listed_pairs(contacts):
+    """(2, C) particle pairs of the neighbour list's slots, -1 in an empty slot."""
+    n = contacts.reference.shape[0]
+    empty = contacts.key >= n * n
+    return jnp.where(empty, -1, jnp.stack([contacts.bond_i, contacts.bond_j]))
 
 
 def _scene_components(static, state: _State, history, frames):
@@ -1076,14 +1150,28 @@ def simulate(scene: Scene, *, duration: float | None = None, steps: int | None =
     if code:
         observables = _hold_after(observables, step)
         result = dataclasses.replace(result, observables=observables)
-        if code == 2:
-            where = f"bond {index} (particles {scene.bonds[0][index]}-{scene.bonds[1][index]})"
-        else:
-            where = f"particle {index}"
         raise SimulationError(
-            f"simulation stopped at step {step} (t = {step * dt:.6g} s): {ERROR_CODES[code]} at {where}; "
-            f"reduce dt (now {dt:.4g} s) or the impact energy", step=step, code=code, index=index, result=result)
+            f"simulation stopped at step {step} (t = {step * dt:.6g} s): {ERROR_CODES[code]}"
+            f"{_where(scene, observables, code, index)}; {_fix(code, dt, index)}",
+            step=step, code=code, index=index, result=result)
     return result
+
+
+def _where(scene, observables, code, index) -> str:
+    """Where a stop happened, for its message: the bond's particles, or the particle."""
+    if code == 5:
+        return ""
+    if code != 2:
+        return f" at particle {index}"
+    pairs = scene.bonds[:2] if observables.contact_pairs is None else np.asarray(observables.contact_pairs)
+    return f" at bond {index} (particles {pairs[0][index]}-{pairs[1][index]})"
+
+
+def _fix(code, dt, index) -> str:
+    if code == 5:
+        return (f"give the scene a larger neighbour list, e.g. NeighbourList(capacity={2 * index}) (now {index} "
+                "pairs; [contacts] capacity in a scene file)")
+    return f"reduce dt (now {dt:.4g} s) or the impact energy"
 
 
 def _hold_after(observables: Observables, step: int) -> Observables:

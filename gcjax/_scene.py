@@ -22,6 +22,7 @@ import numpy as np
 from ._contact import ContactLaw, check_law_validity, contact_parameters
 from ._lattice import Lattice, find_bonds
 from ._materials import Material, material, mix_materials
+from ._neighbours import NeighbourList
 
 __all__ = ["Flat", "Load", "Striker", "striker_position", "Scene", "make_scene", "base_flat", "impactor", "hexagon", "central_sphere", "wave_drive", "flat_contacts"]
 
@@ -64,10 +65,11 @@ class Striker:
     touches the nearest top sphere, moving at ``speed`` (m/s) at ``angle_deg`` to the drive axis (-z), tilted
     towards the lateral direction at ``azimuth_deg`` from +x (0: towards +x). ``material`` is an index into
     the scene's materials or a name among them; ``radius`` (m) defaults to the crystal's. The striker is
-    appended as the last particle, in layer 0 (the crystal's layers shift down by one). It gets static
-    contacts with every sphere whose gap to it is at most ``capture`` (R_s + R) at the start, so that an
-    oblique strike meets the spheres on its way (static bonds: the striker must not travel further than that
-    before it rebounds; contacts that form during a run are issue 13)."""
+    appended as the last particle, in layer 0 (the crystal's layers shift down by one); ``standoff`` (m)
+    raises it above the touching position (it arrives from a distance). With static bonds it gets contacts
+    with every sphere whose gap to it is at most ``capture`` (R_s + R) at the start, so that an oblique strike
+    meets the spheres on its way (it must not travel further than that before it rebounds); a scene with a
+    :class:`gcjax.NeighbourList` finds its contacts as they form."""
 
     x: float
     speed: float
@@ -77,6 +79,7 @@ class Striker:
     radius: float | None = None
     material: int | str = 0
     capture: float = 0.5
+    standoff: float = 0.0
 
     def direction(self) -> np.ndarray:
         """Unit vector of the striker's velocity."""
@@ -99,6 +102,7 @@ class Scene:
     drive_axis: tuple[float, float, float] = (0.0, 0.0, -1.0)
     small_strain: bool = False  # linearised kinematics: delta = -gap0 - n0 . du, fixed normals n0
     striker: Striker | None = None  # the striker sphere, if any: the last particle
+    neighbour_list: NeighbourList | None = None  # contacts that form during the run; None: the static bonds
 
     @property
     def n_particles(self) -> int:
@@ -133,7 +137,8 @@ def _layout_weights(layout, n_particles, n_materials):
 
 def make_scene(lattice: Lattice, materials="ss302", layout=None, *, law: ContactLaw = ContactLaw(),
                flats=(), loads=(), velocity=None, displacement=None, small_strain: bool = False,
-               bond_margin: float = 1e-3, striker: Striker | None = None) -> Scene:
+               bond_margin: float = 1e-3, striker: Striker | None = None,
+               neighbour_list: NeighbourList | None = None) -> Scene:
     """Assemble and validate a scene (before anything is compiled).
 
     ``materials`` is a name, a Material or a list of them; ``layout`` is None (all the first material),
@@ -145,7 +150,13 @@ def make_scene(lattice: Lattice, materials="ss302", layout=None, *, law: Contact
     ``striker`` adds a :class:`Striker` sphere as particle N; ``layout``, ``velocity`` and ``displacement``
     then describe the N crystal particles (or N + 1 with the striker's row last) and the returned scene's
     lattice has N + 1.
+    ``neighbour_list`` (a :class:`NeighbourList`) takes the contacts from a jax-md neighbour list rebuilt
+    during the run instead of the static bonds (contacts that form: a striker from a distance, spheres pushed
+    into new neighbours); the static bonds stay the default where the crystal decides who touches.
     """
+    if neighbour_list is not None and not isinstance(neighbour_list, NeighbourList):
+        raise ValueError(f"neighbour_list: got {neighbour_list!r}; use gcjax.NeighbourList(skin=..., capacity=...) "
+                         "or None for the static bonds")
     if lattice.n_particles == 0:
         raise ValueError("scene: the lattice has no particles; use layers >= 1")
     if isinstance(materials, (str, Material)):
@@ -201,8 +212,11 @@ def make_scene(lattice: Lattice, materials="ss302", layout=None, *, law: Contact
             raise ValueError(f"load: duration must be positive and finite, got {load.duration!r} s")
         if np.any(np.asarray(load.particles) >= lattice.n_particles) or len(load.particles) == 0:
             raise ValueError("load: particle indices must be non-empty and within the scene")
+    if neighbour_list is not None and small_strain:
+        raise ValueError("small_strain: the linearised kinematics need fixed bonds; use small_strain=False with "
+                         "a neighbour list")
     return Scene(lattice, materials, weights, law, (i, j, d0), tuple(flats), tuple(loads), **initial,
-                 small_strain=small_strain, striker=striker)
+                 small_strain=small_strain, striker=striker, neighbour_list=neighbour_list)
 
 
 def _minimum_image(vectors, lattice):
@@ -229,7 +243,8 @@ def _striker_radius(striker: Striker, lattice: Lattice) -> float:
 
 
 def striker_position(striker: Striker, lattice: Lattice) -> np.ndarray:
-    """Where the striker's centre starts: above (x, y), touching the highest sphere it would land on."""
+    """Where the striker's centre starts: above (x, y), touching the highest sphere it would land on, raised
+    by its standoff."""
     radius = _striker_radius(striker, lattice)
     lateral = _minimum_image(np.array([striker.x, striker.y, 0.0]) - lattice.positions, lattice)[:, :2]
     reach = radius + lattice.radius
@@ -242,14 +257,14 @@ def striker_position(striker: Striker, lattice: Lattice) -> np.ndarray:
         raise ValueError(f"striker x: {striker.x!r} m (y {striker.y!r} m) is not above any sphere; the crystal spans "
                          f"x = {lo:.4g} .. {hi:.4g} m")
     height = lattice.positions[under, 2] + np.sqrt(reach[under] ** 2 - np.sum(lateral[under] ** 2, axis=1))
-    return np.array([striker.x, striker.y, float(height.max())])
+    return np.array([striker.x, striker.y, float(height.max()) + striker.standoff])
 
 
 def _add_striker(striker, lattice, materials, weights, bonds, velocity, displacement):
     """The scene's parts with the striker appended as particle N (layer 0; the crystal's layers + 1)."""
     n = lattice.n_particles
     for name, value, low, high in (("speed", striker.speed, 0.0, math.inf), ("angle_deg", striker.angle_deg, 0.0, 90.0),
-                                   ("capture", striker.capture, 0.0, 2.0)):
+                                   ("capture", striker.capture, 0.0, 2.0), ("standoff", striker.standoff, 0.0, math.inf)):
         if not (math.isfinite(value) and low <= value and (value < high or high == math.inf)):
             raise ValueError(f"striker {name}: got {value!r}; use a value in [{low:g}, {high:g})")
     if striker.radius is not None and not (math.isfinite(striker.radius) and striker.radius > 0):

@@ -16,6 +16,7 @@ from ._contact import ContactLaw, contact_parameters
 from ._lattice import chain, hcp, hexagonal
 from ._materials import custom_material, material
 from ._rollout import Observe
+from ._neighbours import NeighbourList
 from ._scene import (FOOTPRINT_TOLERANCE, Load, Striker, base_flat, central_sphere, flat_contacts, hexagon, impactor,
                      make_scene, wave_drive)
 
@@ -35,7 +36,8 @@ _SCHEMA = {  # section -> key -> the TOML type its value must have (ranges are c
     "drive": {"force_per_contact": _NUMBER, "duration": _NUMBER},
     "velocities": {"layers": _INTS, "particles": _INTS, "velocity": _VECTOR},
     "striker": {"x": _NUMBER, "y": _NUMBER, "speed": _NUMBER, "angle_deg": _NUMBER, "azimuth_deg": _NUMBER,
-                "radius": _NUMBER, "material": _STR, "capture": _NUMBER},
+                "radius": _NUMBER, "material": _STR, "capture": _NUMBER, "standoff": _NUMBER},
+    "contacts": {"kind": _STR, "skin": _NUMBER, "capacity": _INT},
     "run": {"duration": _NUMBER, "dt": _NUMBER, "dtype": _STR},
     "observe": {"arrival_fraction": _NUMBER, "energy": _BOOL, "frames_every": _INT, "peak_force": _BOOL,
                 "flat_force": _BOOL, "flat_contacts": _BOOL},
@@ -106,7 +108,7 @@ def load_scene_file(path):
     unknown = set(data) - set(sections)
     if unknown:
         raise ValueError(f"{path}: unknown section [{sorted(unknown)[0]}]; allowed: {', '.join(sections)}")
-    for name in ("lattice", "materials", "law", "drive", "run", "observe", "striker"):
+    for name in ("lattice", "materials", "law", "drive", "run", "observe", "striker", "contacts"):
         if name in data:
             _check_keys(f"[{name}]", data[name], _SECTIONS[name], _SCHEMA[name])
     for name in ("flats", "loads", "velocities"):
@@ -182,7 +184,8 @@ def load_scene_file(path):
         velocity[_select(lattice, entry, f"[[velocities]] #{k + 1}")] = np.asarray(entry["velocity"], float)
 
     striker = _striker(data["striker"], lattice, mats) if "striker" in data else None
-    scene = make_scene(lattice, mats, layout, law=law, flats=flats, loads=loads, velocity=velocity, striker=striker)
+    scene = make_scene(lattice, mats, layout, law=law, flats=flats, loads=loads, velocity=velocity, striker=striker,
+                       neighbour_list=_neighbour_list(data.get("contacts", {})))
     run = data.get("run", {})
     if "duration" not in run:
         raise ValueError("[run] duration: missing; give the simulated time in s")
@@ -196,6 +199,21 @@ def load_scene_file(path):
                       frames_every=int(obs.get("frames_every", 0)), peak_force=bool(obs.get("peak_force", True)),
                       flat_force=bool(obs.get("flat_force", True)), flat_contacts=bool(obs.get("flat_contacts", False)))
     return scene, options, observe
+
+
+def _neighbour_list(entry) -> NeighbourList | None:
+    """[contacts]: kind "static" (default: the bonds of the crystal) or "neighbour_list" (contacts that form
+    during the run) with its skin (sphere radii) and capacity (pairs)."""
+    kind = entry.get("kind", "static")
+    if kind not in ("static", "neighbour_list"):
+        raise ValueError(f"[contacts] kind: got {kind!r}; use 'static' (the crystal's bonds) or 'neighbour_list' "
+                         "(contacts that form during the run)")
+    if kind == "static":
+        extra = sorted(set(entry) - {"kind"})
+        if extra:
+            raise ValueError(f"[contacts] {extra[0]}: applies to kind = 'neighbour_list' only")
+        return None
+    return NeighbourList(**{k: v for k, v in entry.items() if k != "kind"})
 
 
 def _striker(entry, lattice, materials) -> Striker:
@@ -262,7 +280,12 @@ def _summary(path, scene, result, wall, out: Path) -> tuple[dict, dict]:
         _flat_contact_summary(scene, obs, summary, arrays)
     if scene.striker is not None:
         summary["striker"] = dict(particle=lat.n_particles - 1, position=lat.positions[-1].tolist(),
-                                  velocity=np.asarray(scene.velocity[-1]).tolist(), radius=float(lat.radius[-1]))
+                                  velocity=np.asarray(scene.velocity[-1]).tolist(), radius=float(lat.radius[-1]),
+                                  final_velocity=np.asarray(obs.velocity[-1]).tolist())
+    if obs.contact_pairs is not None:
+        pairs = np.asarray(obs.contact_pairs)
+        summary["contacts"] = dict(kind="neighbour_list", skin=scene.neighbour_list.skin, capacity=pairs.shape[1],
+                                   rebuilds=int(obs.rebuilds), listed_at_end=int(np.sum(pairs[0] >= 0)))
     if obs.energy is not None:
         energy = np.asarray(obs.energy)
         arrays["energy"] = energy

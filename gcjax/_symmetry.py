@@ -69,6 +69,8 @@ def reduce_scene(scene: Scene):
     scene has no such symmetry (a free side, a layout or a load that varies in a layer, a flat with a
     footprint) or nothing to gain (one particle per layer)."""
     lat = scene.lattice
+    if scene.neighbour_list is not None:
+        return None, "contacts form during the run (a neighbour list)"
     layer, n = lat.layer, lat.n_particles
     counts = np.bincount(layer, minlength=lat.n_layers)
     if counts.max() == 1:

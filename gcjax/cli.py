@@ -167,6 +167,13 @@ def _cmd_run(args):
             angle = (f", steering angle {flat['steering_angle_deg']:.2f} deg" if "steering_angle_deg" in flat else "")
             print(f"  {name:<12s} largest force from one sphere {flat['largest_sphere_peak_force']:.1f} N "
                   f"(particle {flat['largest_sphere']}){angle}")
+    if "striker" in summary:
+        v = summary["striker"]["final_velocity"]
+        print(f"  striker      final velocity ({v[0]:.4g}, {v[1]:.4g}, {v[2]:.4g}) m/s")
+    if "contacts" in summary:
+        c = summary["contacts"]
+        print(f"  contacts     neighbour list (skin {c['skin']:g} R): rebuilt {c['rebuilds']} times, "
+              f"{c['listed_at_end']} of {c['capacity']} slots listed at the end")
     if "energy" in summary:
         e = summary["energy"]
         print(f"  energy: kinetic {e['kinetic']:.4g} J, elastic {e['elastic']:.4g} J, dissipated "

@@ -58,6 +58,14 @@ SLOW = {
     # (8-21 s each in a serial run) move here, each with siblings left in the default run
     "test_gradients.py::test_contact_functions_have_finite_values_and_gradients_everywhere[hertz]",
     "test_cli.py::test_cli_gives_batches_one_device_per_core",
+    # issue 13 item 2 (the neighbour list): compile-bound, 10-60 s each; test_contacts_form_during_the_run...
+    # and the cheap ones stay in the default run
+    "test_neighbours.py::test_static_bonds_miss_a_striker_from_a_distance",
+    "test_neighbours.py::test_equal_to_static_bonds_where_nothing_rearranges[plastic]",
+    "test_neighbours.py::test_equal_to_static_bonds_where_nothing_rearranges[hertz]",
+    "test_neighbours.py::test_gradients_flow_through_rebuilds",
+    "test_neighbours.py::test_overflow_stops_the_run_with_the_fix_and_keeps_what_was_computed",
+    "test_scenefile.py::test_run_reports_the_neighbour_list",
     "test_scenefile_properties.py::test_valid_scene_files_run_or_stop_cleanly",
     "test_impact.py::test_a_striker_on_a_periodic_crystal_runs_the_whole_cell",
     "test_outputs.py::test_cli_progress_goes_to_stderr_and_quiet_silences_it",

@@ -119,8 +119,36 @@ def test_scene_file_striker_and_per_sphere_base_forces(tmp_path, capsys):
         gcjax.load_scene_file(write(tmp_path, STRIKER.replace("speed = 2.0", ""), "bad.toml"))
 
 
+def test_contacts_section_chooses_the_neighbour_list(tmp_path):
+    scene, _, _ = gcjax.load_scene_file("examples/striker_from_distance.toml")
+    assert scene.neighbour_list == gcjax.NeighbourList(skin=0.2) and scene.striker.standoff == 1.6e-3
+    base = "[lattice]\nkind='hexagonal'\nlayers=3\nwidth=4\n[run]\nduration=1e-5\n"
+    scene, _, _ = gcjax.load_scene_file(write(tmp_path, base))
+    assert scene.neighbour_list is None  # static bonds by default
+    for text, match in (("[contacts]\nkind='verlet'\n", r"\[contacts\] kind: got 'verlet'"),
+                        ("[contacts]\nskin=0.1\n", r"\[contacts\] skin: applies to kind = 'neighbour_list'"),
+                        ("[contacts]\nkind='neighbour_list'\nskin=-1\n", "skin: got -1"),
+                        ("[contacts]\nkind='neighbour_list'\ncapacity=1.5\n", "capacity: got 1.5; it must be an")):
+        with pytest.raises(ValueError, match=match):
+            gcjax.load_scene_file(write(tmp_path, base + text, "bad.toml"))
+
+
+def test_run_reports_the_neighbour_list(tmp_path, capsys):
+    """A striker from 0.3 R above a small crystal through `gcjax run`: the summary gives the list's rebuilds and
+    its slots, and the striker leaves moving up."""
+    text = STRIKER.replace("speed = 2.0", "speed = 10.0\nstandoff = 1e-3").replace("duration = 4e-5", "duration = 1.6e-4")
+    path = write(tmp_path, text + "[contacts]\nkind = 'neighbour_list'\nskin = 0.1\n")
+    out = tmp_path / "out"
+    assert main(["run", str(path), "--out", str(out), "--quiet"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    contacts = summary["contacts"]
+    assert contacts["rebuilds"] >= 1 and 0 < contacts["listed_at_end"] <= contacts["capacity"]
+    assert summary["striker"]["final_velocity"][2] > 0  # it rebounded
+    assert "neighbour list (skin 0.1 R): rebuilt" in capsys.readouterr().out
+
+
 def test_examples_parse():
-    for name in ("drop_tower", "wave_2d", "striker_2d"):
+    for name in ("drop_tower", "wave_2d", "striker_2d", "striker_from_distance"):
         scene, options, _ = gcjax.load_scene_file(f"examples/{name}.toml")
         assert scene.n_particles > 0 and options["duration"] > 0
 
