@@ -650,3 +650,35 @@ def plot_oblique(rows, path):
     axes[0].legend(fontsize=7)
     axes[3].legend(fontsize=7)
     return _save(fig, path)
+
+
+def plot_stop_speeds(results, path):
+    """Largest overlap of a head-on strike (delta / 0.5 r*, the range check's ratio) against the striker's
+    speed, one colour per material: the runs of the search (filled: completed, open: stopped), the ratio of
+    the law's range of validity (0.1 r*) and the stop (1); dashed verticals at the closed-form speed of two
+    free spheres reaching 0.5 r*."""
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    for k, result in enumerate(results):
+        colour = f"C{k}"
+        runs = result["runs"]
+        speed = np.array([r["speed"] for r in runs])
+        ratio = np.array([r["peak_overlap_ratio"] for r in runs])
+        stopped = np.array([r["stopped"] for r in runs])
+        ax.plot(speed[~stopped], ratio[~stopped], "o-", color=colour, ms=4,
+                label=f"{result['material']}: stops at {result['speed_completed']:.0f}-{result['speed_stopped']:.0f} m/s")
+        ax.plot(speed[stopped], ratio[stopped], "o", mfc="none", color=colour)
+        ax.axvline(result["pair_stop_speed"], ls="--", color=colour, lw=0.8)
+        ax.axvline(result["validity_pair_speed"], ls=":", color=colour, lw=0.8)
+    ax.axhline(1.0, color="k", lw=0.8)
+    ax.axhline(0.2, color="0.5", lw=0.8)
+    ax.text(0.02, 0.93, "the range check stops the run (0.5 r*)", fontsize=7, transform=ax.transAxes)
+    ax.text(0.02, 0.205, " the law's range of validity (0.1 r*)", fontsize=7, va="bottom", color="0.4",
+            transform=ax.get_yaxis_transform())
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("striker speed (m/s)")
+    ax.set_ylabel("largest overlap / (0.5 r*)")
+    ax.set_title("head-on strike on a crystal of the same material (plastic law);\n"
+                 "dashed: two free spheres reach 0.5 r*, dotted: they reach 0.1 r*", fontsize=9)
+    ax.legend(fontsize=7, loc="lower right")
+    return _save(fig, path)

@@ -965,10 +965,11 @@ def _frame(static, arrays, params, state, history, n) -> Frames:
 def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Observe(), dtype=jnp.float64,
                  checkpoint: str = "none", integrator: str = "rk4", structured: bool = True,
                  progress: bool = False, chunked: bool | None = None):
-    """A pure function ``run(particle_material, dt=None, load_scale=None) -> Observables`` of the
-    per-particle materials (a :class:`Material` with (N,) fields) and optionally the time step and a
-    factor on every load (traced scalars, so each member of a sweep can have its own dt and drive with
-    the same step count), for ``jax.jit``, ``jax.vmap`` (sweeps of
+    """A pure function ``run(particle_material, dt=None, load_scale=None, speed_scale=None) -> Observables``
+    of the per-particle materials (a :class:`Material` with (N,) fields) and optionally the time step, a
+    factor on every load and a factor on every initial velocity, of particles and moving flats (traced
+    scalars, so each member of a sweep can have its own dt, drive and impact speed with the same step
+    count), for ``jax.jit``, ``jax.vmap`` (sweeps of
     the same structure compile once) and ``jax.grad``. ``steps`` is rounded up to a multiple of the
     block (``observe.frames_every``, or ceil(sqrt(steps)) with ``checkpoint="sqrt"``). ``integrator``
     is classic RK4 (default, the seed's) or velocity Verlet (2nd order, for work-precision comparisons;
@@ -1004,11 +1005,14 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
                                  chunked=progress if chunked is None else chunked)
     fraction = observe.arrival_fraction
 
-    def run(particle_material: Material, dt=None, load_scale=None) -> Observables:
+    def run(particle_material: Material, dt=None, load_scale=None, speed_scale=None) -> Observables:
         mat = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), particle_material)
         here = arrays if dt is None else dict(arrays, dt=jnp.asarray(dt, dtype))
         if load_scale is not None:
             here = dict(here, load_force=here["load_force"] * jnp.asarray(load_scale, dtype))
+        if speed_scale is not None:
+            scale = jnp.asarray(speed_scale, dtype)
+            here = dict(here, velocity=here["velocity"] * scale, flat_velocity=here["flat_velocity"] * scale)
         if fraction is None:
             return _pass(static, here, mat, None)
 
@@ -1171,6 +1175,9 @@ def _fix(code, dt, index) -> str:
     if code == 5:
         return (f"give the scene a larger neighbour list, e.g. NeighbourList(capacity={2 * index}) (now {index} "
                 "pairs; [contacts] capacity in a scene file)")
+    if code in (2, 3):
+        return (f"lower the impact energy (the contact law holds to 0.5 r*, calibrated to 0.1 r*; `gcjax speeds` "
+                f"measures the stop speed per material); a smaller dt (now {dt:.4g} s) helps only an unstable run")
     return f"reduce dt (now {dt:.4g} s) or the impact energy"
 
 

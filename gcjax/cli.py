@@ -309,6 +309,33 @@ def _cmd_oblique(args):
     print(f"  figure {out / 'oblique.png'}")
 
 
+def _cmd_speeds(args):
+    from pathlib import Path
+
+    from . import _plot
+    from ._contact import ContactLaw
+    from .studies import speeds
+
+    results = speeds.stop_speeds(tuple(args.materials), law=ContactLaw(kind=args.law), tolerance=args.tolerance)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    _plot.plot_stop_speeds(results, out / "stop_speeds.png")
+    (out / "stop_speeds.json").write_text(json.dumps(results, indent=1, default=_json_default))
+    if args.json:
+        _emit(dict(results=results), True, "")
+        return
+    print(f"head-on strike on a 9 x 15 hexagonal crystal of the same material ({args.law} law, neighbour list): "
+          "the speed at which the range check (0.5 r*) stops the run")
+    print("  material  completes at  stops at   two free spheres  0.1 r*: crystal  free pair  striker peak force  "
+          "rebuilds")
+    for r in results:
+        print(f"  {r['material']:8s}  {r['speed_completed']:8.1f} m/s  {r['speed_stopped']:6.1f} m/s  "
+              f"{r['pair_stop_speed']:12.1f} m/s  {r['validity_speed']:10.1f} m/s  {r['validity_pair_speed']:5.1f} m/s  "
+              f"{r['striker_peak_force'] / 1e3:14.1f} kN  {r['rebuilds']:8d}")
+    print(f"  past it: {results[0]['stop_message']}")
+    print(f"  figure {out / 'stop_speeds.png'}")
+
+
 def _cmd_guide(args):
     from ._contact import ContactLaw
     from .studies.guide import guide
@@ -475,6 +502,16 @@ def _parser():
     p.add_argument("--out", default="results/oblique")
     p.add_argument("--json", action="store_true")
     p.set_defaults(run=_cmd_oblique)
+
+    p = sub.add_parser("speeds", help="the impact speed at which the contact law's range check stops a run, per "
+                                      "material")
+    p.add_argument("--materials", nargs="+", default=["ss440c", "ss302", "al2017", "brass260"])
+    p.add_argument("--law", choices=("plastic", "hertz"), default="plastic")
+    p.add_argument("--tolerance", type=_positive_float("--tolerance"), default=0.01,
+                   help="relative width of the bracket on the stop speed")
+    p.add_argument("--out", default="results/speeds")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(run=_cmd_speeds)
 
     p = sub.add_parser("guide", help="seed Fig. 4: the 30 degree stripe guide")
     p.add_argument("--law", choices=("plastic", "hertz"), default="plastic")

@@ -154,7 +154,7 @@ def test_a_run_that_stops_gives_one_line_exit_2_and_keeps_its_results(tmp_path, 
     errors = [line for line in stderr.splitlines() if line.startswith("gcjax: error")]
     assert len(errors) == 1 and "Traceback" not in stderr
     line = errors[0]
-    for part in ("step", "t = ", "overlap beyond the contact law's range", "particles 0-1", "reduce dt",
+    for part in ("step", "t = ", "overlap beyond the contact law's range", "particles 0-1", "lower the impact energy",
                  str(out)):
         assert part in line, part
     assert "gcjax: warning: initial speed 3000 m/s" in stderr  # warned before running
