@@ -45,6 +45,7 @@ from ._analysis import momentum_weighted_angle as momentum_weighted_angle
 from ._analysis import normalized_speed as normalized_speed
 from ._lattice import Lattice as Lattice
 from ._lattice import chain as chain
+from ._lattice import fcc as fcc
 from ._lattice import hcp as hcp
 from ._lattice import hexagonal as hexagonal
 from ._rollout import Frames as Frames

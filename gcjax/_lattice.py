@@ -9,6 +9,10 @@ in the seed (Fig. 1c) and in the Manjunath scaling (PHYSICS.md section 4):
   odd rows shifted by R; n_c = 2 contacts to the next row at theta = 30 deg;
 * HCP: triangular layers in x-y (rows along x, spacing 2R, row pitch sqrt(3) R), ABAB stacking
   with B shifted by (R, R/sqrt(3)); h = 2R sqrt(2/3), n_c = 3 at cos(theta) = sqrt(2/3).
+* FCC cut on other planes (the seed's section 5, "different crystal orientations"): face (111), the same
+  triangular layers stacked ABCABC (each shifted by (R, R/sqrt(3)) from the one above), h and n_c as HCP's;
+  face (100), square layers of side 2R stacked ABAB with B shifted by (R, R), h = sqrt(2) R, n_c = 4 at
+  cos(theta) = 1/sqrt(2), 4 contacts in a layer.
 
 Periodic sides use jax-md ``space.periodic`` (an orthorhombic cell), and the bond list comes from
 jax-md's neighbour search on the initial configuration. Each bond stores its reference vector d0
@@ -28,14 +32,16 @@ import warnings
 
 import numpy as np
 
-__all__ = ["Lattice", "chain", "hexagonal", "hcp", "find_bonds"]
+__all__ = ["Lattice", "chain", "hexagonal", "hcp", "fcc", "find_bonds", "FCC_FACES"]
+
+FCC_FACES = ("111", "100")
 
 
 @dataclasses.dataclass(frozen=True)
 class Lattice:
     """Reference geometry of a crystal (numpy arrays, SI units)."""
 
-    kind: str  # "chain" | "hexagonal" | "hcp"
+    kind: str  # "chain" | "hexagonal" | "hcp" | "fcc"
     positions: np.ndarray  # (N, 3) reference centres, m
     radius: np.ndarray  # (N,) m
     layer: np.ndarray  # (N,) layer index from the top (0 = impacted layer)
@@ -49,6 +55,11 @@ class Lattice:
     @property
     def n_particles(self) -> int:
         return len(self.radius)
+
+    @property
+    def dimension(self) -> int:
+        """1 (chain), 2 (hexagonal, in the x-z plane) or 3."""
+        return {"chain": 1, "hexagonal": 2}.get(self.kind, 3)
 
     @property
     def n_layers(self) -> int:
@@ -119,6 +130,34 @@ def hcp(layers: int, nx: int, ny: int, *, radius: float = 3.175e-3, periodic: bo
     box = np.array([2.0 * radius * nx, pitch * ny, 0.0])
     return Lattice("hcp", positions, np.full(x.size, radius), k.ravel(), (periodic, periodic, False), box, h, 3,
                    math.sqrt(2.0 / 3.0), 6)
+
+
+def fcc(layers: int, nx: int, ny: int, *, face: str = "111", radius: float = 3.175e-3,
+        periodic: bool = True) -> Lattice:
+    """A 3D FCC crystal with its ``face`` ("111" or "100") normal to z: ``layers`` planes of ``nx`` x ``ny``
+    spheres. (111): triangular layers as :func:`hcp`'s (``ny`` rows, even when periodic) stacked ABC; (100):
+    square layers, spacing 2R along x and y, stacked AB with B shifted by (R, R). Periodic orthorhombic cell."""
+    if face not in FCC_FACES:
+        raise ValueError(f"face: got {face!r}; use '111' (close-packed layers, ABC) or '100' (square layers)")
+    _check_count("layers", layers, 1)
+    _check_count("nx", nx, 3 if periodic else 1)
+    _check_count("ny", ny, (4 if face == "111" else 3) if periodic else 1)
+    _check_radius(radius)
+    k, j, i = np.meshgrid(np.arange(layers), np.arange(ny), np.arange(nx), indexing="ij")
+    if face == "111":
+        if periodic and ny % 2:
+            raise ValueError(f"ny: got {ny}; a periodic FCC (111) cell needs an even number of rows")
+        pitch, h, shift = math.sqrt(3.0) * radius, 2.0 * radius * math.sqrt(2.0 / 3.0), k % 3
+        x = 2.0 * radius * i + radius * (j % 2) + radius * shift
+        y = pitch * j + radius / math.sqrt(3.0) * shift
+        box, contacts, cos_theta, in_layer = np.array([2.0 * radius * nx, pitch * ny, 0.0]), 3, math.sqrt(2 / 3), 6
+    else:
+        h, shift = math.sqrt(2.0) * radius, k % 2
+        x, y = 2.0 * radius * i + radius * shift, 2.0 * radius * j + radius * shift
+        box, contacts, cos_theta, in_layer = np.array([2.0 * radius * nx, 2.0 * radius * ny, 0.0]), 4, math.sqrt(0.5), 4
+    positions = np.stack([x.ravel(), y.ravel(), (-h * k).ravel()], axis=1)
+    return Lattice("fcc", positions, np.full(x.size, radius), k.ravel(), (periodic, periodic, False), box, h,
+                   contacts, cos_theta, in_layer)
 
 
 def _jax_md_geometry():

@@ -55,7 +55,7 @@ def plot_crystal(lattice, values, path, *, title: str = "", label: str = "peak c
 
     values = np.asarray(values, float)
     pos, radius = lattice.positions * 1e3, lattice.radius * 1e3
-    three_d = lattice.kind == "hcp"
+    three_d = lattice.dimension == 3
     fig, axes = plt.subplots(1, 2 if three_d else 1, figsize=(10 if three_d else 6, 5.5), squeeze=False)
     vmax = max(float(np.nanmax(values)), 1e-30) if values.size else 1.0
     order = np.argsort(values)  # the largest values drawn last (on top) in projections
@@ -286,7 +286,7 @@ def _draw_layout(ax, lattice, layout, materials, title):
     from matplotlib.patches import Circle
 
     pos, r, layout = lattice.positions * 1e3, lattice.radius * 1e3, np.asarray(layout)
-    if lattice.kind == "hcp":
+    if lattice.dimension == 3:
         section = np.abs(pos[:, 1] - pos[-1, 1]) < 0.8 * r
         pos, r, layout = pos[section], r[section], layout[section]
         title = f"{title}\nsection y = {pos[-1, 1]:.1f} mm"
@@ -391,7 +391,7 @@ def plot_search_design(scene, layout, history, summary, path):
         return _save(fig, path)
     particle, _, _ = flat_contacts(scene)
     positions = scene.lattice.positions
-    radial = scene.lattice.kind == "hcp"  # a 3D plate: force against the distance from the impact axis
+    radial = scene.lattice.dimension == 3  # a 3D plate: force against the distance from the impact axis
     x = (np.linalg.norm(positions[particle, :2] - positions[-1, :2], axis=1) if radial else positions[particle, 0]) * 1e3
     order = np.argsort(x)
     ax = axes[1, 1]
@@ -681,4 +681,31 @@ def plot_stop_speeds(results, path):
     ax.set_title("head-on strike on a crystal of the same material (plastic law);\n"
                  "dashed: two free spheres reach 0.5 r*, dotted: they reach 0.1 r*", fontsize=9)
     ax.legend(fontsize=7, loc="lower right")
+    return _save(fig, path)
+
+
+def plot_orientations(rows, path):
+    """Plane-wave speed over the chain's against the crystal orientation, one marker per protocol, with the
+    scaling A = sqrt(n_c) cos^2(theta) (black bars); right: each protocol's deviation from A (%)."""
+    crystals = list(dict.fromkeys(r["crystal"] for r in rows))
+    protocols = list(dict.fromkeys(r["protocol"] for r in rows))
+    fig, (ax, dev) = plt.subplots(1, 2, figsize=(12, 4.4))
+    x = np.arange(len(crystals))
+    factor = {r["crystal"]: r["geometry_factor"] for r in rows}
+    for k, name in enumerate(crystals):
+        ax.plot([k - 0.3, k + 0.3], [factor[name]] * 2, "k-", lw=2, label="A = sqrt(n_c) cos²θ" if k == 0 else None)
+    for p, (protocol, marker) in enumerate(zip(protocols, "osd")):
+        mine = {r["crystal"]: r for r in rows if r["protocol"] == protocol}
+        offset = (p - 1) * 0.15
+        ax.plot(x + offset, [mine[c]["ratio_to_chain"] for c in crystals], marker, ls="none", label=protocol)
+        dev.plot(x + offset, [100 * mine[c]["deviation"] for c in crystals], marker, ls="none", label=protocol)
+    labels = [c.replace(", rows parallel to the face", "\n(rows ∥ face)") for c in crystals]
+    for axis in (ax, dev):
+        axis.set_xticks(x, labels, fontsize=8)
+    ax.set_ylabel("V / V_chain (same protocol)")
+    ax.set_title(f"plane wave at 2 F_p per contact, {rows[0]['material']}, {rows[0]['law']} law", fontsize=9)
+    ax.legend(fontsize=7)
+    dev.axhline(0.0, color="k", lw=0.8)
+    dev.set_ylabel("(V / V_chain) / A - 1 (%)")
+    dev.set_title("deviation from the scaling", fontsize=9)
     return _save(fig, path)

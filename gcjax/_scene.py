@@ -181,7 +181,7 @@ def make_scene(lattice: Lattice, materials="ss302", layout=None, *, law: Contact
         k = int(np.argmin(gap))
         raise ValueError(f"scene: particles {i[k]} and {j[k]} overlap by {-gap[k]:.4g} m in the reference "
                          "configuration; move them apart (gcjax starts from touching or separated spheres)")
-    lateral = {"chain": (), "hexagonal": (0,), "hcp": (0, 1)}[lattice.kind]
+    lateral = {1: (), 2: (0,), 3: (0, 1)}[lattice.dimension]
     if all(lattice.periodic[a] for a in lateral):  # with free lateral edges the count varies at the edges
         coordination = np.bincount(i, minlength=lattice.n_particles) + np.bincount(j, minlength=lattice.n_particles)
         expected = lattice.expected_coordination()

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ._contact import ContactLaw, contact_parameters
-from ._lattice import chain, hcp, hexagonal
+from ._lattice import chain, fcc, hcp, hexagonal
 from ._materials import custom_material, material
 from ._rollout import Observe
 from ._neighbours import NeighbourList
@@ -27,7 +27,7 @@ _NUMBER, _INT, _BOOL, _STR, _VECTOR, _INTS, _STRS, _TABLES = ("a number", "an in
                                                            "a list of strings", "a list of tables")
 _SCHEMA = {  # section -> key -> the TOML type its value must have (ranges are checked where the value is used)
     "lattice": {"kind": _STR, "layers": _INT, "width": _INT, "nx": _INT, "ny": _INT, "radius": _NUMBER,
-                "periodic": _BOOL},
+                "periodic": _BOOL, "face": _STR},
     "materials": {"names": _STRS, "custom": _TABLES, "layers": _INTS},
     "law": {"kind": _STR, "energy_guard": _BOOL, "rate_dependent": _BOOL, "smoothing": _NUMBER, "constants": _STR},
     "flats": {"kind": _STR, "mass": _NUMBER, "speed": _NUMBER, "hexagon_side": _NUMBER, "center": _NUMBER + "s",
@@ -130,8 +130,13 @@ def load_scene_file(path):
         lattice = hexagonal(layers, int(lat.get("width", 5)), radius=radius, periodic=periodic)
     elif kind == "hcp":
         lattice = hcp(layers, int(lat.get("nx", 3)), int(lat.get("ny", 4)), radius=radius, periodic=periodic)
+    elif kind == "fcc":
+        lattice = fcc(layers, int(lat.get("nx", 3)), int(lat.get("ny", 4)), face=lat.get("face", "111"), radius=radius,
+                      periodic=periodic)
     else:
-        raise ValueError(f"[lattice] kind: got {kind!r}; use 'chain', 'hexagonal' or 'hcp'")
+        raise ValueError(f"[lattice] kind: got {kind!r}; use 'chain', 'hexagonal', 'hcp' or 'fcc'")
+    if "face" in lat and kind != "fcc":
+        raise ValueError("[lattice] face: applies to kind = 'fcc' only ('111' or '100')")
 
     mats_table = data.get("materials", {})
     mats = [material(name) for name in mats_table.get("names", [] if mats_table.get("custom") else ["ss302"])]

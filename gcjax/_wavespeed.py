@@ -2,46 +2,59 @@
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
 
 from ._analysis import local_wave_speeds, mean_wave_speed, normalized_speed, series_arrival_times
 from ._contact import ContactLaw, contact_parameters
-from ._lattice import Lattice, chain, hcp, hexagonal
+from ._lattice import Lattice, chain, fcc, hcp, hexagonal
 from ._materials import Material, material
 from ._rollout import Observe, simulate
 from ._scene import make_scene, wave_drive
 
-__all__ = ["wave_lattice", "wave_scene", "wave_duration", "wave_speed", "analyse_wave", "WAVE_OBSERVE", "ARRIVAL_FRACTION",
+__all__ = ["ORIENTATIONS", "wave_lattice", "wave_scene", "wave_duration", "wave_speed", "analyse_wave", "WAVE_OBSERVE", "ARRIVAL_FRACTION",
            "DRIVE_DURATION"]
 
 ARRIVAL_FRACTION = 0.005  # arrival: 0.5 % of the particle's peak speed (seed section 2)
 DRIVE_DURATION = 100e-6  # s, seed section 2
+ORIENTATIONS = ("hcp", "fcc111", "fcc100")  # 3D crystals for the plane wave: their face normal to the drive
 
 
-def wave_lattice(dim: int, layers: int = 50, *, width: int | None = None, radius: float = 3.175e-3) -> Lattice:
+def wave_lattice(dim: int, layers: int = 50, *, width: int | None = None, radius: float = 3.175e-3,
+                 orientation: str = "hcp") -> Lattice:
     """The seed's crystals: a chain (1D); hexagonal rows of ``width`` (default 5) spheres (2D); HCP
-    layers in a periodic 3 x 4 cell of 24 spheres, or ``width`` x ``width + width % 2`` (3D)."""
+    layers in a periodic 3 x 4 cell of 24 spheres, or ``width`` x ``width + width % 2`` (3D). In 3D,
+    ``orientation`` "fcc111" or "fcc100" cuts an FCC crystal with that face normal to the drive instead
+    (the same cells; (100): ``width`` x ``width`` square layers)."""
+    if orientation not in ORIENTATIONS:
+        raise ValueError(f"orientation: got {orientation!r}; use one of {', '.join(ORIENTATIONS)}")
+    if orientation != "hcp" and dim != 3:
+        raise ValueError(f"orientation: {orientation!r} is a 3D crystal; use dim = 3")
     if dim == 1:
         return chain(layers, radius=radius)
     if dim == 2:
         return hexagonal(layers, width or 5, radius=radius)
     if dim == 3:
         nx = width or 3
-        return hcp(layers, nx, max(4, nx + nx % 2), radius=radius)
+        if orientation == "fcc100":
+            return fcc(layers, nx, nx, face="100", radius=radius)
+        build = hcp if orientation == "hcp" else functools.partial(fcc, face="111")
+        return build(layers, nx, max(4, nx + nx % 2), radius=radius)
     raise ValueError(f"dim: got {dim!r}; use 1, 2 or 3")
 
 
 def wave_scene(dim: int, mat: Material | str, *, law: ContactLaw = ContactLaw(), layers: int = 50,
                width: int | None = None, force_per_contact: float | None = None,
-               drive_duration: float = DRIVE_DURATION, radius: float = 3.175e-3, small_strain: bool = False):
+               drive_duration: float = DRIVE_DURATION, radius: float = 3.175e-3, small_strain: bool = False,
+               orientation: str = "hcp"):
     """The seed's wave-speed scene and a run duration: the drive plus twice the travel time to layer 27
     at the slower of the linear-regime and Hertz (Nesterenko) speed estimates. Returns (scene, duration)."""
     mat = material(mat)
     if int(layers) < 7:
         raise ValueError(f"layers: got {layers}; a wave speed needs at least 7 layers (the seed uses 50)")
-    lattice = wave_lattice(dim, layers, width=width, radius=radius)
+    lattice = wave_lattice(dim, layers, width=width, radius=radius, orientation=orientation)
     params = contact_parameters(mat, mat, radius, radius, constants=law.constants)
     force = 2.0 * float(params.force_p) if force_per_contact is None else float(force_per_contact)
     scene = make_scene(lattice, mat, law=law, loads=[wave_drive(lattice, force, duration=drive_duration)],
@@ -81,15 +94,18 @@ def analyse_wave(layer_speed, dt: float, lattice: Lattice, *, stiffness: float, 
 def wave_speed(dim: int, mat: Material | str, *, law: ContactLaw = ContactLaw(), layers: int = 50,
                width: int | None = None, force_per_contact: float | None = None,
                drive_duration: float = DRIVE_DURATION, duration: float | None = None, dt: float | None = None,
-               radius: float = 3.175e-3, small_strain: bool = False, symmetry: bool = True) -> dict:
+               radius: float = 3.175e-3, small_strain: bool = False, symmetry: bool = True,
+               orientation: str = "hcp") -> dict:
     """Wave speed of the seed's protocol (sections 2 and 4.2): every top-layer particle is pushed for
     ``drive_duration`` so that each layer-1/layer-2 contact carries ``force_per_contact`` (default
     2 F_p). Returns the per-layer arrival times (s), local speeds (m/s), their mean over layers 5-25,
     seed Eq. (5)'s normalised speed, K, the step count and dt. In a plane wave every particle of a
-    layer moves alike, so the layer's mean speed gives its arrival time in a single pass."""
+    layer moves alike, so the layer's mean speed gives its arrival time in a single pass. ``orientation``
+    (3D): the crystal of :func:`wave_lattice`."""
     mat = material(mat)
     scene, auto = wave_scene(dim, mat, law=law, layers=layers, width=width, force_per_contact=force_per_contact,
-                             drive_duration=drive_duration, radius=radius, small_strain=small_strain)
+                             drive_duration=drive_duration, radius=radius, small_strain=small_strain,
+                             orientation=orientation)
     result = simulate(scene, duration=auto if duration is None else duration, dt=dt, observe=WAVE_OBSERVE,
                       symmetry=symmetry)
     stiffness = float(contact_parameters(mat, mat, radius, radius, constants=law.constants).stiffness)

@@ -131,15 +131,18 @@ def _cmd_wavespeed(args):
                               f"--yield-stress (missing {', '.join(missing)})")
         mat = custom_material(youngs_modulus=args.youngs_modulus, poisson_ratio=args.poisson, density=args.density,
                               yield_stress=args.yield_stress, name="model")
+    if args.orientation != "hcp" and args.dim != 3:
+        raise _UsageError(f"gcjax wavespeed: --orientation {args.orientation} is a 3D crystal; use --dim 3")
     result = wave_speed(args.dim, mat, law=ContactLaw(kind=args.law), layers=args.layers, width=args.width,
-                        symmetry=not args.full_cell)
+                        symmetry=not args.full_cell, orientation=args.orientation)
     keys = ("speed", "local_speeds", "arrival_times", "normalized_speed", "stiffness", "steps", "dt",
             "simulated_particles")
     out = {key: result[key] for key in keys}
     if args.json:
         _emit(out, True, "")
         return
-    print(f"wave speed, {args.dim}D, {mat.name}, {args.law} law, {args.layers} layers (SI units)")
+    crystal = f", {args.orientation}" if args.dim == 3 else ""
+    print(f"wave speed, {args.dim}D{crystal}, {mat.name}, {args.law} law, {args.layers} layers (SI units)")
     print(f"  mean speed (layers 5-25)  {result['speed']:.2f} m/s")
     print(f"  normalised (seed Eq. 5)   {result['normalized_speed']:.4f}")
     print(f"  linear stiffness K        {result['stiffness']:.4g} N/m")
@@ -282,6 +285,20 @@ def _droptower_one(args, law):
     print(f"  dissipated in the spheres   {r['dissipated']:.3f} J")
 
 
+def _study_outputs(args, name, plot, records, key) -> bool:
+    """A study command's files under --out, ``name``.png (``plot(path)``) and ``name``.json (``records``);
+    with --json prints ``{key: records}`` and returns True (the command prints nothing else)."""
+    from pathlib import Path
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    plot(out / f"{name}.png")
+    (out / f"{name}.json").write_text(json.dumps(records, indent=1, default=_json_default))
+    if args.json:
+        _emit({key: records}, True, "")
+    return args.json
+
+
 def _cmd_oblique(args):
     from pathlib import Path
 
@@ -290,14 +307,10 @@ def _cmd_oblique(args):
 
     rows = oblique.oblique_series(tuple(args.angles), speed=args.velocity)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    _plot.plot_oblique(rows, out / "oblique.png")
     keys = ("target", "law", "angle_deg", "peak_force", "duration", "contacts", "normal_impulse", "impulse_angle_deg",
             "base_impulse", "base_angle_deg", "rebound_velocity", "separated", "striker_travel")
     table = [{k: r[k] for k in keys} for r in rows]
-    (out / "oblique.json").write_text(json.dumps(table, indent=1, default=_json_default))
-    if args.json:
-        _emit(dict(rows=table), True, "")
+    if _study_outputs(args, "oblique", lambda path: _plot.plot_oblique(rows, path), table, "rows"):
         return
     print(f"oblique impacts: SS440c sphere at {args.velocity} m/s on a 13 x 25 SS440c hexagonal crystal on a base")
     print("  target  law      angle  peak (N)  duration (µs)  contacts  J_z (mN s)  J angle  base (mN s)  base angle")
@@ -318,11 +331,7 @@ def _cmd_speeds(args):
 
     results = speeds.stop_speeds(tuple(args.materials), law=ContactLaw(kind=args.law), tolerance=args.tolerance)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    _plot.plot_stop_speeds(results, out / "stop_speeds.png")
-    (out / "stop_speeds.json").write_text(json.dumps(results, indent=1, default=_json_default))
-    if args.json:
-        _emit(dict(results=results), True, "")
+    if _study_outputs(args, "stop_speeds", lambda path: _plot.plot_stop_speeds(results, path), results, "results"):
         return
     print(f"head-on strike on a 9 x 15 hexagonal crystal of the same material ({args.law} law, neighbour list): "
           "the speed at which the range check (0.5 r*) stops the run")
@@ -334,6 +343,26 @@ def _cmd_speeds(args):
               f"{r['striker_peak_force'] / 1e3:14.1f} kN  {r['rebuilds']:8d}")
     print(f"  past it: {results[0]['stop_message']}")
     print(f"  figure {out / 'stop_speeds.png'}")
+
+
+def _cmd_orientation(args):
+    from pathlib import Path
+
+    from . import _plot
+    from ._contact import ContactLaw
+    from .studies import orientation
+
+    rows = orientation.orientation_speeds(args.material, law=ContactLaw(kind=args.law))
+    out = Path(args.out)
+    if _study_outputs(args, "orientation", lambda path: _plot.plot_orientations(rows, path), rows, "rows"):
+        return
+    print(f"plane-wave speed against the crystal orientation ({args.material}, {args.law} law, 2 F_p per contact)")
+    print("  crystal                                n_c  theta   protocol                              V (m/s)  "
+          "V/V_chain  A       deviation")
+    for r in rows:
+        print(f"  {r['crystal']:38s} {r['contacts_to_next_layer']:3d}  {r['theta_deg']:5.1f}  {r['protocol']:36s}  "
+              f"{r['speed']:7.1f}  {r['ratio_to_chain']:9.6f}  {r['geometry_factor']:.4f}  {100 * r['deviation']:+.4f} %")
+    print(f"  figure {out / 'orientation.png'}")
 
 
 def _cmd_guide(args):
@@ -463,6 +492,8 @@ def _parser():
     p.add_argument("--law", choices=("plastic", "hertz"), default="plastic")
     p.add_argument("--layers", type=int, default=50)
     p.add_argument("--width", type=int, default=None, help="2D: spheres per row (5); 3D: cell nx (3)")
+    p.add_argument("--orientation", choices=("hcp", "fcc111", "fcc100"), default="hcp",
+                   help="3D: HCP basal planes (the seed's), or FCC with its (111) or (100) face normal to the drive")
     p.add_argument("--full-cell", action="store_true",
                    help="simulate the whole periodic cell (default: one particle per layer, the same plane wave)")
     p.add_argument("--json", action="store_true")
@@ -512,6 +543,14 @@ def _parser():
     p.add_argument("--out", default="results/speeds")
     p.add_argument("--json", action="store_true")
     p.set_defaults(run=_cmd_speeds)
+
+    p = sub.add_parser("orientation", help="the plane-wave speed through crystals cut on other planes (FCC (111), "
+                                           "(100)) against the scaling")
+    p.add_argument("--material", default="ss302")
+    p.add_argument("--law", choices=("plastic", "hertz"), default="plastic")
+    p.add_argument("--out", default="results/orientation")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(run=_cmd_orientation)
 
     p = sub.add_parser("guide", help="seed Fig. 4: the 30 degree stripe guide")
     p.add_argument("--law", choices=("plastic", "hertz"), default="plastic")

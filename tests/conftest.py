@@ -69,6 +69,8 @@ SLOW = {
     "test_speeds.py::test_stop_speed_in_a_crystal_is_bracketed_and_a_faster_strike_stops",
     "test_speeds.py::test_speeds_command_json",
     "test_speeds.py::test_two_free_spheres_stop_at_the_closed_form_speed[hertz]",
+    "test_orientation.py::test_plane_wave_does_not_see_the_stacking",
+    "test_orientation.py::test_orientation_command_json",
     "test_scenefile_properties.py::test_valid_scene_files_run_or_stop_cleanly",
     "test_impact.py::test_a_striker_on_a_periodic_crystal_runs_the_whole_cell",
     "test_outputs.py::test_cli_progress_goes_to_stderr_and_quiet_silences_it",

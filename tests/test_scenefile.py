@@ -48,6 +48,12 @@ def test_scene_file_builds_what_it_says(tmp_path):
     assert options["duration"] == 6e-5 and observe.energy
 
 
+def test_scene_file_fcc_lattice(tmp_path):
+    scene, _, _ = gcjax.load_scene_file(write(tmp_path, "[lattice]\nkind='fcc'\nface='100'\nlayers=4\nnx=3\nny=3\n"
+                                                         "[run]\nduration=1e-5\n"))
+    assert scene.lattice.kind == "fcc" and scene.lattice.contacts_to_next_layer == 4 and scene.n_particles == 36
+
+
 @pytest.mark.parametrize("text,match", [
     ("[lattice]\nkind='cubic'\n[run]\nduration=1e-5", "kind"),
     ("[lattice]\nlayres=3\n[run]\nduration=1e-5", "unknown key 'layres'"),
@@ -55,6 +61,8 @@ def test_scene_file_builds_what_it_says(tmp_path):
     ("[lattice]\nkind='chain'\n", "duration"),
     ("[[flats]]\nkind='impactor'\n[run]\nduration=1e-5", "mass"),
     ("[bogus]\n", "unknown section"),
+    ("[lattice]\nkind='hcp'\nface='100'\n[run]\nduration=1e-5", "face: applies to kind = 'fcc' only"),
+    ("[lattice]\nkind='fcc'\nface='110'\n[run]\nduration=1e-5", "face: got '110'"),
 ])
 def test_scene_file_errors_name_the_field(tmp_path, text, match):
     with pytest.raises(ValueError, match=match):
