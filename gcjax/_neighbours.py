@@ -11,8 +11,11 @@ skin) starts afresh if it returns. Pairs are written in the displacement form of
 reference vector d0 = X0_j - X0_i minus the periodic image shift chosen at the build, so the overlap is
 evaluated without cancellation exactly as for static bonds (equal to them to round-off, tested).
 
-More pairs than the list's capacity is an error (code 5 of the rollout), never a silent drop: the run
-stops at the step before the list overflowed, with what it computed, and the message names the fix.
+Per-particle sums over the contacts are gathers through an (N, Z) table of slots built with the list (as
+the static bonds' table; scatters over the pairs measured 1.37x slower per step on a 960-sphere crystal). More
+pairs than the list's capacity, or more than Z contacts on one sphere, is an error (code 5 of the rollout),
+never a silent drop: the run stops at the step before the list overflowed, with what it computed, and the
+message names the fix.
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ __all__ = ["NeighbourList"]
 
 REACH_MARGIN = 1e-3  # contact candidates reach 2 R_max (1 + 1e-3) + skin (the static bonds' margin)
 CAPACITY_MARGIN, CAPACITY_EXTRA = 1.25, 32  # default capacity: 1.25 x the pairs within reach at the start + 32
+TABLE_EXTRA = 6  # contacts per sphere the table holds beyond the most any sphere has within reach at the start
 PAD_DISTANCE = 1.0  # m: the reference length of an empty slot (its overlap is -1 m: no force, no NaN)
 
 
@@ -72,11 +76,13 @@ class Contacts(NamedTuple):
     d0_norm: jnp.ndarray  # (C,) m
     gap0: jnp.ndarray  # (C,) reference gap |d0| - R_i - R_j, m (PAD_DISTANCE in an empty slot)
     key: jnp.ndarray  # (C,) int64 pair identity i N + j; N^2 in an empty slot
+    table: jnp.ndarray  # (N, Z) int32 slots of each particle's contacts, C where there are fewer
+    signs: jnp.ndarray  # (N, Z) +1 where the particle is the pair's j, -1 its i, 0 padding
     params: ContactParameters  # (C,) contact parameters of the pairs
     reference: jnp.ndarray  # (N, 3) displacements at the last build
     neighbours: object  # jax-md NeighborList
     rebuilds: jnp.ndarray  # int32: builds after the first
-    overflow: jnp.ndarray  # bool: the last build found more pairs than the capacity
+    overflow: jnp.ndarray  # bool: the last build found more pairs than the capacity, or a sphere beyond Z
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -93,6 +99,7 @@ class NeighbourSearch:
     side: np.ndarray  # (3,) the search cell's sides, m
     threshold: float  # rebuild when a particle moved more than this since the last build, m
     capacity: int
+    table_width: int  # Z: contacts per sphere the table holds
     constants: str
 
     @property
@@ -125,8 +132,9 @@ class NeighbourSearch:
         gap0 = jnp.where(valid, jnp.where(jnp.abs(gap) <= 1e-9 * reach, 0.0, gap), PAD_DISTANCE)
         key = jnp.where(valid, i.astype(jnp.int64) * n + j, n * n)
         params = contact_parameters(_take(mat, i), _take(mat, j), radius[i], radius[j], constants=self.constants)
-        overflow = (neighbours.error.code & _overflow_bits()) != 0
-        return Contacts(i, j, d0, d0_norm, gap0, key, params, reference, neighbours, rebuilds, overflow)
+        table, signs, crowded = _slot_table(i, j, valid, n, self.table_width, dtype)
+        overflow = ((neighbours.error.code & _overflow_bits()) != 0) | crowded
+        return Contacts(i, j, d0, d0_norm, gap0, key, table, signs, params, reference, neighbours, rebuilds, overflow)
 
     def initial(self, displacement, mat, dtype) -> Contacts:
         """The contacts at the start of the run (traced: the allocation is static, its values are not)."""
@@ -146,6 +154,23 @@ class NeighbourSearch:
         fresh = self.contacts(neighbours, displacement, mat, contacts.d0.dtype,
                               reference=jax.lax.stop_gradient(displacement), rebuilds=contacts.rebuilds + 1)
         return fresh, matching_slots(contacts.key, fresh.key, empty=self.n_particles ** 2)
+
+
+def _slot_table(i, j, valid, n, width, dtype):
+    """(N, width) slots of each particle's listed contacts (padded with C), their signs (+1 at j, -1 at i,
+    0 padding) and whether a particle has more than ``width`` (a sort by particle and a scatter, once per
+    build)."""
+    capacity = i.shape[0]
+    owner = jnp.where(jnp.concatenate([valid, valid]), jnp.concatenate([i, j]), n)
+    slot = jnp.concatenate([jnp.arange(capacity), jnp.arange(capacity)]).astype(jnp.int32)
+    sign = jnp.concatenate([-jnp.ones(capacity, dtype), jnp.ones(capacity, dtype)])
+    order = jnp.argsort(owner, stable=True)
+    owner, slot, sign = owner[order], slot[order], sign[order]
+    rank = jnp.arange(2 * capacity) - jnp.searchsorted(owner, owner, side="left")
+    table = jnp.full((n, width), capacity, jnp.int32).at[owner, rank].set(slot, mode="drop")
+    signs = jnp.zeros((n, width), dtype).at[owner, rank].set(sign, mode="drop")
+    crowded = jnp.any((owner < n) & (rank >= width))
+    return table, signs, crowded
 
 
 def _take(mat, index):
@@ -222,5 +247,8 @@ def make_search(scene, option: NeighbourList, *, constants: str) -> NeighbourSea
         fns = functions(1.0)
         template = _allocate(fns, wrapped, extra_capacity=-(-capacity // n))
     box = np.where(periodic, lat.box, 1.0)
+    idx = np.asarray(probe.idx)
+    listed = idx[:, idx[0] < n]
+    width = int(np.bincount(listed.ravel(), minlength=n).max(initial=0)) + TABLE_EXTRA
     return NeighbourSearch(fns, template, positions, radius, periodic, box, origin, side, 0.5 * skin,
-                           int(template.idx.shape[1]), constants)
+                           int(template.idx.shape[1]), width, constants)

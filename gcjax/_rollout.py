@@ -53,7 +53,8 @@ KINETIC_BOUND = 1.1  # kinetic energy above 1.1 x the energy given (10 % margin)
 ERROR_CODES = {1: "non-finite state", 2: "overlap beyond the contact law's range (delta > 0.5 r*)",
                3: "sphere-flat overlap beyond the contact law's range (2 delta_w > 0.5 r*)",
                4: "kinetic energy above 1.1 x the energy the scene was given (the integration is unstable)",
-               5: "more contact pairs within reach than the neighbour list's capacity"}
+               5: "more contact pairs within reach than the neighbour list holds (its capacity, or its contacts per "
+                  "sphere)"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -176,8 +177,8 @@ class _Static:
     rate_dependent: bool
     small_strain: bool
     integrator: str = "rk4"
-    topology: str = "table"  # how bonds reach particles: "table" (gathers, any bonds), "chain" (slices) or
-    # "pairs" (a neighbour list's contacts, rebuilt in the loop: segment sums)
+    topology: str = "table"  # how bonds reach particles: "table" (gathers, any bonds; a neighbour list's table
+    # is rebuilt with it) or "chain" (slices)
     bonds_per_link: int = 0  # chain topology: the bonds joining each particle k to k + 1
     axial: str = ""  # motion along z only (_axial_kind): "" off, "collinear" or "oblique" bonds
     bond_copies: int = 1  # axial path: the identical bonds of the scene each simulated bond stands for
@@ -275,10 +276,6 @@ def _per_link(static, values, reduce):
 
 def _bond_sum(static, arrays, values, *, signed: bool):
     """Per-particle sum over its bonds of ``values`` (B, ...), with sign +1 at j and -1 at i if ``signed``."""
-    if static.topology == "pairs":
-        at_j = jax.ops.segment_sum(values, arrays["bond_j"], num_segments=static.n_particles)
-        at_i = jax.ops.segment_sum(values, arrays["bond_i"], num_segments=static.n_particles)
-        return at_j - at_i if signed else at_j + at_i
     if static.topology == "chain":
         values = _per_link(static, values, jnp.sum)
         if static.bond_copies > 1:
@@ -295,10 +292,6 @@ def _bond_sum(static, arrays, values, *, signed: bool):
 def _bond_max(static, arrays, values):
     """Per-particle maximum over its bonds of non-negative ``values`` (B,), 0 for a particle without bonds."""
     pad = jnp.zeros(1, values.dtype)
-    if static.topology == "pairs":
-        return jnp.maximum(jnp.maximum(jax.ops.segment_max(values, arrays["bond_i"], num_segments=static.n_particles),
-                                       jax.ops.segment_max(values, arrays["bond_j"], num_segments=static.n_particles)),
-                           0.0)
     if static.topology == "chain":
         values = _per_link(static, values, jnp.max)
         return jnp.maximum(jnp.concatenate([pad, values]), jnp.concatenate([values, pad]))
@@ -359,7 +352,7 @@ def _prepare(scene: Scene, steps, dt, observe, dtype, checkpoint, structured=Tru
     search = None
     if scene.neighbour_list is not None:
         search = make_search(scene, scene.neighbour_list, constants=scene.law.constants)
-        topology, bonds_per_link, structured = "pairs", 0, False
+        topology, bonds_per_link, structured = "table", 0, False
     else:
         topology, bonds_per_link = _topology(lat.n_particles, i, j, structured=structured)
     axial = _axial_kind(scene, d0, topology, bonds_per_link, load_force) if structured else ""
@@ -765,7 +758,7 @@ def _with_contacts(arrays, params, contacts):
     if contacts is None:
         return arrays, params
     here = dict(arrays, bond_i=contacts.bond_i, bond_j=contacts.bond_j, d0=contacts.d0, d0_norm=contacts.d0_norm,
-                gap0=contacts.gap0)
+                gap0=contacts.gap0, table=contacts.table, signs=contacts.signs)
     return here, (contacts.params, *params[1:])
 
 
@@ -1174,7 +1167,8 @@ def _where(scene, observables, code, index) -> str:
 def _fix(code, dt, index) -> str:
     if code == 5:
         return (f"give the scene a larger neighbour list, e.g. NeighbourList(capacity={2 * index}) (now {index} "
-                "pairs; [contacts] capacity in a scene file)")
+                "pairs; [contacts] capacity in a scene file), or a smaller skin where one sphere gathered more "
+                "contacts than its table holds (6 more than any sphere had within reach at the start)")
     if code in (2, 3):
         return (f"lower the impact energy (the contact law holds to 0.5 r*, calibrated to 0.1 r*; `gcjax speeds` "
                 f"measures the stop speed per material); a smaller dt (now {dt:.4g} s) helps only an unstable run")

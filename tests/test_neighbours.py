@@ -14,7 +14,7 @@ import pytest
 
 from gcjax import (ContactLaw, NeighbourList, Observe, SimulationError, Striker, base_flat, hcp, hexagonal,
                    make_rollout, make_scene, simulate, wave_drive)
-from gcjax._neighbours import carried, make_search, matching_slots
+from gcjax._neighbours import _slot_table, carried, make_search, matching_slots
 
 ROUND_OFF = 1e-12  # relative, float64: the same sums in another order
 
@@ -32,6 +32,18 @@ def test_matching_slots_carry_each_value_to_the_same_pair():
     np.testing.assert_array_equal(slots, [1, -1, 0, -1, 3])
     values = jnp.array([30.0, 10.0, 99.0, 90.0])
     np.testing.assert_array_equal(carried(values, slots, 0.0), [10.0, 0.0, 30.0, 0.0, 90.0])
+
+
+def test_slot_table_sums_like_a_scatter_and_reports_a_crowded_sphere():
+    i = jnp.array([0, 0, 1, 2, 0, 0], jnp.int32)
+    j = jnp.array([1, 2, 2, 3, 0, 0], jnp.int32)
+    valid = jnp.array([True, True, True, True, False, False])
+    values = jnp.array([1.0, 2.0, 4.0, 8.0, 16.0, 32.0])  # empty slots carry values that must not count
+    table, signs, crowded = _slot_table(i, j, valid, 4, 3, jnp.float64)
+    padded = jnp.concatenate([jnp.where(valid, values, 0.0), jnp.zeros(1)])
+    np.testing.assert_array_equal(jnp.sum(signs * padded[table], axis=1), [-3.0, 1.0 - 4.0, 2.0 + 4.0 - 8.0, 8.0])
+    assert not bool(crowded)
+    assert bool(_slot_table(i, j, valid, 4, 2, jnp.float64)[2])  # particles 0 and 2 have 3 contacts each
 
 
 def _striker_scene(neighbour_list, *, wide=False, lattice=None, capture=0.5):
@@ -118,7 +130,7 @@ def test_overflow_stops_the_run_with_the_fix_and_keeps_what_was_computed():
                         constants="seed")
     occupancy = int(np.sum(np.asarray(start.template.idx[0]) < start.n_particles))
     scene = _striker_scene(NeighbourList(skin=0.1, capacity=occupancy), lattice=lat)
-    with pytest.raises(SimulationError, match=rf"neighbour list's capacity.*capacity={2 * occupancy}\)") as stop:
+    with pytest.raises(SimulationError, match=rf"neighbour list holds.*capacity={2 * occupancy}\)") as stop:
         simulate(scene, steps=1500, dt=9e-8, observe=Observe(energy=True))
     assert stop.value.code == 5 and 0 < stop.value.step < 1500
     energy = np.asarray(stop.value.result.observables.energy)
