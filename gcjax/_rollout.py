@@ -6,6 +6,10 @@ overlap of bond (i, j) is written without cancellation::
 
     delta = -(|d0| - R_i - R_j) - (2 d0 . du + du . du) / (|d0| + |d0 + du|),   du = u_j - u_i
 
+A scene with a :class:`gcjax.NeighbourList` takes its bonds instead from a jax-md neighbour list rebuilt
+inside the loop (:mod:`gcjax._neighbours`): the same overlap, over the listed pairs, whose history moves
+with the identity of each pair.
+
 Within one RK4 step every stage uses the plastic history from the start of the step; at the start
 of each step the history takes the largest overlap of the step just taken, located on the cubic
 Hermite interpolant of (delta, d delta/dt) at its two ends (delta_max <- max(delta_max, peak)):
@@ -986,7 +990,11 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
     ``progress`` reports the step reached every 1 % of the steps to the bar of
     :func:`gcjax._progress.rollout_progress` (``jax.debug.callback``; forward runs only); in its chunked
     loop the chunks after a stop are skipped, their per-step series left 0 (:func:`simulate` holds them at
-    the stopping step). ``chunked`` (default: as ``progress``) runs that loop without the reports."""
+    the stopping step). ``chunked`` (default: as ``progress``) runs that loop without the reports.
+
+    A scene with a :class:`gcjax.NeighbourList` runs on the bond-table path with the list rebuilt in the loop
+    (``structured`` does not apply); its Observables add ``contact_pairs`` (the final pairs of the history's
+    slots) and ``rebuilds``; every checkpoint scheme differentiates through the rebuilds."""
     steps = int(steps)
     if steps < 1:
         raise ValueError(f"steps: got {steps}; at least one step is needed")
