@@ -21,6 +21,7 @@ message names the fix.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import warnings
 from typing import NamedTuple
@@ -132,7 +133,7 @@ class NeighbourSearch:
         gap0 = jnp.where(valid, jnp.where(jnp.abs(gap) <= 1e-9 * reach, 0.0, gap), PAD_DISTANCE)
         key = jnp.where(valid, i.astype(jnp.int64) * n + j, n * n)
         params = contact_parameters(_take(mat, i), _take(mat, j), radius[i], radius[j], constants=self.constants)
-        table, signs, crowded = _slot_table(i, j, valid, n, self.table_width, dtype)
+        table, signs, crowded = slot_table(i, j, valid, n, self.table_width, dtype)
         overflow = ((neighbours.error.code & _overflow_bits()) != 0) | crowded
         return Contacts(i, j, d0, d0_norm, gap0, key, table, signs, params, reference, neighbours, rebuilds, overflow)
 
@@ -156,7 +157,8 @@ class NeighbourSearch:
         return fresh, matching_slots(contacts.key, fresh.key, empty=self.n_particles ** 2)
 
 
-def _slot_table(i, j, valid, n, width, dtype):
+@functools.partial(jax.jit, static_argnums=(3, 4, 5))
+def slot_table(i, j, valid, n, width, dtype):
     """(N, width) slots of each particle's listed contacts (padded with C), their signs (+1 at j, -1 at i,
     0 padding) and whether a particle has more than ``width`` (a sort by particle and a scatter, once per
     build)."""

@@ -37,7 +37,7 @@ from ._contact import (ContactLaw, ContactParameters, _pow15, _pow25, _unless_al
                        contact_parameters, dissipated_energy, stored_energy, unloading_curve, update_history)
 from ._integrate import hermite_peak, rk4_step
 from ._materials import Material, sphere_mass
-from ._neighbours import carried, make_search
+from ._neighbours import carried, make_search, slot_table
 from . import _progress
 from ._progress import REPORTS, progress_enabled, report_step, rollout_progress
 from ._scene import Scene, flat_contacts
@@ -193,20 +193,12 @@ class _Static:
 
 
 def _neighbour_table(n, i, j):
-    """(N, Z) bond indices (padded with B) and signs (+1 for j, -1 for i, 0 pad): gathers, not scatters."""
-    owner = np.concatenate([i, j])
-    bond = np.concatenate([np.arange(len(i)), np.arange(len(i))])
-    sign = np.concatenate([-np.ones(len(i)), np.ones(len(i))])
-    order = np.argsort(owner, kind="stable")
-    owner, bond, sign = owner[order], bond[order], sign[order]
-    counts = np.bincount(owner, minlength=n)
-    width = max(int(counts.max(initial=0)), 1)
-    slot = np.arange(len(owner)) - np.repeat(np.cumsum(counts) - counts, counts)
-    table = np.full((n, width), len(i), dtype=np.int32)
-    signs = np.zeros((n, width))
-    table[owner, slot] = bond
-    signs[owner, slot] = sign
-    return table, signs
+    """(N, Z) bond indices (padded with B) and signs (+1 for j, -1 for i, 0 pad): gathers, not scatters
+    (:func:`gcjax._neighbours.slot_table`, the table a neighbour list rebuilds, with Z the largest count)."""
+    width = max(int(np.bincount(np.concatenate([i, j]).astype(np.int64), minlength=n).max(initial=0)), 1)
+    table, signs, _ = slot_table(jnp.asarray(i, jnp.int32), jnp.asarray(j, jnp.int32), jnp.ones(len(i), bool), n,
+                                 width, jnp.float64)
+    return np.asarray(table), np.asarray(signs)
 
 
 def _topology(n, i, j, *, structured: bool = True) -> tuple[str, int]:

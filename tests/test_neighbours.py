@@ -14,7 +14,7 @@ import pytest
 
 from gcjax import (ContactLaw, NeighbourList, Observe, SimulationError, Striker, base_flat, hcp, hexagonal,
                    make_rollout, make_scene, simulate, wave_drive)
-from gcjax._neighbours import _slot_table, carried, make_search, matching_slots
+from gcjax._neighbours import carried, make_search, matching_slots, slot_table
 
 ROUND_OFF = 1e-12  # relative, float64: the same sums in another order
 
@@ -39,11 +39,11 @@ def test_slot_table_sums_like_a_scatter_and_reports_a_crowded_sphere():
     j = jnp.array([1, 2, 2, 3, 0, 0], jnp.int32)
     valid = jnp.array([True, True, True, True, False, False])
     values = jnp.array([1.0, 2.0, 4.0, 8.0, 16.0, 32.0])  # empty slots carry values that must not count
-    table, signs, crowded = _slot_table(i, j, valid, 4, 3, jnp.float64)
+    table, signs, crowded = slot_table(i, j, valid, 4, 3, jnp.float64)
     padded = jnp.concatenate([jnp.where(valid, values, 0.0), jnp.zeros(1)])
     np.testing.assert_array_equal(jnp.sum(signs * padded[table], axis=1), [-3.0, 1.0 - 4.0, 2.0 + 4.0 - 8.0, 8.0])
     assert not bool(crowded)
-    assert bool(_slot_table(i, j, valid, 4, 2, jnp.float64)[2])  # particles 0 and 2 have 3 contacts each
+    assert bool(slot_table(i, j, valid, 4, 2, jnp.float64)[2])  # particles 0 and 2 have 3 contacts each
 
 
 def _striker_scene(neighbour_list, *, wide=False, lattice=None, capture=0.5):
