@@ -4,8 +4,8 @@ Static bonds (the default) fix who touches whom when the scene is built: right w
 A scene with a :class:`NeighbourList` instead takes its contact candidates from jax-md's neighbour search
 (``partition.neighbor_list``, ``OrderedSparse`` pairs i < j, in ``space.periodic`` geometry) over all pairs
 within ``2 R_max (1 + 1e-3) + skin`` (Verlet list): the list is rebuilt at the start of a step whenever a
-particle has moved more than half the skin since the last build, so that no pair can come into contact
-between builds. Each contact keeps its plastic history (delta_max, F_max) and its in-step peak record
+particle has moved more than half the skin since the last build, or could before the step ends (its travel
+plus twice its speed times dt), so that no pair can come into contact between builds. Each contact keeps its plastic history (delta_max, F_max) and its in-step peak record
 across rebuilds by the identity of its pair (i, j); a pair that leaves the list (its gap grew beyond the
 skin) starts afresh if it returns. Pairs are written in the displacement form of the bond list: the
 reference vector d0 = X0_j - X0_i minus the periodic image shift chosen at the build, so the overlap is
@@ -143,10 +143,13 @@ class NeighbourSearch:
         return self.contacts(neighbours, displacement, mat, dtype, reference=jax.lax.stop_gradient(displacement),
                              rebuilds=jnp.zeros((), jnp.int32))
 
-    def moved(self, contacts: Contacts, displacement):
-        """Whether a particle moved more than half the skin since the list was built."""
+    def moved(self, contacts: Contacts, displacement, velocity, dt):
+        """Whether a particle may move more than half the skin since the list was built before the step that
+        starts now ends: its travel so far plus twice the largest speed times dt (RK4's stages reach a step
+        ahead), so that no unlisted pair can touch within the step."""
         travel = jnp.sum((jax.lax.stop_gradient(displacement) - contacts.reference) ** 2, axis=-1)
-        return jnp.max(travel) > self.threshold ** 2
+        reach = 2.0 * jnp.sqrt(jnp.max(jnp.sum(jax.lax.stop_gradient(velocity) ** 2, axis=-1))) * dt
+        return jnp.sqrt(jnp.max(travel)) + reach > self.threshold
 
     def rebuilt(self, contacts: Contacts, displacement, mat) -> tuple[Contacts, jnp.ndarray]:
         """The list built anew at ``displacement``, and for each new slot the old slot of the same pair

@@ -759,9 +759,10 @@ def _with_contacts(arrays, params, contacts):
 
 
 def _refresh_contacts(static, arrays, params, mat, state, contacts, history, curves, previous):
-    """The neighbour list rebuilt where a particle moved more than half the skin since the last build (a
-    ``lax.cond``: the other steps pay one reduction), each contact's history and in-step peak record moved
-    to its pair's new slot; a new pair starts with no history and its current overlap as the record."""
+    """The neighbour list rebuilt where a particle moved (or may move within this step) more than half the
+    skin since the last build (a ``lax.cond``: the other steps pay two reductions), each contact's history and
+    in-step peak record moved to its pair's new slot; a new pair starts with no history and its current overlap
+    as the record."""
     search = static.neighbours
 
     def rebuild():
@@ -775,7 +776,7 @@ def _refresh_contacts(static, arrays, params, mat, state, contacts, history, cur
             record = (carried(previous[0], slots, kin[0]), carried(previous[1], slots, rate), *previous[2:])
         return fresh, grown, _curves(static, fresh_params, grown) if static.law.has_history else curves, record
 
-    return jax.lax.cond(search.moved(contacts, state.displacement), rebuild,
+    return jax.lax.cond(search.moved(contacts, state.displacement, state.velocity, arrays["dt"]), rebuild,
                         lambda: (contacts, history, curves, previous))
 
 

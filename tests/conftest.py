@@ -71,6 +71,11 @@ SLOW = {
     "test_speeds.py::test_two_free_spheres_stop_at_the_closed_form_speed[hertz]",
     "test_orientation.py::test_plane_wave_does_not_see_the_stacking",
     "test_orientation.py::test_orientation_command_json",
+    # 2026-12-17 (session 10): the default run took 5m07s from a fresh clone with this session's tests; three of
+    # them move here, their cheap siblings (the matching, the slot table, the FCC lattices) left in the default run
+    "test_neighbours.py::test_contacts_form_during_the_run_and_keep_their_history",
+    "test_orientation.py::test_plane_wave_through_fcc_100_equals_the_chain",
+    "test_speeds.py::test_speed_scale_equals_a_scene_built_at_that_speed",
     "test_scenefile_properties.py::test_valid_scene_files_run_or_stop_cleanly",
     "test_impact.py::test_a_striker_on_a_periodic_crystal_runs_the_whole_cell",
     "test_outputs.py::test_cli_progress_goes_to_stderr_and_quiet_silences_it",
