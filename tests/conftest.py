@@ -76,6 +76,11 @@ SLOW = {
     "test_neighbours.py::test_contacts_form_during_the_run_and_keep_their_history",
     "test_orientation.py::test_plane_wave_through_fcc_100_equals_the_chain",
     "test_speeds.py::test_speed_scale_equals_a_scene_built_at_that_speed",
+    # then 4m48s from a fresh clone of 3c7a138 and 5m03s in the working tree an hour later: the three slowest
+    # default tests (15-28 s each) move here too
+    "test_gradients.py::test_contact_functions_have_finite_values_and_gradients_everywhere[unguarded]",
+    "test_speeds.py::test_two_free_spheres_stop_at_the_closed_form_speed[plastic]",
+    "test_structured.py::test_the_step_chooses_slices_for_chains_only",
     "test_scenefile_properties.py::test_valid_scene_files_run_or_stop_cleanly",
     "test_impact.py::test_a_striker_on_a_periodic_crystal_runs_the_whole_cell",
     "test_outputs.py::test_cli_progress_goes_to_stderr_and_quiet_silences_it",
