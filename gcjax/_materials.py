@@ -108,6 +108,13 @@ def mix_materials(materials: list[Material], weights) -> Material:
                     rate_constant=mix("rate_constant"), name="mixed")
 
 
+def gather_material(mat: Material, index) -> Material:
+    """The per-particle properties ``mat`` ((N,) fields) at ``index``: one entry per contact (differentiable)."""
+    import jax.numpy as jnp
+
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x)[index], mat)
+
+
 def sphere_mass(density, radius):
     """m = (4/3) pi R^3 rho, kg."""
     return (4.0 / 3.0) * math.pi * radius ** 3 * density

@@ -32,6 +32,7 @@ import numpy as np
 
 from ._contact import ContactParameters, contact_parameters
 from ._lattice import _jax_md_geometry
+from ._materials import gather_material
 
 __all__ = ["NeighbourList"]
 
@@ -132,7 +133,7 @@ class NeighbourSearch:
         gap = d0_norm - reach
         gap0 = jnp.where(valid, jnp.where(jnp.abs(gap) <= 1e-9 * reach, 0.0, gap), PAD_DISTANCE)
         key = jnp.where(valid, i.astype(jnp.int64) * n + j, n * n)
-        params = contact_parameters(_take(mat, i), _take(mat, j), radius[i], radius[j], constants=self.constants)
+        params = contact_parameters(gather_material(mat, i), gather_material(mat, j), radius[i], radius[j], constants=self.constants)
         table, signs, crowded = slot_table(i, j, valid, n, self.table_width, dtype)
         overflow = ((neighbours.error.code & _overflow_bits()) != 0) | crowded
         return Contacts(i, j, d0, d0_norm, gap0, key, table, signs, params, reference, neighbours, rebuilds, overflow)
@@ -176,10 +177,6 @@ def slot_table(i, j, valid, n, width, dtype):
     signs = jnp.zeros((n, width), dtype).at[owner, rank].set(sign, mode="drop")
     crowded = jnp.any((owner < n) & (rank >= width))
     return table, signs, crowded
-
-
-def _take(mat, index):
-    return jax.tree_util.tree_map(lambda x: jnp.asarray(x)[index], mat)
 
 
 def _overflow_bits() -> int:

@@ -36,7 +36,7 @@ import numpy as np
 from ._contact import (ContactLaw, ContactParameters, _pow15, _pow25, _unless_all, contact_force,
                        contact_parameters, dissipated_energy, stored_energy, unloading_curve, update_history)
 from ._integrate import hermite_peak, rk4_step
-from ._materials import Material, sphere_mass
+from ._materials import Material, gather_material, sphere_mass
 from ._neighbours import carried, make_search, slot_table
 from . import _progress
 from ._progress import REPORTS, progress_enabled, report_step, rollout_progress
@@ -300,10 +300,6 @@ def _snap_touching(gap, scale):
     return np.where(np.abs(gap) <= 1e-9 * scale, 0.0, gap)
 
 
-def _gather_material(mat: Material, index) -> Material:
-    return jax.tree_util.tree_map(lambda x: jnp.asarray(x)[index], mat)
-
-
 def _prepare(scene: Scene, steps, dt, observe, dtype, checkpoint, structured=True):
     lat = scene.lattice
     i, j, d0 = scene.bonds
@@ -372,9 +368,9 @@ def _parameters(static: _Static, arrays, mat: Material):
     i, j = arrays["bond_i"], arrays["bond_j"]
     constants = static.law.constants
     bond = None if static.neighbours is not None else contact_parameters(
-        _gather_material(mat, i), _gather_material(mat, j), radius[i], radius[j], constants=constants)
+        gather_material(mat, i), gather_material(mat, j), radius[i], radius[j], constants=constants)
     p = arrays["wall_particle"]
-    wall_mat = _gather_material(mat, p)
+    wall_mat = gather_material(mat, p)
     wall = contact_parameters(wall_mat, wall_mat, radius[p], radius[p], constants=constants)
     mass = sphere_mass(jnp.asarray(mat.density), radius)
     return bond, wall, mass
@@ -1048,7 +1044,7 @@ def _force_scale(scene: Scene, params: ContactParameters, masses) -> float:
 def _pair_parameters(mat: Material, owners, partners, radius, constants):
     """Contact parameters of the pairs (owners, partners), compiled once per shape (op by op, the ~50
     operations of :func:`contact_parameters` would each compile on first use: ~2 s of a sweep)."""
-    return contact_parameters(_gather_material(mat, owners), _gather_material(mat, partners), radius[owners],
+    return contact_parameters(gather_material(mat, owners), gather_material(mat, partners), radius[owners],
                               radius[partners], constants=constants)
 
 
