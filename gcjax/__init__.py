@@ -60,6 +60,7 @@ from ._rollout import use_host_cores as use_host_cores
 from ._rollout import simulate as simulate
 from ._rollout import stability_limit as stability_limit
 from ._neighbours import NeighbourList as NeighbourList
+from ._friction import Friction as Friction
 from ._scene import Flat as Flat
 from ._scene import Load as Load
 from ._scene import Scene as Scene

@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._friction import effective_shear_modulus
 from ._materials import Material
 
 __all__ = [
@@ -105,6 +106,7 @@ class ContactParameters(NamedTuple):
     hertz_coefficient: jnp.ndarray  # (4/3) E* sqrt(r*), N/m^1.5
     rate_constant: jnp.ndarray  # C = min(C1, C2), -
     radius_sum: jnp.ndarray  # r1 + r2, m (strain rate)
+    shear_modulus: jnp.ndarray  # G* of Mindlin's tangential stiffness, Pa (gcjax._friction)
 
 
 def effective_modulus(e1, nu1, e2, nu2):
@@ -147,8 +149,10 @@ def contact_parameters(material1: Material, material2: Material, radius1, radius
     rate = jnp.minimum(jnp.asarray(material1.rate_constant), jnp.asarray(material2.rate_constant))
     law = _law_parameters(e_star, r_star, yield_stress, constants)
     shape = jnp.broadcast_shapes(e_star.shape, r_star.shape, yield_stress.shape)
+    g_star = effective_shear_modulus(jnp.asarray(material1.youngs_modulus), material1.poisson_ratio,
+                                     jnp.asarray(material2.youngs_modulus), material2.poisson_ratio)
     fields = (e_star, r_star, yield_stress, *law, (4.0 / 3.0) * e_star * jnp.sqrt(r_star), rate,
-              radius1 + radius2)
+              radius1 + radius2, g_star)
     return ContactParameters(*(jnp.broadcast_to(f, shape) for f in fields))
 
 

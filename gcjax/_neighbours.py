@@ -197,7 +197,8 @@ def matching_slots(old_key, new_key, *, empty):
 
 def carried(values, slots, fill):
     """Per-slot ``values`` of the old list moved to the new slots (``fill`` where the pair is new)."""
-    return jnp.where(slots >= 0, values[jnp.maximum(slots, 0)], fill)
+    found = (slots >= 0).reshape(slots.shape + (1,) * (values.ndim - 1))
+    return jnp.where(found, values[jnp.maximum(slots, 0)], fill)
 
 
 def _allocate(functions, wrapped, extra_capacity=0):

@@ -649,6 +649,9 @@ def plot_oblique(rows, path):
         ax.set_title(title, fontsize=9)
     axes[0].legend(fontsize=7)
     axes[3].legend(fontsize=7)
+    mu = rows[0].get("friction")
+    fig.suptitle("frictionless spheres" if mu is None else f"friction μ = {mu} on every contact", fontsize=9)
+    fig.tight_layout()
     return _save(fig, path)
 
 
@@ -708,4 +711,59 @@ def plot_orientations(rows, path):
     dev.axhline(0.0, color="k", lw=0.8)
     dev.set_ylabel("(V / V_chain) / A - 1 (%)")
     dev.set_title("deviation from the scaling", fontsize=9)
+    return _save(fig, path)
+
+
+def plot_friction(study, path, *, radius=0.003175):
+    """Oblique impacts with friction against the impact angle, for a sphere on a rigid flat (top: its rebound
+    angle) and on a free sphere (bottom: the struck sphere's angle): the striker's spin R w / v, gcjax (Hertz,
+    plastic) lines, LAMMPS markers, the rigid-body Coulomb answer dotted; right: gcjax - LAMMPS (Hertz)."""
+    fig, axes = plt.subplots(2, 3, figsize=(13, 7.2))
+    for row_axes, case in zip(axes, ("flat", "sphere")):
+        rows = [r for r in study["rows"] if r["case"] == case]
+        angle = np.array([r["angle_deg"] for r in rows])
+        speed = study["speed"]
+        moved = 0 if case == "flat" else 1  # the sphere whose direction is shown
+        for law, style in (("hertz", "-"), ("plastic", "--")):
+            if law not in rows[0]:
+                continue
+            row_axes[0].plot(angle, [r[law]["angle_deg"][moved] for r in rows], style, color="C0",
+                             label=f"gcjax, {law}")
+            row_axes[1].plot(angle, [r[law]["spin"][0] * radius / speed for r in rows], style, color="C0",
+                             label=f"gcjax, {law}")
+        if "rigid" in rows[0]:
+            row_axes[0].plot(angle, [r["rigid"]["angle_deg"][0] for r in rows], ":", color="k",
+                             label="rigid body, Coulomb (e = 1)")
+            row_axes[1].plot(angle, [r["rigid"]["spin"][0] * radius / speed for r in rows], ":", color="k",
+                             label="rigid body, Coulomb (e = 1)")
+        if study["lammps"]:
+            row_axes[0].plot(angle, [r["lammps"]["angle_deg"][moved] for r in rows], "o", mfc="none", color="C3",
+                             label="LAMMPS (Hertz + Mindlin)")
+            row_axes[1].plot(angle, [r["lammps"]["spin"][0] * radius / speed for r in rows], "o", mfc="none",
+                             color="C3", label="LAMMPS (Hertz + Mindlin)")
+            for key, marker, label in (("speed", "o-", "rebound speed / v"), ("angle_deg", "s-", "rebound angle (deg)"),
+                                       ("striker_spin", "^-", "spin (relative)")):
+                row_axes[2].semilogy(angle, [max(r["difference"][key], 1e-9) for r in rows], marker, ms=4, label=label)
+            if "difference_lammps_arm" in rows[0]:
+                row_axes[2].semilogy(angle, [max(r["difference_lammps_arm"]["striker_spin"], 1e-9) for r in rows],
+                                     "^:", ms=4, color="C2", mfc="none", label="spin, with LAMMPS's torque arm")
+            row_axes[2].axhline(0.01, color="k", lw=0.8)
+            row_axes[2].text(angle[0], 0.011, "1 % (the issue's bar)", fontsize=7)
+        else:
+            row_axes[2].text(0.5, 0.5, "LAMMPS not installed (pip install -e '.[bench]')", ha="center",
+                             transform=row_axes[2].transAxes)
+        title = "sphere on a rigid flat" if case == "flat" else "sphere on a free sphere"
+        row_axes[0].set_title(f"{title}: rebound angle" if case == "flat" else f"{title}: the struck sphere's angle",
+                              fontsize=9)
+        row_axes[1].set_title(f"{title}: the striker's spin", fontsize=9)
+        row_axes[2].set_title("|gcjax - LAMMPS| (Hertz)", fontsize=9)
+        row_axes[0].set_ylabel("rebound angle from the normal (deg)")
+        row_axes[1].set_ylabel("R ω / v")
+        row_axes[2].set_ylabel("difference")
+        for ax in row_axes:
+            ax.set_xlabel("impact angle from the normal (deg)")
+            ax.legend(fontsize=7)
+    fig.suptitle(f"oblique impacts with friction: {study['material']} spheres at {study['speed']} m/s, "
+                 f"μ = {study['coefficient']}", fontsize=10)
+    fig.tight_layout()
     return _save(fig, path)

@@ -58,6 +58,12 @@ def to_dataset(result, *, stopped: dict | None = None):
         flat_velocity=_var(("flat",), obs.flat_velocity, "m/s", "final flat velocity along the axis"),
         peak_overlap_ratio=_var((), obs.peak_overlap_ratio, "1", "largest overlap / (0.5 r*) over the run"),
     )
+    if obs.spin is not None:
+        data["spin"] = _var(("particle", "component"), obs.spin, "rad/s", "final angular velocity (friction)")
+    if obs.flat_lateral_velocity is not None:
+        coords["lateral"] = ["x", "y"]
+        data["flat_lateral_velocity"] = _var(("flat", "lateral"), obs.flat_lateral_velocity, "m/s",
+                                             "final sideways flat velocity (friction)")
     if obs.peak_force is not None:
         data["peak_force"] = _var(("particle",), obs.peak_force, "N", "largest contact force on the sphere")
     if obs.peak_speed is not None:

@@ -35,6 +35,7 @@ import numpy as np
 
 from ._contact import (ContactLaw, ContactParameters, _pow15, _pow25, _unless_all, contact_force,
                        contact_parameters, dissipated_energy, stored_energy, unloading_curve, update_history)
+from ._friction import ROTATIONAL_INERTIA, returned_slip, tangential_stiffness
 from ._integrate import hermite_peak, rk4_step
 from ._materials import Material, gather_material, sphere_mass
 from ._neighbours import carried, make_search, slot_table
@@ -129,6 +130,8 @@ class Observables(NamedTuple):
     error: jnp.ndarray  # (3,) int: step (-1 if none), code, index
     contact_pairs: jnp.ndarray | None = None  # neighbour list: (2, C) final pairs of the history's slots, -1 empty
     rebuilds: jnp.ndarray | None = None  # neighbour list: how many times it was rebuilt after the start
+    spin: jnp.ndarray | None = None  # friction: (N, 3) final angular velocities, rad/s
+    flat_lateral_velocity: jnp.ndarray | None = None  # friction: (n_flats, 2) final sideways velocities, m/s
 
 
 class SimulationError(RuntimeError):
@@ -163,6 +166,14 @@ class _State(NamedTuple):
     velocity: jnp.ndarray
     flat_displacement: jnp.ndarray
     flat_velocity: jnp.ndarray
+    # with friction (gcjax._friction; None, so compiled out, without): angular velocities (N, 3) rad/s, the
+    # tangential slips of the bonds (B, 3) and of the sphere-flat contacts (W, 3, pair units) m, the work
+    # the spheres have done on the tangential springs, J, and the flats' sideways velocities (n_flats, 2) m/s
+    spin: jnp.ndarray | None = None
+    bond_slip: jnp.ndarray | None = None
+    wall_slip: jnp.ndarray | None = None
+    friction_work: jnp.ndarray | None = None
+    flat_lateral_velocity: jnp.ndarray | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -190,6 +201,7 @@ class _Static:
     progress: bool = False  # report the step reached to gcjax._progress about every 1 % of the run
     chunked: bool = False  # steps in chunks of ~1 %, those after a stop skipped (on whenever progress is)
     neighbours: object = None  # a gcjax._neighbours.NeighbourSearch where contacts form during the run
+    friction: object = None  # the scene's gcjax.Friction: tangential forces and rotations; None: frictionless
 
 
 def _neighbour_table(n, i, j):
@@ -263,6 +275,15 @@ def _bond_difference(static, arrays, x):
     return x[arrays["bond_j"]] - x[arrays["bond_i"]]
 
 
+def _bond_ends(static, arrays, x):
+    """(x[i], x[j]) for every bond, each (B, ...)."""
+    if static.topology == "chain":
+        ends = x[:-1], x[1:]
+        return ends if static.bonds_per_link == 1 else tuple(jnp.repeat(e, static.bonds_per_link, axis=0)
+                                                               for e in ends)
+    return x[arrays["bond_i"]], x[arrays["bond_j"]]
+
+
 def _per_link(static, values, reduce):
     """Bond values (B, ...) combined over the bonds of each link (n - 1, ...) of a chain topology."""
     if static.bonds_per_link == 1:
@@ -333,6 +354,10 @@ def _prepare(scene: Scene, steps, dt, observe, dtype, checkpoint, structured=Tru
         axis=f(np.asarray(scene.drive_axis, float) / np.linalg.norm(scene.drive_axis)),
         dt=f(dt),
     )
+    if scene.friction is not None:
+        arrays.update(friction=f(scene.friction.coefficient), flat_friction=f(scene.friction.flat),
+                      flat_lateral_velocity=f(np.array([fl.lateral_velocity for fl in scene.flats], float)
+                                              .reshape(n_flats, 2)))
     if checkpoint not in CHECKPOINTS:
         raise ValueError(f"checkpoint: got {checkpoint!r}; use one of {', '.join(map(repr, CHECKPOINTS))}")
     if observe.frames_every:
@@ -347,7 +372,8 @@ def _prepare(scene: Scene, steps, dt, observe, dtype, checkpoint, structured=Tru
         topology, bonds_per_link, structured = "table", 0, False
     else:
         topology, bonds_per_link = _topology(lat.n_particles, i, j, structured=structured)
-    axial = _axial_kind(scene, d0, topology, bonds_per_link, load_force) if structured else ""
+    axial = _axial_kind(scene, d0, topology, bonds_per_link, load_force) \
+        if structured and scene.friction is None else ""
     copies, sign = 1, 0.0
     if axial:
         copies, bonds_per_link = bonds_per_link, 1
@@ -357,7 +383,7 @@ def _prepare(scene: Scene, steps, dt, observe, dtype, checkpoint, structured=Tru
     static = _Static(scene.law, observe, steps, block, checkpoint, lat.n_particles, n_bonds,
                      len(wall_particle), n_flats, len(loads), lat.n_layers, scene.law.rate_dependent,
                      scene.small_strain, topology=topology, bonds_per_link=bonds_per_link, axial=axial,
-                     bond_copies=copies, axial_sign=sign, neighbours=search)
+                     bond_copies=copies, axial_sign=sign, neighbours=search, friction=scene.friction)
     return static, arrays
 
 
@@ -444,8 +470,50 @@ def _external_force(static, arrays, n, dtype):
     return jnp.tensordot(fraction.astype(dtype), arrays["load_force"], axes=1)
 
 
+def _bond_friction(static, arrays, params, state, kin, bond_force):
+    """Tangential forces of the bonds (gcjax._friction): per-particle force and torque (N, 3), the slip rates
+    (B, 3), the returned slips (B, 3) and the power the spheres spend on the springs (W)."""
+    bond = params[0]
+    delta, normal = kin[0], kin[1]
+    lever_i, lever_j = _bond_ends(static, arrays, arrays["radius"][:, None] * state.spin)
+    relative = _bond_difference(static, arrays, state.velocity) - jnp.cross(lever_i + lever_j, normal)
+    approach = -jnp.sum(relative * normal, axis=-1)  # d delta/dt (the spins add nothing along n)
+    rate = relative + approach[:, None] * normal
+    slip = returned_slip(state.bond_slip, normal, delta, bond_force, bond.shear_modulus, bond.effective_radius,
+                         arrays["friction"], slip_rate=rate, approach_rate=approach, dt=arrays["dt"])
+    tangential = -tangential_stiffness(delta, bond.shear_modulus, bond.effective_radius)[:, None] * slip
+    moment = -jnp.cross(normal, tangential)  # the torque on either sphere per unit lever arm
+    force = _bond_sum(static, arrays, tangential, signed=True)
+    torque = arrays["radius"][:, None] * _bond_sum(static, arrays, moment, signed=False)
+    if static.friction.torque_arm == "lammps":  # LAMMPS's lever arm R - delta/2 in the torque
+        torque = torque - _bond_sum(static, arrays, 0.5 * delta[:, None] * moment, signed=False)
+    return force, torque, rate, slip, -jnp.sum(tangential * rate)
+
+
+def _wall_friction(static, arrays, params, state, kin, wall_force):
+    """Tangential forces of the sphere-flat contacts, in pair units (gcjax._friction): force and torque on
+    each contact's sphere (W, 3), the pair-unit slip rates and returned slips (W, 3), the power (W)."""
+    wall = params[1]
+    p, s = arrays["wall_particle"], arrays["wall_normal"]
+    delta = 2.0 * kin[3]
+    arm = -s * arrays["radius"][p]  # the lever arm along z from the centre to the contact point
+    spin, velocity = state.spin[p], state.velocity[p]
+    flat = state.flat_lateral_velocity[arrays["wall_flat"]]
+    zero = jnp.zeros_like(arm)
+    rate = jnp.stack([velocity[:, 0] + spin[:, 1] * arm - flat[:, 0], velocity[:, 1] - spin[:, 0] * arm - flat[:, 1],
+                      zero], axis=-1)
+    up = jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0], rate.dtype), rate.shape)
+    approach = -2.0 * s * (velocity[:, 2] - state.flat_velocity[arrays["wall_flat"]])  # pair units
+    slip = returned_slip(state.wall_slip, up, delta, wall_force, wall.shear_modulus, wall.effective_radius,
+                         arrays["flat_friction"], slip_rate=2.0 * rate, approach_rate=approach, dt=arrays["dt"])
+    tangential = -tangential_stiffness(delta, wall.shear_modulus, wall.effective_radius)[:, None] * slip
+    torque = jnp.stack([-arm * tangential[:, 1], arm * tangential[:, 0], zero], axis=-1)
+    return tangential, torque, 2.0 * rate, slip, -jnp.sum(tangential * rate)
+
+
 def _forces(static, arrays, params, state, history, external, kin, curves):
-    """Accelerations (the state derivative) and the contact forces of bonds and sphere-flat contacts."""
+    """Accelerations (the state derivative) and the contact forces of bonds and sphere-flat contacts; with
+    friction also the angular accelerations, the slip rates and the returned slips (forces[4])."""
     bond, wall, mass = params
     law = static.law
     delta, normal, rate, wall_delta, wall_rate = kin
@@ -468,17 +536,51 @@ def _forces(static, arrays, params, state, history, external, kin, curves):
         flat_push = jax.ops.segment_sum(-s * wall_force, arrays["wall_flat"], num_segments=static.n_flats)
     if external is not None:
         force = force + external
+    friction = None
+    if static.friction is not None:
+        friction, torque, power = _friction_forces(static, arrays, params, state, kin, bond_force, wall_force)
+        force = force + friction[0]
     acceleration = force / mass[:, None]
     flat_acceleration = (flat_push * arrays["flat_inverse_mass"] if static.n_walls
                          else jnp.zeros(static.n_flats, force.dtype))
     derivative = _State(state.velocity, acceleration, state.flat_velocity, flat_acceleration)
-    return derivative, (bond_force, wall_force, flat_force, force)
+    if static.friction is not None:
+        inertia = ROTATIONAL_INERTIA * mass * arrays["radius"] ** 2
+        drag = jnp.zeros((static.n_flats, 2), force.dtype)
+        if static.n_walls:  # the reaction of the spheres' tangential forces on the flats
+            drag = -jax.ops.segment_sum(friction[5], arrays["wall_flat"], num_segments=static.n_flats)
+        derivative = derivative._replace(spin=torque / inertia[:, None], bond_slip=friction[1],
+                                         wall_slip=friction[2], friction_work=power,
+                                         flat_lateral_velocity=drag * arrays["flat_inverse_mass"][:, None])
+        friction = friction[3:5]
+    return derivative, (bond_force, wall_force, flat_force, force, friction)
+
+
+def _friction_forces(static, arrays, params, state, kin, bond_force, wall_force):
+    """The tangential forces of every contact: ((force (N, 3), bond and wall slip rates, returned bond and wall
+    slips, the sphere-flat forces in x-y (W, 2)), torque (N, 3), power spent on the springs)."""
+    zeros = jnp.zeros_like(state.velocity)
+    force, torque, bond_rate, bond_slip, power = zeros, zeros, state.bond_slip, state.bond_slip, 0.0
+    if static.n_bonds:
+        force, torque, bond_rate, bond_slip, power = _bond_friction(static, arrays, params, state, kin, bond_force)
+    wall_rate = wall_slip = state.wall_slip
+    wall_tangential = jnp.zeros((0, 2), zeros.dtype)
+    if static.n_walls:
+        wall_tangential, wall_torque, wall_rate, wall_slip, wall_power = _wall_friction(static, arrays, params, state,
+                                                                                        kin, wall_force)
+        p = arrays["wall_particle"]
+        force, torque, power = force.at[p].add(wall_tangential), torque.at[p].add(wall_torque), power + wall_power
+    return (force, bond_rate, wall_rate, bond_slip, wall_slip, wall_tangential[:, :2]), torque, power
 
 
 def _kinetic_energy(arrays, mass, state):
-    """Kinetic energy of each particle (N,) and of everything, moving flats included, J."""
+    """Kinetic energy of each particle (N,, its rotation included) and of everything, moving flats included, J."""
     particle = 0.5 * mass * jnp.sum(state.velocity ** 2, axis=-1)
-    return particle, jnp.sum(particle) + 0.5 * jnp.sum(arrays["flat_mass"] * state.flat_velocity ** 2)
+    flats = jnp.sum(arrays["flat_mass"] * state.flat_velocity ** 2)
+    if state.spin is not None:
+        particle = particle + 0.5 * ROTATIONAL_INERTIA * mass * arrays["radius"] ** 2 * jnp.sum(state.spin ** 2, -1)
+        flats = flats + jnp.sum(arrays["flat_mass"] * jnp.sum(state.flat_lateral_velocity ** 2, axis=-1))
+    return particle, jnp.sum(particle) + 0.5 * flats
 
 
 def _grown_history(static, params, history, overlaps, rates):
@@ -506,6 +608,13 @@ def _energies(static, arrays, params, state, history, kin, work):
                                                         energy_guard=guard))
         dissipated = copies * jnp.sum(dissipated_energy(history[0], history[1], bond, energy_guard=guard))
         dissipated = dissipated + 0.5 * jnp.sum(dissipated_energy(history[2], history[3], wall, energy_guard=guard))
+    if static.friction is not None:  # the springs hold 1/2 k_t |xi|^2 (half that for a sphere-flat contact,
+        # pair units); the rest of the work done on them was dissipated by sliding (or k_t changing with delta)
+        spring = 0.5 * jnp.sum(tangential_stiffness(delta, bond.shear_modulus, bond.effective_radius)
+                               * jnp.sum(state.bond_slip ** 2, axis=-1))
+        wall_stiffness = tangential_stiffness(2.0 * wall_delta, wall.shear_modulus, wall.effective_radius)
+        spring = spring + 0.25 * jnp.sum(wall_stiffness * jnp.sum(state.wall_slip ** 2, axis=-1))
+        elastic, dissipated = elastic + spring, dissipated + state.friction_work - spring
     return jnp.stack([kinetic, elastic, dissipated, work])
 
 
@@ -756,24 +865,26 @@ def _with_contacts(arrays, params, contacts):
 
 def _refresh_contacts(static, arrays, params, mat, state, contacts, history, curves, previous):
     """The neighbour list rebuilt where a particle moved (or may move within this step) more than half the
-    skin since the last build (a ``lax.cond``: the other steps pay two reductions), each contact's history and
-    in-step peak record moved to its pair's new slot; a new pair starts with no history and its current overlap
-    as the record."""
+    skin since the last build (a ``lax.cond``: the other steps pay two reductions), each contact's history,
+    in-step peak record and friction slip moved to its pair's new slot; a new pair starts with no history and
+    its current overlap as the record."""
     search = static.neighbours
 
     def rebuild():
         fresh, slots = search.rebuilt(contacts, state.displacement, mat)
         here, fresh_params = _with_contacts(arrays, params, fresh)
         grown = (carried(history[0], slots, 0.0), carried(history[1], slots, 0.0), *history[2:])
+        moved = state if state.bond_slip is None else state._replace(bond_slip=carried(state.bond_slip, slots, 0.0))
         record = previous
         if previous is not None:
             kin = _kinematics(static, here, state)
             rate = kin[2] if static.rate_dependent else _overlap_rates(static, here, state, kin[1])[0]
             record = (carried(previous[0], slots, kin[0]), carried(previous[1], slots, rate), *previous[2:])
-        return fresh, grown, _curves(static, fresh_params, grown) if static.law.has_history else curves, record
+        return (moved, fresh, grown, _curves(static, fresh_params, grown) if static.law.has_history else curves,
+                record)
 
     return jax.lax.cond(search.moved(contacts, state.displacement, state.velocity, arrays["dt"]), rebuild,
-                        lambda: (contacts, history, curves, previous))
+                        lambda: (state, contacts, history, curves, previous))
 
 
 def _pass(static: _Static, arrays, mat: Material, thresholds):
@@ -787,6 +898,10 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
     history0 = _empty_history(static, dtype)
     state0 = _State(arrays["displacement"], arrays["velocity"], jnp.zeros(static.n_flats, dtype),
                     arrays["flat_velocity"])
+    if static.friction is not None:
+        state0 = state0._replace(spin=jnp.zeros_like(state0.velocity), bond_slip=jnp.zeros((static.n_bonds, 3), dtype),
+                                 wall_slip=jnp.zeros((static.n_walls, 3), dtype), friction_work=jnp.zeros((), dtype),
+                                 flat_lateral_velocity=arrays["flat_lateral_velocity"])
     contacts0 = None if static.neighbours is None else static.neighbours.initial(state0.displacement, mat, dtype)
     arrays0, params0 = _with_contacts(arrays, base_params, contacts0)
     observers = _observers(static, arrays, thresholds)
@@ -799,13 +914,15 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
     def step(carry, n):
         state, contacts, history, curves, previous, records, checks = carry
         if contacts is not None:
-            contacts, history, curves, previous = _refresh_contacts(static, arrays, base_params, mat, state,
-                                                                    contacts, history, curves, previous)
+            state, contacts, history, curves, previous = _refresh_contacts(static, arrays, base_params, mat, state,
+                                                                           contacts, history, curves, previous)
         here, params = _with_contacts(arrays, base_params, contacts)
         kin, peaks, history, previous, curves = _contact_history(static, here, params, state, history, curves,
                                                                  previous, n)
         external = _external_force(static, here, n, dtype)
         k1, forces = _forces(static, here, params, state, history, external, kin, curves)
+        if static.friction is not None:  # the slips returned to the tangent planes and Coulomb limits (k1 is theirs)
+            state = state._replace(bond_slip=forces[4][0], wall_slip=forces[4][1])
         view = _StepView(n, state, history, kin, peaks, curves, forces,
                          jnp.sum(state.velocity * arrays["axis"], axis=-1), checks.work, here, params, contacts)
         updates = {name: observers[name].update(records[name], view) for name in observers}
@@ -849,7 +966,8 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
         flat_displacement=state.flat_displacement, flat_velocity=state.flat_velocity,
         history=history, peak_overlap_ratio=checks.overlap, error=checks.error,
         contact_pairs=None if contacts is None else _listed_pairs(contacts),
-        rebuilds=None if contacts is None else contacts.rebuilds)
+        rebuilds=None if contacts is None else contacts.rebuilds, spin=state.spin,
+        flat_lateral_velocity=state.flat_lateral_velocity)
 
 
 def _listed_pairs(contacts):
@@ -989,6 +1107,9 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
         raise ValueError(f"steps: got {steps}; at least one step is needed")
     if integrator not in ("rk4", "verlet"):
         raise ValueError(f"integrator: got {integrator!r}; use 'rk4' (the seed's) or 'verlet' (velocity Verlet)")
+    if integrator == "verlet" and scene.friction is not None:
+        raise ValueError("integrator: 'verlet' does not integrate the friction's slips and rotations; use 'rk4' "
+                         "with friction")
     static, arrays = _prepare(scene, steps, dt, observe, dtype, checkpoint, structured)
     steps = -(-steps // static.block) * static.block
     static = dataclasses.replace(static, steps=steps, integrator=integrator, progress=progress,
@@ -1003,6 +1124,8 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
         if speed_scale is not None:
             scale = jnp.asarray(speed_scale, dtype)
             here = dict(here, velocity=here["velocity"] * scale, flat_velocity=here["flat_velocity"] * scale)
+            if "flat_lateral_velocity" in here:
+                here["flat_lateral_velocity"] = here["flat_lateral_velocity"] * scale
         if fraction is None:
             return _pass(static, here, mat, None)
 
@@ -1056,6 +1179,8 @@ def stability_limit(scene: Scene, *, force_scale: float | None = None) -> float:
     a^2 = (2 F_c + F_y) / (2 pi 1.6 sigma_y) (plastic; at least the linear K) or the Hertz contact radius
     a = (3 F_c r* / (4 E*))^(1/3); a sphere-flat contact counts twice (F_wall(d) = F_pair(2 d)).
     F_c is the largest of F_p, the loads, and impact estimates of the flats and initial velocities.
+    With friction each k_b gains the tangential stiffness 8 G* a = (4 G*/E*) 2 E* a acting on the contact
+    point, whose mobility with the rotation is 1/m + R^2/I = 3.5/m: k_b (1 + 3.5 x 4 G*/E*).
     """
     lat = scene.lattice
     mat = scene.particle_material()
@@ -1076,6 +1201,8 @@ def stability_limit(scene: Scene, *, force_scale: float | None = None) -> float:
         k = np.maximum(2.0 * e_star * a, np.asarray(params.stiffness))
     else:
         k = 2.0 * e_star * (3.0 * scale * r_star / (4.0 * e_star)) ** (1.0 / 3.0)
+    if scene.friction is not None:
+        k = k * (1.0 + 3.5 * 4.0 * np.asarray(params.shear_modulus) / e_star)
     k = k * np.where(np.arange(len(owners)) < len(i), 1.0, 2.0)
     is_wall = np.arange(len(owners)) >= len(i)
     row = np.zeros(lat.n_particles)

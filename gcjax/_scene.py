@@ -20,6 +20,7 @@ import math
 import numpy as np
 
 from ._contact import ContactLaw, check_law_validity, contact_parameters
+from ._friction import Friction
 from ._lattice import Lattice, find_bonds
 from ._materials import Material, material, mix_materials
 from ._neighbours import NeighbourList
@@ -41,6 +42,8 @@ class Flat:
     footprint: np.ndarray | None = None  # (K, 2) polygon in x-y, m; None: unbounded
     name: str = "flat"
     footprint_tolerance: float = FOOTPRINT_TOLERANCE
+    lateral_velocity: tuple[float, float] = (0.0, 0.0)  # (x, y), m/s: a moving flat's sideways motion, which
+    # acts through friction only (its footprint's spheres are those under it at the start)
 
     @property
     def moving(self) -> bool:
@@ -103,6 +106,7 @@ class Scene:
     small_strain: bool = False  # linearised kinematics: delta = -gap0 - n0 . du, fixed normals n0
     striker: Striker | None = None  # the striker sphere, if any: the last particle
     neighbour_list: NeighbourList | None = None  # contacts that form during the run; None: the static bonds
+    friction: Friction | None = None  # tangential forces and sphere rotations; None: frictionless
 
     @property
     def n_particles(self) -> int:
@@ -138,7 +142,7 @@ def _layout_weights(layout, n_particles, n_materials):
 def make_scene(lattice: Lattice, materials="ss302", layout=None, *, law: ContactLaw = ContactLaw(),
                flats=(), loads=(), velocity=None, displacement=None, small_strain: bool = False,
                bond_margin: float = 1e-3, striker: Striker | None = None,
-               neighbour_list: NeighbourList | None = None) -> Scene:
+               neighbour_list: NeighbourList | None = None, friction: Friction | None = None) -> Scene:
     """Assemble and validate a scene (before anything is compiled).
 
     ``materials`` is a name, a Material or a list of them; ``layout`` is None (all the first material),
@@ -153,7 +157,11 @@ def make_scene(lattice: Lattice, materials="ss302", layout=None, *, law: Contact
     ``neighbour_list`` (a :class:`NeighbourList`) takes the contacts from a jax-md neighbour list rebuilt
     during the run instead of the static bonds (contacts that form: a striker from a distance, spheres pushed
     into new neighbours); the static bonds stay the default where the crystal decides who touches.
+    ``friction`` (a :class:`Friction`) adds Mindlin tangential forces with Coulomb sliding and the spheres'
+    rotations (:mod:`gcjax._friction`); by default the spheres are frictionless and do not rotate.
     """
+    if friction is not None and not isinstance(friction, Friction):
+        raise ValueError(f"friction: got {friction!r}; use gcjax.Friction(coefficient=...) or None (frictionless)")
     if neighbour_list is not None and not isinstance(neighbour_list, NeighbourList):
         raise ValueError(f"neighbour_list: got {neighbour_list!r}; use gcjax.NeighbourList(skin=..., capacity=...) "
                          "or None for the static bonds")
@@ -207,16 +215,29 @@ def make_scene(lattice: Lattice, materials="ss302", layout=None, *, law: Contact
             raise ValueError(f"flat {flat.name!r}: normal must be +1 (below the crystal) or -1 (above)")
         if not (flat.mass > 0) or not math.isfinite(flat.velocity):
             raise ValueError(f"flat {flat.name!r}: mass must be > 0 (inf: fixed) and velocity finite")
+        lateral = np.asarray(flat.lateral_velocity, float)
+        if lateral.shape != (2,) or not np.all(np.isfinite(lateral)):
+            raise ValueError(f"flat {flat.name!r}: lateral_velocity must be two finite numbers (x, y), m/s")
+        if np.any(lateral) and not flat.moving:
+            raise ValueError(f"flat {flat.name!r}: a fixed flat (mass inf) cannot move sideways; give it a mass or "
+                             "lateral_velocity (0, 0)")
+        if np.any(lateral) and friction is None:
+            raise ValueError(f"flat {flat.name!r}: lateral_velocity {tuple(lateral)} m/s acts only through friction "
+                             "(a frictionless flat pushes along z: the same as lateral_velocity (0, 0)); add "
+                             "friction=gcjax.Friction(...) or drop it")
     for load in loads:
         if not (math.isfinite(load.duration) and load.duration > 0):
             raise ValueError(f"load: duration must be positive and finite, got {load.duration!r} s")
         if np.any(np.asarray(load.particles) >= lattice.n_particles) or len(load.particles) == 0:
             raise ValueError("load: particle indices must be non-empty and within the scene")
+    if friction is not None and small_strain:
+        raise ValueError("small_strain: the linearised kinematics keep the normals fixed and have no tangential "
+                         "motion; use small_strain=False with friction")
     if neighbour_list is not None and small_strain:
         raise ValueError("small_strain: the linearised kinematics need fixed bonds; use small_strain=False with "
                          "a neighbour list")
     return Scene(lattice, materials, weights, law, (i, j, d0), tuple(flats), tuple(loads), **initial,
-                 small_strain=small_strain, striker=striker, neighbour_list=neighbour_list)
+                 small_strain=small_strain, striker=striker, neighbour_list=neighbour_list, friction=friction)
 
 
 def _minimum_image(vectors, lattice):
@@ -320,20 +341,30 @@ def base_flat(lattice: Lattice, *, name: str = "base") -> Flat:
 
 
 def impactor(lattice: Lattice, *, mass: float, speed: float, footprint=None,
-             footprint_tolerance: float = FOOTPRINT_TOLERANCE, name: str = "impactor") -> Flat:
-    """A rigid flat of ``mass`` (kg) touching the top layer and moving down at ``speed`` (m/s); with a
-    ``footprint`` polygon it strikes the spheres whose centres lie inside it or within
-    ``footprint_tolerance`` sphere radii of its edges."""
+             footprint_tolerance: float = FOOTPRINT_TOLERANCE, name: str = "impactor", angle_deg: float = 0.0,
+             azimuth_deg: float = 0.0) -> Flat:
+    """A rigid flat of ``mass`` (kg) touching the top layer and moving at ``speed`` (m/s) towards the crystal,
+    ``angle_deg`` from straight down, tilted towards ``azimuth_deg`` (0: +x): speed cos(angle) along -z and
+    speed sin(angle) sideways (which acts only with friction, :class:`gcjax.Friction`); with a ``footprint``
+    polygon it strikes the spheres whose centres lie inside it or within ``footprint_tolerance`` sphere radii
+    of its edges."""
     if not (math.isfinite(footprint_tolerance) and footprint_tolerance >= 0):
         raise ValueError(f"impactor footprint_tolerance: got {footprint_tolerance!r}; it must be >= 0 (sphere radii)")
     if not (math.isfinite(mass) and mass > 0):
         raise ValueError(f"impactor mass: got {mass!r}; it must be positive and finite (kg)")
     if not (math.isfinite(speed) and speed >= 0):
         raise ValueError(f"impactor speed: got {speed!r}; it must be >= 0 (m/s, towards the crystal)")
+    if not (math.isfinite(angle_deg) and 0.0 <= angle_deg < 90.0):
+        raise ValueError(f"impactor angle_deg: got {angle_deg!r}; use 0 <= angle < 90 degrees from straight down")
+    if not math.isfinite(azimuth_deg):
+        raise ValueError(f"impactor azimuth_deg: got {azimuth_deg!r}; it must be finite (degrees from +x)")
+    theta, phi = math.radians(angle_deg), math.radians(azimuth_deg)
+    lateral = (speed * math.sin(theta) * math.cos(phi), speed * math.sin(theta) * math.sin(phi)) if angle_deg else (
+        0.0, 0.0)
     top = float(np.max(lattice.positions[:, 2] + lattice.radius))
-    return Flat(z=top, normal=-1, mass=mass, velocity=-speed,
+    return Flat(z=top, normal=-1, mass=mass, velocity=-speed * math.cos(theta),
                 footprint=None if footprint is None else np.asarray(footprint, float), name=name,
-                footprint_tolerance=footprint_tolerance)
+                footprint_tolerance=footprint_tolerance, lateral_velocity=lateral)
 
 
 def wave_drive(lattice: Lattice, force_per_contact: float, *, duration: float = 100e-6) -> Load:

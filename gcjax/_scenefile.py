@@ -16,6 +16,7 @@ from ._contact import ContactLaw, contact_parameters
 from ._lattice import chain, fcc, hcp, hexagonal
 from ._materials import custom_material, material
 from ._rollout import Observe
+from ._friction import Friction
 from ._neighbours import NeighbourList
 from ._scene import (FOOTPRINT_TOLERANCE, Load, Striker, base_flat, central_sphere, flat_contacts, hexagon, impactor,
                      make_scene, wave_drive)
@@ -31,13 +32,14 @@ _SCHEMA = {  # section -> key -> the TOML type its value must have (ranges are c
     "materials": {"names": _STRS, "custom": _TABLES, "layers": _INTS},
     "law": {"kind": _STR, "energy_guard": _BOOL, "rate_dependent": _BOOL, "smoothing": _NUMBER, "constants": _STR},
     "flats": {"kind": _STR, "mass": _NUMBER, "speed": _NUMBER, "hexagon_side": _NUMBER, "center": _NUMBER + "s",
-              "footprint_tolerance": _NUMBER},
+              "footprint_tolerance": _NUMBER, "angle_deg": _NUMBER, "azimuth_deg": _NUMBER},
     "loads": {"layers": _INTS, "particles": _INTS, "force": _VECTOR, "duration": _NUMBER, "start": _NUMBER},
     "drive": {"force_per_contact": _NUMBER, "duration": _NUMBER},
     "velocities": {"layers": _INTS, "particles": _INTS, "velocity": _VECTOR},
     "striker": {"x": _NUMBER, "y": _NUMBER, "speed": _NUMBER, "angle_deg": _NUMBER, "azimuth_deg": _NUMBER,
                 "radius": _NUMBER, "material": _STR, "capture": _NUMBER, "standoff": _NUMBER},
     "contacts": {"kind": _STR, "skin": _NUMBER, "capacity": _INT},
+    "friction": {"coefficient": _NUMBER, "flat_coefficient": _NUMBER},
     "run": {"duration": _NUMBER, "dt": _NUMBER, "dtype": _STR},
     "observe": {"arrival_fraction": _NUMBER, "energy": _BOOL, "frames_every": _INT, "peak_force": _BOOL,
                 "flat_force": _BOOL, "flat_contacts": _BOOL},
@@ -108,7 +110,7 @@ def load_scene_file(path):
     unknown = set(data) - set(sections)
     if unknown:
         raise ValueError(f"{path}: unknown section [{sorted(unknown)[0]}]; allowed: {', '.join(sections)}")
-    for name in ("lattice", "materials", "law", "drive", "run", "observe", "striker", "contacts"):
+    for name in ("lattice", "materials", "law", "drive", "run", "observe", "striker", "contacts", "friction"):
         if name in data:
             _check_keys(f"[{name}]", data[name], _SECTIONS[name], _SCHEMA[name])
     for name in ("flats", "loads", "velocities"):
@@ -164,7 +166,9 @@ def load_scene_file(path):
                 raise ValueError(f"[[flats]] #{k + 1}: an impactor needs mass (kg) and speed (m/s)")
             flats.append(impactor(lattice, mass=float(entry["mass"]), speed=float(entry["speed"]),
                                   footprint=footprint,
-                                  footprint_tolerance=float(entry.get("footprint_tolerance", FOOTPRINT_TOLERANCE))))
+                                  footprint_tolerance=float(entry.get("footprint_tolerance", FOOTPRINT_TOLERANCE)),
+                                  angle_deg=float(entry.get("angle_deg", 0.0)),
+                                  azimuth_deg=float(entry.get("azimuth_deg", 0.0))))
         else:
             raise ValueError(f"[[flats]] #{k + 1} kind: got {flat_kind!r}; use 'base' or 'impactor'")
 
@@ -190,7 +194,7 @@ def load_scene_file(path):
 
     striker = _striker(data["striker"], lattice, mats) if "striker" in data else None
     scene = make_scene(lattice, mats, layout, law=law, flats=flats, loads=loads, velocity=velocity, striker=striker,
-                       neighbour_list=_neighbour_list(data.get("contacts", {})))
+                       neighbour_list=_neighbour_list(data.get("contacts", {})), friction=_friction(data))
     run = data.get("run", {})
     if "duration" not in run:
         raise ValueError("[run] duration: missing; give the simulated time in s")
@@ -219,6 +223,17 @@ def _neighbour_list(entry) -> NeighbourList | None:
             raise ValueError(f"[contacts] {extra[0]}: applies to kind = 'neighbour_list' only")
         return None
     return NeighbourList(**{k: v for k, v in entry.items() if k != "kind"})
+
+
+def _friction(data) -> Friction | None:
+    """[friction]: coefficient (required in the section) and flat_coefficient; no section: frictionless."""
+    if "friction" not in data:
+        return None
+    entry = data["friction"]
+    if "coefficient" not in entry:
+        raise ValueError("[friction] coefficient: missing; give the Coulomb coefficient between spheres (e.g. 0.1), "
+                         "or remove the section for frictionless spheres")
+    return Friction(**{k: float(v) for k, v in entry.items()})
 
 
 def _striker(entry, lattice, materials) -> Striker:
@@ -287,6 +302,12 @@ def _summary(path, scene, result, wall, out: Path) -> tuple[dict, dict]:
         summary["striker"] = dict(particle=lat.n_particles - 1, position=lat.positions[-1].tolist(),
                                   velocity=np.asarray(scene.velocity[-1]).tolist(), radius=float(lat.radius[-1]),
                                   final_velocity=np.asarray(obs.velocity[-1]).tolist())
+        if obs.spin is not None:
+            summary["striker"]["final_spin"] = np.asarray(obs.spin[-1]).tolist()
+    if obs.spin is not None:
+        arrays["spin"] = np.asarray(obs.spin)
+        summary["friction"] = dict(coefficient=scene.friction.coefficient, flat_coefficient=scene.friction.flat,
+                                   largest_spin=float(np.max(np.linalg.norm(np.asarray(obs.spin), axis=-1))))
     if obs.contact_pairs is not None:
         pairs = np.asarray(obs.contact_pairs)
         summary["contacts"] = dict(kind="neighbour_list", skin=scene.neighbour_list.skin, capacity=pairs.shape[1],

@@ -71,6 +71,8 @@ def reduce_scene(scene: Scene):
     lat = scene.lattice
     if scene.neighbour_list is not None:
         return None, "contacts form during the run (a neighbour list)"
+    if scene.friction is not None:
+        return None, "friction (the spheres rotate)"
     layer, n = lat.layer, lat.n_particles
     counts = np.bincount(layer, minlength=lat.n_layers)
     if counts.max() == 1:

@@ -173,6 +173,13 @@ def _cmd_run(args):
     if "striker" in summary:
         v = summary["striker"]["final_velocity"]
         print(f"  striker      final velocity ({v[0]:.4g}, {v[1]:.4g}, {v[2]:.4g}) m/s")
+        if "final_spin" in summary["striker"]:
+            w = summary["striker"]["final_spin"]
+            print(f"  striker      final spin ({w[0]:.4g}, {w[1]:.4g}, {w[2]:.4g}) rad/s")
+    if "friction" in summary:
+        f = summary["friction"]
+        print(f"  friction     mu {f['coefficient']:g} (flats {f['flat_coefficient']:g}): largest spin "
+              f"{f['largest_spin']:.4g} rad/s")
     if "contacts" in summary:
         c = summary["contacts"]
         print(f"  contacts     neighbour list (skin {c['skin']:g} R): rebuilt {c['rebuilds']} times, "
@@ -305,21 +312,52 @@ def _cmd_oblique(args):
     from . import _plot
     from .studies import oblique
 
-    rows = oblique.oblique_series(tuple(args.angles), speed=args.velocity)
+    rows = oblique.oblique_series(tuple(args.angles), speed=args.velocity, friction=args.friction)
     out = Path(args.out)
     keys = ("target", "law", "angle_deg", "peak_force", "duration", "contacts", "normal_impulse", "impulse_angle_deg",
-            "base_impulse", "base_angle_deg", "rebound_velocity", "separated", "striker_travel")
+            "base_impulse", "base_angle_deg", "rebound_velocity", "separated", "striker_travel", "friction", "spin")
     table = [{k: r[k] for k in keys} for r in rows]
-    if _study_outputs(args, "oblique", lambda path: _plot.plot_oblique(rows, path), table, "rows"):
+    name = "oblique" if args.friction is None else "oblique_friction"
+    if _study_outputs(args, name, lambda path: _plot.plot_oblique(rows, path), table, "rows"):
         return
-    print(f"oblique impacts: SS440c sphere at {args.velocity} m/s on a 13 x 25 SS440c hexagonal crystal on a base")
+    print(f"oblique impacts: SS440c sphere at {args.velocity} m/s on a 13 x 25 SS440c hexagonal crystal on a base"
+          + ("" if args.friction is None else f", friction mu = {args.friction}"))
     print("  target  law      angle  peak (N)  duration (µs)  contacts  J_z (mN s)  J angle  base (mN s)  base angle")
     for r in table:
         print(f"  {r['target']:6s}  {r['law']:7s}  {r['angle_deg']:5.1f}  {r['peak_force']:8.1f}  "
               f"{r['duration'] * 1e6:13.1f}  {r['contacts']:8d}  {r['normal_impulse'] * 1e3:10.3f}  "
               f"{r['impulse_angle_deg']:7.2f}  "
               f"{r['base_impulse'] * 1e3:11.3f}  {r['base_angle_deg']:10.2f}")
-    print(f"  figure {out / 'oblique.png'}")
+    print(f"  figure {out / (name + '.png')}")
+
+
+def _cmd_friction(args):
+    from pathlib import Path
+
+    from . import _plot
+    from .studies import friction
+
+    study = friction.friction_study(tuple(args.angles), material=args.material, speed=args.velocity,
+                                    coefficient=args.coefficient, plastic=not args.hertz_only)
+    out = Path(args.out)
+    if _study_outputs(args, "friction", lambda path: _plot.plot_friction(study, path), study, "study"):
+        return
+    print(f"oblique impacts with friction: {args.material} at {args.velocity} m/s, mu = {args.coefficient}, "
+          "Hertz normal force + Mindlin (gcjax RK4 against LAMMPS velocity Verlet)")
+    print("  case    angle   rebound speed (m/s)    rebound angle (deg)    striker spin (rad/s)   (gcjax / LAMMPS)")
+    for r in study["rows"]:
+        ours, theirs = r["hertz"], r.get("lammps")
+        cells = []
+        for key, digits in (("speed", 5), ("angle_deg", 3), ("spin", 3)):
+            cell = f"{ours[key][0]:.{digits}f}"
+            cells.append(cell if theirs is None else f"{cell} / {theirs[key][0]:.{digits}f}")
+        print(f"  {r['case']:6s}  {r['angle_deg']:5.1f}   " + "   ".join(f"{c:21s}" for c in cells))
+    for case, worst in study["largest_difference"].items():
+        print(f"  largest difference, {case}: speed {worst['speed']:.1e} of v, angle {worst['angle_deg']:.1e} deg, "
+              f"striker spin {worst['striker_spin']:.1e} (relative)")
+    if not study["lammps"]:
+        print("  LAMMPS is not installed: gcjax only (pip install -e '.[bench]' adds it)")
+    print(f"  figure {out / 'friction.png'}")
 
 
 def _cmd_speeds(args):
@@ -530,9 +568,23 @@ def _parser():
     p.add_argument("--angles", type=float, nargs="+", default=[0.0, 15.0, 30.0, 45.0, 60.0],
                    help="degrees from the surface normal, each in [0, 90)")
     p.add_argument("--velocity", type=_positive_float("--velocity"), default=5.0, help="m/s")
+    p.add_argument("--friction", type=float, default=None,
+                   help="Coulomb coefficient of every contact (default: frictionless); writes oblique_friction.*")
     p.add_argument("--out", default="results/oblique")
     p.add_argument("--json", action="store_true")
     p.set_defaults(run=_cmd_oblique)
+
+    p = sub.add_parser("friction", help="oblique sphere-flat and sphere-sphere impacts with friction, against "
+                                        "LAMMPS (Hertz + Mindlin)")
+    p.add_argument("--angles", nargs="+", type=float, default=[10.0, 20.0, 30.0, 40.0, 50.0, 60.0],
+                   help="impact angles from the normal, degrees")
+    p.add_argument("--material", default="ss440c")
+    p.add_argument("--velocity", type=_positive_float("--velocity"), default=1.0, help="impact speed, m/s")
+    p.add_argument("--coefficient", type=float, default=0.3, help="Coulomb friction coefficient mu")
+    p.add_argument("--hertz-only", action="store_true", help="skip the plastic-law runs")
+    p.add_argument("--out", default="results/friction")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(run=_cmd_friction)
 
     p = sub.add_parser("speeds", help="the impact speed at which the contact law's range check stops a run, per "
                                       "material")

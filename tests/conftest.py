@@ -95,6 +95,16 @@ SLOW = {
     "test_symmetry.py::test_reduced_error_names_a_full_particle",
     "test_studies.py::test_density_sweep_reduced",
     "test_outputs.py::test_a_stopped_run_skips_its_remaining_chunks_and_keeps_the_same_records",
+    # issue 13 item 5 (friction, session 11): the compile-bound ones (11-51 s each) run here; the rigid-body
+    # gross-sliding limit, the angular momentum at 10 deg, the onset, the input checks, the scene file and the
+    # sphere-on-flat comparison with LAMMPS stay in the default run
+    "test_friction.py::test_angular_momentum_about_the_contact_point_is_kept[30.0]",
+    "test_friction.py::test_zero_friction_equals_the_frictionless_path",
+    "test_friction.py::test_the_ledger_closes_with_friction_in_a_plastic_crystal",
+    "test_friction.py::test_slip_history_moves_with_its_pair_through_rebuilds",
+    "test_friction.py::test_gradients_of_the_spin_match_finite_differences",
+    "test_friction.py::test_sphere_on_a_sphere_matches_lammps",
+    "test_friction.py::test_friction_command_writes_the_comparison",
 }
 
 

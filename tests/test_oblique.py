@@ -41,3 +41,12 @@ def test_oblique_series_rejects_bad_angles_before_running():
         oblique.oblique_series((0.0, 90.0))
     with pytest.raises(ValueError, match="targets: got 'edge'"):
         oblique.oblique_series((0.0,), targets=("edge",))
+
+
+@pytest.mark.slow  # ~20 s: one small impact with friction
+def test_friction_turns_the_impulse_of_a_strike_on_a_sphere():
+    """mu 0.3: a 45 degree strike on top of a sphere delivers an impulse that leans forward (> 5 degrees;
+    frictionless it stays within 1 degree of vertical, above), and the striker spins forward (about +y)."""
+    r = oblique.oblique_impact(45.0, target="sphere", law=HERTZ, friction=0.3, **SMALL)
+    assert r["separated"] and r["impulse_angle_deg"] > 5.0
+    assert r["spin"] > 100.0 and r["rebound_velocity"][0] < 5.0 * math.sin(math.radians(45.0))

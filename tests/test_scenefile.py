@@ -156,7 +156,7 @@ def test_run_reports_the_neighbour_list(tmp_path, capsys):
 
 
 def test_examples_parse():
-    for name in ("drop_tower", "wave_2d", "striker_2d", "striker_from_distance"):
+    for name in ("drop_tower", "wave_2d", "striker_2d", "striker_from_distance", "striker_friction"):
         scene, options, _ = gcjax.load_scene_file(f"examples/{name}.toml")
         assert scene.n_particles > 0 and options["duration"] > 0
 

@@ -41,12 +41,13 @@ RADIUS = 3.175e-3
 def impact_scene(*, rows: int = 13, width: int = 25, materials=("ss440c", "al2017"), layout=None,
                  striker_speed: float = 5.0, striker_material: str = "ss440c", striker_radius: float | None = None,
                  shift: int = 0, striker_angle_deg: float = 0.0, striker_offset: float = 0.0,
-                 law: ContactLaw = ContactLaw(), neighbour_list=None):
+                 law: ContactLaw = ContactLaw(), neighbour_list=None, friction=None):
     """``rows`` x ``width`` free-sided hexagonal crystal of 6.35 mm spheres on a fixed base, a striker sphere
     (the last particle) on the top-row sphere ``width // 2 + shift`` moving at ``striker_speed`` (m/s),
     ``striker_angle_deg`` from straight down, tilted towards +x, its centre ``striker_offset`` (m) along +x
     from that sphere's (R: over the valley between it and its +x neighbour, touching both);
-    ``neighbour_list`` (a :class:`gcjax.NeighbourList`) for contacts that form during the run."""
+    ``neighbour_list`` (a :class:`gcjax.NeighbourList`) for contacts that form during the run; ``friction`` (a
+    :class:`gcjax.Friction`) for tangential forces and rotations."""
     lattice = hexagonal(rows, width, radius=RADIUS, periodic=False)
     top = np.flatnonzero(lattice.layer == 0)
     centre = width // 2 + shift
@@ -56,7 +57,7 @@ def impact_scene(*, rows: int = 13, width: int = 25, materials=("ss440c", "al201
                       material=striker_material,
                       radius=striker_radius, angle_deg=striker_angle_deg)
     return make_scene(lattice, list(materials), layout, law=law, flats=[base_flat(lattice)], striker=striker,
-                      neighbour_list=neighbour_list)
+                      neighbour_list=neighbour_list, friction=friction)
 
 
 def impact_metrics(scene, *, patch_half_width: float):

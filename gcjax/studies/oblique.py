@@ -25,6 +25,7 @@ import numpy as np
 
 from .._contact import ContactLaw
 from .._design import transmitted_angle
+from .._friction import Friction
 from .._materials import sphere_mass
 from .._rollout import Observe, simulate
 from .impact import RADIUS, impact_scene
@@ -37,13 +38,16 @@ TARGETS = {"sphere": 0.0, "valley": RADIUS}  # the striker's offset along +x fro
 
 
 def oblique_impact(angle_deg: float, *, target: str = "valley", law: ContactLaw = ContactLaw(), speed: float = 5.0,
-                   rows: int = 13, width: int = 25, duration: float = 1.5e-4) -> dict:
+                   rows: int = 13, width: int = 25, duration: float = 1.5e-4, friction: float | None = None) -> dict:
     """One oblique impact on the top-centre ``target``: 'sphere' (on top of it) or 'valley' (between it and
-    its +x neighbour, touching both); the measures of the module docstring."""
+    its +x neighbour, touching both); the measures of the module docstring. ``friction``: a Coulomb
+    coefficient for every contact (:class:`gcjax.Friction`), or None (frictionless); with it the result adds
+    the striker's final ``spin`` about y (rad/s)."""
     if target not in TARGETS:
         raise ValueError(f"target: got {target!r}; use 'sphere' or 'valley'")
     scene = impact_scene(rows=rows, width=width, materials=("ss440c",), striker_speed=speed,
-                         striker_angle_deg=angle_deg, striker_offset=TARGETS[target], law=law)
+                         striker_angle_deg=angle_deg, striker_offset=TARGETS[target], law=law,
+                         friction=None if friction is None else Friction(friction))
     result = simulate(scene, duration=duration,
                       observe=Observe(peak_force=True, flat_contacts=True, frames_every=EVERY))
     obs = result.observables
@@ -55,7 +59,8 @@ def oblique_impact(angle_deg: float, *, target: str = "valley", law: ContactLaw 
     in_contact = np.flatnonzero(force > 0.01 * force.max())
     lateral = np.asarray(obs.frames.displacement)[in_contact[0]:in_contact[-1] + 1, -1, 0]
     base_angle = transmitted_angle(scene, weight="peak")
-    return dict(angle_deg=float(angle_deg), target=target, law=law.kind, speed=speed,
+    return dict(angle_deg=float(angle_deg), target=target, law=law.kind, speed=speed, friction=friction,
+                spin=None if obs.spin is None else float(np.asarray(obs.spin)[-1, 1]),
                 time=np.asarray(obs.frames.step) * result.dt,
                 striker_force=force, peak_force=float(np.asarray(obs.peak_force)[-1]),
                 **_contact_episodes(force, EVERY * result.dt),
