@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._contact import ContactLaw, contact_parameters
+from ._friction import Friction
 from ._lattice import chain, hcp, hexagonal
 from ._materials import material, sphere_mass
 from ._neighbours import NeighbourList
@@ -393,6 +394,26 @@ def neighbour_list(quick: bool) -> list[dict]:
     return rows
 
 
+def friction(quick: bool) -> list[dict]:
+    """What friction costs: the 960-sphere periodic HCP crystal (SS302, plastic, the wave drive, observers off)
+    frictionless and with Friction(0.3) (tangential springs, slips and rotations in the state), at the same
+    dt; seconds and fusions per step, compile seconds."""
+    crystal = hcp(12, 10, 8)
+    off = Observe(peak_speed=False, peak_force=False, flat_force=False)
+    steps = 100 if quick else 400
+    frictionless = _drive_scene(crystal, name="ss302")
+    dt = stability_limit(frictionless) / DEFAULT_SAFETY
+    rows = []
+    for label, option in (("frictionless", None), ("friction, mu 0.3", Friction(0.3))):
+        scene = frictionless.replace(friction=option)
+        seconds, fusions, compile_s = _timed_rollout(scene, steps, off, dt=dt)
+        rows.append(dict(scene="960-sphere HCP, plastic", case=label, seconds_per_step=seconds,
+                         fusions_per_step=fusions, compile_s=compile_s, steps=steps, dt=dt))
+    for row in rows:
+        row["ratio_to_frictionless"] = row["seconds_per_step"] / rows[0]["seconds_per_step"]
+    return rows
+
+
 # -------------------------------------------------------------------------------------- wave-front window
 
 def symmetry(quick: bool) -> list[dict]:
@@ -717,6 +738,7 @@ def peers(quick: bool) -> dict:
 SECTIONS = {"work_precision": work_precision, "throughput": throughput, "gradients": gradients,
             "batching": batching, "step_cost": step_cost, "progress_cost": progress_cost,
             "specialisation": specialisation, "symmetry": symmetry, "neighbour_list": neighbour_list,
+            "friction": friction,
             "wave_front_window": wave_front_window, "stability": stability, "peers": peers}
 
 

@@ -617,6 +617,26 @@ def plot_drop_tower_extent(series, path):
     return _save(fig, path)
 
 
+def plot_drop_tower_orientation(cases, path):
+    """The drop tower against the two layers' crystal: force on the impactor against time, one line per
+    orientation, with the spheres under the tip."""
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    names = {"hcp": "HCP (0001) = FCC (111): close-packed", "fcc100": "FCC (100): square"}
+    for r in cases:
+        ax.plot(r["time"] * 1e6, r["force"] / 1e3,
+                label=f"{names.get(r['orientation'], r['orientation'])}: {r['struck']} under the tip, "
+                      f"peak {r['peak_force'] / 1e3:.1f} kN")
+    last = max(r["time"][np.flatnonzero(r["force"] > 0.01 * r["force"].max())[-1]] for r in cases)
+    ax.set_xlim(0, 1.15e6 * last)
+    ax.set_xlabel("time (µs)")
+    ax.set_ylabel("force on the impactor (kN)")
+    first = cases[0]
+    ax.set_title(f"drop tower, two layers of {first['cells']} x {first['cells']}: {first['material']}, "
+                 f"{first['velocity']:g} m/s, {first['law']}", fontsize=9)
+    ax.legend(fontsize=7)
+    return _save(fig, path)
+
+
 def plot_oblique(rows, path):
     """Oblique impacts against the angle from the surface normal: the striker's peak contact force, the
     impact duration, the normal impulse delivered and the impulse on the base, and the direction of the

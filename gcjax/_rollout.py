@@ -41,7 +41,7 @@ from ._materials import Material, gather_material, sphere_mass
 from ._neighbours import carried, make_search, slot_table
 from . import _progress
 from ._progress import REPORTS, progress_enabled, report_step, rollout_progress
-from ._scene import Scene, flat_contacts
+from ._scene import TOUCHING, Scene, flat_contacts
 from ._symmetry import expand_observables, reduce_scene
 from ._validity import warn_validity
 
@@ -1187,7 +1187,7 @@ def stability_limit(scene: Scene, *, force_scale: float | None = None) -> float:
     i, j, _ = scene.bonds
     radius = lat.radius
     masses = np.asarray(sphere_mass(np.asarray(mat.density), radius))
-    wall_particle, _, _ = flat_contacts(scene)
+    wall_particle, _, _ = flat_contacts(scene, margin=TOUCHING)  # those a neighbour list adds start apart
     owners = np.concatenate([i, wall_particle])
     partners = np.concatenate([j, wall_particle])
     if owners.size == 0:

@@ -400,14 +400,22 @@ def _inside(points, polygon, tolerance):
     return interior | (distance <= tolerance)
 
 
-def flat_contacts(scene: Scene, *, margin: float = 1e-3):
-    """Static sphere-flat contacts: (particle, flat, gap0) for spheres within ``margin`` 2R of a flat
-    (and under its footprint, edges included)."""
+TOUCHING = 1e-3  # a sphere within this many diameters of a flat touches it at the start
+
+
+def flat_contacts(scene: Scene, *, margin: float | None = None):
+    """Sphere-flat contacts: (particle, flat, gap0) for spheres within ``margin`` 2R of a flat (and under its
+    footprint, edges included). By default ``margin`` is :data:`TOUCHING` (the spheres touching it at the
+    start), except in a scene with a neighbour list (contacts that form during the run), where a flat without
+    a footprint takes every sphere on its side: one pushed through the layers meets it (a footprint flat keeps
+    the spheres under its footprint at the start)."""
     lat = scene.lattice
+    wide = margin is None and scene.neighbour_list is not None
+    margin = TOUCHING if margin is None else margin
     particles, owners, gaps = [], [], []
     for k, flat in enumerate(scene.flats):
         gap = flat.normal * (lat.positions[:, 2] - flat.z) - lat.radius
-        near = gap <= margin * 2.0 * lat.radius
+        near = gap <= (np.inf if wide and flat.footprint is None else margin * 2.0 * lat.radius)
         if flat.footprint is not None:
             near &= _inside(lat.positions[:, :2], flat.footprint, flat.footprint_tolerance * lat.radius)
         if np.any(gap[near] < -1e-9 * lat.radius[near]):

@@ -18,8 +18,8 @@ from ._materials import custom_material, material
 from ._rollout import Observe
 from ._friction import Friction
 from ._neighbours import NeighbourList
-from ._scene import (FOOTPRINT_TOLERANCE, Load, Striker, base_flat, central_sphere, flat_contacts, hexagon, impactor,
-                     make_scene, wave_drive)
+from ._scene import (FOOTPRINT_TOLERANCE, TOUCHING, Load, Striker, base_flat, central_sphere, flat_contacts, hexagon,
+                     impactor, make_scene, wave_drive)
 
 __all__ = ["load_scene_file"]
 
@@ -288,7 +288,7 @@ def _summary(path, scene, result, wall, out: Path) -> tuple[dict, dict]:
         force = np.asarray(obs.flat_force)
         arrays["flat_force"] = force
         summary["flats"] = {}
-        owners = flat_contacts(scene)[1]
+        owners = flat_contacts(scene, margin=TOUCHING)[1]
         for k, flat in enumerate(scene.flats):
             f = force[:, k]
             summary["flats"][flat.name] = dict(  # contact_duration: the force above 1 % of its peak

@@ -31,7 +31,7 @@ import numpy as np
 
 from ._contact import contact_parameters, hertz_force, loading_force, loading_work
 from ._materials import sphere_mass
-from ._scene import flat_contacts
+from ._scene import TOUCHING, flat_contacts
 
 __all__ = ["ValidityWarning", "SMALL_STRAIN_OVERLAP", "validity_limits", "validity_problems", "warn_validity"]
 
@@ -78,7 +78,7 @@ def validity_problems(scene) -> list[str]:
         if speed[fastest] > limit:
             problems.append(f"initial speed {speed[fastest]:.4g} m/s of particle {fastest} is above {limit:.4g} m/s, "
                             f"where two of its spheres meeting head on reach {bound}")
-    contact_particle, contact_flat, _ = flat_contacts(scene)
+    contact_particle, contact_flat, _ = flat_contacts(scene, margin=TOUCHING)
     for k, flat in enumerate(scene.flats):
         struck = contact_particle[contact_flat == k]
         if flat.moving and flat.velocity and struck.size:

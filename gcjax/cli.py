@@ -223,8 +223,30 @@ def _cmd_droptower(args):
         _droptower_seed_cases(args)
     elif args.extent:
         _droptower_extent(args, law)
+    elif args.orientations:
+        _droptower_orientations(args, law)
     else:
         _droptower_one(args, law)
+
+
+def _droptower_orientations(args, law):
+    from pathlib import Path
+
+    from . import _plot
+    from .studies import droptower
+
+    cases = droptower.orientation_series(args.material, args.velocity, law=law, cells=args.cells or droptower.CELLS)
+    rows = [{k: r[k] for k in droptower.SUMMARY_KEYS} for r in cases]
+    out = Path(args.out)
+    if _study_outputs(args, "drop_tower_orientation", lambda path: _plot.plot_drop_tower_orientation(cases, path),
+                      rows, "cases"):
+        return
+    print(f"drop tower against crystal orientation: {args.material}, {args.velocity} m/s, {args.law} law")
+    print("  layers   spheres  struck  peak (kN)  duration (µs)  rebound (m/s)")
+    for r in rows:
+        print(f"  {r['orientation']:7s}  {r['particles']:7d}  {r['struck']:6d}  {r['peak_force'] / 1e3:9.2f}"
+              f"  {r['duration'] * 1e6:13.1f}  {r['rebound_speed']:13.4f}")
+    print(f"  figure {out / 'drop_tower_orientation.png'}")
 
 
 def _droptower_seed_cases(args):
@@ -277,14 +299,16 @@ def _droptower_extent(args, law):
 def _droptower_one(args, law):
     from .studies import droptower
 
-    r = droptower.drop_tower(args.material, args.velocity, law=law, cells=args.cells or droptower.CELLS)
+    r = droptower.drop_tower(args.material, args.velocity, law=law, cells=args.cells or droptower.CELLS,
+                             orientation=args.orientation, friction=args.friction)
     out = dict(peak_force=r["peak_force"], duration=r["duration"], rebound_speed=r["rebound_speed"],
                struck=r["struck"], particles=r["particles"], time=r["time"], force=r["force"])
     if args.json:
         _emit(out, True, "")
         return
-    print(f"drop tower: {r['material']}, {args.velocity} m/s, {args.law} law, {r['cells']} x {r['cells']} x 2 = "
-          f"{r['particles']} spheres, {r['struck']} under the tip")
+    print(f"drop tower: {r['material']}, {args.velocity} m/s, {args.law} law, {r['orientation']} layers, "
+          f"{r['cells']} x {r['cells']} x 2 = {r['particles']} spheres, {r['struck']} under the tip"
+          + ("" if args.friction is None else f", friction mu = {args.friction}"))
     print(f"  peak force on the impactor  {r['peak_force']:.1f} N")
     print(f"  impact duration             {r['duration'] * 1e6:.1f} µs (force above 1 % of its peak)")
     print(f"  rebound speed               {r['rebound_speed']:.4f} m/s"
@@ -560,6 +584,12 @@ def _parser():
     p.add_argument("--extent", action="store_true",
                    help="grow the sample through droptower.EXTENTS until the peak force and rebound speed "
                         "change by < 1 %%; writes drop_tower_extent.png/.json under --out")
+    p.add_argument("--orientation", choices=("hcp", "fcc100"), default="hcp",
+                   help="the two layers: close-packed (the seed's; FCC (111) is the same) or square FCC (100)")
+    p.add_argument("--orientations", action="store_true",
+                   help="every orientation: drop_tower_orientation.png/.json under --out")
+    p.add_argument("--friction", type=float, default=None,
+                   help="Coulomb coefficient of every contact, tip and base included (default: frictionless)")
     p.add_argument("--out", default="results/drop_tower")
     p.add_argument("--json", action="store_true")
     p.set_defaults(run=_cmd_droptower)

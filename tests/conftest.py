@@ -105,6 +105,9 @@ SLOW = {
     "test_friction.py::test_gradients_of_the_spin_match_finite_differences",
     "test_friction.py::test_sphere_on_a_sphere_matches_lammps",
     "test_friction.py::test_friction_command_writes_the_comparison",
+    # then 4m37s for 210 tests in the working tree: the two slowest (13-14 s) move here too
+    "test_friction.py::test_an_oblique_flat_impactor_drags_the_crystal_and_keeps_the_momentum",
+    "test_studies.py::test_real_materials_reduced",
 }
 
 

@@ -119,3 +119,20 @@ def test_jax_md_loaded_lightly_and_full_import_still_works():
             "import jax_md; assert jax_md.partition is sys.modules['jax_md.partition'];"
             "assert callable(jax_md.energy.soft_sphere)")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_drop_tower_tip_on_square_fcc_100_layers_strikes_11_spheres():
+    """The same tip on a square FCC (100) top layer (spacing 2R = half its side): the 11 centres at distances
+    0, 1 (4), sqrt(2) (4) and 2 (2, the hexagon's vertices along x) spacings, all in the top layer."""
+    from gcjax._scene import flat_contacts
+    from gcjax.studies.droptower import _sample
+
+    lattice = _sample("fcc100", 12, False)
+    centre = lattice.positions[gcjax.central_sphere(lattice)]
+    tip = gcjax.impactor(lattice, mass=2.3, speed=3.0, footprint=gcjax.hexagon(4 * 3.175e-3, centre[:2]))
+    particles, _, _ = flat_contacts(make_scene(lattice, "brass260", flats=[tip]))
+    assert np.all(lattice.layer[particles] == 0)
+    distance = np.linalg.norm(lattice.positions[particles, :2] - centre[:2], axis=1) / (2 * 3.175e-3)
+    np.testing.assert_allclose(np.sort(distance), np.sort([0] + [1] * 4 + [np.sqrt(2)] * 4 + [2] * 2), atol=1e-12)
+    with pytest.raises(ValueError, match="orientation: got 'bcc'"):
+        _sample("bcc", 12, False)

@@ -12,8 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gcjax import (ContactLaw, NeighbourList, Observe, SimulationError, Striker, base_flat, hcp, hexagonal,
-                   make_rollout, make_scene, simulate, wave_drive)
+from gcjax import (ContactLaw, Flat, NeighbourList, Observe, SimulationError, Striker, base_flat, chain,
+                   flat_contacts, hcp, hexagonal, make_rollout, make_scene, simulate, wave_drive)
 from gcjax._neighbours import carried, make_search, matching_slots, slot_table
 
 ROUND_OFF = 1e-12  # relative, float64: the same sums in another order
@@ -148,3 +148,21 @@ def test_bad_options_are_refused_before_anything_runs():
         make_scene(hexagonal(3, 4), neighbour_list="yes")
     with pytest.raises(ValueError, match="periodic side 0 .* smaller skin"):
         simulate(make_scene(hexagonal(3, 3), neighbour_list=NeighbourList(skin=2.0)), steps=10, dt=1e-8)
+
+
+def test_a_flat_meets_spheres_that_start_away_from_it():
+    """With a neighbour list a flat without a footprint takes every sphere on its side: two spheres falling at
+    1 m/s onto a base 0.02 R below them bounce back up with their kinetic energy (Hertz, 1e-4); with static
+    contacts the base holds only the spheres touching it at the start, and they fall through it."""
+    lat = chain(2)
+    radius = float(lat.radius[0])
+    base = Flat(z=float(lat.positions[-1, 2]) - 1.02 * radius, normal=1)
+    runs = []
+    for option in (None, NeighbourList()):
+        scene = make_scene(lat, "ss302", law=ContactLaw(kind="hertz"), flats=[base], velocity=[0.0, 0.0, -1.0],
+                           neighbour_list=option)
+        assert len(flat_contacts(scene)[0]) == (0 if option is None else 2)
+        runs.append(simulate(scene, duration=1.5e-4, dt=2e-8).observables)
+    np.testing.assert_allclose(np.asarray(runs[0].velocity)[:, 2], -1.0, rtol=1e-12)
+    bounced = np.asarray(runs[1].velocity)[:, 2]
+    assert np.all(bounced > 0) and float(np.sum(bounced ** 2)) == pytest.approx(2.0, rel=1e-4)  # elastic

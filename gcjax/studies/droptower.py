@@ -14,6 +14,11 @@ speed change by less than 1 %; the default ``CELLS`` is the size that the next o
 that (README: the series). Contacts
 are the static bonds of the initial packing (DESIGN.md), meaningful while the largest displacement stays
 well below a radius; ``max_displacement`` reports it.
+
+``orientation`` (seed section 5, "impacts on different crystal orientations"): ``"hcp"`` (the seed's two
+close-packed layers; two FCC (111) layers are the same) or ``"fcc100"``, two square FCC (100) layers of
+``cells`` x ``cells`` spheres (spacing 2R, the second shifted by (R, R), sqrt(2) R below), struck by the same
+tip on its central sphere.
 """
 
 from __future__ import annotations
@@ -24,12 +29,14 @@ import numpy as np
 
 from .._analysis import pulse_duration
 from .._contact import ContactLaw
-from .._lattice import hcp
+from .._friction import Friction
+from .._lattice import fcc, hcp
 from .._materials import material
 from .._rollout import Observe, simulate
 from .._scene import FOOTPRINT_TOLERANCE, base_flat, central_sphere, flat_contacts, hexagon, impactor, make_scene
 
-__all__ = ["drop_tower", "seed_cases", "extent_series", "extent_table", "IMPACTOR_MASS", "TIP_SIDE", "CELLS", "EXTENTS"]
+__all__ = ["drop_tower", "seed_cases", "extent_series", "extent_table", "orientation_series", "IMPACTOR_MASS",
+           "TIP_SIDE", "CELLS", "EXTENTS", "ORIENTATIONS"]
 
 IMPACTOR_MASS = 2.3  # kg
 TIP_SIDE = 12.7e-3  # m
@@ -38,25 +45,38 @@ CELLS = 36  # spheres a side: the converged extent (brass, 3 m/s, plastic; READM
 EXTENTS = (10, 14, 20, 28, 36, 44)  # the sizes extent_series grows through
 _SIZE_KEYS = ("cells", "particles", "struck", "peak_force", "duration", "rebound_speed", "separated", "dissipated",
               "max_displacement", "wall_time")  # what extent_series keeps of each size
-SUMMARY_KEYS = ("material", "velocity", "law") + _SIZE_KEYS
+SUMMARY_KEYS = ("material", "velocity", "law", "orientation", "friction") + _SIZE_KEYS
+ORIENTATIONS = ("hcp", "fcc100")  # the two layers' crystal: close-packed (seed) or square FCC (100)
+
+
+def _sample(orientation, cells, periodic):
+    """The two layers of ``cells`` x ``cells`` spheres of ``orientation``."""
+    if orientation not in ORIENTATIONS:
+        raise ValueError(f"orientation: got {orientation!r}; use one of {', '.join(ORIENTATIONS)}")
+    if orientation == "hcp":
+        return hcp(2, cells, cells, periodic=periodic)
+    return fcc(2, cells, cells, face="100", periodic=periodic)
 
 
 def drop_tower(mat, velocity: float, *, law: ContactLaw = ContactLaw(), cells: int = CELLS,
                periodic: bool = False, duration: float = DURATION,
-               footprint_tolerance: float = FOOTPRINT_TOLERANCE) -> dict:
+               footprint_tolerance: float = FOOTPRINT_TOLERANCE, orientation: str = "hcp",
+               friction: float | None = None) -> dict:
     """Force on the impactor (N) at every step; peak force (N); duration (s) while the force exceeds
     1 % of its peak; rebound speed (m/s, upwards; the impactor's velocity at the end, ``separated`` when
     the force is zero over the last tenth of the run); energy dissipated in the spheres (J); the number of
-    spheres under the tip (``struck``); wall time of the run including compilation (s)."""
+    spheres under the tip (``struck``); wall time of the run including compilation (s). ``friction``: a
+    Coulomb coefficient for every contact, tip and base included (:class:`gcjax.Friction`; None: frictionless)."""
     mat = material(mat)
     if isinstance(cells, bool) or int(cells) != cells or cells < 6:
         raise ValueError(f"cells: got {cells!r}; the tip covers 19 spheres up to 2 diameters from its centre, "
                          "so the sample needs at least 6 spheres a side (default CELLS = 36, converged)")
-    lattice = hcp(2, cells, cells, periodic=periodic)
+    lattice = _sample(orientation, cells, periodic)
     center = lattice.positions[central_sphere(lattice), :2]
     tip = impactor(lattice, mass=IMPACTOR_MASS, speed=velocity, footprint=hexagon(TIP_SIDE, center),
                    footprint_tolerance=footprint_tolerance)
-    scene = make_scene(lattice, mat, law=law, flats=[base_flat(lattice), tip])
+    scene = make_scene(lattice, mat, law=law, flats=[base_flat(lattice), tip],
+                       friction=None if friction is None else Friction(friction))
     struck = int(np.sum(flat_contacts(scene)[1] == 1))
     every = 200
     start = time.perf_counter()
@@ -68,7 +88,9 @@ def drop_tower(mat, velocity: float, *, law: ContactLaw = ContactLaw(), cells: i
     frames = result.observables.frames
     in_contact = np.asarray(frames.step) <= above[-1] + every
     displacement = np.linalg.norm(np.asarray(frames.displacement)[in_contact], axis=-1).max()
-    return dict(material=mat.name, velocity=velocity, law=law.kind, time=result.times, force=force,
+    return dict(material=mat.name, velocity=velocity, law=law.kind, orientation=orientation, friction=friction,
+                time=result.times,
+                force=force,
                 peak_force=float(force.max()), duration=pulse_duration(force, result.dt),
                 dissipated=float(energy[-1, 2]), rebound_speed=float(result.observables.flat_velocity[1]),
                 separated=bool(np.all(force[-max(1, force.size // 10):] == 0.0)),
@@ -84,15 +106,21 @@ def seed_cases(*, cells: int = CELLS) -> list[dict]:
             for name in ("brass260", "ss302") for velocity in (3.0, 4.0) for kind in ("plastic", "hertz")]
 
 
+def orientation_series(mat="brass260", velocity: float = 3.0, *, law: ContactLaw = ContactLaw(),
+                       cells: int = CELLS) -> list[dict]:
+    """:func:`drop_tower` for every orientation of :data:`ORIENTATIONS` (the force traces for the figure)."""
+    return [drop_tower(mat, velocity, law=law, cells=cells, orientation=name) for name in ORIENTATIONS]
+
+
 def extent_series(mat="brass260", velocity: float = 3.0, *, law: ContactLaw = ContactLaw(),
-                  extents=EXTENTS, tolerance: float = 0.01) -> dict:
+                  extents=EXTENTS, tolerance: float = 0.01, orientation: str = "hcp") -> dict:
     """The drop tower on free-edged samples of growing size ``extents`` (spheres a side): per size the
     peak force, duration, rebound speed, struck spheres, run time and the relative change of the peak
     and of the rebound speed from the previous size; ``converged``: the first size that the next one
     changes by less than ``tolerance`` in both (None if none), with the force traces for the figure."""
     rows, previous = [], None
     for cells in extents:
-        r = drop_tower(mat, velocity, law=law, cells=cells)
+        r = drop_tower(mat, velocity, law=law, cells=cells, orientation=orientation)
         row = {k: r[k] for k in _SIZE_KEYS}
         row["time"], row["force"] = r["time"], r["force"]
         if previous is not None:
@@ -100,8 +128,8 @@ def extent_series(mat="brass260", velocity: float = 3.0, *, law: ContactLaw = Co
             row["rebound_change"] = abs(r["rebound_speed"] / previous["rebound_speed"] - 1.0)
         rows.append(row)
         previous = row
-    return dict(material=material(mat).name, velocity=velocity, law=law.kind, tolerance=tolerance,
-                rows=rows, converged=_first_converged(rows, tolerance))
+    return dict(material=material(mat).name, velocity=velocity, law=law.kind, orientation=orientation,
+                tolerance=tolerance, rows=rows, converged=_first_converged(rows, tolerance))
 
 
 def extent_table(series) -> dict:
