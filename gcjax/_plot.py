@@ -619,13 +619,15 @@ def plot_drop_tower_extent(series, path):
 
 def plot_drop_tower_orientation(cases, path):
     """The drop tower against the two layers' crystal: force on the impactor against time, one line per
-    orientation, with the spheres under the tip."""
+    orientation, with the spheres under the tip (and "punched through" where the impactor left them still
+    moving down)."""
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     names = {"hcp": "HCP (0001) = FCC (111): close-packed", "fcc100": "FCC (100): square"}
     for r in cases:
+        through = r["rebound_speed"] < 0  # the impactor lost its spheres still moving down
         ax.plot(r["time"] * 1e6, r["force"] / 1e3,
                 label=f"{names.get(r['orientation'], r['orientation'])}: {r['struck']} under the tip, "
-                      f"peak {r['peak_force'] / 1e3:.1f} kN")
+                      f"peak {r['peak_force'] / 1e3:.1f} kN" + (", punched through" if through else ""))
     last = max(r["time"][np.flatnonzero(r["force"] > 0.01 * r["force"].max())[-1]] for r in cases)
     ax.set_xlim(0, 1.15e6 * last)
     ax.set_xlabel("time (µs)")

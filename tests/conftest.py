@@ -108,6 +108,11 @@ SLOW = {
     # then 4m37s for 210 tests in the working tree: the two slowest (13-14 s) move here too
     "test_friction.py::test_an_oblique_flat_impactor_drags_the_crystal_and_keeps_the_momentum",
     "test_studies.py::test_real_materials_reduced",
+    # and 4m52s for 207 (1 skipped) from a fresh clone of 32984c5: three 10-12 s tests move here, with siblings
+    # (the other speeds; the stopped-run records of test_outputs; the neighbour list's other tests) left
+    "test_neighbours.py::test_a_flat_meets_spheres_that_start_away_from_it",
+    "test_fast_accurate.py::test_impact_speeds_stay_stable_or_stop_clearly[0.01]",
+    "test_outputs.py::test_a_run_that_stops_gives_one_line_exit_2_and_keeps_its_results",
 }
 
 
