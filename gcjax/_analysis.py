@@ -57,22 +57,29 @@ def layer_arrival_times(arrival_time, layer) -> np.ndarray:
     return out
 
 
-def local_wave_speeds(layer_times, spacing: float) -> np.ndarray:
-    """Speeds between consecutive layers, h / (t_{k+1} - t_k), m/s (length n_layers - 1)."""
-    dt = np.diff(np.asarray(layer_times, float))
+def local_wave_speeds(layer_times, spacing: float, *, stride: int = 1) -> np.ndarray:
+    """Speeds between layers ``stride`` apart, stride h / (t_{k+stride} - t_k), m/s (length n_layers - stride).
+
+    ``stride`` 1 is the seed's (consecutive layers); crystals whose contacts reach ``stride`` layers down
+    (:attr:`gcjax.Lattice.contact_reach`) need that stride, since the wave reaches layer k + 2 straight
+    from layer k about as soon as layer k + 1 and the consecutive differences alternate."""
+    if int(stride) != stride or stride < 1:
+        raise ValueError(f"stride: got {stride!r}; it must be a whole number of layers >= 1")
+    times = np.asarray(layer_times, float)
+    dt = times[stride:] - times[:-stride]
     with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(dt > 0, spacing / dt, np.nan)
+        return np.where(dt > 0, stride * spacing / dt, np.nan)
 
 
-def mean_wave_speed(local_speeds, *, first_layer: int = 5, last_layer: int = 25) -> float:
-    """Mean of the local speeds between layers ``first_layer`` and ``last_layer`` (1-based, inclusive),
-    i.e. of the (last - first) gaps; the seed's layers 5 to 25 give 20 gaps."""
+def mean_wave_speed(local_speeds, *, first_layer: int = 5, last_layer: int = 25, stride: int = 1) -> float:
+    """Mean of the local speeds (of :func:`local_wave_speeds` with that ``stride``) between layers
+    ``first_layer`` and ``last_layer`` (1-based, inclusive): the seed's layers 5 to 25 give 20 gaps."""
     local_speeds = np.asarray(local_speeds, float)
-    last_layer = min(last_layer, len(local_speeds) + 1)
-    if last_layer - first_layer < 1:
-        raise ValueError(f"layers: need at least {first_layer + 1} layers for a wave speed from layer "
-                         f"{first_layer}, got {len(local_speeds) + 1}")
-    gaps = local_speeds[first_layer - 1:last_layer - 1]
+    last_layer = min(last_layer, len(local_speeds) + stride)
+    if last_layer - first_layer < stride:
+        raise ValueError(f"layers: need at least {first_layer + stride} layers for a wave speed from layer "
+                         f"{first_layer}, got {len(local_speeds) + stride}")
+    gaps = local_speeds[first_layer - 1:last_layer - stride]
     if not np.all(np.isfinite(gaps)):
         raise ValueError("wave speed: the wave did not reach every layer up to "
                          f"{last_layer}; run longer (duration)")

@@ -13,6 +13,13 @@ in the seed (Fig. 1c) and in the Manjunath scaling (PHYSICS.md section 4):
   triangular layers stacked ABCABC (each shifted by (R, R/sqrt(3)) from the one above), h and n_c as HCP's;
   face (100), square layers of side 2R stacked ABAB with B shifted by (R, R), h = sqrt(2) R, n_c = 4 at
   cos(theta) = 1/sqrt(2), 4 contacts in a layer.
+* Close-packed rows normal to the face (the seed's section 5 again): the 2D hexagonal crystal turned by 90 deg
+  (``hexagonal(..., rows="normal")``: columns of touching spheres along z, sqrt(3) R apart, alternate ones
+  shifted by R) and HCP with its basal plane normal to the face (``hcp(..., basal="normal")``: the (11-20)
+  face, basal planes normal to x with their close-packed rows along z). Both have layers h = R apart and,
+  besides n_c contacts to the next layer at 60 deg (2 in 2D, 4 in HCP), one contact straight down to the
+  layer after it (``Lattice.farther_contacts``), so a plane wave through them is not the 1D chain of
+  PHYSICS.md section 4 (see :attr:`Lattice.geometry_factor`).
 
 Periodic sides use jax-md ``space.periodic`` (an orthorhombic cell), and the bond list comes from
 jax-md's neighbour search on the initial configuration. Each bond stores its reference vector d0
@@ -32,9 +39,11 @@ import warnings
 
 import numpy as np
 
-__all__ = ["Lattice", "chain", "hexagonal", "hcp", "fcc", "find_bonds", "FCC_FACES"]
+__all__ = ["Lattice", "chain", "hexagonal", "hcp", "fcc", "find_bonds", "FCC_FACES", "ROWS", "BASAL"]
 
 FCC_FACES = ("111", "100")
+ROWS = ("parallel", "normal")  # hexagonal: close-packed rows parallel (seed) or normal to the impacted face
+BASAL = ("parallel", "normal")  # HCP: basal plane parallel (seed, (0001) face) or normal ((11-20) face)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,6 +60,7 @@ class Lattice:
     contacts_to_next_layer: int  # n_c
     cos_theta: float  # cos of the angle of those contacts to the drive axis
     in_layer_contacts: int  # in-layer coordination of a particle away from lateral free edges
+    farther_contacts: tuple[tuple[int, int, float], ...] = ()  # (layers apart m >= 2, contacts n_m, cos theta_m)
 
     @property
     def n_particles(self) -> int:
@@ -66,15 +76,46 @@ class Lattice:
         return int(self.layer.max()) + 1
 
     @property
+    def contact_families(self) -> tuple[tuple[int, int, float], ...]:
+        """(layers apart m, contacts per particle n_m, cos theta_m) of every contact family reaching down."""
+        return ((1, self.contacts_to_next_layer, self.cos_theta),) + tuple(self.farther_contacts)
+
+    @property
+    def contact_reach(self) -> int:
+        """The most layers a contact spans (1 where contacts reach the next layer only)."""
+        return max(m for m, _, _ in self.contact_families)
+
+    @property
+    def plane_wave_is_a_chain(self) -> bool:
+        """True where every contact out of a layer reaches the next one: a plane wave then reduces exactly to a
+        1D chain (PHYSICS.md section 4) and V_nD / V_1D = :attr:`geometry_factor` for any contact law."""
+        return not self.farther_contacts
+
+    @property
     def geometry_factor(self) -> float:
-        """A = sqrt(n_c) cos^2(theta): V_nD / V_1D (seed Eqs. (1)-(2), PHYSICS.md section 4)."""
-        return math.sqrt(self.contacts_to_next_layer) * self.cos_theta ** 2
+        """A = sqrt(n_c) cos^2(theta): V_nD / V_1D (seed Eqs. (1)-(2), PHYSICS.md section 4).
+
+        For crystals with contacts beyond the next layer (:attr:`farther_contacts`) no reduction to a chain
+        exists; A is then the linear long-wave ratio of the layered lattice, (h / 2R) sqrt(sum_m n_m m^2
+        cos^2 theta_m) (a layer equation m u_k'' = K sum_m n_m cos^2 theta_m (u_{k+m} + u_{k-m} - 2 u_k)), which
+        equals sqrt(n_c) cos^2(theta) when h = 2R cos(theta) and only the next layer is touched."""
+        if self.plane_wave_is_a_chain:
+            return math.sqrt(self.contacts_to_next_layer) * self.cos_theta ** 2
+        stiffness = sum(n * m ** 2 * c ** 2 for m, n, c in self.contact_families)
+        return self.layer_spacing / (2.0 * float(self.radius.max())) * math.sqrt(stiffness)
+
+    @property
+    def load_sharing(self) -> float:
+        """sum_m n_m cos(theta_m): the axial force a top-layer particle passes down when each of its contacts
+        to the layers below carries a unit normal force (n_c cos theta where only the next layer is touched)."""
+        return sum(n * c for _, n, c in self.contact_families)
 
     def expected_coordination(self) -> np.ndarray:
         """Bonds per particle implied by the lattice with all lateral sides periodic."""
-        top, bottom = self.layer == 0, self.layer == self.n_layers - 1
-        z = self.in_layer_contacts + 2 * self.contacts_to_next_layer * np.ones(self.n_particles, int)
-        return z - self.contacts_to_next_layer * (top.astype(int) + bottom.astype(int))
+        z = np.full(self.n_particles, self.in_layer_contacts)
+        for apart, count, _ in self.contact_families:
+            z += count * ((self.layer >= apart).astype(int) + (self.layer <= self.n_layers - 1 - apart).astype(int))
+        return z
 
 
 def _check_count(name, value, minimum):
@@ -97,11 +138,22 @@ def chain(layers: int, *, radius: float = 3.175e-3) -> Lattice:
                    np.zeros(3), 2.0 * radius, 1, 1.0, 0)
 
 
-def hexagonal(layers: int, width: int, *, radius: float = 3.175e-3, periodic: bool = True) -> Lattice:
-    """A 2D hexagonal crystal in the x-z plane: ``layers`` rows of ``width`` spheres, periodic along x."""
+def hexagonal(layers: int, width: int, *, radius: float = 3.175e-3, periodic: bool = True,
+              rows: str = "parallel") -> Lattice:
+    """A 2D hexagonal crystal in the x-z plane: ``layers`` layers of ``width`` spheres, periodic along x.
+
+    ``rows="parallel"`` (the seed's): close-packed rows along x, 2R apart, layers sqrt(3) R apart, odd ones
+    shifted by R. ``rows="normal"``: close-packed columns along z, sqrt(3) R apart; layer k (z = -k R) holds
+    every other column (x = sqrt(3) R (2p + k mod 2)), so each sphere touches 2 of the next layer at 60 deg
+    and 1 two layers down, and none in its own layer."""
     _check_count("layers", layers, 1)
     _check_count("width", width, 3 if periodic else 1)
     _check_radius(radius)
+    if rows not in ROWS:
+        raise ValueError(f"rows: got {rows!r}; use 'parallel' (close-packed rows along the face, the seed's) "
+                         "or 'normal' (close-packed rows along the drive)")
+    if rows == "normal":
+        return _hexagonal_columns(layers, width, radius, periodic)
     h = math.sqrt(3.0) * radius
     k, i = np.meshgrid(np.arange(layers), np.arange(width), indexing="ij")
     x = 2.0 * radius * i + radius * (k % 2)
@@ -111,14 +163,37 @@ def hexagonal(layers: int, width: int, *, radius: float = 3.175e-3, periodic: bo
                    math.cos(math.pi / 6), 2)
 
 
-def hcp(layers: int, nx: int, ny: int, *, radius: float = 3.175e-3, periodic: bool = True) -> Lattice:
-    """A 3D HCP crystal: ``layers`` close-packed planes normal to z, each ``nx`` x ``ny`` spheres
-    (rows along x, ``ny`` rows along y), in a periodic orthorhombic cell 2R nx by sqrt(3) R ny
-    (``ny`` even when periodic)."""
+def _hexagonal_columns(layers, width, radius, periodic):
+    """:func:`hexagonal` with its close-packed rows along z."""
+    pitch = math.sqrt(3.0) * radius
+    k, p = np.meshgrid(np.arange(layers), np.arange(width), indexing="ij")
+    x = pitch * (2 * p + k % 2)
+    positions = np.stack([x.ravel(), np.zeros(x.size), (-radius * k).ravel()], axis=1)
+    box = np.array([2.0 * pitch * width, 0.0, 0.0])
+    return Lattice("hexagonal", positions, np.full(x.size, radius), k.ravel(), (periodic, False, False), box, radius,
+                   2, 0.5, 0, ((2, 1, 1.0),))
+
+
+def hcp(layers: int, nx: int, ny: int, *, radius: float = 3.175e-3, periodic: bool = True,
+        basal: str = "parallel") -> Lattice:
+    """A 3D HCP crystal of ``layers`` layers normal to z in a periodic orthorhombic cell.
+
+    ``basal="parallel"`` (the seed's, the (0001) face): close-packed planes of ``nx`` x ``ny`` spheres (rows
+    along x, ``ny`` rows along y), cell 2R nx by sqrt(3) R ny (``ny`` even when periodic). ``basal="normal"``
+    (the (11-20) face): ``nx`` basal planes normal to x, 2R sqrt(2/3) apart and stacked AB (``nx`` even when
+    periodic), each with its close-packed rows along z, sqrt(3) R apart (B planes shifted by R / sqrt(3) along
+    y and by R along z); layer k (z = -k R) holds every other row, ``ny`` per plane, so the cell is
+    2R sqrt(2/3) nx by 2 sqrt(3) R ny. Each sphere then touches 4 of the next layer at 60 deg, 1 two layers
+    down and 2 in its own layer."""
     _check_count("layers", layers, 1)
+    _check_radius(radius)
+    if basal not in BASAL:
+        raise ValueError(f"basal: got {basal!r}; use 'parallel' (the (0001) face, the seed's) or 'normal' "
+                         "(the (11-20) face)")
+    if basal == "normal":
+        return _hcp_basal_normal(layers, nx, ny, radius, periodic)
     _check_count("nx", nx, 3 if periodic else 1)
     _check_count("ny", ny, 4 if periodic else 1)
-    _check_radius(radius)
     if periodic and ny % 2:
         raise ValueError(f"ny: got {ny}; a periodic HCP cell needs an even number of rows")
     pitch, h = math.sqrt(3.0) * radius, 2.0 * radius * math.sqrt(2.0 / 3.0)
@@ -130,6 +205,24 @@ def hcp(layers: int, nx: int, ny: int, *, radius: float = 3.175e-3, periodic: bo
     box = np.array([2.0 * radius * nx, pitch * ny, 0.0])
     return Lattice("hcp", positions, np.full(x.size, radius), k.ravel(), (periodic, periodic, False), box, h, 3,
                    math.sqrt(2.0 / 3.0), 6)
+
+
+def _hcp_basal_normal(layers, nx, ny, radius, periodic):
+    """:func:`hcp` with its basal planes normal to x."""
+    _check_count("nx", nx, 4 if periodic else 1)
+    _check_count("ny", ny, 2 if periodic else 1)
+    if periodic and nx % 2:
+        raise ValueError(f"nx: got {nx}; a periodic HCP cell with its basal plane normal to the face needs an even "
+                         "number of basal planes (AB stacking)")
+    pitch, spacing = math.sqrt(3.0) * radius, 2.0 * radius * math.sqrt(2.0 / 3.0)
+    k, a, p = np.meshgrid(np.arange(layers), np.arange(nx), np.arange(ny), indexing="ij")
+    b = a % 2  # B planes shifted by R / sqrt(3) along y and by one layer (R) along z
+    row = 2 * p + (k + b) % 2
+    x, y = spacing * a, pitch * row + radius / math.sqrt(3.0) * b
+    positions = np.stack([x.ravel(), y.ravel(), (-radius * k).ravel()], axis=1)
+    box = np.array([spacing * nx, 2.0 * pitch * ny, 0.0])
+    return Lattice("hcp", positions, np.full(x.size, radius), k.ravel(), (periodic, periodic, False), box, radius,
+                   4, 0.5, 2, ((2, 1, 1.0),))
 
 
 def fcc(layers: int, nx: int, ny: int, *, face: str = "111", radius: float = 3.175e-3,

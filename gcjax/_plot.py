@@ -622,7 +622,8 @@ def plot_drop_tower_orientation(cases, path):
     orientation, with the spheres under the tip (and "punched through" where the impactor left them still
     moving down)."""
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
-    names = {"hcp": "HCP (0001) = FCC (111): close-packed", "fcc100": "FCC (100): square"}
+    names = {"hcp": "HCP (0001) = FCC (111): close-packed, 2 layers", "fcc100": "FCC (100): square, 2 layers",
+             "basal_normal": "HCP (11-20): basal plane normal, 3 layers"}
     for r in cases:
         through = r["rebound_speed"] < 0  # the impactor lost its spheres still moving down
         ax.plot(r["time"] * 1e6, r["force"] / 1e3,
@@ -630,10 +631,11 @@ def plot_drop_tower_orientation(cases, path):
                       f"peak {r['peak_force'] / 1e3:.1f} kN" + (", punched through" if through else ""))
     last = max(r["time"][np.flatnonzero(r["force"] > 0.01 * r["force"].max())[-1]] for r in cases)
     ax.set_xlim(0, 1.15e6 * last)
+    ax.set_ylim(0, 1.45e-3 * max(r["peak_force"] for r in cases))  # room for the legend above the traces
     ax.set_xlabel("time (µs)")
     ax.set_ylabel("force on the impactor (kN)")
     first = cases[0]
-    ax.set_title(f"drop tower, two layers of {first['cells']} x {first['cells']}: {first['material']}, "
+    ax.set_title(f"drop tower, {first['cells']} x {first['cells']} spheres a close-packed layer: {first['material']}, "
                  f"{first['velocity']:g} m/s, {first['law']}", fontsize=9)
     ax.legend(fontsize=7)
     return _save(fig, path)
@@ -711,20 +713,28 @@ def plot_stop_speeds(results, path):
 
 def plot_orientations(rows, path):
     """Plane-wave speed over the chain's against the crystal orientation, one marker per protocol, with the
-    scaling A = sqrt(n_c) cos^2(theta) (black bars); right: each protocol's deviation from A (%)."""
+    scaling A = sqrt(n_c) cos^2(theta) (black bars; dashed: the linear long-wave ratio of crystals with contacts
+    two layers down, which no chain reduction makes exact); right: each protocol's deviation from A (%)."""
     crystals = list(dict.fromkeys(r["crystal"] for r in rows))
     protocols = list(dict.fromkeys(r["protocol"] for r in rows))
-    fig, (ax, dev) = plt.subplots(1, 2, figsize=(12, 4.4))
+    fig, (ax, dev) = plt.subplots(1, 2, figsize=(14, 4.6))
     x = np.arange(len(crystals))
     factor = {r["crystal"]: r["geometry_factor"] for r in rows}
+    chain_like = {r["crystal"]: r.get("reduces_to_chain", True) for r in rows}
     for k, name in enumerate(crystals):
-        ax.plot([k - 0.3, k + 0.3], [factor[name]] * 2, "k-", lw=2, label="A = sqrt(n_c) cos²θ" if k == 0 else None)
+        exact = chain_like[name]
+        first = exact and not any(chain_like[c] for c in crystals[:k]) or not exact and all(
+            chain_like[c] for c in crystals[:k])
+        label = ("A = sqrt(n_c) cos²θ" if exact else "A: linear long-wave ratio (contacts 2 layers down)") if first \
+            else None
+        ax.plot([k - 0.3, k + 0.3], [factor[name]] * 2, "k-" if exact else "k--", lw=2, label=label)
     for p, (protocol, marker) in enumerate(zip(protocols, "osd")):
         mine = {r["crystal"]: r for r in rows if r["protocol"] == protocol}
         offset = (p - 1) * 0.15
         ax.plot(x + offset, [mine[c]["ratio_to_chain"] for c in crystals], marker, ls="none", label=protocol)
         dev.plot(x + offset, [100 * mine[c]["deviation"] for c in crystals], marker, ls="none", label=protocol)
-    labels = [c.replace(", rows parallel to the face", "\n(rows ∥ face)") for c in crystals]
+    labels = [c.replace(", rows parallel to the face", "\n(rows ∥ face)").replace(", rows normal to the face",
+              "\n(rows ⊥ face)").replace(", basal plane normal", "\n(basal ⊥ face)") for c in crystals]
     for axis in (ax, dev):
         axis.set_xticks(x, labels, fontsize=8)
     ax.set_ylabel("V / V_chain (same protocol)")

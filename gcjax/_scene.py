@@ -370,9 +370,11 @@ def impactor(lattice: Lattice, *, mass: float, speed: float, footprint=None,
 def wave_drive(lattice: Lattice, force_per_contact: float, *, duration: float = 100e-6) -> Load:
     """The seed's wave-speed drive (PHYSICS.md sections 0 item 7 and 6): a constant force along -z on
     every top-layer particle for ``duration`` (s), sized so each layer-1/layer-2 contact carries
-    ``force_per_contact`` (the seed uses 2 F_p): force per particle = F n_c cos(theta)."""
+    ``force_per_contact`` (the seed uses 2 F_p): force per particle = F n_c cos(theta). In crystals with
+    contacts beyond the next layer, F sum_m n_m cos(theta_m) (:attr:`Lattice.load_sharing`): as if every contact
+    out of the top layer carried F."""
     top = np.flatnonzero(lattice.layer == 0)
-    per_particle = force_per_contact * lattice.contacts_to_next_layer * lattice.cos_theta
+    per_particle = force_per_contact * lattice.load_sharing
     return Load(particles=top, force=np.array([0.0, 0.0, -per_particle]), duration=duration)
 
 

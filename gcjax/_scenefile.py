@@ -28,7 +28,7 @@ _NUMBER, _INT, _BOOL, _STR, _VECTOR, _INTS, _STRS, _TABLES = ("a number", "an in
                                                            "a list of strings", "a list of tables")
 _SCHEMA = {  # section -> key -> the TOML type its value must have (ranges are checked where the value is used)
     "lattice": {"kind": _STR, "layers": _INT, "width": _INT, "nx": _INT, "ny": _INT, "radius": _NUMBER,
-                "periodic": _BOOL, "face": _STR},
+                "periodic": _BOOL, "face": _STR, "rows": _STR, "basal": _STR},
     "materials": {"names": _STRS, "custom": _TABLES, "layers": _INTS},
     "law": {"kind": _STR, "energy_guard": _BOOL, "rate_dependent": _BOOL, "smoothing": _NUMBER, "constants": _STR},
     "flats": {"kind": _STR, "mass": _NUMBER, "speed": _NUMBER, "hexagon_side": _NUMBER, "center": _NUMBER + "s",
@@ -129,16 +129,20 @@ def load_scene_file(path):
     if kind == "chain":
         lattice = chain(layers, radius=radius)
     elif kind == "hexagonal":
-        lattice = hexagonal(layers, int(lat.get("width", 5)), radius=radius, periodic=periodic)
+        lattice = hexagonal(layers, int(lat.get("width", 5)), radius=radius, periodic=periodic,
+                            rows=lat.get("rows", "parallel"))
     elif kind == "hcp":
-        lattice = hcp(layers, int(lat.get("nx", 3)), int(lat.get("ny", 4)), radius=radius, periodic=periodic)
+        lattice = hcp(layers, int(lat.get("nx", 3)), int(lat.get("ny", 4)), radius=radius, periodic=periodic,
+                      basal=lat.get("basal", "parallel"))
     elif kind == "fcc":
         lattice = fcc(layers, int(lat.get("nx", 3)), int(lat.get("ny", 4)), face=lat.get("face", "111"), radius=radius,
                       periodic=periodic)
     else:
         raise ValueError(f"[lattice] kind: got {kind!r}; use 'chain', 'hexagonal', 'hcp' or 'fcc'")
-    if "face" in lat and kind != "fcc":
-        raise ValueError("[lattice] face: applies to kind = 'fcc' only ('111' or '100')")
+    for key, owner, values in (("face", "fcc", "'111' or '100'"), ("rows", "hexagonal", "'parallel' or 'normal'"),
+                               ("basal", "hcp", "'parallel' or 'normal'")):
+        if key in lat and kind != owner:
+            raise ValueError(f"[lattice] {key}: applies to kind = '{owner}' only ({values})")
 
     mats_table = data.get("materials", {})
     mats = [material(name) for name in mats_table.get("names", [] if mats_table.get("custom") else ["ss302"])]
@@ -324,12 +328,12 @@ def _summary(path, scene, result, wall, out: Path) -> tuple[dict, dict]:
         arrival = np.asarray(obs.arrival_time)
         arrays["arrival_time"] = arrival
         times = layer_arrival_times(arrival, lat.layer)
-        local = local_wave_speeds(times, lat.layer_spacing)
+        local = local_wave_speeds(times, lat.layer_spacing, stride=lat.contact_reach)
         summary["layer_arrival_times"] = times.tolist()
         summary["local_wave_speeds"] = local.tolist()
         if lat.n_layers >= 7:
             try:
-                summary["wave_speed"] = mean_wave_speed(local)
+                summary["wave_speed"] = mean_wave_speed(local, stride=lat.contact_reach)
             except ValueError as error:
                 summary["wave_speed_error"] = str(error)
     return summary, arrays

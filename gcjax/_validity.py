@@ -15,7 +15,7 @@ Before a run, three energy (or force) bounds estimate whether a scene can stay i
 - a load F on a sphere is passed on to the next layer through the n_c contacts at angle theta to the drive
   axis (``Lattice.contacts_to_next_layer``, ``cos_theta``), each carrying |F| / (n_c cos theta) once the
   wave has formed (the seed's wave drive is defined by that force, 2 F_p), so |F| / (n_c cos theta) <=
-  F_load(0.1 r*). The transient overshoot at switch-on is not counted (at most 2x for a single contact,
+  F_load(0.1 r*); where contacts reach farther layers too, n_c cos theta is ``Lattice.load_sharing``. The transient overshoot at switch-on is not counted (at most 2x for a single contact,
   less in a crystal).
 
 These are estimates (a crystal behind the struck sphere, or several contacts sharing a load, change them by
@@ -86,13 +86,13 @@ def validity_problems(scene) -> list[str]:
             if abs(flat.velocity) > limit:
                 problems.append(f"flat {flat.name!r} speed {abs(flat.velocity):.4g} m/s is above {limit:.4g} m/s, "
                                 f"where a sphere it strikes reaches {bound}")
-    sharing = lat.contacts_to_next_layer * lat.cos_theta  # contacts that carry a load on to the next layer
+    sharing = lat.load_sharing  # contacts that carry a load on to the layers below
     for k, load in enumerate(scene.loads):
         force = float(np.linalg.norm(load.force))
         limit = limits(load.particles)["load"] * sharing
         if force > limit:
             problems.append(f"load #{k + 1} of {force:.4g} N per particle is above {limit:.4g} N, where its "
-                            f"force shared by {lat.contacts_to_next_layer} contact(s) to the next layer reaches {bound}")
+                            f"force shared by the contacts to the layers below reaches {bound}")
     return problems
 
 

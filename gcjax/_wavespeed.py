@@ -19,30 +19,41 @@ __all__ = ["ORIENTATIONS", "wave_lattice", "wave_scene", "wave_duration", "wave_
 
 ARRIVAL_FRACTION = 0.005  # arrival: 0.5 % of the particle's peak speed (seed section 2)
 DRIVE_DURATION = 100e-6  # s, seed section 2
-ORIENTATIONS = ("hcp", "fcc111", "fcc100")  # 3D crystals for the plane wave: their face normal to the drive
+ORIENTATIONS = {  # crystal cut -> the dimension it belongs to ("hcp": the seed's crystal of every dimension)
+    "hcp": (1, 2, 3),  # chain; hexagonal rows parallel to the face; HCP basal plane parallel to the face
+    "rows_normal": (2,),  # hexagonal, close-packed rows normal to the face
+    "basal_normal": (3,),  # HCP, basal plane normal to the face (the (11-20) face)
+    "fcc111": (3,),
+    "fcc100": (3,),
+}
 
 
 def wave_lattice(dim: int, layers: int = 50, *, width: int | None = None, radius: float = 3.175e-3,
                  orientation: str = "hcp") -> Lattice:
     """The seed's crystals: a chain (1D); hexagonal rows of ``width`` (default 5) spheres (2D); HCP
-    layers in a periodic 3 x 4 cell of 24 spheres, or ``width`` x ``width + width % 2`` (3D). In 3D,
-    ``orientation`` "fcc111" or "fcc100" cuts an FCC crystal with that face normal to the drive instead
-    (the same cells; (100): ``width`` x ``width`` square layers)."""
-    if orientation not in ORIENTATIONS:
-        raise ValueError(f"orientation: got {orientation!r}; use one of {', '.join(ORIENTATIONS)}")
-    if orientation != "hcp" and dim != 3:
-        raise ValueError(f"orientation: {orientation!r} is a 3D crystal; use dim = 3")
+    layers in a periodic 3 x 4 cell of 24 spheres, or ``width`` x ``width + width % 2`` (3D). Other
+    ``orientation``s (:data:`ORIENTATIONS`): 2D "rows_normal" (close-packed rows along the drive, ``width``
+    spheres a layer); 3D "fcc111" or "fcc100" (an FCC crystal with that face normal to the drive, the same
+    cells; (100): ``width`` x ``width`` square layers) and "basal_normal" (HCP with its basal planes normal
+    to the face, ``width + width % 2`` planes (default 4) of 2 spheres a layer each)."""
+    if dim not in (1, 2, 3):
+        raise ValueError(f"dim: got {dim!r}; use 1, 2 or 3")
+    if orientation not in ORIENTATIONS or dim not in ORIENTATIONS[orientation]:
+        fits = [name for name, dims in ORIENTATIONS.items() if dim in dims]
+        raise ValueError(f"orientation: got {orientation!r} for dim = {dim}; use one of {', '.join(fits)}")
     if dim == 1:
         return chain(layers, radius=radius)
     if dim == 2:
-        return hexagonal(layers, width or 5, radius=radius)
-    if dim == 3:
-        nx = width or 3
-        if orientation == "fcc100":
-            return fcc(layers, nx, nx, face="100", radius=radius)
-        build = hcp if orientation == "hcp" else functools.partial(fcc, face="111")
-        return build(layers, nx, max(4, nx + nx % 2), radius=radius)
-    raise ValueError(f"dim: got {dim!r}; use 1, 2 or 3")
+        return hexagonal(layers, width or 5, radius=radius, rows="normal" if orientation == "rows_normal" else
+                         "parallel")
+    nx = width or 3
+    if orientation == "fcc100":
+        return fcc(layers, nx, nx, face="100", radius=radius)
+    if orientation == "basal_normal":
+        planes = width or 4
+        return hcp(layers, planes + planes % 2, 2, radius=radius, basal="normal")
+    build = hcp if orientation == "hcp" else functools.partial(fcc, face="111")
+    return build(layers, nx, max(4, nx + nx % 2), radius=radius)
 
 
 def wave_scene(dim: int, mat: Material | str, *, law: ContactLaw = ContactLaw(), layers: int = 50,
@@ -81,11 +92,12 @@ WAVE_OBSERVE = Observe(peak_speed=False, peak_force=False, flat_force=False, lay
 
 def analyse_wave(layer_speed, dt: float, lattice: Lattice, *, stiffness: float, density: float,
                  radius: float = 3.175e-3) -> dict:
-    """Arrival times (0.5 % of each layer's peak speed), local speeds, their mean over layers 5-25 and
+    """Arrival times (0.5 % of each layer's peak speed), local speeds (over ``lattice.contact_reach`` layers:
+    1 in the seed's crystals), their mean over layers 5-25 and
     the seed Eq. (5) normalisation V / (A sqrt(K / (R rho))), from a (T, n_layers) record of layer speeds."""
     times = series_arrival_times(layer_speed, dt, ARRIVAL_FRACTION)
-    local = local_wave_speeds(times, lattice.layer_spacing)
-    speed = mean_wave_speed(local)
+    local = local_wave_speeds(times, lattice.layer_spacing, stride=lattice.contact_reach)
+    speed = mean_wave_speed(local, stride=lattice.contact_reach)
     return dict(speed=speed, local_speeds=local, arrival_times=times, stiffness=stiffness,
                 normalized_speed=float(normalized_speed(speed, stiffness=stiffness, radius=radius, density=density,
                                                         geometry_factor=lattice.geometry_factor)))

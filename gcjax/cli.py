@@ -131,8 +131,12 @@ def _cmd_wavespeed(args):
                               f"--yield-stress (missing {', '.join(missing)})")
         mat = custom_material(youngs_modulus=args.youngs_modulus, poisson_ratio=args.poisson, density=args.density,
                               yield_stress=args.yield_stress, name="model")
-    if args.orientation != "hcp" and args.dim != 3:
-        raise _UsageError(f"gcjax wavespeed: --orientation {args.orientation} is a 3D crystal; use --dim 3")
+    from ._wavespeed import ORIENTATIONS
+
+    if args.dim not in ORIENTATIONS[args.orientation]:
+        fits = " or ".join(f"{d}D" for d in ORIENTATIONS[args.orientation])
+        raise _UsageError(f"gcjax wavespeed: --orientation {args.orientation} is a {fits} crystal; "
+                          f"use --dim {ORIENTATIONS[args.orientation][0]}")
     result = wave_speed(args.dim, mat, law=ContactLaw(kind=args.law), layers=args.layers, width=args.width,
                         symmetry=not args.full_cell, orientation=args.orientation)
     keys = ("speed", "local_speeds", "arrival_times", "normalized_speed", "stiffness", "steps", "dt",
@@ -141,7 +145,7 @@ def _cmd_wavespeed(args):
     if args.json:
         _emit(out, True, "")
         return
-    crystal = f", {args.orientation}" if args.dim == 3 else ""
+    crystal = f", {args.orientation}" if args.dim > 1 and args.orientation != "hcp" or args.dim == 3 else ""
     print(f"wave speed, {args.dim}D{crystal}, {mat.name}, {args.law} law, {args.layers} layers (SI units)")
     print(f"  mean speed (layers 5-25)  {result['speed']:.2f} m/s")
     print(f"  normalised (seed Eq. 5)   {result['normalized_speed']:.4f}")
@@ -242,9 +246,9 @@ def _droptower_orientations(args, law):
                       rows, "cases"):
         return
     print(f"drop tower against crystal orientation: {args.material}, {args.velocity} m/s, {args.law} law")
-    print("  layers   spheres  struck  peak (kN)  duration (µs)  rebound (m/s)")
+    print("  layers        spheres  struck  peak (kN)  duration (µs)  rebound (m/s)")
     for r in rows:
-        print(f"  {r['orientation']:7s}  {r['particles']:7d}  {r['struck']:6d}  {r['peak_force'] / 1e3:9.2f}"
+        print(f"  {r['orientation']:12s}  {r['particles']:7d}  {r['struck']:6d}  {r['peak_force'] / 1e3:9.2f}"
               f"  {r['duration'] * 1e6:13.1f}  {r['rebound_speed']:13.4f}")
     print(f"  figure {out / 'drop_tower_orientation.png'}")
 
@@ -554,8 +558,10 @@ def _parser():
     p.add_argument("--law", choices=("plastic", "hertz"), default="plastic")
     p.add_argument("--layers", type=int, default=50)
     p.add_argument("--width", type=int, default=None, help="2D: spheres per row (5); 3D: cell nx (3)")
-    p.add_argument("--orientation", choices=("hcp", "fcc111", "fcc100"), default="hcp",
-                   help="3D: HCP basal planes (the seed's), or FCC with its (111) or (100) face normal to the drive")
+    p.add_argument("--orientation", choices=("hcp", "rows_normal", "basal_normal", "fcc111", "fcc100"), default="hcp",
+                   help="hcp: the seed's crystal (2D rows, 3D HCP basal planes parallel to the face); 2D rows_normal: "
+                        "close-packed rows along the drive; 3D basal_normal: HCP (11-20) face; 3D fcc111, fcc100: "
+                        "FCC with that face normal to the drive")
     p.add_argument("--full-cell", action="store_true",
                    help="simulate the whole periodic cell (default: one particle per layer, the same plane wave)")
     p.add_argument("--json", action="store_true")
@@ -584,8 +590,9 @@ def _parser():
     p.add_argument("--extent", action="store_true",
                    help="grow the sample through droptower.EXTENTS until the peak force and rebound speed "
                         "change by < 1 %%; writes drop_tower_extent.png/.json under --out")
-    p.add_argument("--orientation", choices=("hcp", "fcc100"), default="hcp",
-                   help="the two layers: close-packed (the seed's; FCC (111) is the same) or square FCC (100)")
+    p.add_argument("--orientation", choices=("hcp", "fcc100", "basal_normal"), default="hcp",
+                   help="the sample: two close-packed layers (the seed's; FCC (111) is the same), two square FCC "
+                        "(100) layers, or three layers of HCP with its basal plane normal to the face")
     p.add_argument("--orientations", action="store_true",
                    help="every orientation: drop_tower_orientation.png/.json under --out")
     p.add_argument("--friction", type=float, default=None,

@@ -136,3 +136,23 @@ def test_drop_tower_tip_on_square_fcc_100_layers_strikes_11_spheres():
     np.testing.assert_allclose(np.sort(distance), np.sort([0] + [1] * 4 + [np.sqrt(2)] * 4 + [2] * 2), atol=1e-12)
     with pytest.raises(ValueError, match="orientation: got 'bcc'"):
         _sample("bcc", 12, False)
+
+
+def test_drop_tower_tip_on_basal_normal_hcp_strikes_9_spheres():
+    """The tip on the (11-20) face of HCP (basal planes 2R sqrt(2/3) apart along x, each with every other
+    close-packed row in the top layer): 9 centres, at 0, 2R (the two in-layer neighbours, in the next planes),
+    2 sqrt(2) R (next planes, the other row), 4 sqrt(2/3) R (two planes over) and 2 sqrt(3) R (the same plane,
+    on the tip's edges, kept by the footprint tolerance); all in the top layer."""
+    from gcjax._scene import flat_contacts
+    from gcjax.studies.droptower import _sample
+
+    lattice = _sample("basal_normal", 12, False)
+    assert lattice.n_layers == 3 and lattice.n_particles == 3 * 14 * 6
+    centre = lattice.positions[gcjax.central_sphere(lattice)]
+    tip = gcjax.impactor(lattice, mass=2.3, speed=3.0, footprint=gcjax.hexagon(4 * 3.175e-3, centre[:2]))
+    particles, _, _ = flat_contacts(make_scene(lattice, "brass260", flats=[tip]))
+    assert np.all(lattice.layer[particles] == 0)
+    distance = np.linalg.norm(lattice.positions[particles, :2] - centre[:2], axis=1) / 3.175e-3
+    expected = [0, 2, 2, 2 * np.sqrt(2), 2 * np.sqrt(2), 4 * np.sqrt(2 / 3), 4 * np.sqrt(2 / 3), 2 * np.sqrt(3),
+                2 * np.sqrt(3)]
+    np.testing.assert_allclose(np.sort(distance), np.sort(expected), atol=1e-12)

@@ -54,6 +54,13 @@ def test_scene_file_fcc_lattice(tmp_path):
     assert scene.lattice.kind == "fcc" and scene.lattice.contacts_to_next_layer == 4 and scene.n_particles == 36
 
 
+@pytest.mark.parametrize("text,particles", [("kind='hexagonal'\nrows='normal'\nwidth=3", 18),
+                                            ("kind='hcp'\nbasal='normal'\nnx=4\nny=2", 48)])
+def test_scene_file_rows_normal_to_the_face(tmp_path, text, particles):
+    scene, _, _ = gcjax.load_scene_file(write(tmp_path, f"[lattice]\n{text}\nlayers=6\n[run]\nduration=1e-5\n"))
+    assert scene.lattice.farther_contacts == ((2, 1, 1.0),) and scene.n_particles == particles
+
+
 @pytest.mark.parametrize("text,match", [
     ("[lattice]\nkind='cubic'\n[run]\nduration=1e-5", "kind"),
     ("[lattice]\nlayres=3\n[run]\nduration=1e-5", "unknown key 'layres'"),
@@ -63,6 +70,9 @@ def test_scene_file_fcc_lattice(tmp_path):
     ("[bogus]\n", "unknown section"),
     ("[lattice]\nkind='hcp'\nface='100'\n[run]\nduration=1e-5", "face: applies to kind = 'fcc' only"),
     ("[lattice]\nkind='fcc'\nface='110'\n[run]\nduration=1e-5", "face: got '110'"),
+    ("[lattice]\nkind='hcp'\nrows='normal'\n[run]\nduration=1e-5", "rows: applies to kind = 'hexagonal' only"),
+    ("[lattice]\nkind='hexagonal'\nbasal='normal'\n[run]\nduration=1e-5", "basal: applies to kind = 'hcp' only"),
+    ("[lattice]\nkind='hexagonal'\nrows='up'\n[run]\nduration=1e-5", "rows: got 'up'"),
 ])
 def test_scene_file_errors_name_the_field(tmp_path, text, match):
     with pytest.raises(ValueError, match=match):

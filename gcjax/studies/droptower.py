@@ -18,7 +18,10 @@ well below a radius; ``max_displacement`` reports it.
 ``orientation`` (seed section 5, "impacts on different crystal orientations"): ``"hcp"`` (the seed's two
 close-packed layers; two FCC (111) layers are the same) or ``"fcc100"``, two square FCC (100) layers of
 ``cells`` x ``cells`` spheres (spacing 2R, the second shifted by (R, R), sqrt(2) R below), struck by the same
-tip on its central sphere.
+tip on its central sphere; or ``"basal_normal"``, HCP with its basal plane normal to the face (the (11-20)
+face: layers R apart, each holding every other close-packed row), three layers (4R thick, against the two
+close-packed layers' 3.63R; 0.53 spheres per R^2 of face against 0.58) over about the same face,
+round(1.22 ``cells``) basal planes (even) of ``cells`` // 2 spheres a layer.
 """
 
 from __future__ import annotations
@@ -46,15 +49,19 @@ EXTENTS = (10, 14, 20, 28, 36, 44)  # the sizes extent_series grows through
 _SIZE_KEYS = ("cells", "particles", "struck", "peak_force", "duration", "rebound_speed", "separated", "dissipated",
               "max_displacement", "wall_time")  # what extent_series keeps of each size
 SUMMARY_KEYS = ("material", "velocity", "law", "orientation", "friction") + _SIZE_KEYS
-ORIENTATIONS = ("hcp", "fcc100")  # the two layers' crystal: close-packed (seed) or square FCC (100)
+ORIENTATIONS = ("hcp", "fcc100", "basal_normal")  # close-packed layers (seed), square FCC (100), HCP (11-20)
 
 
 def _sample(orientation, cells, periodic):
-    """The two layers of ``cells`` x ``cells`` spheres of ``orientation``."""
+    """The sample of ``orientation``: two layers of ``cells`` x ``cells`` spheres, or (basal_normal) three
+    layers over about the same face."""
     if orientation not in ORIENTATIONS:
         raise ValueError(f"orientation: got {orientation!r}; use one of {', '.join(ORIENTATIONS)}")
     if orientation == "hcp":
         return hcp(2, cells, cells, periodic=periodic)
+    if orientation == "basal_normal":
+        planes = 2 * round(cells * 2.0 / (2.0 * 2.0 * np.sqrt(2.0 / 3.0)))  # 2R cells along x, planes 2R sqrt(2/3) apart
+        return hcp(3, planes, cells // 2, periodic=periodic, basal="normal")
     return fcc(2, cells, cells, face="100", periodic=periodic)
 
 
