@@ -414,6 +414,90 @@ def friction(quick: bool) -> list[dict]:
     return rows
 
 
+# ------------------------------------------------------------------------------------------- cores
+
+_CORES_CHILD = r"""
+import json, os, sys, time
+mode, layers, nx, steps = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
+if mode == "one core":
+    os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+if mode == "two devices, sharded":
+    os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+import jax, numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+import gcjax
+from gcjax import _rollout
+
+lattice = gcjax.hcp(layers, nx, nx)
+scene = gcjax.make_scene(lattice, "ss302", law=gcjax.ContactLaw(kind="hertz"),
+                         loads=[gcjax.wave_drive(lattice, 2.0, duration=1e-4)])
+if mode == "two devices, sharded":  # GSPMD: the state and every particle- or bond-indexed array split in two
+    mesh = Mesh(np.array(jax.devices()), ("p",))
+
+    def split(x, static):
+        if getattr(x, "ndim", 0) >= 1 and x.shape[0] in (static.n_particles, static.n_bonds) and x.shape[0] % 2 == 0:
+            return jax.lax.with_sharding_constraint(x, NamedSharding(mesh, PartitionSpec("p")))
+        return x
+
+    integrate, rollout_pass = _rollout._integrate, _rollout._pass
+
+    def split_integrate(static, derivative, state, k1, dt):
+        new = integrate(static, derivative, state, k1, dt)
+        return new._replace(displacement=split(new.displacement, static), velocity=split(new.velocity, static))
+
+    def split_pass(static, arrays, mat, thresholds):
+        here = jax.tree_util.tree_map(lambda x: split(x, static), arrays)
+        return rollout_pass(static, here, jax.tree_util.tree_map(lambda x: split(x, static), mat), thresholds)
+
+    _rollout._integrate, _rollout._pass = split_integrate, split_pass
+run = jax.jit(_rollout.make_rollout(scene, steps=steps, dt=gcjax.default_time_step(scene),
+                                    observe=gcjax.Observe(peak_speed=False, peak_force=False, flat_force=False)))
+materials = scene.particle_material()
+jax.block_until_ready(run(materials).displacement)
+walls, cpus = [], []
+for _ in range(3):
+    wall, cpu = time.perf_counter(), time.process_time()
+    out = run(materials)
+    jax.block_until_ready(out.displacement)
+    walls.append(time.perf_counter() - wall)
+    cpus.append(time.process_time() - cpu)
+k = int(np.argsort(walls)[1])
+print(json.dumps(dict(seconds_per_step=walls[k] / steps, cpu_per_wall=cpus[k] / walls[k],
+                      particles=lattice.n_particles, devices=jax.local_device_count(),
+                      displacement=np.asarray(out.displacement)[::97].ravel().tolist())))
+"""
+CORE_MODES = ("one core", "both cores, one device", "two devices, sharded")
+
+
+def cores(quick: bool) -> list[dict]:
+    """Both cores for one rollout (issue 11 item 3): the 3D HCP Hertz step (SS302, the wave drive, observers off)
+    against N, each case in a fresh process: pinned to one core; free on both with one XLA device (XLA:CPU runs a
+    large fusion on its intra-op threads); and on two host devices with the state and every particle- or
+    bond-indexed array split between them by GSPMD (``with_sharding_constraint``; the gathers then all-gather
+    their operands). Seconds per step (median of 3), CPU time over wall time, speed-up over one core, and the
+    sharded run's largest difference from the one-device result (m)."""
+    import subprocess
+    import sys
+
+    sizes = ((50, 10, 100), (50, 20, 20)) if quick else ((12, 10, 200), (50, 10, 100), (50, 20, 20), (50, 40, 10))
+    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if "host_platform_device_count" not in f)
+    environment = dict(os.environ, GCJAX_PROGRESS="0", XLA_FLAGS=flags)  # one device unless the child asks two
+    rows = []
+    for layers, nx, steps in sizes:
+        measured = {}
+        for mode in CORE_MODES:
+            done = subprocess.run([sys.executable, "-c", _CORES_CHILD, mode, str(layers), str(nx), str(steps)],
+                                  capture_output=True, text=True, env=environment, timeout=1200, check=True)
+            measured[mode] = json.loads(done.stdout.strip().splitlines()[-1])
+        one = measured["one core"]["seconds_per_step"]
+        reference = np.array(measured["both cores, one device"]["displacement"])
+        for mode, row in measured.items():
+            difference = float(np.max(np.abs(np.array(row.pop("displacement")) - reference)))
+            rows.append(dict(row, mode=mode, steps=steps, speedup_over_one_core=one / row["seconds_per_step"],
+                             difference_from_one_device=difference))
+    return rows
+
+
 # -------------------------------------------------------------------------------------- wave-front window
 
 def symmetry(quick: bool) -> list[dict]:
@@ -738,7 +822,7 @@ def peers(quick: bool) -> dict:
 SECTIONS = {"work_precision": work_precision, "throughput": throughput, "gradients": gradients,
             "batching": batching, "step_cost": step_cost, "progress_cost": progress_cost,
             "specialisation": specialisation, "symmetry": symmetry, "neighbour_list": neighbour_list,
-            "friction": friction,
+            "friction": friction, "cores": cores,
             "wave_front_window": wave_front_window, "stability": stability, "peers": peers}
 
 

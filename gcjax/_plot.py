@@ -456,6 +456,18 @@ def plot_bench(report, out):
         ax.legend(fontsize=7)
         _save(fig, out / "throughput.png")
 
+    if "cores" in report:
+        rows = report["cores"]
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for mode, style in (("both cores, one device", "o-"), ("two devices, sharded", "s--"), ("one core", "k:")):
+            sel = sorted((r for r in rows if r["mode"] == mode), key=lambda r: r["particles"])
+            ax.semilogx([r["particles"] for r in sel], [r["speedup_over_one_core"] for r in sel], style, label=mode)
+        ax.set_xlabel("particles (3D HCP, Hertz)")
+        ax.set_ylabel("speed-up of a step over one core")
+        ax.set_title("one rollout on this machine's two cores", fontsize=9)
+        ax.legend(fontsize=7)
+        _save(fig, out / "cores.png")
+
     if "gradients" in report:
         rows = report["gradients"]
         fig, axes = plt.subplots(1, 2, figsize=(9.5, 3.8))
