@@ -614,7 +614,8 @@ def plot_drop_tower_extent(series, path):
     traces.set_ylabel("force on the impactor (kN)")
     traces.set_xlim(0, 1e6 * max(row["time"][np.flatnonzero(row["force"] > 0)[-1]] for row in rows) * 1.1)
     traces.legend(fontsize=7)
-    traces.set_title(f"{series['material']}, {series['velocity']:g} m/s, {series['law']}, free edges")
+    rubbing = "" if series.get("friction") is None else f", friction {series['friction']:g}"
+    traces.set_title(f"{series['material']}, {series['velocity']:g} m/s, {series['law']}{rubbing}, free edges")
     cells = [row["cells"] for row in rows]
     values.plot(cells, [row["peak_force"] / 1e3 for row in rows], "o-", color="tab:blue")
     values.set_xlabel("spheres a side")
@@ -622,6 +623,12 @@ def plot_drop_tower_extent(series, path):
     rebound = values.twinx()
     rebound.plot(cells, [row["rebound_speed"] for row in rows], "s--", color="tab:red")
     rebound.set_ylabel("rebound speed (m/s)", color="tab:red")
+    for axis, key, scale in ((values, "peak_force", 1e-3), (rebound, "rebound_speed", 1.0)):
+        # at least +-2 % of the last size's value: a series flat to 1e-7 should look flat, not noisy
+        last = scale * rows[-1][key]
+        low, high = axis.get_ylim()
+        axis.set_ylim(min(low, last - 0.02 * abs(last)), max(high, last + 0.02 * abs(last)))
+        axis.ticklabel_format(axis="y", useOffset=False)
     if series["converged"] is not None:
         values.axvline(series["converged"], color="0.5", lw=0.8)
         values.set_title(f"converged at {series['converged']} a side: the next size changes both by "

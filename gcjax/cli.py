@@ -281,23 +281,27 @@ def _droptower_extent(args, law):
     from . import _plot
     from .studies import droptower
 
-    series = droptower.extent_series(args.material, args.velocity, law=law)
+    series = droptower.extent_series(args.material, args.velocity, law=law, friction=args.friction,
+                                     extents=args.sizes or droptower.EXTENTS)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    _plot.plot_drop_tower_extent(series, out / "drop_tower_extent.png")
+    name = "drop_tower_extent" if args.friction is None else "drop_tower_extent_friction"
+    _plot.plot_drop_tower_extent(series, out / f"{name}.png")
     summary = droptower.extent_table(series)
     rows = summary["rows"]
-    (out / "drop_tower_extent.json").write_text(json.dumps(summary, indent=1, default=_json_default))
+    (out / f"{name}.json").write_text(json.dumps(summary, indent=1, default=_json_default))
     if args.json:
         _emit(summary, True, "")
         return
-    print(f"drop tower against lateral extent: {series['material']}, {args.velocity} m/s, {args.law} law, free edges")
+    rubbing = "" if args.friction is None else f", friction {args.friction:g}"
+    print(f"drop tower against lateral extent: {series['material']}, {args.velocity} m/s, {args.law} law{rubbing}, "
+          "free edges")
     print("  side  spheres  struck  peak (kN)  duration (µs)  rebound (m/s)  run (s)")
     for row in rows:
         print(f"  {row['cells']:4d}  {row['particles']:7d}  {row['struck']:6d}  {row['peak_force'] / 1e3:9.2f}"
               f"  {row['duration'] * 1e6:13.1f}  {row['rebound_speed']:13.4f}  {row['wall_time']:7.1f}")
     print(f"  converged at {series['converged'] or 'none of these sizes'} (the next size changes the peak and the "
-          f"rebound by < {100 * series['tolerance']:g} %); figure {out / 'drop_tower_extent.png'}")
+          f"rebound by < {100 * series['tolerance']:g} %); figure {out / (name + '.png')}")
 
 
 def _droptower_one(args, law):
@@ -589,7 +593,10 @@ def _parser():
                    help="spheres a side (default: the converged extent, gcjax.studies.droptower.CELLS)")
     p.add_argument("--extent", action="store_true",
                    help="grow the sample through droptower.EXTENTS until the peak force and rebound speed "
-                        "change by < 1 %%; writes drop_tower_extent.png/.json under --out")
+                        "change by < 1 %%; writes drop_tower_extent.png/.json under --out "
+                        "(drop_tower_extent_friction.* with --friction)")
+    p.add_argument("--sizes", type=_tip_fits, nargs="+", default=None,
+                   help="--extent: the sizes (spheres a side) to grow through (default: droptower.EXTENTS)")
     p.add_argument("--orientation", choices=("hcp", "fcc100", "basal_normal"), default="hcp",
                    help="the sample: two close-packed layers (the seed's; FCC (111) is the same), two square FCC "
                         "(100) layers, or three layers of HCP with its basal plane normal to the face")

@@ -78,6 +78,19 @@ def test_extent_series_reports_the_change_between_sizes():
     assert table["converged"] == 6 and "force" not in table["rows"][1] and table["rows"][1]["struck"] == 19
 
 
+@pytest.mark.slow  # two small samples with friction
+def test_extent_command_with_friction_writes_its_own_files(tmp_path, capsys):
+    """``gcjax droptower --extent --friction MU --sizes ...``: the series of the sizes given, every run with
+    friction (the frictionless run of the same size differs), written to drop_tower_extent_friction.*."""
+    assert main(["droptower", "--extent", "--friction", "0.3", "--sizes", "6", "7", "--out", str(tmp_path),
+                 "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["friction"] == 0.3 and [r["cells"] for r in summary["rows"]] == [6, 7]
+    assert (tmp_path / "drop_tower_extent_friction.json").exists() and not (tmp_path / "drop_tower_extent.json").exists()
+    frictionless = droptower.drop_tower("brass260", 3.0, cells=6)
+    assert abs(summary["rows"][0]["peak_force"] / frictionless["peak_force"] - 1) > 0.01
+
+
 def test_stripe_layout_follows_30_degree_lines():
     lattice = gcjax.hexagonal(16, 15)
     layout = guide.stripe_layout(lattice)

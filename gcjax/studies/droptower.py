@@ -120,14 +120,16 @@ def orientation_series(mat="brass260", velocity: float = 3.0, *, law: ContactLaw
 
 
 def extent_series(mat="brass260", velocity: float = 3.0, *, law: ContactLaw = ContactLaw(),
-                  extents=EXTENTS, tolerance: float = 0.01, orientation: str = "hcp") -> dict:
+                  extents=EXTENTS, tolerance: float = 0.01, orientation: str = "hcp",
+                  friction: float | None = None) -> dict:
     """The drop tower on free-edged samples of growing size ``extents`` (spheres a side): per size the
     peak force, duration, rebound speed, struck spheres, run time and the relative change of the peak
     and of the rebound speed from the previous size; ``converged``: the first size that the next one
-    changes by less than ``tolerance`` in both (None if none), with the force traces for the figure."""
+    changes by less than ``tolerance`` in both (None if none), with the force traces for the figure.
+    ``friction``: as :func:`drop_tower`'s."""
     rows, previous = [], None
     for cells in extents:
-        r = drop_tower(mat, velocity, law=law, cells=cells, orientation=orientation)
+        r = drop_tower(mat, velocity, law=law, cells=cells, orientation=orientation, friction=friction)
         row = {k: r[k] for k in _SIZE_KEYS}
         row["time"], row["force"] = r["time"], r["force"]
         if previous is not None:
@@ -136,7 +138,7 @@ def extent_series(mat="brass260", velocity: float = 3.0, *, law: ContactLaw = Co
         rows.append(row)
         previous = row
     return dict(material=material(mat).name, velocity=velocity, law=law.kind, orientation=orientation,
-                tolerance=tolerance, rows=rows, converged=_first_converged(rows, tolerance))
+                friction=friction, tolerance=tolerance, rows=rows, converged=_first_converged(rows, tolerance))
 
 
 def extent_table(series) -> dict:
