@@ -1314,23 +1314,35 @@ def _hold_after(observables: Observables, step: int) -> Observables:
 
 def run_batch(run, batch, *extra, devices=None):
     """``jax.vmap(run)`` over a batch (leading axis of every leaf of ``batch`` and ``extra``), sharded
-    over ``devices`` (default: all local devices) along the batch axis with ``jax.sharding``. A batch that
-    does not split evenly is padded with copies of its last member, whose results are dropped. Results
-    equal the single-device ones (to round-off: the programs may order sums differently)."""
+    over ``devices`` (default: ``jax.devices()``, every device of every process) along the batch axis with
+    ``jax.sharding``. A batch that does not split evenly is padded with copies of its last member, whose
+    results are dropped. Results equal the single-device ones (to round-off: the programs may order sums
+    differently).
+
+    Several processes (hosts, or processes on one machine): each runs the same program, calls
+    ``jax.distributed.initialize(...)`` before any computation (on CPUs after
+    ``jax.config.update("jax_cpu_collectives_implementation", "gloo")``) and passes the same whole batch;
+    each device computes its members, and every process gets the whole result back (as host arrays)."""
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-    devices = jax.local_devices() if devices is None else list(devices)
+    devices = jax.devices() if devices is None else list(devices)
     size = jax.tree_util.tree_leaves(batch)[0].shape[0]
     padded = -(-size // len(devices)) * len(devices)
 
     def pad(x):
-        x = jnp.asarray(x)
-        return jnp.concatenate([x, jnp.repeat(x[-1:], padded - size, axis=0)]) if padded > size else x
+        x = np.asarray(x)
+        return np.concatenate([x, np.repeat(x[-1:], padded - size, axis=0)]) if padded > size else x
 
     mesh = Mesh(np.asarray(devices), ("batch",))
     sharding = NamedSharding(mesh, PartitionSpec("batch"))
-    placed = jax.device_put(jax.tree_util.tree_map(pad, (batch, *extra)), sharding)
+    placed = jax.tree_util.tree_map(  # each process fills the shards of its own devices
+        lambda x: jax.make_array_from_callback(x.shape, sharding, lambda index: x[index]),
+        jax.tree_util.tree_map(pad, (batch, *extra)))
     result = jax.jit(jax.vmap(run))(*placed)
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        result = multihost_utils.process_allgather(result, tiled=True)
     return jax.tree_util.tree_map(lambda x: x[:size], result) if padded > size else result
 
 

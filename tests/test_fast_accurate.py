@@ -1,6 +1,7 @@
 """Specialised paths equal the general one; stability stress tests; Verlet order; sharding over devices."""
 
 import math
+import os
 import subprocess
 import sys
 
@@ -118,6 +119,48 @@ def test_time_steps_up_to_and_past_the_limit():
     assert np.all(np.isfinite(np.asarray(ok.observables.energy)))
     with pytest.raises(gcjax.SimulationError):
         simulate(scene, duration=1e-3, dt=10 * limit, check_time_step=False)
+
+
+@pytest.mark.slow  # two processes, each compiling the rollout
+def test_batch_over_two_processes_equals_one_process():
+    """run_batch across two processes on this machine (jax.distributed on localhost, CPU collectives by gloo,
+    one device each): every process gets the whole batch's result, equal to its own single-device run to
+    round-off."""
+    import socket
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    code = f"""
+import sys
+import jax
+jax.config.update("jax_cpu_collectives_implementation", "gloo")
+jax.distributed.initialize(coordinator_address="127.0.0.1:{port}", num_processes=2, process_id=int(sys.argv[1]))
+import jax.numpy as jnp, numpy as np, gcjax
+assert jax.process_count() == 2 and len(jax.devices()) == 2 and len(jax.local_devices()) == 1
+lattice = gcjax.hexagonal(6, 3)
+top = np.flatnonzero(lattice.layer == 0)
+scene = gcjax.make_scene(lattice, "ss302", loads=[gcjax.Load(top, np.array([0, 0, -500.0]), 20e-6)])
+run = gcjax.make_rollout(scene, steps=300, dt=gcjax.default_time_step(scene))
+base = scene.particle_material()
+ys = jnp.array([400e6, 600e6, 800e6])
+batch = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (3,) + x.shape), base)
+batch = gcjax.Material(batch.youngs_modulus, batch.poisson_ratio, batch.density, ys[:, None] * jnp.ones(base.yield_stress.shape), batch.rate_constant)
+spread = gcjax.run_batch(run, batch)  # 3 members on 2 devices: padded to 4, the padding dropped
+single = jax.jit(jax.vmap(run))(batch)
+assert np.asarray(spread.displacement).shape == np.asarray(single.displacement).shape
+scale = float(np.max(np.abs(np.asarray(single.displacement))))
+np.testing.assert_allclose(np.asarray(spread.displacement), np.asarray(single.displacement), rtol=1e-12, atol=1e-12 * scale)
+np.testing.assert_allclose(np.asarray(spread.peak_force), np.asarray(single.peak_force), rtol=1e-12)
+print("ok", jax.process_index())
+"""
+    environment = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    workers = [subprocess.Popen([sys.executable, "-c", code, str(k)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True, env=environment) for k in range(2)]
+    outputs = [w.communicate(timeout=600) for w in workers]
+    for k, (w, (out, err)) in enumerate(zip(workers, outputs)):
+        assert w.returncode == 0, err[-3000:]
+        assert f"ok {k}" in out
 
 
 def test_sharded_batch_equals_single_device():
