@@ -740,13 +740,13 @@ def plot_orientations(rows, path):
     x = np.arange(len(crystals))
     factor = {r["crystal"]: r["geometry_factor"] for r in rows}
     chain_like = {r["crystal"]: r.get("reduces_to_chain", True) for r in rows}
+    labelled = set()
     for k, name in enumerate(crystals):
         exact = chain_like[name]
-        first = exact and not any(chain_like[c] for c in crystals[:k]) or not exact and all(
-            chain_like[c] for c in crystals[:k])
-        label = ("A = sqrt(n_c) cos²θ" if exact else "A: linear long-wave ratio (contacts 2 layers down)") if first \
-            else None
-        ax.plot([k - 0.3, k + 0.3], [factor[name]] * 2, "k-" if exact else "k--", lw=2, label=label)
+        label = "A = sqrt(n_c) cos²θ" if exact else "A: linear long-wave ratio (contacts 2 layers down)"
+        ax.plot([k - 0.3, k + 0.3], [factor[name]] * 2, "k-" if exact else "k--", lw=2,
+                label=None if label in labelled else label)
+        labelled.add(label)
     for p, (protocol, marker) in enumerate(zip(protocols, "osd")):
         mine = {r["crystal"]: r for r in rows if r["protocol"] == protocol}
         offset = (p - 1) * 0.15

@@ -145,7 +145,8 @@ def _cmd_wavespeed(args):
     if args.json:
         _emit(out, True, "")
         return
-    crystal = f", {args.orientation}" if args.dim > 1 and args.orientation != "hcp" or args.dim == 3 else ""
+    seed_crystal = args.dim == 1 or (args.dim == 2 and args.orientation == "hcp")  # named by the dimension alone
+    crystal = "" if seed_crystal else f", {args.orientation}"
     print(f"wave speed, {args.dim}D{crystal}, {mat.name}, {args.law} law, {args.layers} layers (SI units)")
     print(f"  mean speed (layers 5-25)  {result['speed']:.2f} m/s")
     print(f"  normalised (seed Eq. 5)   {result['normalized_speed']:.4f}")
@@ -315,7 +316,8 @@ def _droptower_one(args, law):
         _emit(out, True, "")
         return
     print(f"drop tower: {r['material']}, {args.velocity} m/s, {args.law} law, {r['orientation']} layers, "
-          f"{r['cells']} x {r['cells']} x 2 = {r['particles']} spheres, {r['struck']} under the tip"
+          f"{r['cells']} spheres a side, {r['lattice'].n_layers} layers = {r['particles']} spheres, {r['struck']} "
+          "under the tip"
           + ("" if args.friction is None else f", friction mu = {args.friction}"))
     print(f"  peak force on the impactor  {r['peak_force']:.1f} N")
     print(f"  impact duration             {r['duration'] * 1e6:.1f} µs (force above 1 % of its peak)")

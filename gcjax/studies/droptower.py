@@ -60,7 +60,7 @@ def _sample(orientation, cells, periodic):
     if orientation == "hcp":
         return hcp(2, cells, cells, periodic=periodic)
     if orientation == "basal_normal":
-        planes = 2 * round(cells * 2.0 / (2.0 * 2.0 * np.sqrt(2.0 / 3.0)))  # 2R cells along x, planes 2R sqrt(2/3) apart
+        planes = 2 * round(cells / (2.0 * np.sqrt(2.0 / 3.0)))  # even, over 2R cells: planes are 2R sqrt(2/3) apart
         return hcp(3, planes, cells // 2, periodic=periodic, basal="normal")
     return fcc(2, cells, cells, face="100", periodic=periodic)
 
