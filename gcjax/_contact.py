@@ -275,21 +275,47 @@ def unloading_curve(delta_max, force_max, params: ContactParameters, *, energy_g
 
     Below first yield (delta_max <= delta_y) unloading is Hertz itself: (k_H, 0).
     """
+    return _unloading(delta_max, force_max, params, energy_guard)[:2]
+
+
+def _curve_and_dissipation(delta_max, force_max, params: ContactParameters, *,
+                                    energy_guard: bool = True):
+    """(k_un, delta_r, W_p): :func:`unloading_curve` and the plastic work W_p = W_load(delta_max) -
+    integral of F_un from max(delta_r, 0) to delta_max (:func:`dissipated_energy`, exactly 0 below first
+    yield), J, sharing the loading work that the energy guard needs (one logarithm for both)."""
+    k_un, delta_r, work, plastic = _unloading(delta_max, force_max, params, energy_guard)
+    if work is None:
+        work = loading_work(delta_max, params)
+    stored = _stored_on_curve(delta_max, k_un, delta_r)
+    return k_un, delta_r, jnp.where(plastic, work - stored, 0.0)
+
+
+def _unloading(delta_max, force_max, params, energy_guard):
+    """(k_un, delta_r, the loading work at the guarded delta_max (None without the guard), plastic)."""
     plastic = delta_max > params.delta_y
     # double where: off the plastic branch the curve is evaluated at (delta_p, F_p), where every operation
     # below is well conditioned. A history of a far precursor (delta_max ~ 1e-200 m, F_max ~ 1e-280 N)
     # would otherwise give width^1.5 = 0 and an infinite derivative that the outer where turns into NaN.
-    delta_max = jnp.where(plastic, delta_max, params.delta_p)
+    at = jnp.where(plastic, delta_max, params.delta_p)
     _, f_safe = _positive(jnp.where(plastic, force_max, params.force_p))
     p_y = YIELD_PRESSURE_FACTOR * params.yield_stress
     a_p2 = (2.0 * f_safe + params.force_y) / (2.0 * jnp.pi * p_y)
     a_p = jnp.sqrt(a_p2)
-    delta_r = delta_max - 3.0 * f_safe / (4.0 * params.effective_modulus * a_p)  # delta_max - a_p^2 / R_p
+    delta_r = at - 3.0 * f_safe / (4.0 * params.effective_modulus * a_p)  # delta_max - a_p^2 / R_p
+    work = None
     if energy_guard:
-        delta_r = jnp.maximum(delta_r, delta_max - 2.5 * loading_work(delta_max, params) / f_safe)
-    _, width = _positive(delta_max - delta_r)
+        work = loading_work(at, params)
+        delta_r = jnp.maximum(delta_r, at - 2.5 * work / f_safe)
+    _, width = _positive(at - delta_r)
     k_un = f_safe / (width * jnp.sqrt(width))  # F_un(delta_max) = F_max; equals (4/3) E* sqrt(R_p) unguarded
-    return jnp.where(plastic, k_un, params.hertz_coefficient), jnp.where(plastic, delta_r, 0.0)
+    return (jnp.where(plastic, k_un, params.hertz_coefficient), jnp.where(plastic, delta_r, 0.0),
+            work, plastic)
+
+
+def _stored_on_curve(delta, k_un, delta_r):
+    """Integral of k_un (x - delta_r)^(3/2) from max(delta_r, 0) to delta (0 below), J."""
+    floor = 0.4 * k_un * _pow25(-delta_r)  # F_un is cut at delta = 0 where delta_r < 0
+    return jnp.where(delta > jnp.maximum(delta_r, 0.0), 0.4 * k_un * _pow25(delta - delta_r) - floor, 0.0)
 
 
 def contact_force(delta, delta_max, force_max, params: ContactParameters, law: ContactLaw = ContactLaw(), *,
@@ -368,15 +394,12 @@ def update_history(delta, delta_max, force_max, params: ContactParameters, law: 
 
 def stored_energy(delta, delta_max, force_max, params: ContactParameters, *, energy_guard: bool = True):
     """Recoverable elastic energy at delta <= delta_max, J: integral of F_un from max(delta_r, 0) to delta."""
-    k_un, delta_r = unloading_curve(delta_max, force_max, params, energy_guard=energy_guard)
-    floor = 0.4 * k_un * _pow25(-delta_r)  # F_un is cut at delta = 0 where delta_r < 0
-    return jnp.where(delta > jnp.maximum(delta_r, 0.0), 0.4 * k_un * _pow25(delta - delta_r) - floor, 0.0)
+    return _stored_on_curve(delta, *unloading_curve(delta_max, force_max, params, energy_guard=energy_guard))
 
 
 def dissipated_energy(delta_max, force_max, params: ContactParameters, *, energy_guard: bool = True):
     """Plastic work of a contact loaded to delta_max: W_load(delta_max) - stored_energy(delta_max), J."""
-    return loading_work(delta_max, params) - stored_energy(delta_max, delta_max, force_max, params,
-                                                           energy_guard=energy_guard)
+    return _curve_and_dissipation(delta_max, force_max, params, energy_guard=energy_guard)[2]
 
 
 def wall_parameters(sphere_material: Material, radius, *, constants: str = "seed") -> ContactParameters:

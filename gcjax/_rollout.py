@@ -33,8 +33,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._contact import (ContactLaw, ContactParameters, _pow15, _pow25, _unless_all, contact_force,
-                       contact_parameters, dissipated_energy, stored_energy, unloading_curve, update_history)
+from ._contact import (ContactLaw, ContactParameters, _curve_and_dissipation, _pow15, _pow25, _stored_on_curve,
+                       _unless_all, contact_force, contact_parameters, unloading_curve, update_history)
 from ._friction import ROTATIONAL_INERTIA, returned_slip, tangential_stiffness
 from ._integrate import hermite_peak, rk4_step
 from ._materials import Material, gather_material, sphere_mass
@@ -446,14 +446,20 @@ def _step_peaks(kin, rates, previous, n, dt):
     return tuple(peaks), now
 
 
-def _curves(static, params, history):
-    """Unloading curves of the bonds and sphere-flat contacts for the current history (once per step)."""
+def _curves(static, params, history, *, dissipation=None):
+    """Unloading curves (k_un, delta_r) of the bonds and sphere-flat contacts for the current history (once
+    per step) and, with ``dissipation`` (default: when the energy is observed), each contact's plastic work
+    as a third entry (``(bond, wall)``; None without): it changes only with the curves."""
     if not static.law.has_history:
-        return None, None
+        return None, None, None
     bond, wall, _ = params
     guard = static.law.energy_guard
-    return (unloading_curve(history[0], history[1], bond, energy_guard=guard),
-            unloading_curve(history[2], history[3], wall, energy_guard=guard))
+    if not (static.observe.energy if dissipation is None else dissipation):
+        return (unloading_curve(history[0], history[1], bond, energy_guard=guard),
+                unloading_curve(history[2], history[3], wall, energy_guard=guard), None)
+    *bond_curve, bond_work = _curve_and_dissipation(history[0], history[1], bond, energy_guard=guard)
+    *wall_curve, wall_work = _curve_and_dissipation(history[2], history[3], wall, energy_guard=guard)
+    return tuple(bond_curve), tuple(wall_curve), (bond_work, wall_work)
 
 
 def _external_force(static, arrays, n, dtype):
@@ -592,10 +598,11 @@ def _grown_history(static, params, history, overlaps, rates):
             *update_history(overlaps[1], history[2], history[3], wall, law, approach_speed=rates[1]))
 
 
-def _energies(static, arrays, params, state, history, kin, work):
+def _energies(static, arrays, params, state, curves, kin, work):
+    """Kinetic, elastic, dissipated energy and the work of the loads, J (``curves``: :func:`_curves` of the
+    history, with the dissipation)."""
     bond, wall, mass = params
     delta, wall_delta = kin[0], kin[3]
-    guard = static.law.energy_guard
     kinetic = _kinetic_energy(arrays, mass, state)[1]
     copies = static.bond_copies  # each simulated bond stands for this many of the scene's
     if static.law.kind == "hertz":
@@ -603,11 +610,9 @@ def _energies(static, arrays, params, state, history, kin, work):
         elastic = elastic + jnp.sum(0.2 * wall.hertz_coefficient * _pow25(2.0 * wall_delta))
         dissipated = jnp.zeros((), elastic.dtype)
     else:
-        elastic = copies * jnp.sum(stored_energy(delta, history[0], history[1], bond, energy_guard=guard))
-        elastic = elastic + 0.5 * jnp.sum(stored_energy(2.0 * wall_delta, history[2], history[3], wall,
-                                                        energy_guard=guard))
-        dissipated = copies * jnp.sum(dissipated_energy(history[0], history[1], bond, energy_guard=guard))
-        dissipated = dissipated + 0.5 * jnp.sum(dissipated_energy(history[2], history[3], wall, energy_guard=guard))
+        elastic = copies * jnp.sum(_stored_on_curve(delta, *curves[0]))
+        elastic = elastic + 0.5 * jnp.sum(_stored_on_curve(2.0 * wall_delta, *curves[1]))
+        dissipated = copies * jnp.sum(curves[2][0]) + 0.5 * jnp.sum(curves[2][1])
     if static.friction is not None:  # the springs hold 1/2 k_t |xi|^2 (half that for a sphere-flat contact,
         # pair units); the rest of the work done on them was dissipated by sliding (or k_t changing with delta)
         spring = 0.5 * jnp.sum(tangential_stiffness(delta, bond.shear_modulus, bond.effective_radius)
@@ -742,7 +747,7 @@ def _observers(static, arrays, thresholds) -> dict:
             / arrays["layer_count"])
     if obs.energy:
         observers["energy"] = _series_observer(
-            lambda view: _energies(static, view.arrays, view.params, view.state, view.history, view.kin, view.work))
+            lambda view: _energies(static, view.arrays, view.params, view.state, view.curves, view.kin, view.work))
     return observers
 
 
@@ -759,7 +764,8 @@ def _energy_given(static, arrays, params, state0):
     if static.law.has_history:
         history0 = _grown_history(static, params, history0, (kin0[0], 2.0 * kin0[3]),
                                   (kin0[2], None if kin0[4] is None else 2.0 * kin0[4]))
-    return jnp.sum(_energies(static, arrays, params, state0, history0, kin0, jnp.zeros((), kin0[0].dtype))[:3])
+    curves0 = _curves(static, params, history0, dissipation=True)
+    return jnp.sum(_energies(static, arrays, params, state0, curves0, kin0, jnp.zeros((), kin0[0].dtype))[:3])
 
 
 def _offender(static, arrays, mass, limits, kin, new_state, code):

@@ -164,6 +164,24 @@ def test_raw_unloading_matches_section3_and_guard_limits_energy():
     assert float(gcjax.stored_energy(d, d, f, p, energy_guard=False)) > float(gcjax.loading_work(d, p))
 
 
+def test_dissipation_is_loading_work_less_stored_energy():
+    """The plastic work that the energy observer carries with the unloading curves (one logarithm shared
+    with the energy guard) is W_load(delta_max) - stored_energy(delta_max) of the loading and unloading
+    curves, to 1e-13 of W_load (guard on and off); 0 below first yield."""
+    for name in NAMES:
+        p = contact_parameters(material(name), material(name), R, R)
+        dmax = jnp.asarray(np.geomspace(0.002, 4.0, 40) * float(p.delta_p))
+        fmax = loading_force(dmax, p)
+        for guard in (True, False):
+            work = np.asarray(gcjax.loading_work(dmax, p))
+            stored = np.asarray(gcjax.stored_energy(dmax, dmax, fmax, p, energy_guard=guard))
+            expected = np.where(np.asarray(dmax) > float(p.delta_y), work - stored, 0.0)
+            got = np.asarray(jax.jit(lambda d, f: gcjax.dissipated_energy(d, f, p, energy_guard=guard))(dmax, fmax))
+            np.testing.assert_allclose(got, expected, rtol=0, atol=1e-13 * work.max())
+            if guard:  # the guard keeps the stored energy within the loading work
+                assert np.all(got >= -1e-13 * work.max())
+
+
 def test_elastic_history_unloads_on_hertz():
     p, _, _ = _load_then("ss440c", 1.0)
     dmax = 0.8 * p.delta_y
