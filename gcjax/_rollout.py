@@ -39,7 +39,7 @@ from ._friction import ROTATIONAL_INERTIA, returned_slip, tangential_stiffness
 from ._integrate import hermite_peak, rk4_step
 from ._materials import Material, gather_material, sphere_mass
 from ._neighbours import carried, make_search, slot_table
-from . import _progress
+from . import _kernel, _progress
 from ._progress import REPORTS, progress_enabled, report_step, rollout_progress
 from ._scene import TOUCHING, Scene, flat_contacts
 from ._symmetry import expand_observables, reduce_scene
@@ -202,6 +202,7 @@ class _Static:
     chunked: bool = False  # steps in chunks of ~1 %, those after a stop skipped (on whenever progress is)
     neighbours: object = None  # a gcjax._neighbours.NeighbourSearch where contacts form during the run
     friction: object = None  # the scene's gcjax.Friction: tangential forces and rotations; None: frictionless
+    kernel: bool = False  # the RK4 stages' bond forces from the compiled kernel (gcjax._kernel)
 
 
 def _neighbour_table(n, i, j):
@@ -404,27 +405,32 @@ def _parameters(static: _Static, arrays, mat: Material):
 
 def _kinematics(static: _Static, arrays, state: _State):
     """Bond overlaps (B,), unit normals i -> j (B, 3), approach speeds; sphere-flat overlaps (W,)."""
-    u = state.displacement
+    delta, normal = _bond_kinematics(static, arrays, state.displacement)
+    rate = wall_rate = None
+    if static.rate_dependent:
+        rate, wall_rate = _overlap_rates(static, arrays, state, normal)
+    return delta, normal, rate, _wall_overlaps(static, arrays, state), wall_rate
+
+
+def _bond_kinematics(static: _Static, arrays, u):
+    """Bond overlaps (B,) and unit normals i -> j (B, 3) at displacements ``u``."""
     d0 = arrays["d0"]
     du = _bond_difference(static, arrays, u)
     if static.small_strain:
         normal = d0 / arrays["d0_norm"][:, None]
-        delta = -arrays["gap0"] - jnp.sum(normal * du, axis=-1)
-    elif static.axial == "collinear":  # d0 and du along z: |d| = sign d_z, the stretch is sign du_z
-        normal = static.axial_sign
-        delta = -arrays["gap0"] - normal * du[:, 0]
-    else:
-        d = d0 + du
-        dist = jnp.sqrt(jnp.sum(d * d, axis=-1) + (arrays["d0_lateral2"] if static.axial else 0.0))
-        stretch = (2.0 * jnp.sum(d0 * du, axis=-1) + jnp.sum(du * du, axis=-1)) / (arrays["d0_norm"] + dist)
-        delta = -arrays["gap0"] - stretch
-        normal = d / dist[:, None]
+        return -arrays["gap0"] - jnp.sum(normal * du, axis=-1), normal
+    if static.axial == "collinear":  # d0 and du along z: |d| = sign d_z, the stretch is sign du_z
+        return -arrays["gap0"] - static.axial_sign * du[:, 0], static.axial_sign
+    d = d0 + du
+    dist = jnp.sqrt(jnp.sum(d * d, axis=-1) + (arrays["d0_lateral2"] if static.axial else 0.0))
+    stretch = (2.0 * jnp.sum(d0 * du, axis=-1) + jnp.sum(du * du, axis=-1)) / (arrays["d0_norm"] + dist)
+    return -arrays["gap0"] - stretch, d / dist[:, None]
+
+
+def _wall_overlaps(static, arrays, state):
+    """Sphere-flat overlaps (W,), m."""
     p, k, s = arrays["wall_particle"], arrays["wall_flat"], arrays["wall_normal"]
-    wall_delta = -arrays["wall_gap"] - s * (u[p, _z(static)] - state.flat_displacement[k])
-    rate = wall_rate = None
-    if static.rate_dependent:
-        rate, wall_rate = _overlap_rates(static, arrays, state, normal)
-    return delta, normal, rate, wall_delta, wall_rate
+    return -arrays["wall_gap"] - s * (state.displacement[p, _z(static)] - state.flat_displacement[k])
 
 
 def _overlap_rates(static, arrays, state: _State, normal):
@@ -517,19 +523,28 @@ def _wall_friction(static, arrays, params, state, kin, wall_force):
     return tangential, torque, 2.0 * rate, slip, -jnp.sum(tangential * rate)
 
 
-def _forces(static, arrays, params, state, history, external, kin, curves):
+def _bond_forces(static, arrays, bond, history, kin, curves):
+    """The bond forces (B,) and their per-particle sums (N, 3) (z only on the axial path)."""
+    delta, normal, rate = kin[:3]
+    bond_force = contact_force(delta, history[0], history[1], bond, static.law, approach_speed=rate, curve=curves[0])
+    if not static.n_bonds:
+        return bond_force, jnp.zeros((static.n_particles, 1 if static.axial else 3), delta.dtype)
+    # materialise the bond forces: fused into the (B, 3) product, XLA would evaluate the law once per
+    # component (measured 2.5x slower for a 21k-bond crystal)
+    bond_force = jax.lax.optimization_barrier(bond_force)
+    return bond_force, _bond_sum(static, arrays, bond_force[:, None] * normal, signed=True)
+
+
+def _forces(static, arrays, params, state, history, external, kin, curves, bonds=None):
     """Accelerations (the state derivative) and the contact forces of bonds and sphere-flat contacts; with
-    friction also the angular accelerations, the slip rates and the returned slips (forces[4])."""
+    friction also the angular accelerations, the slip rates and the returned slips (forces[4]). ``bonds``:
+    the bond forces and their per-particle sums where computed already (the compiled kernel)."""
     bond, wall, mass = params
     law = static.law
-    delta, normal, rate, wall_delta, wall_rate = kin
-    bond_force = contact_force(delta, history[0], history[1], bond, law, approach_speed=rate, curve=curves[0])
-    force = jnp.zeros_like(state.displacement)
-    if static.n_bonds:
-        # materialise the bond forces: fused into the (B, 3) product, XLA would evaluate the law once per
-        # component (measured 2.5x slower for a 21k-bond crystal)
-        bond_force = jax.lax.optimization_barrier(bond_force)
-        force = _bond_sum(static, arrays, bond_force[:, None] * normal, signed=True)
+    _, _, _, wall_delta, wall_rate = kin
+    if bonds is None:
+        bonds = _bond_forces(static, arrays, bond, history, kin, curves)
+    bond_force, force = bonds
     flat_force = jnp.zeros(static.n_flats, force.dtype)
     wall_force = jnp.zeros(0, force.dtype)
     if static.n_walls:
@@ -893,6 +908,39 @@ def _refresh_contacts(static, arrays, params, mat, state, contacts, history, cur
                         lambda: (state, contacts, history, curves, previous))
 
 
+def _kernel_forces(static, arrays):
+    """The compiled kernel's bond forces ``f(u, bond, delta_max, curve)`` (gcjax._kernel), differentiated
+    through this module's own bond kinematics and law."""
+
+    def reference(u, bond, delta_max, curve):
+        delta, normal = _bond_kinematics(static, arrays, u)
+        return _bond_forces(static, arrays, bond, (delta_max, None), (delta, normal, None), (curve, None))
+
+    return _kernel.bond_forces(static.law.kind, arrays, reference)
+
+
+def _kernel_choice(scene, static, kernel):
+    """Whether the RK4 stages take their bond forces from the compiled kernel: ``kernel`` None (where it
+    applies and builds), True (required: an error says why not) or False; '' or the reason it does not apply."""
+    law = scene.law
+    reasons = [why for bad, why in (
+        (static.topology != "table" or static.axial, "the scene runs on the structured (slice) path"),
+        (static.neighbours is not None, "contacts come from a neighbour list"),
+        (static.friction is not None, "the scene has friction"),
+        (static.small_strain, "small-strain kinematics"),
+        (law.smoothing or law.rate_dependent, "the smoothed or rate-dependent law"),
+        (static.integrator != "rk4", "the velocity-Verlet integrator"),
+        (not static.n_bonds, "no bonds")) if bad]
+    if kernel is False:
+        return False
+    if not reasons and not _kernel.available():
+        reasons = [f"the kernel is not available: {_kernel.status()}"]
+    if kernel and reasons:
+        raise ValueError(f"kernel: True, but the compiled bond kernel does not apply: {'; '.join(reasons)}; "
+                         "use kernel=None (where it applies) or False")
+    return not reasons
+
+
 def _pass(static: _Static, arrays, mat: Material, thresholds):
     """One rollout over ``static.steps`` steps of ``arrays["dt"]``; ``thresholds`` (N,) for arrival
     crossings or None. Each step reads as: contacts (the neighbour list, kinematics, peaks, history),
@@ -917,6 +965,8 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
     tracked = static.law.has_history or obs.peak_force or obs.flat_contacts  # in-step peaks are needed
     previous0 = history0 if tracked else None
 
+    kernel_forces = _kernel_forces(static, arrays) if static.kernel else None
+
     def step(carry, n):
         state, contacts, history, curves, previous, records, checks = carry
         if contacts is not None:
@@ -926,7 +976,9 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
         kin, peaks, history, previous, curves = _contact_history(static, here, params, state, history, curves,
                                                                  previous, n)
         external = _external_force(static, here, n, dtype)
-        k1, forces = _forces(static, here, params, state, history, external, kin, curves)
+        bond_law = (history[0], curves[0]) if static.law.has_history else (None, None)
+        bonds = None if kernel_forces is None else kernel_forces(state.displacement, params[0], *bond_law)
+        k1, forces = _forces(static, here, params, state, history, external, kin, curves, bonds=bonds)
         if static.friction is not None:  # the slips returned to the tangent planes and Coulomb limits (k1 is theirs)
             state = state._replace(bond_slip=forces[4][0], wall_slip=forces[4][1])
         view = _StepView(n, state, history, kin, peaks, curves, forces,
@@ -936,7 +988,11 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
         outputs = {name: out for name, (_, out) in updates.items() if out is not None}
 
         def derivative(s):
-            return _forces(static, here, params, s, history, external, _kinematics(static, here, s), curves)[0]
+            if kernel_forces is None:
+                return _forces(static, here, params, s, history, external, _kinematics(static, here, s), curves)[0]
+            kin_s = (None, None, None, _wall_overlaps(static, here, s), None)
+            bonds_s = kernel_forces(s.displacement, params[0], *bond_law)
+            return _forces(static, here, params, s, history, external, kin_s, curves, bonds=bonds_s)[0]
 
         checks, new_state = guard(checks, view, external, _integrate(static, derivative, state, k1, dt))
         return (new_state, contacts, history, curves, previous, records, checks), outputs
@@ -1074,7 +1130,7 @@ def _frame(static, arrays, params, state, history, n) -> Frames:
 
 def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Observe(), dtype=jnp.float64,
                  checkpoint: str = "none", integrator: str = "rk4", structured: bool = True,
-                 progress: bool = False, chunked: bool | None = None):
+                 progress: bool = False, chunked: bool | None = None, kernel: bool | None = None):
     """A pure function ``run(particle_material, dt=None, load_scale=None, speed_scale=None) -> Observables``
     of the per-particle materials (a :class:`Material` with (N,) fields) and optionally the time step, a
     factor on every load and a factor on every initial velocity, of particles and moving flats (traced
@@ -1105,6 +1161,11 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
     loop the chunks after a stop are skipped, their per-step series left 0 (:func:`simulate` holds them at
     the stopping step). ``chunked`` (default: as ``progress``) runs that loop without the reports.
 
+    ``kernel``: on the bond-table path the RK4 stages take their bond forces from the compiled C++ kernel
+    (:mod:`gcjax._kernel`: one pass over the bonds; equal to the pure-JAX table to round-off, differentiated
+    through it) where it applies — the Hertz or exact plastic law without friction, rate dependence,
+    smoothing or a neighbour list — and builds (None, the default); True requires it, False keeps pure JAX.
+
     A scene with a :class:`gcjax.NeighbourList` runs on the bond-table path with the list rebuilt in the loop
     (``structured`` does not apply); its Observables add ``contact_pairs`` (the final pairs of the history's
     slots) and ``rebuilds``; every checkpoint scheme differentiates through the rebuilds."""
@@ -1120,6 +1181,7 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
     steps = -(-steps // static.block) * static.block
     static = dataclasses.replace(static, steps=steps, integrator=integrator, progress=progress,
                                  chunked=progress if chunked is None else chunked)
+    static = dataclasses.replace(static, kernel=_kernel_choice(scene, static, kernel))
     fraction = observe.arrival_fraction
 
     def run(particle_material: Material, dt=None, load_scale=None, speed_scale=None) -> Observables:
@@ -1227,7 +1289,7 @@ def default_time_step(scene: Scene, *, safety: float = DEFAULT_SAFETY) -> float:
 def simulate(scene: Scene, *, duration: float | None = None, steps: int | None = None, dt: float | None = None,
              observe: Observe = Observe(), dtype=jnp.float64, checkpoint: str = "none",
              check_time_step: bool = True, integrator: str = "rk4", symmetry: bool = True,
-             progress: bool | None = None) -> SimulationResult:
+             progress: bool | None = None, kernel: bool | None = None) -> SimulationResult:
     """Run ``scene`` for ``duration`` seconds (or ``steps`` steps) with RK4, compiled; raise
     :class:`SimulationError` (with the partial result) if the run went non-finite or out of range.
 
@@ -1241,7 +1303,8 @@ def simulate(scene: Scene, *, duration: float | None = None, steps: int | None =
     whose estimated overlap exceeds 0.1 r*) warns (:class:`gcjax.ValidityWarning`) before compiling.
     ``progress`` shows a bar on stderr once the compiled run has lasted 2 s; by default (None) for runs of
     at least ``gcjax._progress.MIN_WORK`` particle-steps unless :func:`gcjax.set_progress` or
-    ``GCJAX_PROGRESS=0`` turned bars off."""
+    ``GCJAX_PROGRESS=0`` turned bars off. ``kernel``: the compiled bond kernel, as in :func:`make_rollout`
+    (``GCJAX_KERNEL=0`` turns it off everywhere)."""
     if (duration is None) == (steps is None):
         raise ValueError("simulate: give exactly one of duration (s) or steps")
     limit = stability_limit(scene)
@@ -1265,7 +1328,7 @@ def simulate(scene: Scene, *, duration: float | None = None, steps: int | None =
     if progress is None:
         progress = progress_enabled() and long_run
     run = make_rollout(target, steps=steps, dt=dt, observe=observe, dtype=dtype, checkpoint=checkpoint,
-                       integrator=integrator, progress=progress, chunked=progress or long_run)
+                       integrator=integrator, progress=progress, chunked=progress or long_run, kernel=kernel)
     materials = target.particle_material()
     compiled = jax.jit(run).lower(materials).compile()
     with rollout_progress(run.steps, desc=f"{scene.n_particles} spheres"):

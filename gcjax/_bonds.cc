@@ -1,0 +1,162 @@
+// gcjax's compiled bond kernel: an XLA FFI custom call, built at first use by gcjax/_kernel.py.
+//
+// Pass 1, over the bonds: overlap delta = -gap0 - (2 d0.du + du.du) / (|d0| + |d|), d = d0 + u_j - u_i, the
+// contact force F(delta) and the push F n, n = d / |d|. Pass 2, over the particles: the sum of the pushes
+// through the (N, Z) slot table (+ at j, - at i), in the table's order. The same arithmetic as
+// gcjax._rollout._bond_kinematics, gcjax._contact (hertz_force, _exact_force) and gcjax._rollout._bond_sum,
+// so the two paths agree to round-off (tests/test_kernel.py). The caller and one task on XLA's intra-op
+// thread pool share each pass in chunks (in_chunks).
+#include <algorithm>
+#include <atomic>
+#include <cmath>
+#include <cstdint>
+#include <memory>
+#include <thread>
+#include <vector>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+constexpr int64_t kSplitAbove = 2048;  // passes shorter than this run on the caller's thread alone
+constexpr int64_t kChunk = 256;
+
+template <typename T>
+inline T pow15(T x) {  // x^(3/2) for x > 0, else 0 (gcjax._contact._pow15)
+  return x > T(0) ? x * std::sqrt(x) : T(0);
+}
+
+// Hertz: F = k_H delta^(3/2) (gcjax._contact.hertz_force).
+template <typename T>
+struct Hertz {
+  const T* hertz;
+  T operator()(int64_t e, T delta) const { return hertz[e] * pow15(delta); }
+};
+
+// The exact elastic-plastic law with its history (gcjax._contact._exact_force): the unloading curve
+// k_un (delta - delta_r)^(3/2) below delta_max, virgin Hertz below delta_y, the transition
+// delta (alpha + beta ln delta) below delta_p, else the linear branch pi c1 sigma_y (2 r* delta + c2).
+template <typename T>
+struct Plastic {
+  const T *hertz, *delta_y, *delta_p, *alpha, *beta, *linear_scale, *two_radius, *c2, *delta_max, *k_un, *delta_r;
+  T operator()(int64_t e, T delta) const {
+    if (!(delta > T(0))) return T(0);
+    const bool unloading = delta < delta_max[e];
+    if (unloading || delta < delta_y[e]) return (unloading ? k_un[e] : hertz[e]) * pow15(unloading ? delta - delta_r[e] : delta);
+    if (delta < delta_p[e]) return delta * (alpha[e] + beta[e] * std::log(delta));
+    return linear_scale[e] * (two_radius[e] * delta + c2[e]);
+  }
+};
+
+// body(begin, end) over [0, n) in chunks, taken by this thread and by one task on XLA's intra-op pool from a
+// shared counter: a pool thread that wakes late takes what is left (or nothing), and the call never waits
+// on a busy pool, only for a chunk already begun.
+template <typename Body>
+void in_chunks(ffi::ThreadPool& pool, int64_t n, const Body& body) {
+  if (n < kSplitAbove || pool.num_threads() < 2) {
+    body(0, n);
+    return;
+  }
+  struct Work {
+    std::atomic<int64_t> next{0};
+    std::atomic<int> active{0};
+  };
+  auto work = std::make_shared<Work>();
+  auto drain = [n](Work& w, const Body& b) {
+    for (int64_t begin; (begin = w.next.fetch_add(kChunk)) < n;) b(begin, std::min(begin + kChunk, n));
+  };
+  pool.Schedule([work, &body, drain] {
+    work->active.fetch_add(1);
+    drain(*work, body);  // once the caller has taken every chunk this touches nothing of its frame
+    work->active.fetch_sub(1);
+  });
+  drain(*work, body);
+  while (work->active.load() > 0) std::this_thread::yield();
+}
+
+template <typename T, typename Law>
+void bond_pass(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, const T* u, const int32_t* bond_i,
+               const int32_t* bond_j, const T* d0, const T* d0_norm, const T* gap0, const int32_t* table,
+               const T* signs, const Law& law, T* force, T* bond_force) {
+  static thread_local std::vector<T> scratch;
+  scratch.resize(3 * (b + 1));  // the pushes, component-major, each with a zero at the table's pad b
+  T* push = scratch.data();
+  for (int c = 0; c < 3; ++c) push[c * (b + 1) + b] = T(0);
+  in_chunks(pool, b, [&](int64_t begin, int64_t end) {
+    for (int64_t e = begin; e < end; ++e) {
+      const int64_t i = bond_i[e], j = bond_j[e];
+      const T du[3] = {u[3 * j] - u[3 * i], u[3 * j + 1] - u[3 * i + 1], u[3 * j + 2] - u[3 * i + 2]};
+      const T* a = d0 + 3 * e;
+      const T d[3] = {a[0] + du[0], a[1] + du[1], a[2] + du[2]};
+      const T dist = std::sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]);
+      const T stretch = (T(2) * (a[0] * du[0] + a[1] * du[1] + a[2] * du[2])
+                         + (du[0] * du[0] + du[1] * du[1] + du[2] * du[2])) / (d0_norm[e] + dist);
+      const T f = law(e, -gap0[e] - stretch);
+      bond_force[e] = f;
+      for (int c = 0; c < 3; ++c) push[c * (b + 1) + e] = f * (d[c] / dist);
+    }
+  });
+  in_chunks(pool, n, [&](int64_t begin, int64_t end) {
+    for (int64_t p = begin; p < end; ++p) {
+      for (int c = 0; c < 3; ++c) {
+        const T* component = push + c * (b + 1);
+        T sum = T(0);
+        for (int64_t z = 0; z < width; ++z) sum += signs[p * width + z] * component[table[p * width + z]];
+        force[3 * p + c] = sum;
+      }
+    }
+  });
+}
+
+template <ffi::DataType DT>
+using Buf = ffi::Buffer<DT>;
+
+template <ffi::DataType DT, typename Law>
+void run(ffi::ThreadPool& pool, Buf<DT>& u, Buf<ffi::S32>& bond_i, Buf<ffi::S32>& bond_j, Buf<DT>& d0,
+         Buf<DT>& d0_norm, Buf<DT>& gap0, Buf<ffi::S32>& table, Buf<DT>& signs, const Law& law,
+         ffi::ResultBuffer<DT>& force, ffi::ResultBuffer<DT>& bond_force) {
+  bond_pass(pool, u.dimensions()[0], bond_i.dimensions()[0], table.dimensions()[1], u.typed_data(),
+            bond_i.typed_data(), bond_j.typed_data(), d0.typed_data(), d0_norm.typed_data(), gap0.typed_data(),
+            table.typed_data(), signs.typed_data(), law, force->typed_data(), bond_force->typed_data());
+}
+
+template <ffi::DataType DT>
+ffi::Error hertz_forces(ffi::ThreadPool pool, Buf<DT> u, Buf<ffi::S32> bond_i, Buf<ffi::S32> bond_j, Buf<DT> d0,
+                        Buf<DT> d0_norm, Buf<DT> gap0, Buf<ffi::S32> table, Buf<DT> signs, Buf<DT> hertz,
+                        ffi::ResultBuffer<DT> force, ffi::ResultBuffer<DT> bond_force) {
+  using T = ffi::NativeType<DT>;
+  run<DT>(pool, u, bond_i, bond_j, d0, d0_norm, gap0, table, signs, Hertz<T>{hertz.typed_data()}, force, bond_force);
+  return ffi::Error::Success();
+}
+
+template <ffi::DataType DT>
+ffi::Error plastic_forces(ffi::ThreadPool pool, Buf<DT> u, Buf<ffi::S32> bond_i, Buf<ffi::S32> bond_j, Buf<DT> d0,
+                          Buf<DT> d0_norm, Buf<DT> gap0, Buf<ffi::S32> table, Buf<DT> signs, Buf<DT> hertz,
+                          Buf<DT> delta_y, Buf<DT> delta_p, Buf<DT> alpha, Buf<DT> beta, Buf<DT> linear_scale,
+                          Buf<DT> two_radius, Buf<DT> c2, Buf<DT> delta_max, Buf<DT> k_un, Buf<DT> delta_r,
+                          ffi::ResultBuffer<DT> force, ffi::ResultBuffer<DT> bond_force) {
+  using T = ffi::NativeType<DT>;
+  const Plastic<T> law{hertz.typed_data(), delta_y.typed_data(), delta_p.typed_data(), alpha.typed_data(),
+                       beta.typed_data(), linear_scale.typed_data(), two_radius.typed_data(), c2.typed_data(),
+                       delta_max.typed_data(), k_un.typed_data(), delta_r.typed_data()};
+  run<DT>(pool, u, bond_i, bond_j, d0, d0_norm, gap0, table, signs, law, force, bond_force);
+  return ffi::Error::Success();
+}
+
+}  // namespace
+
+// the pool; u, bond_i, bond_j, d0, d0_norm, gap0, table, signs; the law's per-bond operands;
+// returns (force (N, 3), bond force (B,))
+#define GCJAX_GEOMETRY(DT) ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<Buf<DT>>().Arg<Buf<ffi::S32>>() \
+    .Arg<Buf<ffi::S32>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<ffi::S32>>().Arg<Buf<DT>>()
+#define GCJAX_HERTZ(DT) GCJAX_GEOMETRY(DT).Arg<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>()
+#define GCJAX_PLASTIC(DT) GCJAX_GEOMETRY(DT).Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
+    .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
+    .Ret<Buf<DT>>().Ret<Buf<DT>>()
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_hertz_f64, hertz_forces<ffi::F64>, GCJAX_HERTZ(ffi::F64));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_hertz_f32, hertz_forces<ffi::F32>, GCJAX_HERTZ(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_plastic_f64, plastic_forces<ffi::F64>, GCJAX_PLASTIC(ffi::F64));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_plastic_f32, plastic_forces<ffi::F32>, GCJAX_PLASTIC(ffi::F32));

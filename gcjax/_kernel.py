@@ -1,0 +1,120 @@
+"""The compiled bond kernel: one C++ pass over the bonds for the RK4 stages (issue 11 item 1).
+
+``gcjax/_bonds.cc`` (an XLA FFI custom call) computes the bond overlaps, the contact law (Hertz, or the exact
+elastic-plastic law with its history) and the per-particle force sums in one loop, with the arithmetic of
+:func:`gcjax._rollout._bond_kinematics` and :mod:`gcjax._contact`. It is built with the C++ compiler at first
+use (``$CXX``, else ``g++``; the headers ship with jaxlib) into ``$GCJAX_KERNEL_CACHE`` (default
+``~/.cache/gcjax/kernels``), once per source and jax version; ``GCJAX_KERNEL=0`` turns it off. Where it cannot
+be built, or JAX does not run on the CPU, the pure-JAX bond table runs instead (:func:`status` says why).
+
+Reverse mode differentiates the pure-JAX reference of the same step (:func:`bond_forces`), so gradients are
+the general path's; the forward values agree with it to round-off (``tests/test_kernel.py``).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+__all__ = ["available", "status", "bond_forces"]
+
+SOURCE = Path(__file__).with_name("_bonds.cc")
+FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC")
+TARGETS = ("gcjax_hertz_f64", "gcjax_hertz_f32", "gcjax_plastic_f64", "gcjax_plastic_f32")
+
+
+def _cache_dir() -> Path:
+    return Path(os.environ.get("GCJAX_KERNEL_CACHE") or Path.home() / ".cache" / "gcjax" / "kernels")
+
+
+@functools.cache
+def _build() -> tuple[bool, str]:
+    """(registered, what happened): build the library if its cache entry is missing, load it, register it."""
+    if os.environ.get("GCJAX_KERNEL", "1") == "0":
+        return False, "off (GCJAX_KERNEL=0)"
+    if jax.default_backend() != "cpu":
+        return False, f"JAX runs on {jax.default_backend()!r}; the kernel is a CPU custom call"
+    compiler = shutil.which(os.environ.get("CXX", "g++"))
+    if compiler is None:
+        return False, "no C++ compiler (set CXX, or install g++)"
+    include = jax.ffi.include_dir()
+    key = hashlib.sha256(b"\0".join([SOURCE.read_bytes(), " ".join(FLAGS).encode(), compiler.encode(),
+                                     jax.__version__.encode(), str(include).encode()])).hexdigest()[:16]
+    library = _cache_dir() / f"bonds-{key}.so"
+    if not library.exists():
+        library.parent.mkdir(parents=True, exist_ok=True)
+        partial = library.with_name(f"{library.name}.{os.getpid()}.part")
+        built = subprocess.run([compiler, *FLAGS, "-I", str(include), str(SOURCE), "-o", str(partial)],
+                               capture_output=True, text=True)
+        if built.returncode != 0:
+            partial.unlink(missing_ok=True)
+            return False, f"the build failed ({compiler}): {built.stderr.strip()[-400:]}"
+        os.replace(partial, library)  # atomic: a concurrent process sees the whole library or none
+    handle = ctypes.cdll.LoadLibrary(str(library))
+    for name in TARGETS:
+        jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(handle, name)), platform="cpu")
+    return True, f"built ({library})"
+
+
+def available() -> bool:
+    """Whether the compiled bond kernel can run here (building it at the first call)."""
+    return _build()[0]
+
+
+def status() -> str:
+    """Why the kernel is or is not available (its library's path, or the reason it is off)."""
+    return _build()[1]
+
+
+def _law_arrays(kind, n_bonds, bond, delta_max, curve):
+    """The per-bond law operands of the kernel, each (B,), in :mod:`gcjax._bonds`'s order."""
+    full = lambda x: jnp.broadcast_to(jnp.asarray(x), (n_bonds,))  # noqa: E731
+    if kind == "hertz":
+        return (full(bond.hertz_coefficient),)
+    k_un, delta_r = curve
+    linear_scale = jnp.pi * bond.c1 * bond.yield_stress  # _plastic_branches: pi c1 sigma_y (2 r* delta + c2)
+    return tuple(full(x) for x in (bond.hertz_coefficient, bond.delta_y, bond.delta_p, bond.alpha, bond.beta,
+                                   linear_scale, 2.0 * bond.effective_radius, bond.c2, delta_max, k_un, delta_r))
+
+
+def bond_forces(kind: str, geometry: dict, reference):
+    """The bond forces (B,) and their per-particle sums (N, 3) of displacements ``u`` as a function
+    ``f(u, bond, delta_max, curve)``, run by the kernel, differentiated through ``reference`` (the
+    pure-JAX function of the same arguments). ``geometry``: the bond arrays ``bond_i``, ``bond_j``,
+    ``d0``, ``d0_norm``, ``gap0`` and the (N, Z) slot ``table`` and ``signs`` (constants of the scene);
+    ``kind``: "hertz" or "plastic"."""
+    if not available():
+        raise RuntimeError(f"the compiled bond kernel is not available: {status()}")
+    i, j = (jnp.asarray(geometry[k], jnp.int32) for k in ("bond_i", "bond_j"))
+    d0, d0_norm, gap0 = geometry["d0"], geometry["d0_norm"], geometry["gap0"]
+    table, signs = jnp.asarray(geometry["table"], jnp.int32), geometry["signs"]
+    n_bonds = i.shape[0]
+
+    def call(u, bond, delta_max, curve):
+        target = f"gcjax_{kind}_{'f64' if u.dtype == jnp.float64 else 'f32'}"
+        shapes = (jax.ShapeDtypeStruct(u.shape, u.dtype), jax.ShapeDtypeStruct((n_bonds,), u.dtype))
+        law = tuple(x.astype(u.dtype) for x in _law_arrays(kind, n_bonds, bond, delta_max, curve))
+        force, bond_force = jax.ffi.ffi_call(target, shapes, vmap_method="sequential")(
+            u, i, j, *(x.astype(u.dtype) for x in (d0, d0_norm, gap0)), table, signs.astype(u.dtype), *law)
+        return bond_force, force
+
+    @jax.custom_vjp
+    def forces(u, bond, delta_max, curve):
+        return call(u, bond, delta_max, curve)
+
+    def forward(u, bond, delta_max, curve):
+        return call(u, bond, delta_max, curve), (u, bond, delta_max, curve)
+
+    def backward(residuals, cotangent):
+        return jax.vjp(reference, *residuals)[1](cotangent)
+
+    forces.defvjp(forward, backward)
+    return forces

@@ -1,0 +1,153 @@
+"""The compiled bond kernel (gcjax/_bonds.cc, issue 11 item 1) equals the pure-JAX bond table: every record of
+rollouts of 1D, 2D and 3D crystals, periodic and free, with flats, loads and impacts, both laws, float64 and
+float32, to round-off; gradients (differentiated through the JAX reference) and vmapped batches too. It must
+build here: CI runs on the machine kind the project supports."""
+
+import dataclasses
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import gcjax
+from gcjax import _kernel
+from gcjax._rollout import _prepare, _kernel_choice
+
+R = 3.175e-3
+STEEL = gcjax.material("ss440c")
+FP = float(gcjax.contact_parameters(STEEL, STEEL, R, R).force_p)
+PLASTIC, HERTZ = gcjax.ContactLaw(), gcjax.ContactLaw(kind="hertz")
+OBSERVE = gcjax.Observe(peak_force=True, peak_speed=True, flat_force=True, energy=True, frames_every=40,
+                        arrival_fraction=0.01)
+
+
+def test_the_kernel_builds_here():
+    assert _kernel.available(), _kernel.status()
+
+
+def _scene(case, law):
+    rng = np.random.default_rng(3)
+    if case == "chain":  # a chain on the bond table (structured=False): an impactor flat on a base
+        lattice = gcjax.chain(12)
+        flats = [gcjax.base_flat(lattice), gcjax.impactor(lattice, mass=0.05, speed=2.0)]
+        return gcjax.make_scene(lattice, ["ss440c", "al2017"], np.arange(12) % 2, law=law, flats=flats)
+    if case == "hex-periodic":  # a drive on a periodic hexagonal crystal with a random two-material layout
+        lattice = gcjax.hexagonal(8, 6)
+        return gcjax.make_scene(lattice, ["ss440c", "brass260"], rng.integers(0, 2, lattice.n_particles), law=law,
+                                flats=[gcjax.base_flat(lattice)],
+                                loads=[gcjax.wave_drive(lattice, 2 * FP, duration=15e-6)])
+    if case == "hcp-free":  # an impactor flat on a free-sided HCP sample, layered materials
+        lattice = gcjax.hcp(3, 5, 6, periodic=False)
+        flats = [gcjax.base_flat(lattice), gcjax.impactor(lattice, mass=0.2, speed=3.0)]
+        return gcjax.make_scene(lattice, ["ss302", "al2017"], lattice.layer % 2, law=law, flats=flats)
+    if case == "fcc-striker":  # an oblique striker layer on a periodic FCC (100) crystal
+        lattice = gcjax.fcc(4, 4, 4, face="100")
+        velocity = np.zeros((lattice.n_particles, 3))
+        velocity[lattice.layer == 0] = (0.4, 0.1, -3.0)
+        return gcjax.make_scene(lattice, "ss440c", law=law, velocity=velocity, flats=[gcjax.base_flat(lattice)])
+    # "hcp-large": enough bonds and particles that both passes are shared with XLA's thread pool
+    lattice = gcjax.hcp(4, 24, 22)
+    return gcjax.make_scene(lattice, ["ss302", "brass260"], rng.integers(0, 2, lattice.n_particles), law=law,
+                            flats=[gcjax.base_flat(lattice)], loads=[gcjax.wave_drive(lattice, 2 * FP, duration=5e-6)])
+
+
+def _records_equal(a, b, tolerance):
+    for name, x_, y_ in zip(a._fields, a, b):
+        for x, y in zip(jax.tree_util.tree_leaves(x_), jax.tree_util.tree_leaves(y_)):
+            x, y = np.asarray(x, float), np.asarray(y, float)
+            scale = np.nanmax(np.abs(y), initial=0.0) or 1.0
+            np.testing.assert_allclose(x, y, rtol=0, atol=tolerance * scale, err_msg=name)
+
+
+CASES = [("chain", PLASTIC, jnp.float64), ("hex-periodic", HERTZ, jnp.float64), ("hex-periodic", PLASTIC, jnp.float32),
+         ("hcp-free", PLASTIC, jnp.float64), ("hcp-free", HERTZ, jnp.float32), ("fcc-striker", PLASTIC, jnp.float64),
+         ("hcp-large", PLASTIC, jnp.float64)]
+DEFAULT = {("hcp-free", HERTZ, jnp.float32), ("hcp-large", PLASTIC, jnp.float64)}  # the rest (11-19 s each): slow
+
+
+@pytest.mark.parametrize("case,law,dtype", [
+    pytest.param(c, law, d, id=f"{c}-{law.kind}-{jnp.dtype(d).name}",
+                 marks=[] if (c, law, d) in DEFAULT else [pytest.mark.slow]) for c, law, d in CASES])
+def test_kernel_equals_the_bond_table(case, law, dtype):
+    scene = _scene(case, law)
+    dt = gcjax.default_time_step(scene)
+    steps = 60 if case == "hcp-large" else 400
+    runs = [jax.jit(gcjax.make_rollout(scene, steps=steps, dt=dt, observe=OBSERVE, dtype=dtype, structured=False,
+                                       kernel=k)) for k in (True, False)]
+    kernel, general = (run(scene.particle_material()) for run in runs)
+    assert int(kernel.error[1]) == int(general.error[1]) == 0
+    if law.kind == "plastic" and dtype == jnp.float64:  # the law's plastic branches were reached
+        assert float(jnp.max(general.history[0])) > float(jnp.min(gcjax.contact_parameters(
+            gcjax.material("ss302"), gcjax.material("ss302"), R, R).delta_p)) * 0.1
+    # float64: the per-particle sums' order and the library's log differ in the last bits; float32: the
+    # same round-off, grown over the run (2e-5 as for the structured paths, tests/test_structured.py)
+    _records_equal(kernel, general, 1e-12 if dtype == jnp.float64 else 2e-5)
+
+
+@pytest.mark.parametrize("case,law", [("hex-periodic", HERTZ),
+                                      pytest.param("hcp-free", PLASTIC, marks=pytest.mark.slow)])  # 75 s
+def test_kernel_gives_the_bond_table_gradient(case, law):
+    scene = _scene(case, law)
+    dt = gcjax.default_time_step(scene)
+    m0 = scene.particle_material()
+
+    def loss(kernel):
+        run = gcjax.make_rollout(scene, steps=100, dt=dt, observe=gcjax.Observe(energy=True), kernel=kernel)
+
+        def value(e, rho, y):
+            out = run(dataclasses.replace(m0, youngs_modulus=e, density=rho, yield_stress=y))
+            return jnp.sum(out.velocity ** 2) + out.energy[-1, 2]
+        return value
+
+    args = (jnp.asarray(m0.youngs_modulus), jnp.asarray(m0.density), jnp.asarray(m0.yield_stress))
+    kernel, general = (jax.jit(jax.grad(loss(k), argnums=(0, 1, 2)))(*args) for k in (True, False))
+    for name, a, b in zip(("youngs_modulus", "density", "yield_stress"), kernel, general):
+        assert np.all(np.isfinite(np.asarray(a))), name
+        assert name == "yield_stress" and law.kind == "hertz" or float(jnp.max(jnp.abs(b))) > 0, name
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12 * float(jnp.max(jnp.abs(b))), err_msg=name)
+
+
+@pytest.mark.slow  # 19 s
+def test_kernel_under_vmap_equals_the_bond_table():
+    scene = _scene("hcp-free", PLASTIC)
+    dt = gcjax.default_time_step(scene)
+    m0 = scene.particle_material()
+    batch = jax.tree_util.tree_map(lambda x: jnp.stack([x, 1.3 * x]), m0)
+    runs = [jax.jit(jax.vmap(gcjax.make_rollout(scene, steps=200, dt=dt, kernel=k))) for k in (True, False)]
+    kernel, general = (run(batch) for run in runs)
+    _records_equal(kernel, general, 1e-12)
+    assert float(jnp.max(jnp.abs(kernel.displacement[0] - kernel.displacement[1]))) > 0  # two different runs
+
+
+def test_the_kernel_is_chosen_where_it_applies_and_refused_with_the_reason():
+    def chosen(scene, kernel=None, **kw):
+        static = _prepare(scene, 10, 1e-8, gcjax.Observe(), jnp.float64, "none", **kw)[0]
+        return _kernel_choice(scene, static, kernel)
+
+    crystal = gcjax.hcp(3, 4, 4)
+    assert chosen(gcjax.make_scene(crystal, "ss302")) is True
+    assert chosen(gcjax.make_scene(crystal, "ss302"), kernel=False) is False
+    assert chosen(gcjax.make_scene(gcjax.chain(8), "ss302")) is False  # the axial slices
+    for scene, reason in ((gcjax.make_scene(crystal, "ss302", friction=gcjax.Friction(0.3)), "friction"),
+                          (gcjax.make_scene(crystal, "ss302", law=gcjax.ContactLaw(rate_dependent=True)),
+                           "rate-dependent"),
+                          (gcjax.make_scene(crystal, "ss302", neighbour_list=gcjax.NeighbourList()), "neighbour list")):
+        assert chosen(scene) is False
+        with pytest.raises(ValueError, match=reason):
+            chosen(scene, kernel=True)
+
+
+def test_kernel_off_by_environment():
+    code = ("import gcjax, gcjax._kernel as k, pytest\n"
+            "assert not k.available() and 'GCJAX_KERNEL=0' in k.status()\n"
+            "scene = gcjax.make_scene(gcjax.hcp(3, 4, 4), 'ss302')\n"
+            "assert gcjax.make_rollout(scene, steps=5, dt=1e-8) is not None\n"
+            "with pytest.raises(ValueError, match='not available'):\n"
+            "    gcjax.make_rollout(scene, steps=5, dt=1e-8, kernel=True)\n")
+    env = dict(os.environ, GCJAX_KERNEL="0", JAX_PLATFORMS="cpu")
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
