@@ -229,9 +229,10 @@ def _bare_hertz_chain(n, steps, dt, k_hertz, mass):
 
 
 def _step_passes(compiled, *, branches=min) -> int:
-    """Fusions (separate passes over memory) in the body of the innermost loop of a compiled rollout, the
-    step, parsed from the optimised HLO; each conditional in it (the plastic law's branches) adds the
-    fusions of the branch that ``branches`` (min: the elastic step, max: a step where contacts yield) picks."""
+    """Fusions and custom calls (the compiled bond kernel's; separate passes over memory) in the body of the
+    innermost loop of a compiled rollout, the step, parsed from the optimised HLO; each conditional in it (the
+    plastic law's branches) adds the passes of the branch that ``branches`` (min: the elastic step, max: a
+    step where contacts yield) picks."""
     import re
 
     text = compiled.as_text()
@@ -247,7 +248,7 @@ def _step_passes(compiled, *, branches=min) -> int:
 
     def passes(name):
         lines = bodies.get(name, [])
-        count = sum(" fusion(" in line for line in lines)
+        count = sum(" fusion(" in line or " custom-call(" in line for line in lines)
         for line in lines:
             if " conditional(" in line:
                 called = re.findall(r"(?:true_computation|false_computation)=%?([\w.\-]+)", line)
@@ -296,7 +297,8 @@ def step_cost(quick: bool) -> list[dict]:
     cases = [("hertz, observers off", hertz_chain, off), ("plastic, default observers", plastic_chain, Observe())]
     for label, scene, observe in cases:
         for structured, path in ((True, "axial slices"), (False, "bond table")):
-            seconds, fusions, compile_s = _timed_rollout(scene, steps, observe, structured=structured)
+            seconds, fusions, compile_s = _timed_rollout(scene, steps, observe, structured=structured,
+                                                         kernel=None if structured else False)
             rows.append(dict(scene="1000-bead chain", case=f"gcjax {label}, {path}", seconds_per_step=seconds,
                              fusions_per_step=fusions, compile_s=compile_s))
     # the measurement behind the law's lax.conds: at 0.1 m/s no contact yields, so every step takes the branches
@@ -307,10 +309,11 @@ def step_cost(quick: bool) -> list[dict]:
     rows.append(dict(scene="1000-bead chain", case="gcjax plastic at 0.1 m/s (never yields), axial slices", seconds_per_step=seconds, fusions_per_step=fusions, compile_s=compile_s))
     crystal = hcp(12, 10, 8)
     for label, law in (("hertz", ContactLaw(kind="hertz")), ("plastic", ContactLaw())):
-        seconds, fusions, compile_s = _timed_rollout(_drive_scene(crystal, law=law, name="ss302"),
-                                                     100 if quick else 400, off)
-        rows.append(dict(scene="960-sphere HCP", case=f"gcjax {label}, observers off, bond table",
-                         seconds_per_step=seconds, fusions_per_step=fusions, compile_s=compile_s))
+        for kernel, path in ((False, "bond table"), (True, "compiled bond kernel")):
+            seconds, fusions, compile_s = _timed_rollout(_drive_scene(crystal, law=law, name="ss302"),
+                                                         100 if quick else 400, off, kernel=kernel)
+            rows.append(dict(scene="960-sphere HCP", case=f"gcjax {label}, observers off, {path}",
+                             seconds_per_step=seconds, fusions_per_step=fusions, compile_s=compile_s))
     for row in rows:
         row["ratio_to_stencil"] = row["seconds_per_step"] / stencil
     return rows

@@ -110,6 +110,81 @@ void bond_pass(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, const
   });
 }
 
+// The history kernel: per bond, the history grown to the in-step peak overlap (gcjax._contact.update_history)
+// and, where it grew beyond first yield, the unloading curve (gcjax._contact._unloading with the energy
+// guard) and the plastic work W_load(delta_max) - stored energy (gcjax._contact._curve_and_dissipation); elsewhere
+// the carried values. The logarithms are taken only for those bonds.
+template <typename T>
+struct Law {
+  const T *hertz, *delta_y, *delta_p, *alpha, *beta, *linear_scale, *two_radius, *c2, *force_y, *yield_stress,
+      *modulus, *stiffness;
+
+  T loading(int64_t e, T delta) const {  // gcjax._contact.loading_force, exact
+    if (!(delta > T(0))) return T(0);
+    if (delta < delta_y[e]) return hertz[e] * pow15(delta);
+    if (delta < delta_p[e]) return delta * (alpha[e] + beta[e] * std::log(delta));
+    return linear_scale[e] * (two_radius[e] * delta + c2[e]);
+  }
+  T primitive(int64_t e, T x) const {  // G(x) = alpha x^2/2 + beta x^2 (ln x / 2 - 1/4)
+    const T safe = x > T(0) ? x : T(1);
+    return alpha[e] * (safe * safe) / T(2) + beta[e] * (safe * safe) * (std::log(safe) / T(2) - T(0.25));
+  }
+  T work(int64_t e, T delta) const {  // gcjax._contact.loading_work
+    const T dy = delta_y[e], dp = delta_p[e];
+    const T m = std::min(delta, dy);
+    const T hertz_part = T(0.4) * hertz[e] * (m > T(0) ? m * m * std::sqrt(m) : T(0));
+    const T transition = delta > dy ? primitive(e, std::min(std::max(delta, dy), dp)) - primitive(e, dy) : T(0);
+    const T beyond = std::max(delta, dp);
+    const T linear = delta > dp ? T(0.5) * stiffness[e] * (beyond * beyond - dp * dp)
+                                      + linear_scale[e] * c2[e] * (beyond - dp) : T(0);
+    return hertz_part + transition + linear;
+  }
+};
+
+template <typename T>
+inline T pow25(T x) {
+  return x > T(0) ? x * x * std::sqrt(x) : T(0);
+}
+
+template <typename T>
+void history_pass(ffi::ThreadPool& pool, int64_t b, const T* peak, const T* delta_max, const T* force_max,
+                  const T* k_un, const T* delta_r, const T* dissipated, const Law<T>& law, bool guard,
+                  T* new_delta_max, T* new_force_max, T* new_k_un, T* new_delta_r, T* new_dissipated) {
+  constexpr T kYieldPressure = T(1.6);  // gcjax._contact.YIELD_PRESSURE_FACTOR
+  constexpr T kPi = T(3.141592653589793238462643383279502884L);
+  in_chunks(pool, b, [&](int64_t begin, int64_t end) {
+    for (int64_t e = begin; e < end; ++e) {
+      const bool grew = peak[e] > delta_max[e];
+      const T dmax = grew ? peak[e] : delta_max[e];
+      const T fmax = grew ? law.loading(e, peak[e]) : force_max[e];
+      new_delta_max[e] = dmax;
+      new_force_max[e] = fmax;
+      if (!(grew && dmax > law.delta_y[e])) {
+        new_k_un[e] = k_un[e];
+        new_delta_r[e] = delta_r[e];
+        if (new_dissipated) new_dissipated[e] = dissipated[e];
+        continue;
+      }
+      const T f = fmax > T(0) ? fmax : T(1);
+      const T p_y = kYieldPressure * law.yield_stress[e];
+      const T a_p = std::sqrt((T(2) * f + law.force_y[e]) / (T(2) * kPi * p_y));
+      T dr = dmax - T(3) * f / (T(4) * law.modulus[e] * a_p);
+      const T work = (guard || new_dissipated) ? law.work(e, dmax) : T(0);
+      if (guard) dr = std::max(dr, dmax - T(2.5) * work / f);
+      const T gap = dmax - dr;
+      const T width = gap > T(0) ? gap : T(1);
+      const T k = f / (width * std::sqrt(width));
+      new_k_un[e] = k;
+      new_delta_r[e] = dr;
+      if (new_dissipated) {
+        const T floor = T(0.4) * k * pow25(-dr);
+        const T stored = dmax > std::max(dr, T(0)) ? T(0.4) * k * pow25(dmax - dr) - floor : T(0);
+        new_dissipated[e] = work - stored;
+      }
+    }
+  });
+}
+
 template <ffi::DataType DT>
 using Buf = ffi::Buffer<DT>;
 
@@ -145,6 +220,29 @@ ffi::Error plastic_forces(ffi::ThreadPool pool, Buf<DT> u, Buf<ffi::S32> bond_i,
   return ffi::Error::Success();
 }
 
+template <ffi::DataType DT>
+ffi::Error grown_history(ffi::ThreadPool pool, Buf<DT> peak, Buf<DT> delta_max, Buf<DT> force_max, Buf<DT> k_un,
+                         Buf<DT> delta_r, Buf<DT> dissipated, Buf<DT> hertz, Buf<DT> delta_y, Buf<DT> delta_p,
+                         Buf<DT> alpha, Buf<DT> beta, Buf<DT> linear_scale, Buf<DT> two_radius, Buf<DT> c2,
+                         Buf<DT> force_y, Buf<DT> yield_stress, Buf<DT> modulus, Buf<DT> stiffness,
+                         ffi::ResultBuffer<DT> new_delta_max, ffi::ResultBuffer<DT> new_force_max,
+                         ffi::ResultBuffer<DT> new_k_un, ffi::ResultBuffer<DT> new_delta_r,
+                         ffi::ResultBuffer<DT> new_dissipated, bool guard, bool with_dissipation) {
+  using T = ffi::NativeType<DT>;
+  const Law<T> law{hertz.typed_data(), delta_y.typed_data(), delta_p.typed_data(), alpha.typed_data(),
+                   beta.typed_data(), linear_scale.typed_data(), two_radius.typed_data(), c2.typed_data(),
+                   force_y.typed_data(), yield_stress.typed_data(), modulus.typed_data(), stiffness.typed_data()};
+  history_pass<T>(pool, peak.dimensions()[0], peak.typed_data(), delta_max.typed_data(), force_max.typed_data(),
+                  k_un.typed_data(), delta_r.typed_data(), dissipated.typed_data(), law, guard,
+                  new_delta_max->typed_data(), new_force_max->typed_data(), new_k_un->typed_data(),
+                  new_delta_r->typed_data(), with_dissipation ? new_dissipated->typed_data() : nullptr);
+  if (!with_dissipation) {
+    T* out = new_dissipated->typed_data();
+    for (int64_t e = 0; e < peak.dimensions()[0]; ++e) out[e] = T(0);
+  }
+  return ffi::Error::Success();
+}
+
 }  // namespace
 
 // the pool; u, bond_i, bond_j, d0, d0_norm, gap0, table, signs; the law's per-bond operands;
@@ -160,3 +258,13 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_hertz_f64, hertz_forces<ffi::F64>, GCJAX_HER
 XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_hertz_f32, hertz_forces<ffi::F32>, GCJAX_HERTZ(ffi::F32));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_plastic_f64, plastic_forces<ffi::F64>, GCJAX_PLASTIC(ffi::F64));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_plastic_f32, plastic_forces<ffi::F32>, GCJAX_PLASTIC(ffi::F32));
+
+// peak, delta_max, force_max, k_un, delta_r, dissipated; the law's 12 per-bond parameters; returns the new five
+#define GCJAX_HISTORY(DT) ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
+    .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
+    .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
+    .Arg<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>() \
+    .Attr<bool>("guard").Attr<bool>("with_dissipation")
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_history_f64, grown_history<ffi::F64>, GCJAX_HISTORY(ffi::F64));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_history_f32, grown_history<ffi::F32>, GCJAX_HISTORY(ffi::F32));

@@ -24,11 +24,12 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-__all__ = ["available", "status", "bond_forces"]
+__all__ = ["available", "status", "bond_forces", "grown_history"]
 
 SOURCE = Path(__file__).with_name("_bonds.cc")
 FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC")
-TARGETS = ("gcjax_hertz_f64", "gcjax_hertz_f32", "gcjax_plastic_f64", "gcjax_plastic_f32")
+TARGETS = ("gcjax_hertz_f64", "gcjax_hertz_f32", "gcjax_plastic_f64", "gcjax_plastic_f32", "gcjax_history_f64",
+           "gcjax_history_f32")
 
 
 def _cache_dir() -> Path:
@@ -118,3 +119,38 @@ def bond_forces(kind: str, geometry: dict, reference):
 
     forces.defvjp(forward, backward)
     return forces
+
+
+def grown_history(*, energy_guard: bool, dissipation: bool, reference):
+    """The bonds' history grown to their in-step peaks ``f(peak, bond, delta_max, force_max, curve,
+    dissipated) -> (delta_max, force_max, curve, dissipated)``: each bond's unloading curve (and, with
+    ``dissipation``, its plastic work; else None) recomputed only where its history grew beyond first yield,
+    by the kernel; differentiated through ``reference`` (the pure-JAX function of the same arguments)."""
+    if not available():
+        raise RuntimeError(f"the compiled bond kernel is not available: {status()}")
+
+    def call(peak, bond, delta_max, force_max, curve, dissipated):
+        n_bonds, dtype = peak.shape[0], peak.dtype
+        full = lambda x: jnp.broadcast_to(jnp.asarray(x, dtype), (n_bonds,))  # noqa: E731
+        law = tuple(full(x) for x in (bond.hertz_coefficient, bond.delta_y, bond.delta_p, bond.alpha, bond.beta,
+                                      jnp.pi * bond.c1 * bond.yield_stress, 2.0 * bond.effective_radius, bond.c2,
+                                      bond.force_y, bond.yield_stress, bond.effective_modulus, bond.stiffness))
+        shape = jax.ShapeDtypeStruct((n_bonds,), dtype)
+        target = f"gcjax_history_{'f64' if dtype == jnp.float64 else 'f32'}"
+        out = jax.ffi.ffi_call(target, (shape,) * 5, vmap_method="sequential")(
+            peak, delta_max, force_max, *curve, delta_max if dissipated is None else dissipated, *law,
+            guard=bool(energy_guard), with_dissipation=bool(dissipation))
+        return out[0], out[1], (out[2], out[3]), out[4] if dissipation else None
+
+    @jax.custom_vjp
+    def grown(peak, bond, delta_max, force_max, curve, dissipated):
+        return call(peak, bond, delta_max, force_max, curve, dissipated)
+
+    def forward(*args):
+        return call(*args), args
+
+    def backward(residuals, cotangent):
+        return jax.vjp(reference, *residuals)[1](cotangent)
+
+    grown.defvjp(forward, backward)
+    return grown

@@ -591,7 +591,8 @@ def _plot_step_cost(rows, path):
     fig, ax = plt.subplots(figsize=(9.5, 0.42 * len(rows) + 1.4))
     labels = [f"{r['scene']}: {r['case']}" for r in rows]
     times = [r["seconds_per_step"] * 1e6 for r in rows]
-    colours = ["tab:gray" if "peer" in r["case"] else "tab:green" if "slices" in r["case"] else "tab:blue"
+    colours = ["tab:gray" if "peer" in r["case"] else "tab:green" if "slices" in r["case"]
+               else "tab:orange" if "kernel" in r["case"] else "tab:blue"
                for r in rows]
     notes = [f"  {t:.0f} us, {r['ratio_to_stencil']:.1f}x, {r['fusions_per_step']} fusions, "
              f"compile {r['compile_s']:.1f} s" for t, r in zip(times, rows)]

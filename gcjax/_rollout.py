@@ -458,14 +458,19 @@ def _curves(static, params, history, *, dissipation=None):
     as a third entry (``(bond, wall)``; None without): it changes only with the curves."""
     if not static.law.has_history:
         return None, None, None
-    bond, wall, _ = params
+    dissipation = static.observe.energy if dissipation is None else dissipation
+    bond_curve, bond_work = _contact_curves(static, params[0], history[0], history[1], dissipation)
+    wall_curve, wall_work = _contact_curves(static, params[1], history[2], history[3], dissipation)
+    return bond_curve, wall_curve, (bond_work, wall_work) if dissipation else None
+
+
+def _contact_curves(static, params, delta_max, force_max, dissipation):
+    """(k_un, delta_r) of one kind of contact, and its plastic work if ``dissipation`` (else None)."""
     guard = static.law.energy_guard
-    if not (static.observe.energy if dissipation is None else dissipation):
-        return (unloading_curve(history[0], history[1], bond, energy_guard=guard),
-                unloading_curve(history[2], history[3], wall, energy_guard=guard), None)
-    *bond_curve, bond_work = _curve_and_dissipation(history[0], history[1], bond, energy_guard=guard)
-    *wall_curve, wall_work = _curve_and_dissipation(history[2], history[3], wall, energy_guard=guard)
-    return tuple(bond_curve), tuple(wall_curve), (bond_work, wall_work)
+    if not dissipation:
+        return unloading_curve(delta_max, force_max, params, energy_guard=guard), None
+    *curve, work = _curve_and_dissipation(delta_max, force_max, params, energy_guard=guard)
+    return tuple(curve), work
 
 
 def _external_force(static, arrays, n, dtype):
@@ -860,15 +865,58 @@ def _updated_curves(static, params, before, after, curves):
     return _unless_all(~yielded, lambda: curves, lambda: _curves(static, params, after))
 
 
-def _contact_history(static, arrays, params, state, history, curves, previous, n):
+def _kernel_history(static):
+    """The compiled kernel's bond history (gcjax._kernel.grown_history), differentiated through
+    :func:`_grown_bond_history`."""
+    law = static.law
+    dissipation = static.observe.energy
+
+    def reference(peak, bond, delta_max, force_max, curve, dissipated):
+        return _grown_bond_history(static, bond, peak, delta_max, force_max, curve, dissipated, dissipation)
+
+    return _kernel.grown_history(energy_guard=law.energy_guard, dissipation=dissipation, reference=reference)
+
+
+def _grown_bond_history(static, bond, peak, delta_max, force_max, curve, dissipated, dissipation):
+    """The bonds' history grown to ``peak``, each bond's curve (and plastic work) recomputed where its history
+    grew beyond first yield, the carried ones elsewhere: the kernel's reference (equal to
+    :func:`_grown_history` and :func:`_updated_curves`, which recompute every curve when any bond yields)."""
+    new_max, new_force = update_history(peak, delta_max, force_max, bond, static.law)
+    changed = (new_max > delta_max) & (new_max > bond.delta_y)
+    fresh, work = _contact_curves(static, bond, new_max, new_force, dissipation)
+    pick = lambda new, old: jnp.where(changed, new, old)  # noqa: E731
+    return (new_max, new_force, tuple(pick(a, b) for a, b in zip(fresh, curve)),
+            None if work is None else pick(work, dissipated))
+
+
+def _kernel_grown(static, grow, params, history, curves, peaks):
+    """The history and curves after the step's peaks, the bonds' from the kernel ``grow``, the sphere-flat
+    contacts' from the JAX path (their curves recomputed when one yields)."""
+    bond, wall, _ = params
+    law = static.law
+    works = curves[2] if curves[2] is not None else (None, None)
+    delta_max, force_max, bond_curve, bond_work = grow(peaks[0], bond, history[0], history[1], curves[0], works[0])
+    wall_max, wall_force = update_history(peaks[2], history[2], history[3], wall, law)
+    yielded = jnp.any((wall_max > history[2]) & (wall_max > wall.delta_y))
+    dissipation = curves[2] is not None
+    wall_curve, wall_work = _unless_all(~yielded, lambda: (curves[1], works[1]),
+                                        lambda: _contact_curves(static, wall, wall_max, wall_force, dissipation))
+    return ((delta_max, force_max, wall_max, wall_force),
+            (bond_curve, wall_curve, (bond_work, wall_work) if dissipation else None))
+
+
+def _contact_history(static, arrays, params, state, history, curves, previous, n, grow=None):
     """Kinematics at t_n, the in-step peaks of the step just taken, the history grown to them and its
-    unloading curves (``curves``: those of ``history``): (kin, peaks, history, previous, curves)."""
+    unloading curves (``curves``: those of ``history``): (kin, peaks, history, previous, curves). ``grow``:
+    the compiled kernel's bond history (:func:`_kernel_history`), or None."""
     kin = _kinematics(static, arrays, state)
     peaks = None
     if previous is not None:  # in-step peaks are tracked (history or peak-force observer)
         rates = (kin[2], kin[4]) if static.rate_dependent else _overlap_rates(static, arrays, state, kin[1])
         peaks, previous = _step_peaks(kin, rates, previous, n, arrays["dt"])
-    if static.law.has_history:
+    if static.law.has_history and grow is not None:
+        history, curves = _kernel_grown(static, grow, params, history, curves, peaks)
+    elif static.law.has_history:
         peak_rates = (peaks[1], peaks[3]) if static.rate_dependent else (None, None)
         grown = _grown_history(static, params, history, (peaks[0], peaks[2]), peak_rates)
         history, curves = grown, _updated_curves(static, params, history, grown, curves)
@@ -966,6 +1014,7 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
     previous0 = history0 if tracked else None
 
     kernel_forces = _kernel_forces(static, arrays) if static.kernel else None
+    grow = _kernel_history(static) if static.kernel and static.law.has_history else None
 
     def step(carry, n):
         state, contacts, history, curves, previous, records, checks = carry
@@ -974,7 +1023,7 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
                                                                            contacts, history, curves, previous)
         here, params = _with_contacts(arrays, base_params, contacts)
         kin, peaks, history, previous, curves = _contact_history(static, here, params, state, history, curves,
-                                                                 previous, n)
+                                                                 previous, n, grow)
         external = _external_force(static, here, n, dtype)
         bond_law = (history[0], curves[0]) if static.law.has_history else (None, None)
         bonds = None if kernel_forces is None else kernel_forces(state.displacement, params[0], *bond_law)
