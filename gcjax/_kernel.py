@@ -75,15 +75,37 @@ def status() -> str:
     return _build()[1]
 
 
-def _law_arrays(kind, n_bonds, bond, delta_max, curve):
-    """The per-bond law operands of the kernel, each (B,), in :mod:`gcjax._bonds`'s order."""
-    full = lambda x: jnp.broadcast_to(jnp.asarray(x), (n_bonds,))  # noqa: E731
+def _require():
+    if not available():
+        raise RuntimeError(f"the compiled bond kernel is not available: {status()}")
+
+
+def _target(name, dtype):
+    return f"gcjax_{name}_{'f64' if dtype == jnp.float64 else 'f32'}"
+
+
+def _per_bond(values, n_bonds, dtype):
+    """Each parameter as a (B,) array of ``dtype`` (a uniform material's are scalars)."""
+    return tuple(jnp.broadcast_to(jnp.asarray(x, dtype), (n_bonds,)) for x in values)
+
+
+def _differentiated_through(reference, call):
+    """``call`` (a kernel) with the reverse-mode derivative of ``reference`` (its pure-JAX equal): the
+    backward pass re-evaluates ``reference`` at the saved arguments and pulls the cotangents through it."""
+    function = jax.custom_vjp(call)
+    function.defvjp(lambda *args: (call(*args), args),
+                    lambda arguments, cotangent: jax.vjp(reference, *arguments)[1](cotangent))
+    return function
+
+
+def _law_arrays(kind, n_bonds, bond, delta_max, curve, dtype):
+    """The per-bond law operands of the force kernel, each (B,), in :mod:`gcjax._bonds`'s order."""
     if kind == "hertz":
-        return (full(bond.hertz_coefficient),)
+        return _per_bond((bond.hertz_coefficient,), n_bonds, dtype)
     k_un, delta_r = curve
     linear_scale = jnp.pi * bond.c1 * bond.yield_stress  # _plastic_branches: pi c1 sigma_y (2 r* delta + c2)
-    return tuple(full(x) for x in (bond.hertz_coefficient, bond.delta_y, bond.delta_p, bond.alpha, bond.beta,
-                                   linear_scale, 2.0 * bond.effective_radius, bond.c2, delta_max, k_un, delta_r))
+    return _per_bond((bond.hertz_coefficient, bond.delta_y, bond.delta_p, bond.alpha, bond.beta, linear_scale,
+                      2.0 * bond.effective_radius, bond.c2, delta_max, k_un, delta_r), n_bonds, dtype)
 
 
 def bond_forces(kind: str, geometry: dict, reference):
@@ -92,33 +114,20 @@ def bond_forces(kind: str, geometry: dict, reference):
     pure-JAX function of the same arguments). ``geometry``: the bond arrays ``bond_i``, ``bond_j``,
     ``d0``, ``d0_norm``, ``gap0`` and the (N, Z) slot ``table`` and ``signs`` (constants of the scene);
     ``kind``: "hertz" or "plastic"."""
-    if not available():
-        raise RuntimeError(f"the compiled bond kernel is not available: {status()}")
+    _require()
     i, j = (jnp.asarray(geometry[k], jnp.int32) for k in ("bond_i", "bond_j"))
     d0, d0_norm, gap0 = geometry["d0"], geometry["d0_norm"], geometry["gap0"]
     table, signs = jnp.asarray(geometry["table"], jnp.int32), geometry["signs"]
     n_bonds = i.shape[0]
 
     def call(u, bond, delta_max, curve):
-        target = f"gcjax_{kind}_{'f64' if u.dtype == jnp.float64 else 'f32'}"
         shapes = (jax.ShapeDtypeStruct(u.shape, u.dtype), jax.ShapeDtypeStruct((n_bonds,), u.dtype))
-        law = tuple(x.astype(u.dtype) for x in _law_arrays(kind, n_bonds, bond, delta_max, curve))
-        force, bond_force = jax.ffi.ffi_call(target, shapes, vmap_method="sequential")(
+        law = _law_arrays(kind, n_bonds, bond, delta_max, curve, u.dtype)
+        force, bond_force = jax.ffi.ffi_call(_target(kind, u.dtype), shapes, vmap_method="sequential")(
             u, i, j, *(x.astype(u.dtype) for x in (d0, d0_norm, gap0)), table, signs.astype(u.dtype), *law)
         return bond_force, force
 
-    @jax.custom_vjp
-    def forces(u, bond, delta_max, curve):
-        return call(u, bond, delta_max, curve)
-
-    def forward(u, bond, delta_max, curve):
-        return call(u, bond, delta_max, curve), (u, bond, delta_max, curve)
-
-    def backward(residuals, cotangent):
-        return jax.vjp(reference, *residuals)[1](cotangent)
-
-    forces.defvjp(forward, backward)
-    return forces
+    return _differentiated_through(reference, call)
 
 
 def grown_history(*, energy_guard: bool, dissipation: bool, reference):
@@ -126,31 +135,17 @@ def grown_history(*, energy_guard: bool, dissipation: bool, reference):
     dissipated) -> (delta_max, force_max, curve, dissipated)``: each bond's unloading curve (and, with
     ``dissipation``, its plastic work; else None) recomputed only where its history grew beyond first yield,
     by the kernel; differentiated through ``reference`` (the pure-JAX function of the same arguments)."""
-    if not available():
-        raise RuntimeError(f"the compiled bond kernel is not available: {status()}")
+    _require()
 
     def call(peak, bond, delta_max, force_max, curve, dissipated):
         n_bonds, dtype = peak.shape[0], peak.dtype
-        full = lambda x: jnp.broadcast_to(jnp.asarray(x, dtype), (n_bonds,))  # noqa: E731
-        law = tuple(full(x) for x in (bond.hertz_coefficient, bond.delta_y, bond.delta_p, bond.alpha, bond.beta,
-                                      jnp.pi * bond.c1 * bond.yield_stress, 2.0 * bond.effective_radius, bond.c2,
-                                      bond.force_y, bond.yield_stress, bond.effective_modulus, bond.stiffness))
+        law = _per_bond((bond.hertz_coefficient, bond.delta_y, bond.delta_p, bond.alpha, bond.beta,
+                         jnp.pi * bond.c1 * bond.yield_stress, 2.0 * bond.effective_radius, bond.c2, bond.force_y,
+                         bond.yield_stress, bond.effective_modulus, bond.stiffness), n_bonds, dtype)
         shape = jax.ShapeDtypeStruct((n_bonds,), dtype)
-        target = f"gcjax_history_{'f64' if dtype == jnp.float64 else 'f32'}"
-        out = jax.ffi.ffi_call(target, (shape,) * 5, vmap_method="sequential")(
+        out = jax.ffi.ffi_call(_target("history", dtype), (shape,) * 5, vmap_method="sequential")(
             peak, delta_max, force_max, *curve, delta_max if dissipated is None else dissipated, *law,
             guard=bool(energy_guard), with_dissipation=bool(dissipation))
         return out[0], out[1], (out[2], out[3]), out[4] if dissipation else None
 
-    @jax.custom_vjp
-    def grown(peak, bond, delta_max, force_max, curve, dissipated):
-        return call(peak, bond, delta_max, force_max, curve, dissipated)
-
-    def forward(*args):
-        return call(*args), args
-
-    def backward(residuals, cotangent):
-        return jax.vjp(reference, *residuals)[1](cotangent)
-
-    grown.defvjp(forward, backward)
-    return grown
+    return _differentiated_through(reference, call)
