@@ -50,16 +50,19 @@ def _build() -> tuple[bool, str]:
     key = hashlib.sha256(b"\0".join([SOURCE.read_bytes(), " ".join(FLAGS).encode(), compiler.encode(),
                                      jax.__version__.encode(), str(include).encode()])).hexdigest()[:16]
     library = _cache_dir() / f"bonds-{key}.so"
-    if not library.exists():
-        library.parent.mkdir(parents=True, exist_ok=True)
-        partial = library.with_name(f"{library.name}.{os.getpid()}.part")
-        built = subprocess.run([compiler, *FLAGS, "-I", str(include), str(SOURCE), "-o", str(partial)],
-                               capture_output=True, text=True)
-        if built.returncode != 0:
-            partial.unlink(missing_ok=True)
-            return False, f"the build failed ({compiler}): {built.stderr.strip()[-400:]}"
-        os.replace(partial, library)  # atomic: a concurrent process sees the whole library or none
-    handle = ctypes.cdll.LoadLibrary(str(library))
+    try:
+        if not library.exists():
+            library.parent.mkdir(parents=True, exist_ok=True)
+            partial = library.with_name(f"{library.name}.{os.getpid()}.part")
+            built = subprocess.run([compiler, *FLAGS, "-I", str(include), str(SOURCE), "-o", str(partial)],
+                                   capture_output=True, text=True)
+            if built.returncode != 0:
+                partial.unlink(missing_ok=True)
+                return False, f"the build failed ({compiler}): {built.stderr.strip()[-400:]}"
+            os.replace(partial, library)  # atomic: a concurrent process sees the whole library or none
+        handle = ctypes.cdll.LoadLibrary(str(library))
+    except OSError as error:  # an unwritable cache (set GCJAX_KERNEL_CACHE), a library that does not load
+        return False, f"{type(error).__name__}: {error}"
     for name in TARGETS:
         jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(handle, name)), platform="cpu")
     return True, f"built ({library})"

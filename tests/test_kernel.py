@@ -141,13 +141,16 @@ def test_the_kernel_is_chosen_where_it_applies_and_refused_with_the_reason():
             chosen(scene, kernel=True)
 
 
-def test_kernel_off_by_environment():
+@pytest.mark.parametrize("variable,value,reason", [("GCJAX_KERNEL", "0", "GCJAX_KERNEL=0"),
+                                                   ("GCJAX_KERNEL_CACHE", "/proc/gcjax-kernels", "Error")])
+def test_kernel_off_or_unbuildable_falls_back_to_jax(variable, value, reason, tmp_path):
     code = ("import gcjax, gcjax._kernel as k, pytest\n"
-            "assert not k.available() and 'GCJAX_KERNEL=0' in k.status()\n"
+            f"assert not k.available() and {reason!r} in k.status(), k.status()\n"
             "scene = gcjax.make_scene(gcjax.hcp(3, 4, 4), 'ss302')\n"
             "assert gcjax.make_rollout(scene, steps=5, dt=1e-8) is not None\n"
             "with pytest.raises(ValueError, match='not available'):\n"
             "    gcjax.make_rollout(scene, steps=5, dt=1e-8, kernel=True)\n")
-    env = dict(os.environ, GCJAX_KERNEL="0", JAX_PLATFORMS="cpu")
+    env = dict(os.environ, JAX_PLATFORMS="cpu", GCJAX_KERNEL_CACHE=str(tmp_path))
+    env[variable] = value
     done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
