@@ -202,7 +202,7 @@ class _Static:
     chunked: bool = False  # steps in chunks of ~1 %, those after a stop skipped (on whenever progress is)
     neighbours: object = None  # a gcjax._neighbours.NeighbourSearch where contacts form during the run
     friction: object = None  # the scene's gcjax.Friction: tangential forces and rotations; None: frictionless
-    kernel: bool = False  # the RK4 stages' bond forces from the compiled kernel (gcjax._kernel)
+    kernel: bool = False  # bond forces and bond history from the compiled kernel (gcjax._kernel)
 
 
 def _neighbour_table(n, i, j):
@@ -968,8 +968,8 @@ def _kernel_forces(static, arrays):
 
 
 def _kernel_choice(scene, static, kernel):
-    """Whether the RK4 stages take their bond forces from the compiled kernel: ``kernel`` None (where it
-    applies and builds), True (required: an error says why not) or False; '' or the reason it does not apply."""
+    """Whether the step takes its bond forces and bond history from the compiled kernel: ``kernel`` None (where
+    it applies and builds), True (required: a ValueError gives the reasons it does not apply) or False."""
     law = scene.law
     reasons = [why for bad, why in (
         (static.topology != "table" or static.axial, "the scene runs on the structured (slice) path"),
@@ -1210,9 +1210,9 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
     loop the chunks after a stop are skipped, their per-step series left 0 (:func:`simulate` holds them at
     the stopping step). ``chunked`` (default: as ``progress``) runs that loop without the reports.
 
-    ``kernel``: on the bond-table path the RK4 stages take their bond forces from the compiled C++ kernel
-    (:mod:`gcjax._kernel`: one pass over the bonds; equal to the pure-JAX table to round-off, differentiated
-    through it) where it applies — the Hertz or exact plastic law without friction, rate dependence,
+    ``kernel``: on the bond-table path the RK4 stages take their bond forces, and each step its bond history,
+    from the compiled C++ kernel (:mod:`gcjax._kernel`: one pass over the bonds; equal to the pure-JAX table to
+    round-off, differentiated through it; no forward mode) where it applies — the Hertz or exact plastic law without friction, rate dependence,
     smoothing or a neighbour list — and builds (None, the default); True requires it, False keeps pure JAX.
 
     A scene with a :class:`gcjax.NeighbourList` runs on the bond-table path with the list rebuilt in the loop
