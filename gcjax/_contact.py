@@ -278,8 +278,7 @@ def unloading_curve(delta_max, force_max, params: ContactParameters, *, energy_g
     return _unloading(delta_max, force_max, params, energy_guard)[:2]
 
 
-def _curve_and_dissipation(delta_max, force_max, params: ContactParameters, *,
-                                    energy_guard: bool = True):
+def _curve_and_dissipation(delta_max, force_max, params: ContactParameters, *, energy_guard: bool = True):
     """(k_un, delta_r, W_p): :func:`unloading_curve` and the plastic work W_p = W_load(delta_max) -
     integral of F_un from max(delta_r, 0) to delta_max (:func:`dissipated_energy`, exactly 0 below first
     yield), J, sharing the loading work that the energy guard needs (one logarithm for both)."""
