@@ -5,11 +5,15 @@
 // through the (N, Z) slot table (+ at j, - at i), in the table's order. The same arithmetic as
 // gcjax._rollout._bond_kinematics, gcjax._contact (hertz_force, _exact_force) and gcjax._rollout._bond_sum,
 // so the two paths agree to round-off (tests/test_kernel.py). The caller and one task on XLA's intra-op
-// thread pool share each pass in chunks (in_chunks).
+// thread pool share each pass in chunks (in_chunks). Within a chunk the geometry and the law's elastic branches
+// are straight-line loops that g++ vectorises (built with -fno-math-errno -fno-trapping-math, which change no
+// value, and -ffp-contract=off: no fused multiply-adds). Also here: the kinematics pass (overlaps and overlap
+// rates at a step's start) and the history pass.
 #include <algorithm>
 #include <atomic>
 #include <cmath>
 #include <cstdint>
+#include <limits>
 #include <memory>
 #include <thread>
 #include <vector>
@@ -24,8 +28,9 @@ constexpr int64_t kSplitAbove = 2048;  // passes shorter than this run on the ca
 constexpr int64_t kChunk = 256;
 
 template <typename T>
-inline T pow15(T x) {  // x^(3/2) for x > 0, else 0 (gcjax._contact._pow15)
-  return x > T(0) ? x * std::sqrt(x) : T(0);
+inline T pow15(T x) {  // x^(3/2) for x > 0, else 0 (gcjax._contact._pow15), branch-free
+  const T positive = x > T(0) ? x : T(0);
+  return positive * std::sqrt(positive);
 }
 
 // Hertz: F = k_H delta^(3/2) (gcjax._contact.hertz_force).
@@ -33,6 +38,9 @@ template <typename T>
 struct Hertz {
   const T* hertz;
   T operator()(int64_t e, T delta) const { return hertz[e] * pow15(delta); }
+  void forces(int64_t begin, int64_t m, const T* delta, T* out) const {
+    for (int64_t k = 0; k < m; ++k) out[k] = hertz[begin + k] * pow15(delta[k]);
+  }
 };
 
 // The exact elastic-plastic law with its history (gcjax._contact._exact_force): the unloading curve
@@ -47,6 +55,21 @@ struct Plastic {
     if (unloading || delta < delta_y[e]) return (unloading ? k_un[e] : hertz[e]) * pow15(unloading ? delta - delta_r[e] : delta);
     if (delta < delta_p[e]) return delta * (alpha[e] + beta[e] * std::log(delta));
     return linear_scale[e] * (two_radius[e] * delta + c2[e]);
+  }
+  // the elastic branches (Hertz below delta_y, the unloading curve below delta_max) branch-free for every bond,
+  // then the logarithmic or linear branch only for the bonds loading beyond first yield
+  void forces(int64_t begin, int64_t m, const T* delta, T* out) const {
+    int64_t yielding = 0;
+    for (int64_t k = 0; k < m; ++k) {
+      const int64_t e = begin + k;
+      const T x = delta[k], peak = delta_max[e], unloading_stiffness = k_un[e], virgin = hertz[e], rest = delta_r[e];
+      const bool unloading = x < peak;
+      const T elastic = (unloading ? unloading_stiffness : virgin) * pow15(unloading ? x - rest : x);
+      out[k] = x > T(0) ? elastic : T(0);
+      yielding += (x > T(0)) & !unloading & !(x < delta_y[e]);
+    }
+    if (yielding)
+      for (int64_t k = 0; k < m; ++k) out[k] = (*this)(begin + k, delta[k]);
   }
 };
 
@@ -76,37 +99,100 @@ void in_chunks(ffi::ThreadPool& pool, int64_t n, const Body& body) {
   while (work->active.load() > 0) std::this_thread::yield();
 }
 
+// A bond's separation d = d0 + u_j - u_i, its length and its overlap delta = -gap0 - (2 d0.du + du.du) / (|d0| + |d|)
+// (gcjax._rollout._bond_kinematics), inlined into loops the compiler vectorises.
+template <typename T>
+struct Separation {
+  T x, y, z, dist, delta;
+};
+
+template <typename T>
+inline Separation<T> separation(int64_t e, const T* __restrict u, const int32_t* __restrict bond_i,
+                                const int32_t* __restrict bond_j, const T* __restrict d0,
+                                const T* __restrict d0_norm, const T* __restrict gap0) {
+  const int64_t i = bond_i[e], j = bond_j[e];
+  const T du0 = u[3 * j] - u[3 * i], du1 = u[3 * j + 1] - u[3 * i + 1], du2 = u[3 * j + 2] - u[3 * i + 2];
+  const T a0 = d0[3 * e], a1 = d0[3 * e + 1], a2 = d0[3 * e + 2];
+  const T x = a0 + du0, y = a1 + du1, z = a2 + du2;
+  const T r = std::sqrt(x * x + y * y + z * z);
+  const T delta = -gap0[e] - (T(2) * (a0 * du0 + a1 * du1 + a2 * du2) + (du0 * du0 + du1 * du1 + du2 * du2))
+                  / (d0_norm[e] + r);
+  return {x, y, z, r, delta};
+}
+
 template <typename T, typename Law>
 void bond_pass(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, const T* u, const int32_t* bond_i,
                const int32_t* bond_j, const T* d0, const T* d0_norm, const T* gap0, const int32_t* table,
                const T* signs, const Law& law, T* force, T* bond_force) {
   static thread_local std::vector<T> scratch;
-  scratch.resize(3 * (b + 1));  // the pushes, component-major, each with a zero at the table's pad b
-  T* push = scratch.data();
-  for (int c = 0; c < 3; ++c) push[c * (b + 1) + b] = T(0);
-  in_chunks(pool, b, [&](int64_t begin, int64_t end) {
-    for (int64_t e = begin; e < end; ++e) {
-      const int64_t i = bond_i[e], j = bond_j[e];
-      const T du[3] = {u[3 * j] - u[3 * i], u[3 * j + 1] - u[3 * i + 1], u[3 * j + 2] - u[3 * i + 2]};
-      const T* a = d0 + 3 * e;
-      const T d[3] = {a[0] + du[0], a[1] + du[1], a[2] + du[2]};
-      const T dist = std::sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]);
-      const T stretch = (T(2) * (a[0] * du[0] + a[1] * du[1] + a[2] * du[2])
-                         + (du[0] * du[0] + du[1] * du[1] + du[2] * du[2])) / (d0_norm[e] + dist);
-      const T f = law(e, -gap0[e] - stretch);
-      bond_force[e] = f;
-      for (int c = 0; c < 3; ++c) push[c * (b + 1) + e] = f * (d[c] / dist);
+  scratch.resize(3 * (b + 1));  // the pushes (b + 1, 3), a zero row at the table's pad b
+  T* __restrict push = scratch.data();
+  for (int c = 0; c < 3; ++c) push[3 * b + c] = T(0);
+  in_chunks(pool, b, [&](int64_t first, int64_t last) {
+    for (int64_t begin = first; begin < last; begin += kChunk) {
+      T delta[kChunk], dist[kChunk], dx[kChunk], dy[kChunk], dz[kChunk];
+      const int64_t m = std::min(last - begin, kChunk);
+      for (int64_t k = 0; k < m; ++k) {  // geometry: gathers, then straight-line arithmetic (vectorised)
+        const Separation<T> g = separation(begin + k, u, bond_i, bond_j, d0, d0_norm, gap0);
+        delta[k] = g.delta;
+        dist[k] = g.dist;
+        dx[k] = g.x;
+        dy[k] = g.y;
+        dz[k] = g.z;
+      }
+      law.forces(begin, m, delta, bond_force + begin);
+      for (int64_t k = 0; k < m; ++k) {
+        const T f = bond_force[begin + k], r = dist[k];
+        T* p = push + 3 * (begin + k);
+        p[0] = f * (dx[k] / r);
+        p[1] = f * (dy[k] / r);
+        p[2] = f * (dz[k] / r);
+      }
     }
   });
   in_chunks(pool, n, [&](int64_t begin, int64_t end) {
     for (int64_t p = begin; p < end; ++p) {
-      for (int c = 0; c < 3; ++c) {
-        const T* component = push + c * (b + 1);
-        T sum = T(0);
-        for (int64_t z = 0; z < width; ++z) sum += signs[p * width + z] * component[table[p * width + z]];
-        force[3 * p + c] = sum;
+      T s0 = T(0), s1 = T(0), s2 = T(0);
+      for (int64_t z = 0; z < width; ++z) {
+        const T sign = signs[p * width + z];
+        const T* q = push + 3 * int64_t(table[p * width + z]);
+        s0 += sign * q[0];
+        s1 += sign * q[1];
+        s2 += sign * q[2];
       }
+      force[3 * p] = s0;
+      force[3 * p + 1] = s1;
+      force[3 * p + 2] = s2;
     }
+  });
+}
+
+// The kinematics kernel: each bond's overlap and, with ``rate``, its overlap rate
+// d delta/dt = -(v_j - v_i).n (gcjax._rollout._bond_kinematics and _overlap_rates), for the step's start.
+template <typename T, bool kRate>
+void kinematics_chunk(int64_t begin, int64_t end, const T* __restrict u, const T* __restrict v,
+                      const int32_t* __restrict bond_i, const int32_t* __restrict bond_j, const T* __restrict d0,
+                      const T* __restrict d0_norm, const T* __restrict gap0, T* __restrict delta,
+                      T* __restrict rate) {
+  for (int64_t e = begin; e < end; ++e) {  // gathers, then straight-line arithmetic (vectorised)
+    const Separation<T> g = separation(e, u, bond_i, bond_j, d0, d0_norm, gap0);
+    delta[e] = g.delta;
+    if constexpr (kRate) {
+      const int64_t i = bond_i[e], j = bond_j[e];
+      const T dv0 = v[3 * j] - v[3 * i], dv1 = v[3 * j + 1] - v[3 * i + 1], dv2 = v[3 * j + 2] - v[3 * i + 2];
+      rate[e] = -(dv0 * (g.x / g.dist) + dv1 * (g.y / g.dist) + dv2 * (g.z / g.dist));
+    }
+  }
+}
+
+template <typename T>
+void kinematics_pass(ffi::ThreadPool& pool, int64_t b, const T* u, const T* v, const int32_t* bond_i,
+                     const int32_t* bond_j, const T* d0, const T* d0_norm, const T* gap0, T* delta, T* rate) {
+  in_chunks(pool, b, [&](int64_t begin, int64_t end) {
+    if (rate)
+      kinematics_chunk<T, true>(begin, end, u, v, bond_i, bond_j, d0, d0_norm, gap0, delta, rate);
+    else
+      kinematics_chunk<T, false>(begin, end, u, v, bond_i, bond_j, d0, d0_norm, gap0, delta, rate);
   });
 }
 
@@ -146,13 +232,45 @@ inline T pow25(T x) {
   return x > T(0) ? x * x * std::sqrt(x) : T(0);
 }
 
+// The largest overlap within the step from (y0, d0) at its start to (y1, d1) at its end: the maximum of their Hermite
+// cubic (gcjax._integrate.hermite_peak, the same arithmetic: the stationary point where the slope turns from
+// rising to falling, else the larger end), branch-free.
 template <typename T>
-void history_pass(ffi::ThreadPool& pool, int64_t b, const T* peak, const T* delta_max, const T* force_max,
-                  const T* k_un, const T* delta_r, const T* dissipated, const Law<T>& law, bool guard,
+inline T hermite_peak(T y0, T d0, T y1, T d1, T h) {
+  const T c1 = h * d0, c2 = T(3) * (y1 - y0) - h * (T(2) * d0 + d1), c3 = T(2) * (y0 - y1) + h * (d0 + d1);
+  T a = T(3) * c3, b = T(2) * c2, q = c1;
+  const T largest = std::max(std::max(std::abs(a), std::abs(b)), std::abs(q));
+  const bool resolved = largest > std::sqrt(std::numeric_limits<T>::min());
+  const T scale = resolved ? largest : T(1);
+  a = a / scale;
+  b = b / scale;
+  q = q / scale;
+  const T disc = b * b - T(4) * a * q;
+  const T root = disc > T(0) ? std::sqrt(disc > T(0) ? disc : T(1)) : T(0);
+  const T denominator = root - b;
+  const bool interior = resolved & (d0 > T(0)) & (d1 <= T(0)) & (denominator > T(0));
+  const T s = std::min(std::max(T(2) * q / (interior ? denominator : T(1)), T(0)), T(1));
+  const T end = y1 >= y0 ? y1 : y0;
+  return interior ? y0 + s * (c1 + s * (c2 + s * c3)) : end;
+}
+
+template <typename T>
+void history_pass(ffi::ThreadPool& pool, int64_t b, const T* delta, const T* rate, const T* last_delta,
+                  const T* last_rate, bool started, T dt, const T* delta_max, const T* force_max,
+                  const T* k_un, const T* delta_r, const T* dissipated, const Law<T>& law, bool guard, T* out_peak,
                   T* new_delta_max, T* new_force_max, T* new_k_un, T* new_delta_r, T* new_dissipated) {
   constexpr T kYieldPressure = T(1.6);  // gcjax._contact.YIELD_PRESSURE_FACTOR
   constexpr T kPi = T(3.141592653589793238462643383279502884L);
   in_chunks(pool, b, [&](int64_t begin, int64_t end) {
+    const T* __restrict y0 = last_delta;
+    const T* __restrict d0 = last_rate;
+    const T* __restrict y1 = delta;
+    const T* __restrict d1 = rate;
+    T* __restrict peak = out_peak;
+    if (started)  // the in-step peak of the step that ended now (vectorised); the sample itself at the first step
+      for (int64_t e = begin; e < end; ++e) peak[e] = hermite_peak(y0[e], d0[e], y1[e], d1[e], dt);
+    else
+      for (int64_t e = begin; e < end; ++e) peak[e] = y1[e];
     for (int64_t e = begin; e < end; ++e) {
       const bool grew = peak[e] > delta_max[e];
       const T dmax = grew ? peak[e] : delta_max[e];
@@ -221,25 +339,38 @@ ffi::Error plastic_forces(ffi::ThreadPool pool, Buf<DT> u, Buf<ffi::S32> bond_i,
 }
 
 template <ffi::DataType DT>
-ffi::Error grown_history(ffi::ThreadPool pool, Buf<DT> peak, Buf<DT> delta_max, Buf<DT> force_max, Buf<DT> k_un,
-                         Buf<DT> delta_r, Buf<DT> dissipated, Buf<DT> hertz, Buf<DT> delta_y, Buf<DT> delta_p,
-                         Buf<DT> alpha, Buf<DT> beta, Buf<DT> linear_scale, Buf<DT> two_radius, Buf<DT> c2,
-                         Buf<DT> force_y, Buf<DT> yield_stress, Buf<DT> modulus, Buf<DT> stiffness,
-                         ffi::ResultBuffer<DT> new_delta_max, ffi::ResultBuffer<DT> new_force_max,
-                         ffi::ResultBuffer<DT> new_k_un, ffi::ResultBuffer<DT> new_delta_r,
-                         ffi::ResultBuffer<DT> new_dissipated, bool guard, bool with_dissipation) {
+ffi::Error grown_history(ffi::ThreadPool pool, Buf<DT> delta, Buf<DT> rate, Buf<DT> last_delta, Buf<DT> last_rate,
+                         ffi::Buffer<ffi::S32, 0> started, Buf<DT> dt, Buf<DT> delta_max, Buf<DT> force_max,
+                         Buf<DT> k_un, Buf<DT> delta_r, Buf<DT> dissipated, Buf<DT> hertz, Buf<DT> delta_y,
+                         Buf<DT> delta_p, Buf<DT> alpha, Buf<DT> beta, Buf<DT> linear_scale, Buf<DT> two_radius,
+                         Buf<DT> c2, Buf<DT> force_y, Buf<DT> yield_stress, Buf<DT> modulus, Buf<DT> stiffness,
+                         ffi::ResultBuffer<DT> peak, ffi::ResultBuffer<DT> new_delta_max,
+                         ffi::ResultBuffer<DT> new_force_max, ffi::ResultBuffer<DT> new_k_un,
+                         ffi::ResultBuffer<DT> new_delta_r, ffi::ResultBuffer<DT> new_dissipated, bool guard,
+                         bool with_dissipation) {
   using T = ffi::NativeType<DT>;
   const Law<T> law{hertz.typed_data(), delta_y.typed_data(), delta_p.typed_data(), alpha.typed_data(),
                    beta.typed_data(), linear_scale.typed_data(), two_radius.typed_data(), c2.typed_data(),
                    force_y.typed_data(), yield_stress.typed_data(), modulus.typed_data(), stiffness.typed_data()};
-  history_pass<T>(pool, peak.dimensions()[0], peak.typed_data(), delta_max.typed_data(), force_max.typed_data(),
-                  k_un.typed_data(), delta_r.typed_data(), dissipated.typed_data(), law, guard,
+  const int64_t b = delta.dimensions()[0];
+  history_pass<T>(pool, b, delta.typed_data(), rate.typed_data(), last_delta.typed_data(), last_rate.typed_data(),
+                  started.typed_data()[0] != 0, dt.typed_data()[0], delta_max.typed_data(), force_max.typed_data(),
+                  k_un.typed_data(), delta_r.typed_data(), dissipated.typed_data(), law, guard, peak->typed_data(),
                   new_delta_max->typed_data(), new_force_max->typed_data(), new_k_un->typed_data(),
                   new_delta_r->typed_data(), with_dissipation ? new_dissipated->typed_data() : nullptr);
-  if (!with_dissipation) {
-    T* out = new_dissipated->typed_data();
-    for (int64_t e = 0; e < peak.dimensions()[0]; ++e) out[e] = T(0);
-  }
+  if (!with_dissipation) std::fill(new_dissipated->typed_data(), new_dissipated->typed_data() + b, T(0));
+  return ffi::Error::Success();
+}
+
+template <ffi::DataType DT>
+ffi::Error kinematics(ffi::ThreadPool pool, Buf<DT> u, Buf<DT> v, Buf<ffi::S32> bond_i, Buf<ffi::S32> bond_j,
+                      Buf<DT> d0, Buf<DT> d0_norm, Buf<DT> gap0, ffi::ResultBuffer<DT> delta,
+                      ffi::ResultBuffer<DT> rate, bool with_rate) {
+  const int64_t b = bond_i.dimensions()[0];
+  kinematics_pass(pool, b, u.typed_data(), v.typed_data(), bond_i.typed_data(), bond_j.typed_data(),
+                  d0.typed_data(), d0_norm.typed_data(), gap0.typed_data(), delta->typed_data(),
+                  with_rate ? rate->typed_data() : nullptr);
+  if (!with_rate) std::fill(rate->typed_data(), rate->typed_data() + b, ffi::NativeType<DT>(0));
   return ffi::Error::Success();
 }
 
@@ -259,12 +390,22 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_hertz_f32, hertz_forces<ffi::F32>, GCJAX_HER
 XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_plastic_f64, plastic_forces<ffi::F64>, GCJAX_PLASTIC(ffi::F64));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_plastic_f32, plastic_forces<ffi::F32>, GCJAX_PLASTIC(ffi::F32));
 
-// peak, delta_max, force_max, k_un, delta_r, dissipated; the law's 12 per-bond parameters; returns the new five
+// delta, rate, last delta, last rate (B,), started (s32[]), dt ([]), delta_max, force_max, k_un, delta_r, dissipated;
+// the law's 12 per-bond parameters; returns the in-step peak and the new five
 #define GCJAX_HISTORY(DT) ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
+    .Arg<Buf<DT>>().Arg<ffi::Buffer<ffi::S32, 0>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
     .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
     .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
-    .Arg<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>() \
+    .Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>() \
     .Attr<bool>("guard").Attr<bool>("with_dissipation")
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_history_f64, grown_history<ffi::F64>, GCJAX_HISTORY(ffi::F64));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_history_f32, grown_history<ffi::F32>, GCJAX_HISTORY(ffi::F32));
+
+// u, v, bond_i, bond_j, d0, d0_norm, gap0; returns the overlaps and (with_rate) the overlap rates, each (B,)
+#define GCJAX_KINEMATICS(DT) ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
+    .Arg<Buf<ffi::S32>>().Arg<Buf<ffi::S32>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Ret<Buf<DT>>() \
+    .Ret<Buf<DT>>().Attr<bool>("with_rate")
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_kinematics_f64, kinematics<ffi::F64>, GCJAX_KINEMATICS(ffi::F64));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_kinematics_f32, kinematics<ffi::F32>, GCJAX_KINEMATICS(ffi::F32));

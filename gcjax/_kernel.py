@@ -24,16 +24,28 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-__all__ = ["available", "status", "bond_forces", "grown_history"]
+__all__ = ["available", "status", "bond_kinematics", "bond_forces", "grown_history"]
 
 SOURCE = Path(__file__).with_name("_bonds.cc")
-FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC")
+# IEEE arithmetic as written (no FMA contraction: the same round-off as the JAX reference), without errno or
+# trap bookkeeping, which keep the compiler from vectorising square roots and selects
+FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno", "-fno-trapping-math", "-ffp-contract=off")
 TARGETS = ("gcjax_hertz_f64", "gcjax_hertz_f32", "gcjax_plastic_f64", "gcjax_plastic_f32", "gcjax_history_f64",
-           "gcjax_history_f32")
+           "gcjax_history_f32", "gcjax_kinematics_f64", "gcjax_kinematics_f32")
 
 
 def _cache_dir() -> Path:
     return Path(os.environ.get("GCJAX_KERNEL_CACHE") or Path.home() / ".cache" / "gcjax" / "kernels")
+
+
+def _cpu_flags() -> tuple[str, ...]:
+    """``-mavx2`` where this CPU has AVX2 (four doubles a vector instruction; 1.2-1.6x on the bond pass here),
+    else nothing: the baseline x86-64 / aarch64 build."""
+    try:
+        cpu = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return ()
+    return ("-mavx2",) if " avx2" in cpu else ()
 
 
 @functools.cache
@@ -47,14 +59,15 @@ def _build() -> tuple[bool, str]:
     if compiler is None:
         return False, "no C++ compiler (set CXX, or install g++)"
     include = jax.ffi.include_dir()
-    key = hashlib.sha256(b"\0".join([SOURCE.read_bytes(), " ".join(FLAGS).encode(), compiler.encode(),
+    flags = FLAGS + _cpu_flags()
+    key = hashlib.sha256(b"\0".join([SOURCE.read_bytes(), " ".join(flags).encode(), compiler.encode(),
                                      jax.__version__.encode(), str(include).encode()])).hexdigest()[:16]
     library = _cache_dir() / f"bonds-{key}.so"
     try:
         if not library.exists():
             library.parent.mkdir(parents=True, exist_ok=True)
             partial = library.with_name(f"{library.name}.{os.getpid()}.part")
-            built = subprocess.run([compiler, *FLAGS, "-I", str(include), str(SOURCE), "-o", str(partial)],
+            built = subprocess.run([compiler, *flags, "-I", str(include), str(SOURCE), "-o", str(partial)],
                                    capture_output=True, text=True)
             if built.returncode != 0:
                 partial.unlink(missing_ok=True)
@@ -111,6 +124,28 @@ def _law_arrays(kind, n_bonds, bond, delta_max, curve, dtype):
                       2.0 * bond.effective_radius, bond.c2, delta_max, k_un, delta_r), n_bonds, dtype)
 
 
+def _bond_geometry(geometry):
+    """The scene's bond arrays for a kernel call: (bond_i, bond_j) as int32, d0, d0_norm, gap0."""
+    i, j = (jnp.asarray(geometry[k], jnp.int32) for k in ("bond_i", "bond_j"))
+    return i, j, geometry["d0"], geometry["d0_norm"], geometry["gap0"]
+
+
+def bond_kinematics(geometry: dict, reference, *, with_rate: bool):
+    """The bonds' overlaps (B,) and, ``with_rate``, their rates d delta/dt (B,; else None) at displacements
+    ``u`` and velocities ``v``, as a function ``f(u, v)`` run by the kernel (one pass, no normals stored),
+    differentiated through ``reference`` (the pure-JAX function of the same arguments)."""
+    _require()
+    i, j, d0, d0_norm, gap0 = _bond_geometry(geometry)
+
+    def call(u, v):
+        shape = jax.ShapeDtypeStruct((i.shape[0],), u.dtype)
+        delta, rate = jax.ffi.ffi_call(_target("kinematics", u.dtype), (shape, shape), vmap_method="sequential")(
+            u, v, i, j, *(x.astype(u.dtype) for x in (d0, d0_norm, gap0)), with_rate=bool(with_rate))
+        return delta, rate if with_rate else None
+
+    return _differentiated_through(reference, call)
+
+
 def bond_forces(kind: str, geometry: dict, reference):
     """The bond forces (B,) and their per-particle sums (N, 3) of displacements ``u`` as a function
     ``f(u, bond, delta_max, curve)``, run by the kernel, differentiated through ``reference`` (the
@@ -118,8 +153,7 @@ def bond_forces(kind: str, geometry: dict, reference):
     ``d0``, ``d0_norm``, ``gap0`` and the (N, Z) slot ``table`` and ``signs`` (constants of the scene);
     ``kind``: "hertz" or "plastic"."""
     _require()
-    i, j = (jnp.asarray(geometry[k], jnp.int32) for k in ("bond_i", "bond_j"))
-    d0, d0_norm, gap0 = geometry["d0"], geometry["d0_norm"], geometry["gap0"]
+    i, j, d0, d0_norm, gap0 = _bond_geometry(geometry)
     table, signs = jnp.asarray(geometry["table"], jnp.int32), geometry["signs"]
     n_bonds = i.shape[0]
 
@@ -134,21 +168,24 @@ def bond_forces(kind: str, geometry: dict, reference):
 
 
 def grown_history(*, energy_guard: bool, dissipation: bool, reference):
-    """The bonds' history grown to their in-step peaks ``f(peak, bond, delta_max, force_max, curve,
-    dissipated) -> (delta_max, force_max, curve, dissipated)``: each bond's unloading curve (and, with
-    ``dissipation``, its plastic work; else None) recomputed only where its history grew beyond first yield,
-    by the kernel; differentiated through ``reference`` (the pure-JAX function of the same arguments)."""
+    """The bonds' in-step peak overlaps and their history grown to them, ``f(now, last, started, dt, bond,
+    delta_max, force_max, curve, dissipated) -> (peak, delta_max, force_max, curve, dissipated)``: ``now`` and
+    ``last`` the (overlap, rate) pairs (B,) at the step's end and start, the peak the Hermite maximum between them
+    (``now``'s overlap where ``started`` is 0, the first step); each bond's unloading curve (and, with
+    ``dissipation``, its plastic work; else None) recomputed only where its history grew beyond first yield, by
+    the kernel; differentiated through ``reference`` (the pure-JAX function of the same arguments)."""
     _require()
 
-    def call(peak, bond, delta_max, force_max, curve, dissipated):
-        n_bonds, dtype = peak.shape[0], peak.dtype
+    def call(now, last, started, dt, bond, delta_max, force_max, curve, dissipated):
+        n_bonds, dtype = delta_max.shape[0], delta_max.dtype
         law = _per_bond((bond.hertz_coefficient, bond.delta_y, bond.delta_p, bond.alpha, bond.beta,
                          jnp.pi * bond.c1 * bond.yield_stress, 2.0 * bond.effective_radius, bond.c2, bond.force_y,
                          bond.yield_stress, bond.effective_modulus, bond.stiffness), n_bonds, dtype)
         shape = jax.ShapeDtypeStruct((n_bonds,), dtype)
-        out = jax.ffi.ffi_call(_target("history", dtype), (shape,) * 5, vmap_method="sequential")(
-            peak, delta_max, force_max, *curve, delta_max if dissipated is None else dissipated, *law,
+        out = jax.ffi.ffi_call(_target("history", dtype), (shape,) * 6, vmap_method="sequential")(
+            *now, *last, jnp.asarray(started, jnp.int32), jnp.asarray(dt, dtype), delta_max, force_max, *curve,
+            delta_max if dissipated is None else dissipated, *law,
             guard=bool(energy_guard), with_dissipation=bool(dissipation))
-        return out[0], out[1], (out[2], out[3]), out[4] if dissipation else None
+        return out[0], out[1], out[2], (out[3], out[4]), out[5] if dissipation else None
 
     return _differentiated_through(reference, call)

@@ -435,21 +435,32 @@ def _wall_overlaps(static, arrays, state):
 
 def _overlap_rates(static, arrays, state: _State, normal):
     """d delta/dt of the bonds (B,) and of the sphere-flat overlaps (W,), m/s."""
-    v = state.velocity
+    bond_rate = -jnp.sum(_bond_difference(static, arrays, state.velocity) * normal, axis=-1)
+    return bond_rate, _wall_rates(static, arrays, state)
+
+
+def _wall_rates(static, arrays, state: _State):
+    """d delta/dt of the sphere-flat overlaps (W,), m/s."""
     p, k, s = arrays["wall_particle"], arrays["wall_flat"], arrays["wall_normal"]
-    return (-jnp.sum(_bond_difference(static, arrays, v) * normal, axis=-1),
-            -s * (v[p, _z(static)] - state.flat_velocity[k]))
+    return -s * (state.velocity[p, _z(static)] - state.flat_velocity[k])
 
 
-def _step_peaks(kin, rates, previous, n, dt):
+def _step_peaks(kin, rates, previous, n, dt, *, kinds=(0, 2)):
     """Largest bond and pair-unit sphere-flat overlap within the step that ended at t_n, and the rate
-    d delta/dt there, from the Hermite cubic of (delta, rate) at t_{n-1} and t_n (the sample at n = 0)."""
+    d delta/dt there, from the Hermite cubic of (delta, rate) at t_{n-1} and t_n (the sample at n = 0).
+    ``kinds``: 0 the bonds, 2 the sphere-flat contacts (None in the peaks for a kind left out)."""
     now = (kin[0], rates[0], 2.0 * kin[3], 2.0 * rates[1])
-    peaks = []
-    for k in (0, 2):
-        peak, slope = hermite_peak(previous[k], previous[k + 1], now[k], now[k + 1], dt)
-        peaks += [jnp.where(n > 0, peak, now[k]), jnp.where(n > 0, slope, now[k + 1])]
+    peaks = [None] * 4
+    for k in kinds:
+        peak, slope = _hermite_step_peak(previous[k], previous[k + 1], now[k], now[k + 1], n, dt)
+        peaks[k:k + 2] = peak, slope
     return tuple(peaks), now
+
+
+def _hermite_step_peak(delta0, rate0, delta1, rate1, n, dt):
+    """One kind's in-step peak and its rate (:func:`_step_peaks`)."""
+    peak, slope = hermite_peak(delta0, rate0, delta1, rate1, dt)
+    return jnp.where(n > 0, peak, delta1), jnp.where(n > 0, slope, rate1)
 
 
 def _curves(static, params, history, *, dissipation=None):
@@ -860,19 +871,24 @@ def _updated_curves(static, params, before, after, curves):
     if not static.law.has_history:
         return curves
     bond, wall, _ = params
-    yielded = jnp.any((after[0] > before[0]) & (after[0] > bond.delta_y)) | \
-        jnp.any((after[2] > before[2]) & (after[2] > wall.delta_y))
+    yielded = _grew_past_yield(after[0], before[0], bond) | _grew_past_yield(after[2], before[2], wall)
     return _unless_all(~yielded, lambda: curves, lambda: _curves(static, params, after))
 
 
+def _grew_past_yield(new_max, old_max, params):
+    """Whether any contact's history grew in this step to beyond first yield (its curve changes)."""
+    return jnp.any((new_max > old_max) & (new_max > params.delta_y))
+
+
 def _kernel_history(static):
-    """The compiled kernel's bond history (gcjax._kernel.grown_history), differentiated through
-    :func:`_grown_bond_history`."""
+    """The compiled kernel's bond in-step peaks and history (gcjax._kernel.grown_history), differentiated
+    through :func:`_hermite_step_peak` and :func:`_grown_bond_history`."""
     law = static.law
     dissipation = static.observe.energy
 
-    def reference(peak, bond, delta_max, force_max, curve, dissipated):
-        return _grown_bond_history(static, bond, peak, delta_max, force_max, curve, dissipated, dissipation)
+    def reference(now, last, started, dt, bond, delta_max, force_max, curve, dissipated):
+        peak = _hermite_step_peak(*last, *now, started, dt)[0]
+        return peak, *_grown_bond_history(static, bond, peak, delta_max, force_max, curve, dissipated, dissipation)
 
     return _kernel.grown_history(energy_guard=law.energy_guard, dissipation=dissipation, reference=reference)
 
@@ -889,34 +905,45 @@ def _grown_bond_history(static, bond, peak, delta_max, force_max, curve, dissipa
             None if work is None else pick(work, dissipated))
 
 
-def _kernel_grown(static, grow, params, history, curves, peaks):
-    """The history and curves after the step's peaks, the bonds' from the kernel ``grow``, the sphere-flat
-    contacts' from the JAX path (their curves recomputed when one yields)."""
+def _kernel_grown(static, grow, params, history, curves, kin, rates, previous, n, dt):
+    """The in-step peaks, history and curves of a step, the bonds' from the kernel ``grow``, the sphere-flat
+    contacts' from the JAX path (their curves recomputed when one yields): (peaks, previous, history, curves)."""
     bond, wall, _ = params
     law = static.law
     works = curves[2] if curves[2] is not None else (None, None)
-    delta_max, force_max, bond_curve, bond_work = grow(peaks[0], bond, history[0], history[1], curves[0], works[0])
+    peaks, now = _step_peaks(kin, rates, previous, n, dt, kinds=(2,))
+    bond_peak, delta_max, force_max, bond_curve, bond_work = grow(
+        now[:2], previous[:2], (n > 0).astype(jnp.int32), dt, bond, history[0], history[1], curves[0], works[0])
     wall_max, wall_force = update_history(peaks[2], history[2], history[3], wall, law)
-    yielded = jnp.any((wall_max > history[2]) & (wall_max > wall.delta_y))
     dissipation = curves[2] is not None
-    wall_curve, wall_work = _unless_all(~yielded, lambda: (curves[1], works[1]),
+    wall_curve, wall_work = _unless_all(~_grew_past_yield(wall_max, history[2], wall),
+                                        lambda: (curves[1], works[1]),
                                         lambda: _contact_curves(static, wall, wall_max, wall_force, dissipation))
-    return ((delta_max, force_max, wall_max, wall_force),
+    return ((bond_peak, None, *peaks[2:]), now, (delta_max, force_max, wall_max, wall_force),
             (bond_curve, wall_curve, (bond_work, wall_work) if dissipation else None))
 
 
-def _contact_history(static, arrays, params, state, history, curves, previous, n, grow=None):
+def _contact_history(static, arrays, params, state, history, curves, previous, n, grow=None, measure=None):
     """Kinematics at t_n, the in-step peaks of the step just taken, the history grown to them and its
-    unloading curves (``curves``: those of ``history``): (kin, peaks, history, previous, curves). ``grow``:
-    the compiled kernel's bond history (:func:`_kernel_history`), or None."""
-    kin = _kinematics(static, arrays, state)
+    unloading curves (``curves``: those of ``history``): (kin, peaks, history, previous, curves). ``grow``
+    and ``measure``: the compiled kernel's bond history (:func:`_kernel_history`) and bond kinematics
+    (:func:`_kernel_kinematics`; no normals in ``kin`` then), or None."""
+    if measure is None:
+        kin = _kinematics(static, arrays, state)
+        rates = (kin[2], kin[4]) if static.rate_dependent else None
+    else:
+        delta, bond_rate = measure(state.displacement, state.velocity)
+        kin = (delta, None, None, _wall_overlaps(static, arrays, state), None)
+        rates = (bond_rate, _wall_rates(static, arrays, state))
+    if grow is not None:  # the bonds' peaks and history in the kernel
+        peaks, previous, history, curves = _kernel_grown(static, grow, params, history, curves, kin, rates,
+                                                         previous, n, arrays["dt"])
+        return kin, peaks, history, previous, curves
     peaks = None
     if previous is not None:  # in-step peaks are tracked (history or peak-force observer)
-        rates = (kin[2], kin[4]) if static.rate_dependent else _overlap_rates(static, arrays, state, kin[1])
+        rates = _overlap_rates(static, arrays, state, kin[1]) if rates is None else rates
         peaks, previous = _step_peaks(kin, rates, previous, n, arrays["dt"])
-    if static.law.has_history and grow is not None:
-        history, curves = _kernel_grown(static, grow, params, history, curves, peaks)
-    elif static.law.has_history:
+    if static.law.has_history:
         peak_rates = (peaks[1], peaks[3]) if static.rate_dependent else (None, None)
         grown = _grown_history(static, params, history, (peaks[0], peaks[2]), peak_rates)
         history, curves = grown, _updated_curves(static, params, history, grown, curves)
@@ -954,6 +981,17 @@ def _refresh_contacts(static, arrays, params, mat, state, contacts, history, cur
 
     return jax.lax.cond(search.moved(contacts, state.displacement, state.velocity, arrays["dt"]), rebuild,
                         lambda: (state, contacts, history, curves, previous))
+
+
+def _kernel_kinematics(static, arrays, *, with_rate):
+    """The compiled kernel's bond overlaps and (``with_rate``) overlap rates ``f(u, v)`` (gcjax._kernel),
+    differentiated through :func:`_bond_kinematics` and :func:`_overlap_rates`."""
+
+    def reference(u, v):
+        delta, normal = _bond_kinematics(static, arrays, u)
+        return delta, -jnp.sum(_bond_difference(static, arrays, v) * normal, axis=-1) if with_rate else None
+
+    return _kernel.bond_kinematics(arrays, reference, with_rate=with_rate)
 
 
 def _kernel_forces(static, arrays):
@@ -1015,6 +1053,7 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
 
     kernel_forces = _kernel_forces(static, arrays) if static.kernel else None
     grow = _kernel_history(static) if static.kernel and static.law.has_history else None
+    measure = _kernel_kinematics(static, arrays, with_rate=tracked) if static.kernel else None
 
     def step(carry, n):
         state, contacts, history, curves, previous, records, checks = carry
@@ -1023,7 +1062,7 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
                                                                            contacts, history, curves, previous)
         here, params = _with_contacts(arrays, base_params, contacts)
         kin, peaks, history, previous, curves = _contact_history(static, here, params, state, history, curves,
-                                                                 previous, n, grow)
+                                                                 previous, n, grow, measure)
         external = _external_force(static, here, n, dtype)
         bond_law = (history[0], curves[0]) if static.law.has_history else (None, None)
         bonds = None if kernel_forces is None else kernel_forces(state.displacement, params[0], *bond_law)
