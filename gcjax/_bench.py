@@ -152,10 +152,12 @@ def _cost_exponents(rows):
 def gradients(quick: bool) -> list[dict]:
     """Time and XLA temporary memory of the gradient of a peak-force objective against the forward run,
     per checkpointing scheme: a 100-bead chain on a fixed base under a constant load, and a 240-sphere
-    3D crystal on a base under the wave drive (smoothed plastic law, two candidate materials)."""
-    chain_lattice, crystal = chain(100), hcp(20, 3, 4)
+    3D crystal (6 layers of 5 x 8) on a base under the F_p wave drive (smoothed plastic law, two candidate
+    materials): the wave reaches the base within 500 steps and every run stays in the law's range (a 20-layer
+    crystal under 2 F_p, used until 2026-12-17, had a base force of 0 at 500 steps and left the range at 1449)."""
+    chain_lattice, crystal = chain(100), hcp(6, 5, 8)
     steel = material("ss440c")
-    drive = 2.0 * float(contact_parameters(steel, steel, RADIUS, RADIUS).force_p)
+    drive = float(contact_parameters(steel, steel, RADIUS, RADIUS).force_p)
     scenes = [("1D chain", chain_lattice, Load(np.array([0]), np.array([0.0, 0.0, -500.0]), 1.0),
                (500, 5000) if quick else (1000, 10000, 100000)),
               ("3D HCP", crystal, wave_drive(crystal, drive), (500,) if quick else (1000, 10000))]
@@ -183,6 +185,7 @@ def gradients(quick: bool) -> list[dict]:
                 fits = gradient.memory_analysis().temp_size_in_bytes < GRADIENT_MEMORY_LIMIT
                 t_gradient = _median_time(gradient, weight, repeats=repeats) if fits else math.nan
                 rows.append(dict(scene=label, particles=lattice.n_particles, steps=steps, scheme=scheme,
+                                 objective_N=float(forward(weight)),  # a zero objective would time nothing real
                                  forward_seconds=t_forward, gradient_seconds=t_gradient,
                                  time_ratio=t_gradient / t_forward,
                                  gradient_temp_bytes=int(gradient.memory_analysis().temp_size_in_bytes),
@@ -260,14 +263,19 @@ def _step_passes(compiled, *, branches=min) -> int:
     return max((passes(b) for b in inner), default=0)
 
 
-def _timed_rollout(scene, steps, observe, *, dt=None, **options):
-    """(seconds per step, fusions per step, compile seconds) of a jitted rollout (default dt: limit / 20)."""
+def _compiled_rollout(scene, steps, observe, *, dt=None, **options):
+    """(compiled rollout, its material argument, compile seconds) of a jitted rollout (default dt: limit / 20)."""
     dt = stability_limit(scene) / DEFAULT_SAFETY if dt is None else dt
     run = jax.jit(make_rollout(scene, steps=steps, dt=dt, observe=observe, **options))
     material_ = scene.particle_material()
     start = time.perf_counter()
     compiled = run.lower(material_).compile()
-    compile_seconds = time.perf_counter() - start
+    return compiled, material_, time.perf_counter() - start
+
+
+def _timed_rollout(scene, steps, observe, *, dt=None, **options):
+    """(seconds per step, fusions per step, compile seconds) of a jitted rollout (default dt: limit / 20)."""
+    compiled, material_, compile_seconds = _compiled_rollout(scene, steps, observe, dt=dt, **options)
     return _median_time(compiled, material_, repeats=5) / steps, _step_passes(compiled), compile_seconds
 
 
@@ -323,23 +331,23 @@ def progress_cost(quick: bool) -> list[dict]:
     """Seconds per step with the progress reports on and off (``make_rollout(progress=...)``: the steps
     in chunks of 1 %, a ``jax.debug.callback`` after each), timed alternately in one run, for the cheapest
     step (1000-bead Hertz chain, observers off) and a 3D crystal (960-sphere HCP, plastic, default
-    observers); and the implied cost of one report."""
+    observers); and the implied cost of one report. Each rollout is compiled once (the runs' compile time
+    was most of this section's time); ``quick`` times fewer alternations."""
     from ._progress import REPORTS
 
     off = Observe(peak_speed=False, peak_force=False, flat_force=False)
     velocity = np.zeros((1000, 3))
     velocity[0, 2] = -1.0
     cases = [("1000-bead chain, hertz, observers off",
-              make_scene(chain(1000), "ss440c", law=ContactLaw(kind="hertz"), velocity=velocity), off,
-              2000 if quick else 8000),
-             ("960-sphere HCP, plastic, default observers", _drive_scene(hcp(12, 10, 8), name="ss302"), Observe(),
-              200 if quick else 800)]
+              make_scene(chain(1000), "ss440c", law=ContactLaw(kind="hertz"), velocity=velocity), off, 8000),
+             ("960-sphere HCP, plastic, default observers", _drive_scene(hcp(12, 10, 8), name="ss302"), Observe(), 800)]
     rows = []
     for label, scene, observe, steps in cases:
+        runs = {progress: _compiled_rollout(scene, steps, observe, progress=progress)[:2] for progress in (False, True)}
         times = {True: [], False: []}
-        for _ in range(3):
-            for progress in (False, True):
-                times[progress].append(_timed_rollout(scene, steps, observe, progress=progress)[0])
+        for _ in range(3 if quick else 5):  # compiled once each, timed alternately
+            for progress, (compiled, material_) in runs.items():
+                times[progress].append(_median_time(compiled, material_, repeats=3) / steps)
         on, off_ = float(np.median(times[True])), float(np.median(times[False]))
         rows.append(dict(scene=label, steps=steps, seconds_per_step_off=off_, seconds_per_step_on=on,
                          ratio_on_to_off=on / off_, seconds_per_report=(on - off_) * steps / REPORTS))
