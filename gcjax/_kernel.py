@@ -114,14 +114,19 @@ def _differentiated_through(reference, call):
     return function
 
 
+def _plastic_law_operands(bond):
+    """The plastic law's material operands, first in both plastic kernels' argument lists (the first eight
+    fields of ``_bonds.cc``'s ``Plastic`` and ``Law``); the linear branch's scale is pi c1 sigma_y
+    (``_plastic_branches``: pi c1 sigma_y (2 r* delta + c2))."""
+    return (bond.hertz_coefficient, bond.delta_y, bond.delta_p, bond.alpha, bond.beta,
+            jnp.pi * bond.c1 * bond.yield_stress, 2.0 * bond.effective_radius, bond.c2)
+
+
 def _law_arrays(kind, n_bonds, bond, delta_max, curve, dtype):
     """The per-bond law operands of the force kernel, each (B,), in :mod:`gcjax._bonds`'s order."""
     if kind == "hertz":
         return _per_bond((bond.hertz_coefficient,), n_bonds, dtype)
-    k_un, delta_r = curve
-    linear_scale = jnp.pi * bond.c1 * bond.yield_stress  # _plastic_branches: pi c1 sigma_y (2 r* delta + c2)
-    return _per_bond((bond.hertz_coefficient, bond.delta_y, bond.delta_p, bond.alpha, bond.beta, linear_scale,
-                      2.0 * bond.effective_radius, bond.c2, delta_max, k_un, delta_r), n_bonds, dtype)
+    return _per_bond((*_plastic_law_operands(bond), delta_max, *curve), n_bonds, dtype)
 
 
 def _bond_geometry(geometry):
@@ -178,9 +183,8 @@ def grown_history(*, energy_guard: bool, dissipation: bool, reference):
 
     def call(now, last, started, dt, bond, delta_max, force_max, curve, dissipated):
         n_bonds, dtype = delta_max.shape[0], delta_max.dtype
-        law = _per_bond((bond.hertz_coefficient, bond.delta_y, bond.delta_p, bond.alpha, bond.beta,
-                         jnp.pi * bond.c1 * bond.yield_stress, 2.0 * bond.effective_radius, bond.c2, bond.force_y,
-                         bond.yield_stress, bond.effective_modulus, bond.stiffness), n_bonds, dtype)
+        law = _per_bond((*_plastic_law_operands(bond), bond.force_y, bond.yield_stress, bond.effective_modulus,
+                         bond.stiffness), n_bonds, dtype)
         shape = jax.ShapeDtypeStruct((n_bonds,), dtype)
         out = jax.ffi.ffi_call(_target("history", dtype), (shape,) * 6, vmap_method="sequential")(
             *now, *last, jnp.asarray(started, jnp.int32), jnp.asarray(dt, dtype), delta_max, force_max, *curve,
