@@ -151,7 +151,8 @@ def _cost_exponents(rows):
 
 def gradients(quick: bool) -> list[dict]:
     """Time and XLA temporary memory of the gradient of a peak-force objective against the forward run,
-    per checkpointing scheme: a 100-bead chain on a fixed base under a constant load, and a 240-sphere
+    per checkpointing scheme: a 100-bead chain on a fixed base under a constant load (from 5000 steps: its base
+    force is 0 until the wave arrives, after ~3000), and a 240-sphere
     3D crystal (6 layers of 5 x 8) on a base under the F_p wave drive (smoothed plastic law, two candidate
     materials): the wave reaches the base within 500 steps and every run stays in the law's range (a 20-layer
     crystal under 2 F_p, used until 2026-12-17, had a base force of 0 at 500 steps and left the range at 1449)."""
@@ -159,7 +160,7 @@ def gradients(quick: bool) -> list[dict]:
     steel = material("ss440c")
     drive = float(contact_parameters(steel, steel, RADIUS, RADIUS).force_p)
     scenes = [("1D chain", chain_lattice, Load(np.array([0]), np.array([0.0, 0.0, -500.0]), 1.0),
-               (500, 5000) if quick else (1000, 10000, 100000)),
+               (5000,) if quick else (5000, 10000, 100000)),  # the load's wave reaches the base after ~3000 steps
               ("3D HCP", crystal, wave_drive(crystal, drive), (500,) if quick else (1000, 10000))]
     repeats = 1 if quick else 2
     rows = []

@@ -4,6 +4,7 @@ matplotlib's choice (Agg on a machine without a display; a notebook's inline bac
 from __future__ import annotations
 
 import matplotlib
+import matplotlib.ticker
 import matplotlib.pyplot as plt
 import numpy as np
 
@@ -483,7 +484,12 @@ def plot_bench(report, out):
                                  label=label)
         axes[0].set_xlabel("steps T")
         axes[0].set_ylabel("gradient temporaries (MiB)")
-        axes[1].axhline(4.0, color="0.5", ls=":", lw=0.8)
+        target = axes[1].axhline(3.0, color="0.5", ls=":", lw=0.8, label="target 3x (issue 11)")
+        axes[1].legend(handles=[target], fontsize=7)
+        steps = sorted({r["steps"] for r in rows})
+        for ax in axes:
+            ax.set_xticks(steps, [f"{s:g}" for s in steps])
+            ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         axes[1].set_xlabel("steps T")
         axes[1].set_ylabel("gradient time / forward time")
         axes[0].legend(fontsize=7)

@@ -666,13 +666,13 @@ def _parser():
     p.add_argument("--json", action="store_true")
     p.set_defaults(run=_cmd_design)
 
-    p = sub.add_parser("bench", help="benchmarks: work-precision, throughput, gradients, batching, window, stability, peers")
-    p.add_argument("--quick", action="store_true", help="smaller sizes (a few minutes)")
+    from ._bench import SECTIONS
+
+    p = sub.add_parser("bench", help="benchmarks: speed against error, step cost, gradients, scaling, peers")
+    p.add_argument("--quick", action="store_true", help="smaller sizes (about 20 minutes here, all sections)")
     p.add_argument("--out", default="results/bench")
     p.add_argument("--only", default=None, metavar="SECTION[,SECTION]",
-                   help="run only these sections (work_precision, throughput, gradients, batching, step_cost, "
-                        "specialisation, symmetry, wave_front_window, stability, peers), merged into an existing "
-                        "bench.json")
+                   help=f"run only these sections ({', '.join(SECTIONS)}), merged into an existing bench.json")
     p.add_argument("--json", action="store_true")
     p.set_defaults(run=_cmd_bench)
 
