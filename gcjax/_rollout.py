@@ -51,7 +51,7 @@ __all__ = ["Observe", "Observables", "Frames", "SimulationResult", "SimulationEr
 
 RK4_STABILITY = 2.0 * math.sqrt(2.0)  # classic RK4 is stable on the imaginary axis for |omega dt| <= 2 sqrt 2
 DEFAULT_SAFETY = 20.0  # default dt = stability limit / 20
-CHECKPOINTS = ("none", "step", "sqrt")  # reverse-mode memory schemes of make_rollout
+CHECKPOINTS = ("none", "step", "sqrt")  # reverse-mode memory schemes of make_rollout (and "auto", the default)
 MAX_OVERLAP_RATIO = 0.5  # a pair overlap beyond 0.5 r* is outside the contact law's range: the run stops
 KINETIC_BOUND = 1.1  # kinetic energy above 1.1 x the energy given (10 % margin) only an unstable run reaches
 
@@ -182,7 +182,7 @@ class _Static:
     observe: Observe
     steps: int
     block: int
-    checkpoint: str  # "none" | "step" | "sqrt"
+    checkpoint: str  # "none" | "step" | "sqrt" (make_rollout resolves "auto")
     n_particles: int
     n_bonds: int
     n_walls: int
@@ -359,8 +359,9 @@ def _prepare(scene: Scene, steps, dt, observe, dtype, checkpoint, structured=Tru
         arrays.update(friction=f(scene.friction.coefficient), flat_friction=f(scene.friction.flat),
                       flat_lateral_velocity=f(np.array([fl.lateral_velocity for fl in scene.flats], float)
                                               .reshape(n_flats, 2)))
-    if checkpoint not in CHECKPOINTS:
-        raise ValueError(f"checkpoint: got {checkpoint!r}; use one of {', '.join(map(repr, CHECKPOINTS))}")
+    if checkpoint not in ("auto",) + CHECKPOINTS:
+        raise ValueError(f"checkpoint: got {checkpoint!r}; use 'auto' (the default) or one of "
+                         f"{', '.join(map(repr, CHECKPOINTS))}")
     if observe.frames_every:
         block = int(observe.frames_every)
     elif checkpoint == "sqrt":
@@ -1027,6 +1028,24 @@ def _kernel_choice(scene, static, kernel):
     return not reasons
 
 
+def _resolved_checkpoint(checkpoint: str, kernel: bool) -> str:
+    """``"auto"``: ``"none"`` where the compiled kernel runs the bond passes (its calls keep only their
+    arguments for the backward pass), else ``"step"``. Gradient / forward of a 240-sphere 3D plastic crystal,
+    1000 steps, one run (2026-12-17): smoothed law (JAX path) 6.7x with "none" (3.4 GB of temporaries), 4.1x
+    with "step" (78 MiB); exact law on the kernel 8.8x with "none" (192 MiB), 10.2x with "step"."""
+    if checkpoint != "auto":
+        return checkpoint
+    return "none" if kernel else "step"
+
+
+def _checkpoints_each_step(static: _Static) -> bool:
+    """Whether reverse mode recomputes each step from its state: ``"step"``, and ``"sqrt"`` on the JAX path
+    (inside each recomputed block; a block's backward then stores states, not every intermediate: 2.5 s
+    against 3.0 s and 9 MiB against 115 MiB for the 1000-step crystal above; on the kernel, whose calls
+    already store only their arguments, 1.68 s against 1.53 s, so not there)."""
+    return static.checkpoint == "step" or (static.checkpoint == "sqrt" and not static.kernel)
+
+
 def _pass(static: _Static, arrays, mat: Material, thresholds):
     """One rollout over ``static.steps`` steps of ``arrays["dt"]``; ``thresholds`` (N,) for arrival
     crossings or None. Each step reads as: contacts (the neighbour list, kinematics, peaks, history),
@@ -1087,7 +1106,7 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
 
     def block(carry, first):
         body = jax.checkpoint(step, policy=jax.checkpoint_policies.nothing_saveable) \
-            if static.checkpoint == "step" else step
+            if _checkpoints_each_step(static) else step
         carry, outputs = _scan_steps(static, body, carry, first, static.block,
                                      stopped=lambda c: c[6].error[0] >= 0)
         frame = None
@@ -1217,7 +1236,7 @@ def _frame(static, arrays, params, state, history, n) -> Frames:
 
 
 def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Observe(), dtype=jnp.float64,
-                 checkpoint: str = "none", integrator: str = "rk4", structured: bool = True,
+                 checkpoint: str = "auto", integrator: str = "rk4", structured: bool = True,
                  progress: bool = False, chunked: bool | None = None, kernel: bool | None = None):
     """A pure function ``run(particle_material, dt=None, load_scale=None, speed_scale=None) -> Observables``
     of the per-particle materials (a :class:`Material` with (N,) fields) and optionally the time step, a
@@ -1231,9 +1250,11 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
 
     ``checkpoint`` sets what reverse mode keeps (forward runs are unaffected): ``"none"`` every
     intermediate of every step (memory ~ T x the step's temporaries); ``"step"`` only each step's
-    state, the step recomputed in the backward pass (memory ~ T x state, often faster on CPU: less
-    memory traffic); ``"sqrt"`` the state every ceil(sqrt(T)) steps, each block recomputed (memory ~
-    sqrt(T)). ``gcjax bench`` measures all three.
+    state, the step recomputed in the backward pass (memory ~ T x state, faster on CPU on the JAX path:
+    less memory traffic); ``"sqrt"`` the state every ceil(sqrt(T)) steps, each block recomputed (memory ~
+    sqrt(T), for long runs); ``"auto"`` (default) ``"none"`` where the compiled bond kernel runs, else
+    ``"step"`` (:func:`_resolved_checkpoint`; ``run.checkpoint`` says which). ``gcjax bench`` measures
+    the three.
 
     ``structured`` lets the step use the crystal's own indexing where it applies: a 1D chain (bond b joins
     particles b and b + 1) takes its bond differences and per-particle force sums as shifted slices
@@ -1270,6 +1291,7 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
     static = dataclasses.replace(static, steps=steps, integrator=integrator, progress=progress,
                                  chunked=progress if chunked is None else chunked)
     static = dataclasses.replace(static, kernel=_kernel_choice(scene, static, kernel))
+    static = dataclasses.replace(static, checkpoint=_resolved_checkpoint(checkpoint, static.kernel))
     fraction = observe.arrival_fraction
 
     def run(particle_material: Material, dt=None, load_scale=None, speed_scale=None) -> Observables:
@@ -1295,6 +1317,7 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
         return jax.tree_util.tree_map(lambda x: x[1], both)
 
     run.steps = steps
+    run.checkpoint = static.checkpoint
     return run
 
 
@@ -1375,7 +1398,7 @@ def default_time_step(scene: Scene, *, safety: float = DEFAULT_SAFETY) -> float:
 
 
 def simulate(scene: Scene, *, duration: float | None = None, steps: int | None = None, dt: float | None = None,
-             observe: Observe = Observe(), dtype=jnp.float64, checkpoint: str = "none",
+             observe: Observe = Observe(), dtype=jnp.float64, checkpoint: str = "auto",
              check_time_step: bool = True, integrator: str = "rk4", symmetry: bool = True,
              progress: bool | None = None, kernel: bool | None = None) -> SimulationResult:
     """Run ``scene`` for ``duration`` seconds (or ``steps`` steps) with RK4, compiled; raise

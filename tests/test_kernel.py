@@ -154,3 +154,45 @@ def test_kernel_off_or_unbuildable_falls_back_to_jax(variable, value, reason, tm
     env[variable] = value
     done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
+
+
+
+def _checkpoint_scene(law):
+    lattice = gcjax.hexagonal(6, 4)
+    return gcjax.make_scene(lattice, ["ss440c", "brass260"], np.arange(lattice.n_particles) % 2, law=law,
+                            flats=[gcjax.base_flat(lattice)], loads=[gcjax.wave_drive(lattice, 2 * FP, duration=15e-6)])
+
+
+# the JAX path (the smoothed law) and the kernel (the exact law); "auto"'s measured choice on each
+CHECKPOINT_PATHS = [(gcjax.ContactLaw(smoothing=0.02), False, "step"), (PLASTIC, True, "none")]
+
+
+def test_checkpoint_auto_is_step_on_the_jax_path_and_none_on_the_kernel():
+    for law, kernel, auto in CHECKPOINT_PATHS:
+        scene = _checkpoint_scene(law)
+        for scheme, resolved in (("auto", auto), ("none", "none"), ("step", "step"), ("sqrt", "sqrt")):
+            assert gcjax.make_rollout(scene, steps=4, dt=1e-8, checkpoint=scheme, kernel=kernel).checkpoint == resolved
+        assert gcjax.make_rollout(scene, steps=4, dt=1e-8).checkpoint == auto  # the default, kernel chosen
+    with pytest.raises(ValueError, match="checkpoint: got 'steps'; use 'auto'"):
+        gcjax.make_rollout(scene, steps=4, dt=1e-8, checkpoint="steps")
+
+
+@pytest.mark.slow  # 80 s: six gradient compiles
+def test_every_checkpoint_scheme_gives_one_gradient_on_both_paths():
+    """Whatever each scheme stores (``"sqrt"`` recomputes each step inside its blocks on the JAX path only),
+    the gradient is the same to 1e-10 on the JAX path and on the kernel."""
+    for law, kernel, _ in CHECKPOINT_PATHS:
+        scene = _checkpoint_scene(law)
+        dt = gcjax.default_time_step(scene)
+        m0 = scene.particle_material()
+        gradients = {}
+        for scheme in ("none", "step", "sqrt"):
+            run = gcjax.make_rollout(scene, steps=64, dt=dt, observe=gcjax.Observe(flat_force=True),
+                                     checkpoint=scheme, kernel=kernel)
+            loss = lambda e, run=run: jnp.sum(run(dataclasses.replace(m0, youngs_modulus=e)).flat_force ** 2)
+            gradients[scheme] = np.asarray(jax.jit(jax.grad(loss))(jnp.asarray(m0.youngs_modulus)))
+        reference = gradients["none"]
+        assert np.all(np.isfinite(reference)) and np.max(np.abs(reference)) > 0
+        for scheme, gradient in gradients.items():
+            np.testing.assert_allclose(gradient, reference, rtol=1e-10, atol=1e-12 * np.max(np.abs(reference)),
+                                       err_msg=f"{law}, {scheme}")
