@@ -1031,8 +1031,9 @@ def _kernel_choice(scene, static, kernel):
 def _resolved_checkpoint(checkpoint: str, kernel: bool) -> str:
     """``"auto"``: ``"none"`` where the compiled kernel runs the bond passes (its calls keep only their
     arguments for the backward pass), else ``"step"``. Gradient / forward of a 240-sphere 3D plastic crystal,
-    1000 steps, one run (2026-12-17): smoothed law (JAX path) 6.7x with "none" (3.4 GB of temporaries), 4.1x
-    with "step" (78 MiB); exact law on the kernel 8.8x with "none" (192 MiB), 10.2x with "step"."""
+    1000 steps, medians of three in one process (2026-12-17): smoothed law (JAX path) 6.7x with "none"
+    (3.4 GB of temporaries), 4.1x with "step" (78 MiB); exact law on the kernel 8.8x with "none" (192 MiB),
+    10.2x with "step"."""
     if checkpoint != "auto":
         return checkpoint
     return "none" if kernel else "step"
