@@ -386,15 +386,18 @@ def neighbour_list(quick: bool) -> list[dict]:
     """What contacts that form during a run cost: the 960-sphere periodic HCP crystal (SS302, plastic, the
     wave drive, observers off) on its static bonds and on a neighbour list, with the default skin (rebuilt
     as rarely as the motion allows) and with a skin so small that it is rebuilt at every step (the cost of
-    one rebuild: jax-md's search, the pair matching, the contact parameters)."""
+    one rebuild: jax-md's search, the pair matching, the contact parameters). Ratios are to the static bonds
+    on the same (pure-JAX) bond table; the static bonds on the compiled kernel are a row of their own."""
     crystal = hcp(12, 10, 8)
     off = Observe(peak_speed=False, peak_force=False, flat_force=False)
     steps = 100 if quick else 400
     rows = []
-    for label, option in (("static bonds (bond table)", None), ("neighbour list, skin 0.2 R", NeighbourList()),
-                          ("neighbour list rebuilt every step (skin 1e-9 R)", NeighbourList(skin=1e-9))):
+    for label, option, kernel in (("static bonds (bond table)", None, False),
+                                  ("static bonds (compiled bond kernel)", None, True),
+                                  ("neighbour list, skin 0.2 R", NeighbourList(), None),
+                                  ("neighbour list rebuilt every step (skin 1e-9 R)", NeighbourList(skin=1e-9), None)):
         scene = _drive_scene(crystal, name="ss302", neighbour_list=option)
-        seconds, fusions, compile_s = _timed_rollout(scene, steps, off)
+        seconds, fusions, compile_s = _timed_rollout(scene, steps, off, kernel=kernel)
         rebuilds = None
         if option is not None:
             run = jax.jit(make_rollout(scene, steps=steps, dt=stability_limit(scene) / DEFAULT_SAFETY, observe=off))
