@@ -283,8 +283,8 @@ def _timed_rollout(scene, steps, observe, *, dt=None, **options):
 def step_cost(quick: bool) -> list[dict]:
     """Per-step time, passes over memory (fusions) per step and compile time of the 1000-bead chain on
     its structured path (z component only, shifted slices, no square root) and on the general bond table,
-    beside the bare plain-JAX stencil of issue 11, all in one run; and of the 960-sphere periodic HCP
-    crystal (general path)."""
+    beside the bare plain-JAX stencil of issue 11, all in one run; of the 960-sphere periodic HCP
+    crystal (bond table and compiled kernel); and of 100-sphere scenes (:func:`_small_scene_rows`)."""
     off = Observe(peak_speed=False, peak_force=False, flat_force=False)
     n, steps = 1000, 1000 if quick else 4000
     velocity = np.zeros((n, 3))
@@ -323,8 +323,25 @@ def step_cost(quick: bool) -> list[dict]:
                                                          100 if quick else 400, off, kernel=kernel)
             rows.append(dict(scene="960-sphere HCP", case=f"gcjax {label}, observers off, {path}",
                              seconds_per_step=seconds, fusions_per_step=fusions, compile_s=compile_s))
+    rows += _small_scene_rows(off)
     for row in rows:
         row["ratio_to_stencil"] = row["seconds_per_step"] / stencil
+    return rows
+
+
+def _small_scene_rows(off):
+    """Issue 11's 100-sphere scenes (per-step floor): a 100-bead chain (axial path) and 100-sphere 2D
+    hexagonal and 3D HCP crystals under the wave drive, each on the path gcjax chooses."""
+    rows = []
+    for scene_label, lattice in (("100-bead chain", chain(100)), ("100-sphere hexagonal 10 x 10", hexagonal(10, 10)),
+                                 ("100-sphere HCP 5 x 5 x 4", hcp(5, 5, 4))):
+        for label, law, observe in (("hertz, observers off", ContactLaw(kind="hertz"), off),
+                                    ("plastic, default observers", ContactLaw(), Observe())):
+            scene = _drive_scene(lattice, law=law)
+            path = make_rollout(scene, steps=1, dt=1e-9, observe=observe).path  # the path gcjax chooses
+            seconds, fusions, compile_s = _timed_rollout(scene, 2000, observe)
+            rows.append(dict(scene=scene_label, case=f"gcjax {label}, {path}", seconds_per_step=seconds,
+                             fusions_per_step=fusions, compile_s=compile_s))
     return rows
 
 

@@ -1028,6 +1028,16 @@ def _kernel_choice(scene, static, kernel):
     return not reasons
 
 
+def _path_name(static: _Static) -> str:
+    """How the step reaches the bonds (``run.path``): "compiled bond kernel", "axial slices" (a chain along z,
+    one component a particle), "shifted slices" (a chain topology in 3D) or "bond table" (gathers)."""
+    if static.kernel:
+        return "compiled bond kernel"
+    if static.axial:
+        return "axial slices"
+    return "shifted slices" if static.topology == "chain" else "bond table"
+
+
 def _resolved_checkpoint(checkpoint: str, kernel: bool) -> str:
     """``"auto"``: ``"none"`` where the compiled kernel runs the bond passes (its calls keep only their
     arguments for the backward pass), else ``"step"``. Gradient / forward of a 240-sphere 3D plastic crystal,
@@ -1255,7 +1265,7 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
     less memory traffic); ``"sqrt"`` the state every ceil(sqrt(T)) steps, each block recomputed (memory ~
     sqrt(T), for long runs); ``"auto"`` (default) ``"none"`` where the compiled bond kernel runs, else
     ``"step"`` (:func:`_resolved_checkpoint`; ``run.checkpoint`` says which). ``gcjax bench`` measures
-    the three.
+    the three. ``run.path`` names how the step reaches the bonds (:func:`_path_name`).
 
     ``structured`` lets the step use the crystal's own indexing where it applies: a 1D chain (bond b joins
     particles b and b + 1) takes its bond differences and per-particle force sums as shifted slices
@@ -1319,6 +1329,7 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
 
     run.steps = steps
     run.checkpoint = static.checkpoint
+    run.path = _path_name(static)
     return run
 
 

@@ -172,7 +172,13 @@ def test_checkpoint_auto_is_step_on_the_jax_path_and_none_on_the_kernel():
         scene = _checkpoint_scene(law)
         for scheme, resolved in (("auto", auto), ("none", "none"), ("step", "step"), ("sqrt", "sqrt")):
             assert gcjax.make_rollout(scene, steps=4, dt=1e-8, checkpoint=scheme, kernel=kernel).checkpoint == resolved
-        assert gcjax.make_rollout(scene, steps=4, dt=1e-8).checkpoint == auto  # the default, kernel chosen
+        default = gcjax.make_rollout(scene, steps=4, dt=1e-8)  # the default, the kernel chosen where it applies
+        assert default.checkpoint == auto
+        assert default.path == ("compiled bond kernel" if kernel else "bond table")
+    chain = gcjax.chain(8)
+    along_z = gcjax.make_scene(chain, "ss440c", loads=[gcjax.wave_drive(chain, FP)])
+    assert gcjax.make_rollout(along_z, steps=4, dt=1e-8).path == "axial slices"
+    assert gcjax.make_rollout(along_z, steps=4, dt=1e-8, structured=False, kernel=False).path == "bond table"
     with pytest.raises(ValueError, match="checkpoint: got 'steps'; use 'auto'"):
         gcjax.make_rollout(scene, steps=4, dt=1e-8, checkpoint="steps")
 
