@@ -12,7 +12,7 @@ EXPECTED = {"gradient_studies": "relative difference", "after_a_run": "VTU files
             "design_walkthrough": "verified: the optimised hard layout steers"}
 
 
-@pytest.mark.slow  # ~75 s of compiles: in the slow run (CI runs both)
+@pytest.mark.slow  # ~75 s of compiles: in the slow run (the README's separate command)
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
 def test_notebook_executes(path, monkeypatch):
     monkeypatch.setenv("GCJAX_QUICK", "1")
