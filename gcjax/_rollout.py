@@ -436,8 +436,12 @@ def _wall_overlaps(static, arrays, state):
 
 def _overlap_rates(static, arrays, state: _State, normal):
     """d delta/dt of the bonds (B,) and of the sphere-flat overlaps (W,), m/s."""
-    bond_rate = -jnp.sum(_bond_difference(static, arrays, state.velocity) * normal, axis=-1)
-    return bond_rate, _wall_rates(static, arrays, state)
+    return _bond_rates(static, arrays, state.velocity, normal), _wall_rates(static, arrays, state)
+
+
+def _bond_rates(static, arrays, velocity, normal):
+    """d delta/dt of the bonds (B,), m/s: -(v_j - v_i).n."""
+    return -jnp.sum(_bond_difference(static, arrays, velocity) * normal, axis=-1)
 
 
 def _wall_rates(static, arrays, state: _State):
@@ -986,11 +990,11 @@ def _refresh_contacts(static, arrays, params, mat, state, contacts, history, cur
 
 def _kernel_kinematics(static, arrays, *, with_rate):
     """The compiled kernel's bond overlaps and (``with_rate``) overlap rates ``f(u, v)`` (gcjax._kernel),
-    differentiated through :func:`_bond_kinematics` and :func:`_overlap_rates`."""
+    differentiated through :func:`_bond_kinematics` and :func:`_bond_rates`."""
 
     def reference(u, v):
         delta, normal = _bond_kinematics(static, arrays, u)
-        return delta, -jnp.sum(_bond_difference(static, arrays, v) * normal, axis=-1) if with_rate else None
+        return delta, _bond_rates(static, arrays, v, normal) if with_rate else None
 
     return _kernel.bond_kinematics(arrays, reference, with_rate=with_rate)
 
