@@ -156,7 +156,6 @@ def test_kernel_off_or_unbuildable_falls_back_to_jax(variable, value, reason, tm
     assert done.returncode == 0, done.stderr[-2000:]
 
 
-
 def _checkpoint_scene(law):
     lattice = gcjax.hexagonal(6, 4)
     return gcjax.make_scene(lattice, ["ss440c", "brass260"], np.arange(lattice.n_particles) % 2, law=law,
@@ -168,6 +167,7 @@ CHECKPOINT_PATHS = [(gcjax.ContactLaw(smoothing=0.02), False, "step"), (PLASTIC,
 
 
 def test_checkpoint_auto_is_step_on_the_jax_path_and_none_on_the_kernel():
+    """And ``run.path`` names the path each scene takes."""
     for law, kernel, auto in CHECKPOINT_PATHS:
         scene = _checkpoint_scene(law)
         for scheme, resolved in (("auto", auto), ("none", "none"), ("step", "step"), ("sqrt", "sqrt")):
