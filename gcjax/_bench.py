@@ -303,19 +303,22 @@ def step_cost(quick: bool) -> list[dict]:
     rows.append(dict(scene="1000-bead chain", case="bare plain-JAX Hertz stencil (the peer)",
                      seconds_per_step=stencil, fusions_per_step=_step_passes(compiled), compile_s=bare_compile))
     plastic_chain = make_scene(chain(n), "ss440c", velocity=velocity)
-    cases = [("hertz, observers off", hertz_chain, off), ("plastic, default observers", plastic_chain, Observe())]
-    for label, scene, observe in cases:
-        for structured, path in ((True, "axial slices"), (False, "bond table")):
-            seconds, fusions, compile_s = _timed_rollout(scene, steps, observe, structured=structured,
-                                                         kernel=None if structured else False)
+    # the path gcjax chooses (structured, kernel None), the general bond table (pure JAX) and, for the plastic
+    # law, the pure-JAX slices whose whole-array lax.conds the compiled plastic law replaced; at 0.1 m/s no
+    # contact yields (every step takes the conds' branches without logarithms), at 1 m/s the front yields at
+    # every step
+    chosen, table, jax_slices = (True, None), (False, False), (True, False)
+    cases = [("hertz, observers off", hertz_chain, off, None, (chosen, table)),
+             ("plastic, default observers", plastic_chain, Observe(), None, (chosen, jax_slices, table)),
+             ("plastic at 0.1 m/s (never yields)", make_scene(chain(n), "ss440c", velocity=0.1 * velocity), Observe(),
+              stability_limit(plastic_chain) / DEFAULT_SAFETY, (chosen, jax_slices))]
+    for label, scene, observe, step_dt, paths in cases:
+        for structured, kernel in paths:
+            seconds, fusions, compile_s = _timed_rollout(scene, steps, observe, dt=step_dt, structured=structured,
+                                                         kernel=kernel)
+            path = make_rollout(scene, steps=1, dt=1e-9, observe=observe, structured=structured, kernel=kernel).path
             rows.append(dict(scene="1000-bead chain", case=f"gcjax {label}, {path}", seconds_per_step=seconds,
                              fusions_per_step=fusions, compile_s=compile_s))
-    # the measurement behind the law's lax.conds: at 0.1 m/s no contact yields, so every step takes the branches
-    # without logarithms; at 1 m/s (above) the wave front yields at every step
-    slow = make_scene(chain(n), "ss440c", velocity=0.1 * velocity)
-    seconds, fusions, compile_s = _timed_rollout(slow, steps, Observe(),
-                                                 dt=stability_limit(plastic_chain) / DEFAULT_SAFETY)
-    rows.append(dict(scene="1000-bead chain", case="gcjax plastic at 0.1 m/s (never yields), axial slices", seconds_per_step=seconds, fusions_per_step=fusions, compile_s=compile_s))
     crystal = hcp(12, 10, 8)
     for label, law in (("hertz", ContactLaw(kind="hertz")), ("plastic", ContactLaw())):
         for kernel, path in ((False, "bond table"), (True, "compiled bond kernel")):

@@ -338,6 +338,24 @@ ffi::Error plastic_forces(ffi::ThreadPool pool, Buf<DT> u, Buf<ffi::S32> bond_i,
   return ffi::Error::Success();
 }
 
+// The exact plastic law alone on given overlaps (the structured paths, whose slices stay in JAX): the bond forces (B,).
+template <ffi::DataType DT>
+ffi::Error plastic_law(ffi::ThreadPool pool, Buf<DT> delta, Buf<DT> hertz, Buf<DT> delta_y, Buf<DT> delta_p,
+                       Buf<DT> alpha, Buf<DT> beta, Buf<DT> linear_scale, Buf<DT> two_radius, Buf<DT> c2,
+                       Buf<DT> delta_max, Buf<DT> k_un, Buf<DT> delta_r, ffi::ResultBuffer<DT> bond_force) {
+  using T = ffi::NativeType<DT>;
+  const Plastic<T> law{hertz.typed_data(), delta_y.typed_data(), delta_p.typed_data(), alpha.typed_data(),
+                       beta.typed_data(), linear_scale.typed_data(), two_radius.typed_data(), c2.typed_data(),
+                       delta_max.typed_data(), k_un.typed_data(), delta_r.typed_data()};
+  const T* overlap = delta.typed_data();
+  T* out = bond_force->typed_data();
+  in_chunks(pool, delta.dimensions()[0], [&](int64_t first, int64_t last) {
+    for (int64_t begin = first; begin < last; begin += kChunk)
+      law.forces(begin, std::min(last - begin, kChunk), overlap + begin, out + begin);
+  });
+  return ffi::Error::Success();
+}
+
 template <ffi::DataType DT>
 ffi::Error grown_history(ffi::ThreadPool pool, Buf<DT> delta, Buf<DT> rate, Buf<DT> last_delta, Buf<DT> last_rate,
                          ffi::Buffer<ffi::S32, 0> started, Buf<DT> dt, Buf<DT> delta_max, Buf<DT> force_max,
@@ -389,6 +407,14 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_hertz_f64, hertz_forces<ffi::F64>, GCJAX_HER
 XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_hertz_f32, hertz_forces<ffi::F32>, GCJAX_HERTZ(ffi::F32));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_plastic_f64, plastic_forces<ffi::F64>, GCJAX_PLASTIC(ffi::F64));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_plastic_f32, plastic_forces<ffi::F32>, GCJAX_PLASTIC(ffi::F32));
+
+// delta (B,) and the plastic law's 11 per-bond operands; returns the bond forces (B,)
+#define GCJAX_PLASTIC_LAW(DT) ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
+    .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
+    .Arg<Buf<DT>>().Arg<Buf<DT>>().Ret<Buf<DT>>()
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_plastic_law_f64, plastic_law<ffi::F64>, GCJAX_PLASTIC_LAW(ffi::F64));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_plastic_law_f32, plastic_law<ffi::F32>, GCJAX_PLASTIC_LAW(ffi::F32));
 
 // delta, rate, last delta, last rate (B,), started (s32[]), dt ([]), delta_max, force_max, k_un, delta_r, dissipated;
 // the law's 12 per-bond parameters; returns the in-step peak and the new five

@@ -24,14 +24,15 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-__all__ = ["available", "status", "bond_kinematics", "bond_forces", "grown_history"]
+__all__ = ["available", "status", "bond_kinematics", "bond_forces", "plastic_law", "grown_history"]
 
 SOURCE = Path(__file__).with_name("_bonds.cc")
 # IEEE arithmetic as written (no FMA contraction: the same round-off as the JAX reference), without errno or
 # trap bookkeeping, which keep the compiler from vectorising square roots and selects
 FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno", "-fno-trapping-math", "-ffp-contract=off")
 TARGETS = ("gcjax_hertz_f64", "gcjax_hertz_f32", "gcjax_plastic_f64", "gcjax_plastic_f32", "gcjax_history_f64",
-           "gcjax_history_f32", "gcjax_kinematics_f64", "gcjax_kinematics_f32")
+           "gcjax_history_f32", "gcjax_kinematics_f64", "gcjax_kinematics_f32", "gcjax_plastic_law_f64",
+           "gcjax_plastic_law_f32")
 
 
 def _cache_dir() -> Path:
@@ -105,9 +106,21 @@ def _per_bond(values, n_bonds, dtype):
     return tuple(jnp.broadcast_to(jnp.asarray(x, dtype), (n_bonds,)) for x in values)
 
 
-def _differentiated_through(reference, call):
+def _differentiated_through(reference, call, *, batched_reference=False):
     """``call`` (a kernel) with the reverse-mode derivative of ``reference`` (its pure-JAX equal): the
-    backward pass re-evaluates ``reference`` at the saved arguments and pulls the cotangents through it."""
+    backward pass re-evaluates ``reference`` at the saved arguments and pulls the cotangents through it.
+    Under ``vmap`` the kernel runs once per member (``vmap_method="sequential"``), or with
+    ``batched_reference`` the batch runs ``reference`` vectorised instead (the structured paths' sweeps of
+    small chains: 17 s against 44 s for ``gcjax sweep``, 2026-12-18)."""
+    if batched_reference:
+        call = jax.custom_batching.custom_vmap(call)
+
+        @call.def_vmap
+        def _rule(axis_size, in_batched, *args):
+            axes = jax.tree_util.tree_map(lambda batched: 0 if batched else None, list(in_batched))
+            out = jax.vmap(reference, in_axes=tuple(axes), axis_size=axis_size)(*args)
+            return out, jax.tree_util.tree_map(lambda _: True, out)
+
     function = jax.custom_vjp(call)
     function.defvjp(lambda *args: (call(*args), args),
                     lambda arguments, cotangent: jax.vjp(reference, *arguments)[1](cotangent))
@@ -172,13 +185,30 @@ def bond_forces(kind: str, geometry: dict, reference):
     return _differentiated_through(reference, call)
 
 
-def grown_history(*, energy_guard: bool, dissipation: bool, reference):
+def plastic_law(reference):
+    """The exact plastic law's bond forces (B,) at given overlaps, ``f(delta, bond, delta_max, curve)``, run by
+    the kernel (the elastic branches vectorised, a logarithm only for the bonds loading beyond first yield: no
+    ``lax.cond`` over the whole array), differentiated through ``reference`` (the pure-JAX function of the same
+    arguments). For the structured paths, whose overlaps and force sums are shifted slices in JAX."""
+    _require()
+
+    def call(delta, bond, delta_max, curve):
+        n_bonds = delta.shape[0]
+        law = _law_arrays("plastic", n_bonds, bond, delta_max, curve, delta.dtype)
+        return jax.ffi.ffi_call(_target("plastic_law", delta.dtype), jax.ShapeDtypeStruct((n_bonds,), delta.dtype),
+                                vmap_method="sequential")(delta, *law)
+
+    return _differentiated_through(reference, call, batched_reference=True)
+
+
+def grown_history(*, energy_guard: bool, dissipation: bool, reference, batched_reference: bool = False):
     """The bonds' in-step peak overlaps and their history grown to them, ``f(now, last, started, dt, bond,
     delta_max, force_max, curve, dissipated) -> (peak, delta_max, force_max, curve, dissipated)``: ``now`` and
     ``last`` the (overlap, rate) pairs (B,) at the step's end and start, the peak the Hermite maximum between them
     (``now``'s overlap where ``started`` is 0, the first step); each bond's unloading curve (and, with
     ``dissipation``, its plastic work; else None) recomputed only where its history grew beyond first yield, by
-    the kernel; differentiated through ``reference`` (the pure-JAX function of the same arguments)."""
+    the kernel; differentiated through ``reference`` (the pure-JAX function of the same arguments), which also
+    runs a ``vmap`` batch with ``batched_reference`` (:func:`_differentiated_through`)."""
     _require()
 
     def call(now, last, started, dt, bond, delta_max, force_max, curve, dissipated):
@@ -192,4 +222,4 @@ def grown_history(*, energy_guard: bool, dissipation: bool, reference):
             guard=bool(energy_guard), with_dissipation=bool(dissipation))
         return out[0], out[1], out[2], (out[3], out[4]), out[5] if dissipation else None
 
-    return _differentiated_through(reference, call)
+    return _differentiated_through(reference, call, batched_reference=batched_reference)

@@ -203,6 +203,7 @@ class _Static:
     neighbours: object = None  # a gcjax._neighbours.NeighbourSearch where contacts form during the run
     friction: object = None  # the scene's gcjax.Friction: tangential forces and rotations; None: frictionless
     kernel: bool = False  # bond forces and bond history from the compiled kernel (gcjax._kernel)
+    law_kernel: bool = False  # structured paths: the plastic law and the bond history from the compiled kernel
 
 
 def _neighbour_table(n, i, j):
@@ -547,7 +548,11 @@ def _wall_friction(static, arrays, params, state, kin, wall_force):
 def _bond_forces(static, arrays, bond, history, kin, curves):
     """The bond forces (B,) and their per-particle sums (N, 3) (z only on the axial path)."""
     delta, normal, rate = kin[:3]
-    bond_force = contact_force(delta, history[0], history[1], bond, static.law, approach_speed=rate, curve=curves[0])
+    if static.law_kernel:
+        bond_force = _kernel_law(static)(delta, bond, history[0], curves[0])
+    else:
+        bond_force = contact_force(delta, history[0], history[1], bond, static.law, approach_speed=rate,
+                                   curve=curves[0])
     if not static.n_bonds:
         return bond_force, jnp.zeros((static.n_particles, 1 if static.axial else 3), delta.dtype)
     # materialise the bond forces: fused into the (B, 3) product, XLA would evaluate the law once per
@@ -895,7 +900,8 @@ def _kernel_history(static):
         peak = _hermite_step_peak(*last, *now, started, dt)[0]
         return peak, *_grown_bond_history(static, bond, peak, delta_max, force_max, curve, dissipated, dissipation)
 
-    return _kernel.grown_history(energy_guard=law.energy_guard, dissipation=dissipation, reference=reference)
+    return _kernel.grown_history(energy_guard=law.energy_guard, dissipation=dissipation, reference=reference,
+                                 batched_reference=static.law_kernel)
 
 
 def _grown_bond_history(static, bond, peak, delta_max, force_max, curve, dissipated, dissipation):
@@ -904,10 +910,16 @@ def _grown_bond_history(static, bond, peak, delta_max, force_max, curve, dissipa
     :func:`_grown_history` and :func:`_updated_curves`, which recompute every curve when any bond yields)."""
     new_max, new_force = update_history(peak, delta_max, force_max, bond, static.law)
     changed = (new_max > delta_max) & (new_max > bond.delta_y)
-    fresh, work = _contact_curves(static, bond, new_max, new_force, dissipation)
-    pick = lambda new, old: jnp.where(changed, new, old)  # noqa: E731
-    return (new_max, new_force, tuple(pick(a, b) for a, b in zip(fresh, curve)),
-            None if work is None else pick(work, dissipated))
+
+    def recomputed():
+        fresh, work = _contact_curves(static, bond, new_max, new_force, dissipation)
+        pick = lambda new, old: jnp.where(changed, new, old)  # noqa: E731
+        return tuple(pick(a, b) for a, b in zip(fresh, curve)), None if work is None else pick(work, dissipated)
+
+    # the curves' logarithms only on steps where some bond's history grew beyond first yield (the backward pass
+    # re-evaluates this reference at every step)
+    carried = (tuple(curve), dissipated if dissipation else None)
+    return (new_max, new_force, *_unless_all(~changed, lambda: carried, recomputed))
 
 
 def _kernel_grown(static, grow, params, history, curves, kin, rates, previous, n, dt):
@@ -941,6 +953,7 @@ def _contact_history(static, arrays, params, state, history, curves, previous, n
         kin = (delta, None, None, _wall_overlaps(static, arrays, state), None)
         rates = (bond_rate, _wall_rates(static, arrays, state))
     if grow is not None:  # the bonds' peaks and history in the kernel
+        rates = _overlap_rates(static, arrays, state, kin[1]) if rates is None else rates
         peaks, previous, history, curves = _kernel_grown(static, grow, params, history, curves, kin, rates,
                                                          previous, n, arrays["dt"])
         return kin, peaks, history, previous, curves
@@ -1010,36 +1023,52 @@ def _kernel_forces(static, arrays):
     return _kernel.bond_forces(static.law.kind, arrays, reference)
 
 
+def _kernel_law(static):
+    """The compiled kernel's exact plastic law ``f(delta, bond, delta_max, curve)`` on the structured paths
+    (gcjax._kernel.plastic_law), differentiated through :func:`gcjax._contact.contact_force`."""
+
+    def reference(delta, bond, delta_max, curve):
+        return contact_force(delta, delta_max, None, bond, static.law, curve=curve)
+
+    return _kernel.plastic_law(reference)
+
+
 def _kernel_choice(scene, static, kernel):
-    """Whether the step takes its bond forces and bond history from the compiled kernel: ``kernel`` None (where
-    it applies and builds), True (required: a ValueError gives the reasons it does not apply) or False."""
+    """(bond kernel, law kernel): whether the step takes its bond forces and bond history from the compiled
+    kernel. On the bond table the kernel runs the whole bond pass; on the structured (slice) paths, whose slices
+    stay in JAX, it runs the exact plastic law and the bond history (no whole-array ``lax.cond``: the logarithm
+    only for the bonds loading beyond first yield). ``kernel`` None (where it applies and builds), True
+    (required: a ValueError gives the reasons it does not apply) or False."""
     law = scene.law
+    structured = static.topology != "table" or bool(static.axial)
     reasons = [why for bad, why in (
-        (static.topology != "table" or static.axial, "the scene runs on the structured (slice) path"),
         (static.neighbours is not None, "contacts come from a neighbour list"),
         (static.friction is not None, "the scene has friction"),
-        (static.small_strain, "small-strain kinematics"),
+        (static.small_strain and not structured, "small-strain kinematics"),
         (law.smoothing or law.rate_dependent, "the smoothed or rate-dependent law"),
-        (static.integrator != "rk4", "the velocity-Verlet integrator"),
+        (static.integrator != "rk4" and not structured, "the velocity-Verlet integrator"),
+        (structured and law.kind == "hertz", "the Hertz law on the structured (slice) path, which JAX fuses"),
         (not static.n_bonds, "no bonds")) if bad]
     if kernel is False:
-        return False
+        return False, False
     if not reasons and not _kernel.available():
         reasons = [f"the kernel is not available: {_kernel.status()}"]
     if kernel and reasons:
         raise ValueError(f"kernel: True, but the compiled bond kernel does not apply: {'; '.join(reasons)}; "
                          "use kernel=None (where it applies) or False")
-    return not reasons
+    return not reasons and not structured, not reasons and structured
 
 
 def _path_name(static: _Static) -> str:
     """How the step reaches the bonds (``run.path``): "compiled bond kernel", "axial slices" (a chain along z,
-    one component a particle), "shifted slices" (a chain topology in 3D) or "bond table" (gathers)."""
+    one component a particle), "shifted slices" (a chain topology in 3D) or "bond table" (gathers); the
+    slices with ", compiled plastic law" where the kernel evaluates the law and the history."""
     if static.kernel:
         return "compiled bond kernel"
-    if static.axial:
-        return "axial slices"
-    return "shifted slices" if static.topology == "chain" else "bond table"
+    if not static.axial and static.topology != "chain":
+        return "bond table"
+    return ("axial slices" if static.axial else "shifted slices") + (", compiled plastic law" if static.law_kernel
+                                                                     else "")
 
 
 def _resolved_checkpoint(checkpoint: str, kernel: bool) -> str:
@@ -1086,7 +1115,7 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
     previous0 = history0 if tracked else None
 
     kernel_forces = _kernel_forces(static, arrays) if static.kernel else None
-    grow = _kernel_history(static) if static.kernel and static.law.has_history else None
+    grow = _kernel_history(static) if (static.kernel or static.law_kernel) and static.law.has_history else None
     measure = _kernel_kinematics(static, arrays, with_rate=tracked) if static.kernel else None
 
     def step(carry, n):
@@ -1289,6 +1318,9 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
     from the compiled C++ kernel (:mod:`gcjax._kernel`: one pass over the bonds; equal to the pure-JAX table to
     round-off, differentiated through it; no forward mode) where it applies — the Hertz or exact plastic law without friction, rate dependence,
     smoothing or a neighbour list — and builds (None, the default); True requires it, False keeps pure JAX.
+    On the structured paths the kernel evaluates the exact plastic law and the bond history only (the slices
+    stay in JAX): 29.5 against 56.4 us per step for the 1000-bead plastic chain with default observers
+    (2026-12-18, medians of three in one process); under ``vmap`` there the batch runs the pure-JAX law.
 
     A scene with a :class:`gcjax.NeighbourList` runs on the bond-table path with the list rebuilt in the loop
     (``structured`` does not apply); its Observables add ``contact_pairs`` (the final pairs of the history's
@@ -1305,7 +1337,8 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
     steps = -(-steps // static.block) * static.block
     static = dataclasses.replace(static, steps=steps, integrator=integrator, progress=progress,
                                  chunked=progress if chunked is None else chunked)
-    static = dataclasses.replace(static, kernel=_kernel_choice(scene, static, kernel))
+    bond_kernel, law_kernel = _kernel_choice(scene, static, kernel)
+    static = dataclasses.replace(static, kernel=bond_kernel, law_kernel=law_kernel)
     static = dataclasses.replace(static, checkpoint=_resolved_checkpoint(checkpoint, static.kernel))
     fraction = observe.arrival_fraction
 

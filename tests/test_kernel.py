@@ -128,15 +128,18 @@ def test_the_kernel_is_chosen_where_it_applies_and_refused_with_the_reason():
         static = _prepare(scene, 10, 1e-8, gcjax.Observe(), jnp.float64, "none", **kw)[0]
         return _kernel_choice(scene, static, kernel)
 
+    # (the bond pass on the bond table, the plastic law on the slices)
     crystal = gcjax.hcp(3, 4, 4)
-    assert chosen(gcjax.make_scene(crystal, "ss302")) is True
-    assert chosen(gcjax.make_scene(crystal, "ss302"), kernel=False) is False
-    assert chosen(gcjax.make_scene(gcjax.chain(8), "ss302")) is False  # the axial slices
+    assert chosen(gcjax.make_scene(crystal, "ss302")) == (True, False)
+    assert chosen(gcjax.make_scene(crystal, "ss302"), kernel=False) == (False, False)
+    assert chosen(gcjax.make_scene(gcjax.chain(8), "ss302")) == (False, True)  # the axial slices
+    hertz_chain = gcjax.make_scene(gcjax.chain(8), "ss302", law=gcjax.ContactLaw(kind="hertz"))
     for scene, reason in ((gcjax.make_scene(crystal, "ss302", friction=gcjax.Friction(0.3)), "friction"),
                           (gcjax.make_scene(crystal, "ss302", law=gcjax.ContactLaw(rate_dependent=True)),
                            "rate-dependent"),
-                          (gcjax.make_scene(crystal, "ss302", neighbour_list=gcjax.NeighbourList()), "neighbour list")):
-        assert chosen(scene) is False
+                          (gcjax.make_scene(crystal, "ss302", neighbour_list=gcjax.NeighbourList()), "neighbour list"),
+                          (hertz_chain, "Hertz law on the structured")):
+        assert chosen(scene) == (False, False)
         with pytest.raises(ValueError, match=reason):
             chosen(scene, kernel=True)
 
@@ -177,7 +180,8 @@ def test_checkpoint_auto_is_step_on_the_jax_path_and_none_on_the_kernel():
         assert default.path == ("compiled bond kernel" if kernel else "bond table")
     chain = gcjax.chain(8)
     along_z = gcjax.make_scene(chain, "ss440c", loads=[gcjax.wave_drive(chain, FP)])
-    assert gcjax.make_rollout(along_z, steps=4, dt=1e-8).path == "axial slices"
+    assert gcjax.make_rollout(along_z, steps=4, dt=1e-8).path == "axial slices, compiled plastic law"
+    assert gcjax.make_rollout(along_z, steps=4, dt=1e-8, kernel=False).path == "axial slices"
     assert gcjax.make_rollout(along_z, steps=4, dt=1e-8, structured=False, kernel=False).path == "bond table"
     with pytest.raises(ValueError, match="checkpoint: got 'steps'; use 'auto'"):
         gcjax.make_rollout(scene, steps=4, dt=1e-8, checkpoint="steps")

@@ -80,8 +80,9 @@ SLOW_CASES = {("load", PLASTIC, jnp.float32), ("cell2d", PLASTIC, jnp.float64)}
 def test_chain_slices_equal_the_bond_table(case, law, dtype):
     scene = _chain_scene(case, law)
     dt = gcjax.default_time_step(scene)
-    runs = [jax.jit(gcjax.make_rollout(scene, steps=400, dt=dt, observe=OBSERVE, dtype=dtype, structured=s))
-            for s in (True, False)]
+    # the fast path as chosen (the plastic law in the compiled kernel) against the pure-JAX bond table
+    runs = [jax.jit(gcjax.make_rollout(scene, steps=400, dt=dt, observe=OBSERVE, dtype=dtype, structured=s,
+                                       kernel=None if s else False)) for s in (True, False)]
     fast, general = (run(scene.particle_material()) for run in runs)
     assert int(fast.error[1]) == int(general.error[1]) == 0
     tolerance = 1e-12 if dtype == jnp.float64 else 2e-5  # relative to each field's largest value
@@ -108,3 +109,51 @@ def test_chain_slices_give_the_bond_table_gradient(case):
     for a, b in zip(fast, general):
         assert np.all(np.isfinite(np.asarray(a)))
         np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12 * float(jnp.max(jnp.abs(b))))
+
+
+@pytest.mark.parametrize("case,dtype", [("impact", jnp.float64), ("cell2d", jnp.float32), ("load", jnp.float64)])
+def test_the_compiled_plastic_law_equals_the_jax_law_on_the_slices(case, dtype):
+    """The structured paths take the exact plastic law and its history from the compiled kernel (no lax.cond
+    over the whole array); the pure-JAX slices (kernel=False) are the reference, every record to round-off."""
+    scene = _chain_scene(case, PLASTIC)
+    dt = gcjax.default_time_step(scene)
+    runs = [gcjax.make_rollout(scene, steps=400, dt=dt, observe=OBSERVE, dtype=dtype, kernel=k) for k in (None, False)]
+    assert runs[0].path.endswith(", compiled plastic law") and not runs[1].path.endswith("law")
+    fast, general = (jax.jit(run)(scene.particle_material()) for run in runs)
+    assert int(fast.error[1]) == int(general.error[1]) == 0
+    yield_overlap = float(jnp.min(jax.vmap(lambda m: gcjax.contact_parameters(m, m, 3.175e-3, 3.175e-3).delta_y)(
+        scene.particle_material())))
+    assert float(jnp.max(general.history[0])) > yield_overlap  # the law's plastic branches were reached
+    tolerance = 1e-12 if dtype == jnp.float64 else 2e-5
+    for name, a, b in zip(fast._fields, fast, general):
+        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+            x, y = np.asarray(x, float), np.asarray(y, float)
+            scale = np.nanmax(np.abs(y), initial=0.0) or 1.0
+            np.testing.assert_allclose(x, y, rtol=0, atol=tolerance * scale, err_msg=name)
+
+
+def test_the_compiled_plastic_law_gives_the_jax_gradient_and_vmaps():
+    scene = _chain_scene("impact", PLASTIC)
+    dt = gcjax.default_time_step(scene)
+    m0 = scene.particle_material()
+
+    def loss(kernel):
+        run = gcjax.make_rollout(scene, steps=200, dt=dt, observe=gcjax.Observe(energy=True), kernel=kernel)
+
+        def value(e, y):
+            out = run(dataclasses.replace(m0, youngs_modulus=e, yield_stress=y))
+            return jnp.sum(out.velocity ** 2) + out.energy[-1, 2]
+        return value
+
+    args = (jnp.asarray(m0.youngs_modulus), jnp.asarray(m0.yield_stress))
+    fast, general = (jax.jit(jax.grad(loss(k), argnums=(0, 1)))(*args) for k in (None, False))
+    for a, b in zip(fast, general):
+        assert np.all(np.isfinite(np.asarray(a))) and float(jnp.max(jnp.abs(b))) > 0
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12 * float(jnp.max(jnp.abs(b))))
+    # under vmap the batch runs the pure-JAX law (gcjax._kernel._differentiated_through): two members, two runs
+    batch = jax.tree_util.tree_map(lambda x: jnp.stack([x, 1.3 * x]), m0)
+    fast, general = (jax.jit(jax.vmap(gcjax.make_rollout(scene, steps=200, dt=dt, kernel=k)))(batch)
+                     for k in (None, False))
+    np.testing.assert_allclose(fast.displacement, general.displacement, rtol=0,
+                               atol=1e-12 * float(jnp.max(jnp.abs(general.displacement))))
+    assert float(jnp.max(jnp.abs(fast.displacement[0] - fast.displacement[1]))) > 0
