@@ -216,7 +216,11 @@ def grown_history(*, energy_guard: bool, dissipation: bool, reference, batched_r
         law = _per_bond((*_plastic_law_operands(bond), bond.force_y, bond.yield_stress, bond.effective_modulus,
                          bond.stiffness), n_bonds, dtype)
         shape = jax.ShapeDtypeStruct((n_bonds,), dtype)
-        out = jax.ffi.ffi_call(_target("history", dtype), (shape,) * 6, vmap_method="sequential")(
+        # the history in place (the kernel reads each bond's entries before it writes them): the step's carry
+        # needs no copies
+        aliases = {6: 1, 7: 2, 8: 3, 9: 4, **({10: 5} if dissipated is not None else {})}
+        out = jax.ffi.ffi_call(_target("history", dtype), (shape,) * 6, vmap_method="sequential",
+                               input_output_aliases=aliases)(
             *now, *last, jnp.asarray(started, jnp.int32), jnp.asarray(dt, dtype), delta_max, force_max, *curve,
             delta_max if dissipated is None else dissipated, *law,
             guard=bool(energy_guard), with_dissipation=bool(dissipation))

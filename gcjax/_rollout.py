@@ -620,14 +620,17 @@ def _friction_forces(static, arrays, params, state, kin, bond_force, wall_force)
     return (force, bond_rate, wall_rate, bond_slip, wall_slip, wall_tangential[:, :2]), torque, power
 
 
-def _kinetic_energy(arrays, mass, state):
-    """Kinetic energy of each particle (N,, its rotation included) and of everything, moving flats included, J."""
+def _kinetic_energy(arrays, mass, state, *, poisoned=False):
+    """Kinetic energy of each particle (N,, its rotation included) and of everything, moving flats included, J.
+    ``poisoned``: the total is also NaN where any displacement is non-finite (each particle's term plus
+    0 x its displacements, exactly +-0 where finite: the guard's finiteness check in the same pass)."""
     particle = 0.5 * mass * jnp.sum(state.velocity ** 2, axis=-1)
     flats = jnp.sum(arrays["flat_mass"] * state.flat_velocity ** 2)
     if state.spin is not None:
         particle = particle + 0.5 * ROTATIONAL_INERTIA * mass * arrays["radius"] ** 2 * jnp.sum(state.spin ** 2, -1)
         flats = flats + jnp.sum(arrays["flat_mass"] * jnp.sum(state.flat_lateral_velocity ** 2, axis=-1))
-    return particle, jnp.sum(particle) + 0.5 * flats
+    summand = particle + 0.0 * jnp.sum(state.displacement, axis=-1) if poisoned else particle
+    return particle, jnp.sum(summand) + 0.5 * flats
 
 
 def _grown_history(static, params, history, overlaps, rates):
@@ -824,9 +827,8 @@ def _guard_update(static, energy0):
     """The run's guards: the first non-finite state, overlap beyond the law's range, kinetic energy
     above 1.1 x (energy given + work of the loads) or a neighbour list that overflowed sets (step, code,
     index) and freezes the state. Each step
-    costs a few reductions to scalars (the largest overlap ratios, the kinetic energy, a sum that is
-    non-finite where any displacement is); the offending particle or bond is searched for only on the step
-    that stops the run."""
+    costs a few reductions to scalars (the largest overlap ratios, the kinetic energy, made non-finite where
+    any displacement is); the offending particle or bond is searched for only on the step that stops the run."""
 
     def update(guard: _Guard, view: _StepView, external, new_state: _State):
         state, kin, n, arrays = view.state, view.kin, view.n, view.arrays
@@ -841,8 +843,9 @@ def _guard_update(static, energy0):
         wall_ratio = jnp.max(2.0 * kin[3] / limits[1], initial=0.0)
         overlap = jnp.where(error[1] == 0, jnp.maximum(guard.overlap, jnp.maximum(bond_ratio, wall_ratio)),
                             guard.overlap)
-        kinetic = _kinetic_energy(arrays, mass, new_state)[1]  # NaN or inf where any velocity is
-        bad_state = ~jnp.isfinite(kinetic + jnp.sum(new_state.displacement) + jnp.sum(new_state.flat_displacement))
+        # NaN or inf where any velocity or displacement is (one pass over the particles)
+        kinetic = _kinetic_energy(arrays, mass, new_state, poisoned=True)[1]
+        bad_state = ~jnp.isfinite(kinetic + jnp.sum(new_state.flat_displacement))
         code = jnp.where(overflow, 5, jnp.where(bad_state, 1, jnp.where(bond_ratio > 1.0, 2,
                                                                          jnp.where(wall_ratio > 1.0, 3, 4))))
         fresh = (error[1] == 0) & (overflow | bad_state | (bond_ratio > 1.0) | (wall_ratio > 1.0)
