@@ -247,3 +247,20 @@ def test_flat_contact_records_match_a_sphere_bouncing_on_a_flat(law):
         np.testing.assert_allclose(np.sum(np.asarray(o.flat_contact_impulse)[flat == k]),
                                    np.sum(np.asarray(o.flat_force)[:, k]) * struck.dt, rtol=1e-12)
         assert float(np.max(np.asarray(o.flat_contact_peak_force)[flat == k])) >= np.max(o.flat_force[:, k])
+
+
+def test_the_guards_kinetic_energy_is_poisoned_by_a_non_finite_displacement_only():
+    """The guard checks finiteness in the kinetic energy's pass: + 0 x the displacements is exact where they
+    are finite (the same total, bit for bit, with negative displacements: -0) and NaN where one is not."""
+    from gcjax._rollout import _State, _kinetic_energy
+    rng = np.random.default_rng(0)
+    arrays = {"flat_mass": jnp.array([2.0]), "radius": jnp.full(4, 1e-3)}
+    mass, velocity = jnp.asarray(rng.uniform(1e-3, 2e-3, 4)), jnp.asarray(rng.normal(size=(4, 3)))
+    displacement = jnp.asarray(rng.normal(size=(4, 3)) * 1e-6)
+    state = _State(displacement, velocity, jnp.zeros(1), jnp.array([0.3]))
+    plain = _kinetic_energy(arrays, mass, state)[1]
+    assert float(_kinetic_energy(arrays, mass, state, poisoned=True)[1]) == float(plain) > 0
+    for bad in (jnp.inf, -jnp.inf, jnp.nan):
+        broken = state._replace(displacement=displacement.at[2, 1].set(bad))
+        assert np.isfinite(float(_kinetic_energy(arrays, mass, broken)[1]))
+        assert np.isnan(float(_kinetic_energy(arrays, mass, broken, poisoned=True)[1]))
