@@ -265,19 +265,21 @@ def _step_passes(compiled, *, branches=min) -> int:
 
 
 def _compiled_rollout(scene, steps, observe, *, dt=None, **options):
-    """(compiled rollout, its material argument, compile seconds) of a jitted rollout (default dt: limit / 20)."""
+    """(compiled rollout, its material argument, compile seconds, ``run.path``) of a jitted rollout (default
+    dt: limit / 20)."""
     dt = stability_limit(scene) / DEFAULT_SAFETY if dt is None else dt
-    run = jax.jit(make_rollout(scene, steps=steps, dt=dt, observe=observe, **options))
+    rollout = make_rollout(scene, steps=steps, dt=dt, observe=observe, **options)
     material_ = scene.particle_material()
     start = time.perf_counter()
-    compiled = run.lower(material_).compile()
-    return compiled, material_, time.perf_counter() - start
+    compiled = jax.jit(rollout).lower(material_).compile()
+    return compiled, material_, time.perf_counter() - start, rollout.path
 
 
 def _timed_rollout(scene, steps, observe, *, dt=None, **options):
-    """(seconds per step, fusions per step, compile seconds) of a jitted rollout (default dt: limit / 20)."""
-    compiled, material_, compile_seconds = _compiled_rollout(scene, steps, observe, dt=dt, **options)
-    return _median_time(compiled, material_, repeats=5) / steps, _step_passes(compiled), compile_seconds
+    """(seconds per step, fusions per step, compile seconds, the path it runs on) of a jitted rollout (default
+    dt: limit / 20)."""
+    compiled, material_, compile_seconds, path = _compiled_rollout(scene, steps, observe, dt=dt, **options)
+    return _median_time(compiled, material_, repeats=5) / steps, _step_passes(compiled), compile_seconds, path
 
 
 def step_cost(quick: bool) -> list[dict]:
@@ -314,16 +316,15 @@ def step_cost(quick: bool) -> list[dict]:
               stability_limit(plastic_chain) / DEFAULT_SAFETY, (chosen, jax_slices))]
     for label, scene, observe, step_dt, paths in cases:
         for structured, kernel in paths:
-            seconds, fusions, compile_s = _timed_rollout(scene, steps, observe, dt=step_dt, structured=structured,
-                                                         kernel=kernel)
-            path = make_rollout(scene, steps=1, dt=1e-9, observe=observe, structured=structured, kernel=kernel).path
+            seconds, fusions, compile_s, path = _timed_rollout(scene, steps, observe, dt=step_dt,
+                                                               structured=structured, kernel=kernel)
             rows.append(dict(scene="1000-bead chain", case=f"gcjax {label}, {path}", seconds_per_step=seconds,
                              fusions_per_step=fusions, compile_s=compile_s))
     crystal = hcp(12, 10, 8)
     for label, law in (("hertz", ContactLaw(kind="hertz")), ("plastic", ContactLaw())):
-        for kernel, path in ((False, "bond table"), (True, "compiled bond kernel")):
-            seconds, fusions, compile_s = _timed_rollout(_drive_scene(crystal, law=law, name="ss302"),
-                                                         100 if quick else 400, off, kernel=kernel)
+        for kernel in (False, True):
+            seconds, fusions, compile_s, path = _timed_rollout(_drive_scene(crystal, law=law, name="ss302"),
+                                                               100 if quick else 400, off, kernel=kernel)
             rows.append(dict(scene="960-sphere HCP", case=f"gcjax {label}, observers off, {path}",
                              seconds_per_step=seconds, fusions_per_step=fusions, compile_s=compile_s))
     rows += _small_scene_rows(off)
@@ -341,8 +342,7 @@ def _small_scene_rows(off):
         for label, law, observe in (("hertz, observers off", ContactLaw(kind="hertz"), off),
                                     ("plastic, default observers", ContactLaw(), Observe())):
             scene = _drive_scene(lattice, law=law)
-            path = make_rollout(scene, steps=1, dt=1e-9, observe=observe).path  # the path gcjax chooses
-            seconds, fusions, compile_s = _timed_rollout(scene, 2000, observe)
+            seconds, fusions, compile_s, path = _timed_rollout(scene, 2000, observe)  # the path gcjax chooses
             rows.append(dict(scene=scene_label, case=f"gcjax {label}, {path}", seconds_per_step=seconds,
                              fusions_per_step=fusions, compile_s=compile_s))
     return rows
@@ -417,7 +417,7 @@ def neighbour_list(quick: bool) -> list[dict]:
                                   ("neighbour list, skin 0.2 R", NeighbourList(), None),
                                   ("neighbour list rebuilt every step (skin 1e-9 R)", NeighbourList(skin=1e-9), None)):
         scene = _drive_scene(crystal, name="ss302", neighbour_list=option)
-        seconds, fusions, compile_s = _timed_rollout(scene, steps, off, kernel=kernel)
+        seconds, fusions, compile_s, _ = _timed_rollout(scene, steps, off, kernel=kernel)
         rebuilds = None
         if option is not None:
             run = jax.jit(make_rollout(scene, steps=steps, dt=stability_limit(scene) / DEFAULT_SAFETY, observe=off))
@@ -441,7 +441,7 @@ def friction(quick: bool) -> list[dict]:
     rows = []
     for label, option in (("frictionless", None), ("friction, mu 0.3", Friction(0.3))):
         scene = frictionless.replace(friction=option)
-        seconds, fusions, compile_s = _timed_rollout(scene, steps, off, dt=dt)
+        seconds, fusions, compile_s, _ = _timed_rollout(scene, steps, off, dt=dt)
         rows.append(dict(scene="960-sphere HCP, plastic", case=label, seconds_per_step=seconds,
                          fusions_per_step=fusions, compile_s=compile_s, steps=steps, dt=dt))
     for row in rows:
@@ -551,7 +551,7 @@ def symmetry(quick: bool) -> list[dict]:
         speeds, row = [], dict(dim=dim, particles=scene.n_particles, reduced_particles=reduced.n_particles)
         for name, target in (("full", scene), ("reduced", reduced)):
             run = make_rollout(target, steps=steps, dt=dt, observe=WAVE_OBSERVE)
-            per_step, passes, compile_seconds = _timed_rollout(target, steps, WAVE_OBSERVE, dt=dt)
+            per_step, passes, compile_seconds, _ = _timed_rollout(target, steps, WAVE_OBSERVE, dt=dt)
             speeds.append(np.asarray(jax.jit(run)(target.particle_material()).layer_speed))
             row.update({f"{name}_seconds_per_step": per_step, f"{name}_fusions_per_step": passes,
                         f"{name}_compile_seconds": compile_seconds})

@@ -43,18 +43,25 @@ struct Hertz {
   }
 };
 
+// The virgin loading curve of bond e (gcjax._contact.loading_force, exact): 0 for delta <= 0, Hertz below delta_y,
+// the transition delta (alpha + beta ln delta) below delta_p, else the linear branch pi c1 sigma_y (2 r* delta + c2).
+// ``Law`` holds the per-bond parameter arrays (the first eight fields of Plastic and of Law, below).
+template <typename T, typename Law>
+inline T virgin_loading(const Law& law, int64_t e, T delta) {
+  if (!(delta > T(0))) return T(0);
+  if (delta < law.delta_y[e]) return law.hertz[e] * pow15(delta);
+  if (delta < law.delta_p[e]) return delta * (law.alpha[e] + law.beta[e] * std::log(delta));
+  return law.linear_scale[e] * (law.two_radius[e] * delta + law.c2[e]);
+}
+
 // The exact elastic-plastic law with its history (gcjax._contact._exact_force): the unloading curve
-// k_un (delta - delta_r)^(3/2) below delta_max, virgin Hertz below delta_y, the transition
-// delta (alpha + beta ln delta) below delta_p, else the linear branch pi c1 sigma_y (2 r* delta + c2).
+// k_un (delta - delta_r)^(3/2) below delta_max, else the virgin loading curve.
 template <typename T>
 struct Plastic {
   const T *hertz, *delta_y, *delta_p, *alpha, *beta, *linear_scale, *two_radius, *c2, *delta_max, *k_un, *delta_r;
   T operator()(int64_t e, T delta) const {
-    if (!(delta > T(0))) return T(0);
-    const bool unloading = delta < delta_max[e];
-    if (unloading || delta < delta_y[e]) return (unloading ? k_un[e] : hertz[e]) * pow15(unloading ? delta - delta_r[e] : delta);
-    if (delta < delta_p[e]) return delta * (alpha[e] + beta[e] * std::log(delta));
-    return linear_scale[e] * (two_radius[e] * delta + c2[e]);
+    if (delta > T(0) && delta < delta_max[e]) return k_un[e] * pow15(delta - delta_r[e]);
+    return virgin_loading(*this, e, delta);
   }
   // the elastic branches (Hertz below delta_y, the unloading curve below delta_max) branch-free for every bond,
   // then the logarithmic or linear branch only for the bonds loading beyond first yield
@@ -205,12 +212,7 @@ struct Law {
   const T *hertz, *delta_y, *delta_p, *alpha, *beta, *linear_scale, *two_radius, *c2, *force_y, *yield_stress,
       *modulus, *stiffness;
 
-  T loading(int64_t e, T delta) const {  // gcjax._contact.loading_force, exact
-    if (!(delta > T(0))) return T(0);
-    if (delta < delta_y[e]) return hertz[e] * pow15(delta);
-    if (delta < delta_p[e]) return delta * (alpha[e] + beta[e] * std::log(delta));
-    return linear_scale[e] * (two_radius[e] * delta + c2[e]);
-  }
+  T loading(int64_t e, T delta) const { return virgin_loading(*this, e, delta); }
   T primitive(int64_t e, T x) const {  // G(x) = alpha x^2/2 + beta x^2 (ln x / 2 - 1/4)
     const T safe = x > T(0) ? x : T(1);
     return alpha[e] * (safe * safe) / T(2) + beta[e] * (safe * safe) * (std::log(safe) / T(2) - T(0.25));

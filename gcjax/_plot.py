@@ -588,7 +588,7 @@ def _step_bars(ax, labels, times, colours, notes, xlabel):
     ax.set_yticks(range(len(times)), labels, fontsize=7)
     ax.invert_yaxis()
     ax.set_xscale("log")
-    ax.set_xlim(right=max(times) * 30)
+    ax.set_xlim(right=max(times) * 80)
     ax.set_xlabel(xlabel)
 
 
