@@ -111,7 +111,7 @@ def _differentiated_through(reference, call, *, batched_reference=False):
     backward pass re-evaluates ``reference`` at the saved arguments and pulls the cotangents through it.
     Under ``vmap`` the kernel runs once per member (``vmap_method="sequential"``), or with
     ``batched_reference`` the batch runs ``reference`` vectorised instead (the structured paths' sweeps of
-    small chains: 17 s against 44 s for ``gcjax sweep``, 2026-12-18)."""
+    small chains: 16 s against 44 s for ``gcjax sweep``, 2026-12-18)."""
     if batched_reference:
         call = jax.custom_batching.custom_vmap(call)
 

@@ -80,7 +80,10 @@ class Problem:
         """``evaluate(layouts)``: (batch, N) hard layouts -> dict of (batch,) numpy arrays: ``objective`` (no
         penalty), ``ok`` (the run finished in the law's range), ``feasible`` (ok and within the mass budget),
         ``search`` (the objective, inf where not feasible) and the problem's metrics. Exact law, one
-        vmapped compiled program."""
+        compiled program: a loop over the layouts (``lax.map``) where the compiled bond kernel runs, else
+        ``vmap``. A vmapped batch of bond-table scenes runs 1.5-1.7x slower on this 2-core CPU than the same
+        members one after another (8 layouts, 2026-12-18: protect 2.52 against 1.52 s, plate_2d 0.25 against
+        0.15 s, steer 0.79 against 0.52 s, objectives equal to 7e-15)."""
         scene = self.design.scene.replace(law=dataclasses.replace(self.design.scene.law, smoothing=0.0))
         run = make_rollout(scene, steps=self.steps, dt=self.dt, observe=self.observe)
         materials = list(scene.materials)
@@ -93,7 +96,7 @@ class Problem:
             return dict(objective=self.objective(observables, mass, self.dt), code=observables.error[1],
                         total_mass=jnp.sum(mass), **measures)
 
-        compiled = jax.jit(jax.vmap(one))
+        compiled = jax.jit((lambda w: jax.lax.map(one, w)) if run.path == "compiled bond kernel" else jax.vmap(one))
 
         def evaluate(layouts):
             layouts = np.asarray(layouts)
@@ -110,7 +113,7 @@ class Problem:
         return evaluate
 
     def hard_objectives(self, layouts: dict, *, metrics: bool = False) -> dict:
-        """Objective (no penalty) of each hard layout with the exact law: one vmapped, compiled program.
+        """Objective (no penalty) of each hard layout with the exact law: one compiled program (:meth:`evaluator`).
         A layout whose run stopped (overlap beyond the law's range, non-finite state) gets None. With
         ``metrics``: name -> dict of the objective, the metrics and feasibility."""
         names = list(layouts)
