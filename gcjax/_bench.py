@@ -462,7 +462,9 @@ import jax, numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 import gcjax
 from gcjax import _rollout
+from gcjax.cli import _enable_compilation_cache
 
+_enable_compilation_cache()  # the parent's cache (GCJAX_CACHE, GCJAX_CACHE_DIR), where it is on
 lattice = gcjax.hcp(layers, nx, nx)
 scene = gcjax.make_scene(lattice, "ss302", law=gcjax.ContactLaw(kind="hertz"),
                          loads=[gcjax.wave_drive(lattice, 2.0, duration=1e-4)])
