@@ -549,7 +549,7 @@ def _bond_forces(static, arrays, bond, history, kin, curves):
     """The bond forces (B,) and their per-particle sums (N, 3) (z only on the axial path)."""
     delta, normal, rate = kin[:3]
     if static.law_kernel:
-        bond_force = _kernel_law(static)(delta, bond, history[0], curves[0])
+        bond_force = _kernel_law(static.law)(delta, bond, history[0], curves[0])
     else:
         bond_force = contact_force(delta, history[0], history[1], bond, static.law, approach_speed=rate,
                                    curve=curves[0])
@@ -1026,12 +1026,14 @@ def _kernel_forces(static, arrays):
     return _kernel.bond_forces(static.law.kind, arrays, reference)
 
 
-def _kernel_law(static):
+@functools.cache
+def _kernel_law(law: ContactLaw):
     """The compiled kernel's exact plastic law ``f(delta, bond, delta_max, curve)`` on the structured paths
-    (gcjax._kernel.plastic_law), differentiated through :func:`gcjax._contact.contact_force`."""
+    (gcjax._kernel.plastic_law), differentiated through :func:`gcjax._contact.contact_force`: one function per
+    law, shared by every force evaluation of the step."""
 
     def reference(delta, bond, delta_max, curve):
-        return contact_force(delta, delta_max, None, bond, static.law, curve=curve)
+        return contact_force(delta, delta_max, None, bond, law, curve=curve)
 
     return _kernel.plastic_law(reference)
 
