@@ -127,14 +127,42 @@ inline Separation<T> separation(int64_t e, const T* __restrict u, const int32_t*
   return {x, y, z, r, delta};
 }
 
+// Rows (b + 1, 3) of per-bond vectors in ``scratch``, the last one (the slot table's pad b) zero.
+template <typename T>
+T* padded_rows(std::vector<T>& scratch, int64_t b) {
+  scratch.resize(3 * (b + 1));
+  for (int c = 0; c < 3; ++c) scratch[3 * b + c] = T(0);
+  return scratch.data();
+}
+
+// out[p] = sum over p's slots z of signs[p, z] rows[table[p, z]] (gcjax._rollout._bond_sum): + at j, - at i, in
+// the table's order.
+template <typename T>
+void table_sum(ffi::ThreadPool& pool, int64_t n, int64_t width, const int32_t* table, const T* signs, const T* rows,
+               T* out) {
+  in_chunks(pool, n, [&](int64_t begin, int64_t end) {
+    for (int64_t p = begin; p < end; ++p) {
+      T s0 = T(0), s1 = T(0), s2 = T(0);
+      for (int64_t z = 0; z < width; ++z) {
+        const T sign = signs[p * width + z];
+        const T* q = rows + 3 * int64_t(table[p * width + z]);
+        s0 += sign * q[0];
+        s1 += sign * q[1];
+        s2 += sign * q[2];
+      }
+      out[3 * p] = s0;
+      out[3 * p + 1] = s1;
+      out[3 * p + 2] = s2;
+    }
+  });
+}
+
 template <typename T, typename Law>
 void bond_pass(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, const T* u, const int32_t* bond_i,
                const int32_t* bond_j, const T* d0, const T* d0_norm, const T* gap0, const int32_t* table,
                const T* signs, const Law& law, T* force, T* bond_force) {
   static thread_local std::vector<T> scratch;
-  scratch.resize(3 * (b + 1));  // the pushes (b + 1, 3), a zero row at the table's pad b
-  T* __restrict push = scratch.data();
-  for (int c = 0; c < 3; ++c) push[3 * b + c] = T(0);
+  T* __restrict push = padded_rows(scratch, b);  // the pushes F n
   in_chunks(pool, b, [&](int64_t first, int64_t last) {
     for (int64_t begin = first; begin < last; begin += kChunk) {
       T delta[kChunk], dist[kChunk], dx[kChunk], dy[kChunk], dz[kChunk];
@@ -157,21 +185,7 @@ void bond_pass(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, const
       }
     }
   });
-  in_chunks(pool, n, [&](int64_t begin, int64_t end) {
-    for (int64_t p = begin; p < end; ++p) {
-      T s0 = T(0), s1 = T(0), s2 = T(0);
-      for (int64_t z = 0; z < width; ++z) {
-        const T sign = signs[p * width + z];
-        const T* q = push + 3 * int64_t(table[p * width + z]);
-        s0 += sign * q[0];
-        s1 += sign * q[1];
-        s2 += sign * q[2];
-      }
-      force[3 * p] = s0;
-      force[3 * p + 1] = s1;
-      force[3 * p + 2] = s2;
-    }
-  });
+  table_sum(pool, n, width, table, signs, push, force);
 }
 
 // The kinematics kernel: each bond's overlap and, with ``rate``, its overlap rate
@@ -201,6 +215,83 @@ void kinematics_pass(ffi::ThreadPool& pool, int64_t b, const T* u, const T* v, c
     else
       kinematics_chunk<T, false>(begin, end, u, v, bond_i, bond_j, d0, d0_norm, gap0, delta, rate);
   });
+}
+
+// Forces computed elsewhere (a law in JAX: the smoothed law): F given per bond; the push pass sums F n.
+template <typename T>
+struct Given {
+  const T* force;
+  void forces(int64_t begin, int64_t m, const T*, T* out) const { std::copy(force + begin, force + begin + m, out); }
+};
+
+// The reverse pass of the bond pass for cotangents bar_force (N, 3) of the force sums and bar_bond_force (B,) of the
+// bond forces: per bond g = bar_force_j - bar_force_i, the cotangent of F, bar_F = g.n + bar_bond_force (returned,
+// for the law's parameters), and of d = d0 + u_j - u_i, bar_d = (F / |d|) (g - (g.n) n) - bar_F F'(delta) n
+// (delta = |d0| - gap0 - |d|, so d delta / d d = -n), summed through the slot table like the pushes. F and
+// F' = dF/d delta come from the law's JAX reference.
+template <typename T>
+void push_vjp_pass(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, const T* u, const int32_t* bond_i,
+                   const int32_t* bond_j, const T* d0, const T* d0_norm, const T* gap0, const int32_t* table,
+                   const T* signs, const T* force, const T* slope, const T* bar_force, const T* bar_bond_force,
+                   T* bar_u, T* bar_f) {
+  static thread_local std::vector<T> scratch;
+  T* __restrict rows = padded_rows(scratch, b);
+  in_chunks(pool, b, [&](int64_t begin, int64_t end) {
+    for (int64_t e = begin; e < end; ++e) {
+      const Separation<T> s = separation(e, u, bond_i, bond_j, d0, d0_norm, gap0);
+      const int64_t i = bond_i[e], j = bond_j[e];
+      const T nx = s.x / s.dist, ny = s.y / s.dist, nz = s.z / s.dist;
+      const T gx = bar_force[3 * j] - bar_force[3 * i], gy = bar_force[3 * j + 1] - bar_force[3 * i + 1],
+              gz = bar_force[3 * j + 2] - bar_force[3 * i + 2];
+      const T along = gx * nx + gy * ny + gz * nz;
+      const T bar = along + bar_bond_force[e];
+      const T bend = force[e] / s.dist, stretch = bar * slope[e];
+      bar_f[e] = bar;
+      rows[3 * e] = bend * (gx - along * nx) - stretch * nx;
+      rows[3 * e + 1] = bend * (gy - along * ny) - stretch * ny;
+      rows[3 * e + 2] = bend * (gz - along * nz) - stretch * nz;
+    }
+  });
+  table_sum(pool, n, width, table, signs, rows, bar_u);
+}
+
+// The reverse pass of the kinematics pass for cotangents bar_delta and bar_rate (B,) of the overlaps and the overlap
+// rates: bar_d = -bar_delta n - (bar_rate / |d|) (w - (w.n) n) for d, bar_w = -bar_rate n for w = v_j - v_i
+// (rate = -w.n), each summed through the slot table.
+template <typename T>
+void kinematics_vjp_pass(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, const T* u, const T* v,
+                         const int32_t* bond_i, const int32_t* bond_j, const T* d0, const T* d0_norm, const T* gap0,
+                         const int32_t* table, const T* signs, const T* bar_delta, const T* bar_rate, T* bar_u,
+                         T* bar_v) {
+  static thread_local std::vector<T> scratch_u, scratch_v;
+  T* __restrict rows_u = padded_rows(scratch_u, b);
+  T* __restrict rows_v = padded_rows(scratch_v, bar_rate ? b : 0);
+  in_chunks(pool, b, [&](int64_t begin, int64_t end) {
+    for (int64_t e = begin; e < end; ++e) {
+      const Separation<T> s = separation(e, u, bond_i, bond_j, d0, d0_norm, gap0);
+      const T nx = s.x / s.dist, ny = s.y / s.dist, nz = s.z / s.dist, bd = bar_delta[e];
+      if (!bar_rate) {
+        rows_u[3 * e] = -bd * nx;
+        rows_u[3 * e + 1] = -bd * ny;
+        rows_u[3 * e + 2] = -bd * nz;
+        continue;
+      }
+      const int64_t i = bond_i[e], j = bond_j[e];
+      const T wx = v[3 * j] - v[3 * i], wy = v[3 * j + 1] - v[3 * i + 1], wz = v[3 * j + 2] - v[3 * i + 2];
+      const T along = wx * nx + wy * ny + wz * nz, br = bar_rate[e], bend = br / s.dist;
+      rows_u[3 * e] = -bd * nx - bend * (wx - along * nx);
+      rows_u[3 * e + 1] = -bd * ny - bend * (wy - along * ny);
+      rows_u[3 * e + 2] = -bd * nz - bend * (wz - along * nz);
+      rows_v[3 * e] = -br * nx;
+      rows_v[3 * e + 1] = -br * ny;
+      rows_v[3 * e + 2] = -br * nz;
+    }
+  });
+  table_sum(pool, n, width, table, signs, rows_u, bar_u);
+  if (bar_rate)
+    table_sum(pool, n, width, table, signs, rows_v, bar_v);
+  else
+    std::fill(bar_v, bar_v + 3 * n, T(0));
 }
 
 // The history kernel: per bond, the history grown to the in-step peak overlap (gcjax._contact.update_history)
@@ -394,6 +485,45 @@ ffi::Error kinematics(ffi::ThreadPool pool, Buf<DT> u, Buf<DT> v, Buf<ffi::S32> 
   return ffi::Error::Success();
 }
 
+// The push pass of forces F (B,) given by the JAX law: the force sums (N, 3).
+template <ffi::DataType DT>
+ffi::Error push_forces(ffi::ThreadPool pool, Buf<DT> u, Buf<ffi::S32> bond_i, Buf<ffi::S32> bond_j, Buf<DT> d0,
+                       Buf<DT> d0_norm, Buf<DT> gap0, Buf<ffi::S32> table, Buf<DT> signs, Buf<DT> bond_force,
+                       ffi::ResultBuffer<DT> force) {
+  using T = ffi::NativeType<DT>;
+  static thread_local std::vector<T> copy;
+  copy.resize(bond_i.dimensions()[0]);
+  bond_pass(pool, u.dimensions()[0], bond_i.dimensions()[0], table.dimensions()[1], u.typed_data(),
+            bond_i.typed_data(), bond_j.typed_data(), d0.typed_data(), d0_norm.typed_data(), gap0.typed_data(),
+            table.typed_data(), signs.typed_data(), Given<T>{bond_force.typed_data()}, force->typed_data(),
+            copy.data());
+  return ffi::Error::Success();
+}
+
+template <ffi::DataType DT>
+ffi::Error push_vjp(ffi::ThreadPool pool, Buf<DT> u, Buf<ffi::S32> bond_i, Buf<ffi::S32> bond_j, Buf<DT> d0,
+                    Buf<DT> d0_norm, Buf<DT> gap0, Buf<ffi::S32> table, Buf<DT> signs, Buf<DT> bond_force,
+                    Buf<DT> slope, Buf<DT> bar_force, Buf<DT> bar_bond_force, ffi::ResultBuffer<DT> bar_u,
+                    ffi::ResultBuffer<DT> bar_f) {
+  push_vjp_pass(pool, u.dimensions()[0], bond_i.dimensions()[0], table.dimensions()[1], u.typed_data(),
+                bond_i.typed_data(), bond_j.typed_data(), d0.typed_data(), d0_norm.typed_data(), gap0.typed_data(),
+                table.typed_data(), signs.typed_data(), bond_force.typed_data(), slope.typed_data(),
+                bar_force.typed_data(), bar_bond_force.typed_data(), bar_u->typed_data(), bar_f->typed_data());
+  return ffi::Error::Success();
+}
+
+template <ffi::DataType DT>
+ffi::Error kinematics_vjp(ffi::ThreadPool pool, Buf<DT> u, Buf<DT> v, Buf<ffi::S32> bond_i, Buf<ffi::S32> bond_j,
+                          Buf<DT> d0, Buf<DT> d0_norm, Buf<DT> gap0, Buf<ffi::S32> table, Buf<DT> signs,
+                          Buf<DT> bar_delta, Buf<DT> bar_rate, ffi::ResultBuffer<DT> bar_u,
+                          ffi::ResultBuffer<DT> bar_v, bool with_rate) {
+  kinematics_vjp_pass(pool, u.dimensions()[0], bond_i.dimensions()[0], table.dimensions()[1], u.typed_data(),
+                      v.typed_data(), bond_i.typed_data(), bond_j.typed_data(), d0.typed_data(), d0_norm.typed_data(),
+                      gap0.typed_data(), table.typed_data(), signs.typed_data(), bar_delta.typed_data(),
+                      with_rate ? bar_rate.typed_data() : nullptr, bar_u->typed_data(), bar_v->typed_data());
+  return ffi::Error::Success();
+}
+
 }  // namespace
 
 // the pool; u, bond_i, bond_j, d0, d0_norm, gap0, table, signs; the law's per-bond operands;
@@ -437,3 +567,26 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_history_f32, grown_history<ffi::F32>, GCJAX_
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_kinematics_f64, kinematics<ffi::F64>, GCJAX_KINEMATICS(ffi::F64));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_kinematics_f32, kinematics<ffi::F32>, GCJAX_KINEMATICS(ffi::F32));
+
+// the geometry; the bond forces (B,); returns the force sums (N, 3)
+#define GCJAX_PUSH(DT) GCJAX_GEOMETRY(DT).Arg<Buf<DT>>().Ret<Buf<DT>>()
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_push_f64, push_forces<ffi::F64>, GCJAX_PUSH(ffi::F64));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_push_f32, push_forces<ffi::F32>, GCJAX_PUSH(ffi::F32));
+
+// the geometry; F, F' (B,), the cotangents of the force sums (N, 3) and of the bond forces (B,); returns the
+// cotangents of u (N, 3) and of F (B,)
+#define GCJAX_PUSH_VJP(DT) GCJAX_GEOMETRY(DT).Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
+    .Ret<Buf<DT>>().Ret<Buf<DT>>()
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_push_vjp_f64, push_vjp<ffi::F64>, GCJAX_PUSH_VJP(ffi::F64));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_push_vjp_f32, push_vjp<ffi::F32>, GCJAX_PUSH_VJP(ffi::F32));
+
+// u, v, bond_i, bond_j, d0, d0_norm, gap0, table, signs, the cotangents of the overlaps and of the rates (B,);
+// returns the cotangents of u and v (N, 3)
+#define GCJAX_KINEMATICS_VJP(DT) ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
+    .Arg<Buf<ffi::S32>>().Arg<Buf<ffi::S32>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<ffi::S32>>() \
+    .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Attr<bool>("with_rate")
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_kinematics_vjp_f64, kinematics_vjp<ffi::F64>, GCJAX_KINEMATICS_VJP(ffi::F64));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_kinematics_vjp_f32, kinematics_vjp<ffi::F32>, GCJAX_KINEMATICS_VJP(ffi::F32));

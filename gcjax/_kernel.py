@@ -30,9 +30,8 @@ SOURCE = Path(__file__).with_name("_bonds.cc")
 # IEEE arithmetic as written (no FMA contraction: the same round-off as the JAX reference), without errno or
 # trap bookkeeping, which keep the compiler from vectorising square roots and selects
 FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno", "-fno-trapping-math", "-ffp-contract=off")
-TARGETS = ("gcjax_hertz_f64", "gcjax_hertz_f32", "gcjax_plastic_f64", "gcjax_plastic_f32", "gcjax_history_f64",
-           "gcjax_history_f32", "gcjax_kinematics_f64", "gcjax_kinematics_f32", "gcjax_plastic_law_f64",
-           "gcjax_plastic_law_f32")
+TARGETS = tuple(f"gcjax_{name}_{dtype}" for name in ("hertz", "plastic", "history", "kinematics", "plastic_law", "push",
+                                                    "push_vjp", "kinematics_vjp") for dtype in ("f64", "f32"))
 
 
 def _cache_dir() -> Path:
@@ -121,9 +120,13 @@ def _differentiated_through(reference, call, *, batched_reference=False):
             out = jax.vmap(reference, in_axes=tuple(axes), axis_size=axis_size)(*args)
             return out, jax.tree_util.tree_map(lambda _: True, out)
 
+    return _with_vjp(call, lambda arguments, cotangent: jax.vjp(reference, *arguments)[1](cotangent))
+
+
+def _with_vjp(call, backward):
+    """``call`` with the reverse pass ``backward(arguments, cotangent)``, which gets the call's arguments."""
     function = jax.custom_vjp(call)
-    function.defvjp(lambda *args: (call(*args), args),
-                    lambda arguments, cotangent: jax.vjp(reference, *arguments)[1](cotangent))
+    function.defvjp(lambda *args: (call(*args), args), backward)
     return function
 
 
@@ -148,41 +151,99 @@ def _bond_geometry(geometry):
     return i, j, geometry["d0"], geometry["d0_norm"], geometry["gap0"]
 
 
-def bond_kinematics(geometry: dict, reference, *, with_rate: bool):
+class _Bonds:
+    """A scene's bond arrays and the kernel calls on them: the kinematics, bond and push passes and their
+    reverse passes (``_bonds.cc``), each on displacements ``u`` (N, 3) of any float dtype."""
+
+    def __init__(self, geometry):
+        self.i, self.j, self.d0, self.d0_norm, self.gap0 = _bond_geometry(geometry)
+        self.table, self.signs = jnp.asarray(geometry["table"], jnp.int32), geometry["signs"]
+        self.n_bonds = self.i.shape[0]
+
+    def _call(self, name, u, shapes, *operands, **attributes):
+        out = tuple(jax.ShapeDtypeStruct(shape, u.dtype) for shape in shapes)
+        return jax.ffi.ffi_call(_target(name, u.dtype), out, vmap_method="sequential")(*operands, **attributes)
+
+    def _pairs(self, u):
+        return (self.i, self.j, *(x.astype(u.dtype) for x in (self.d0, self.d0_norm, self.gap0)))
+
+    def _geometry(self, u):
+        return (u, *self._pairs(u), self.table, self.signs.astype(u.dtype))
+
+    def kinematics(self, u, v, *, with_rate):
+        """Overlaps (B,) and, ``with_rate``, overlap rates (B,; else zeros)."""
+        return self._call("kinematics", u, ((self.n_bonds,),) * 2, u, v, *self._pairs(u), with_rate=with_rate)
+
+    def kinematics_vjp(self, u, v, bar_delta, bar_rate):
+        """The cotangents of u and v (N, 3) for those of the overlaps and (not None) the rates."""
+        with_rate = bar_rate is not None
+        return self._call("kinematics_vjp", u, (u.shape,) * 2, u, v, *self._pairs(u), self.table,
+                          self.signs.astype(u.dtype), bar_delta, bar_delta if bar_rate is None else bar_rate,
+                          with_rate=with_rate)
+
+    def forces(self, kind, u, law_operands):
+        """(force sums (N, 3), bond forces (B,)) of the C++ law ``kind`` ("hertz" or "plastic")."""
+        return self._call(kind, u, (u.shape, (self.n_bonds,)), *self._geometry(u), *law_operands)
+
+    def push(self, u, bond_force):
+        """The force sums (N, 3) of bond forces F (B,) given: the sums of F n."""
+        return self._call("push", u, (u.shape,), *self._geometry(u), bond_force)[0]
+
+    def push_vjp(self, u, bond_force, slope, bar_force, bar_bond_force):
+        """(cotangent of u (N, 3), total cotangent of the bond forces (B,)) of the bond pass, for the cotangents
+        of its force sums and bond forces, given the forces F and their slopes dF/d delta (B,)."""
+        return self._call("push_vjp", u, (u.shape, (self.n_bonds,)), *self._geometry(u), bond_force, slope,
+                          bar_force, bar_bond_force)
+
+
+def bond_kinematics(geometry: dict, *, with_rate: bool):
     """The bonds' overlaps (B,) and, ``with_rate``, their rates d delta/dt (B,; else None) at displacements
-    ``u`` and velocities ``v``, as a function ``f(u, v)`` run by the kernel (one pass, no normals stored),
-    differentiated through ``reference`` (the pure-JAX function of the same arguments)."""
+    ``u`` and velocities ``v``, as a function ``f(u, v)`` run by the kernel (one pass, no normals stored); its
+    reverse pass is the kernel's too (``kinematics_vjp``)."""
     _require()
-    i, j, d0, d0_norm, gap0 = _bond_geometry(geometry)
+    bonds = _Bonds(geometry)
 
     def call(u, v):
-        shape = jax.ShapeDtypeStruct((i.shape[0],), u.dtype)
-        delta, rate = jax.ffi.ffi_call(_target("kinematics", u.dtype), (shape, shape), vmap_method="sequential")(
-            u, v, i, j, *(x.astype(u.dtype) for x in (d0, d0_norm, gap0)), with_rate=bool(with_rate))
+        delta, rate = bonds.kinematics(u, v, with_rate=with_rate)
         return delta, rate if with_rate else None
 
-    return _differentiated_through(reference, call)
+    def backward(arguments, cotangent):
+        return bonds.kinematics_vjp(*arguments, *cotangent)
+
+    return _with_vjp(call, backward)
 
 
-def bond_forces(kind: str, geometry: dict, reference):
+def bond_forces(kind: str, geometry: dict, law):
     """The bond forces (B,) and their per-particle sums (N, 3) of displacements ``u`` as a function
-    ``f(u, bond, delta_max, curve)``, run by the kernel, differentiated through ``reference`` (the
-    pure-JAX function of the same arguments). ``geometry``: the bond arrays ``bond_i``, ``bond_j``,
-    ``d0``, ``d0_norm``, ``gap0`` and the (N, Z) slot ``table`` and ``signs`` (constants of the scene);
-    ``kind``: "hertz" or "plastic"."""
+    ``f(u, bond, delta_max, curve)`` run by the kernel: with ``kind`` "hertz" or "plastic" (the exact law) in
+    one pass that evaluates the law in C++; with "given" the kinematics pass, ``law`` in JAX (the smoothed law)
+    and the push pass. ``law(delta, bond, delta_max, curve)``: the contact law in JAX (the C++ laws' reference).
+    ``geometry``: the bond arrays ``bond_i``, ``bond_j``, ``d0``, ``d0_norm``, ``gap0`` and the (N, Z) slot
+    ``table`` and ``signs`` (constants of the scene).
+
+    Reverse mode (``push_vjp``): per bond, the cotangent of F, bar_F = (bar_force_j - bar_force_i).n +
+    bar_bond_force, and of the separation, (F/|d|)(g - (g.n) n) - bar_F F' n, summed through the slot table by the
+    kernel; F and F' = dF/d delta from ``law``'s JAX-forward derivative and the parameters' and history's
+    cotangents from its JAX reverse derivative, both elementwise over the bonds (no gathers or scatters in XLA)."""
     _require()
-    i, j, d0, d0_norm, gap0 = _bond_geometry(geometry)
-    table, signs = jnp.asarray(geometry["table"], jnp.int32), geometry["signs"]
-    n_bonds = i.shape[0]
+    bonds = _Bonds(geometry)
 
     def call(u, bond, delta_max, curve):
-        shapes = (jax.ShapeDtypeStruct(u.shape, u.dtype), jax.ShapeDtypeStruct((n_bonds,), u.dtype))
-        law = _law_arrays(kind, n_bonds, bond, delta_max, curve, u.dtype)
-        force, bond_force = jax.ffi.ffi_call(_target(kind, u.dtype), shapes, vmap_method="sequential")(
-            u, i, j, *(x.astype(u.dtype) for x in (d0, d0_norm, gap0)), table, signs.astype(u.dtype), *law)
+        if kind == "given":
+            bond_force = law(bonds.kinematics(u, u, with_rate=False)[0], bond, delta_max, curve).astype(u.dtype)
+            return bond_force, bonds.push(u, bond_force)
+        force, bond_force = bonds.forces(kind, u, _law_arrays(kind, bonds.n_bonds, bond, delta_max, curve, u.dtype))
         return bond_force, force
 
-    return _differentiated_through(reference, call)
+    def backward(arguments, cotangent):
+        u, *others = arguments
+        delta = bonds.kinematics(u, u, with_rate=False)[0]
+        bond_force, slope = jax.jvp(lambda d: law(d, *others), (delta,), (jnp.ones_like(delta),))
+        bar_u, bar_bond_force = bonds.push_vjp(u, *(x.astype(u.dtype) for x in (bond_force, slope, *cotangent[::-1])))
+        _, pull = jax.vjp(lambda *a: law(delta, *a), *others)
+        return (bar_u, *pull(bar_bond_force))
+
+    return _with_vjp(call, backward)
 
 
 def plastic_law(reference):

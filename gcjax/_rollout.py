@@ -1005,25 +1005,21 @@ def _refresh_contacts(static, arrays, params, mat, state, contacts, history, cur
 
 
 def _kernel_kinematics(static, arrays, *, with_rate):
-    """The compiled kernel's bond overlaps and (``with_rate``) overlap rates ``f(u, v)`` (gcjax._kernel),
-    differentiated through :func:`_bond_kinematics` and :func:`_bond_rates`."""
-
-    def reference(u, v):
-        delta, normal = _bond_kinematics(static, arrays, u)
-        return delta, _bond_rates(static, arrays, v, normal) if with_rate else None
-
-    return _kernel.bond_kinematics(arrays, reference, with_rate=with_rate)
+    """The compiled kernel's bond overlaps and (``with_rate``) overlap rates ``f(u, v)`` (gcjax._kernel): the
+    arithmetic of :func:`_bond_kinematics` and :func:`_bond_rates`."""
+    return _kernel.bond_kinematics(arrays, with_rate=with_rate)
 
 
 def _kernel_forces(static, arrays):
-    """The compiled kernel's bond forces ``f(u, bond, delta_max, curve)`` (gcjax._kernel), differentiated
-    through this module's own bond kinematics and law."""
+    """The compiled kernel's bond forces ``f(u, bond, delta_max, curve)`` (gcjax._kernel): the exact law and
+    Hertz in C++, the smoothed law in JAX between the kinematics and push passes; each differentiated through
+    :func:`gcjax._contact.contact_force` elementwise and the kernel's reverse pass."""
+    law = static.law
 
-    def reference(u, bond, delta_max, curve):
-        delta, normal = _bond_kinematics(static, arrays, u)
-        return _bond_forces(static, arrays, bond, (delta_max, None), (delta, normal, None), (curve, None))
+    def contact_law(delta, bond, delta_max, curve):
+        return contact_force(delta, delta_max, None, bond, law, curve=curve)
 
-    return _kernel.bond_forces(static.law.kind, arrays, reference)
+    return _kernel.bond_forces("given" if law.smoothing else law.kind, arrays, contact_law)
 
 
 @functools.cache
@@ -1050,7 +1046,8 @@ def _kernel_choice(scene, static, kernel):
         (static.neighbours is not None, "contacts come from a neighbour list"),
         (static.friction is not None, "the scene has friction"),
         (static.small_strain and not structured, "small-strain kinematics"),
-        (law.smoothing or law.rate_dependent, "the smoothed or rate-dependent law"),
+        (law.rate_dependent, "the rate-dependent law"),
+        (law.smoothing and structured, "the smoothed law on the structured (slice) path"),
         (static.integrator != "rk4" and not structured, "the velocity-Verlet integrator"),
         (structured and law.kind == "hertz", "the Hertz law on the structured (slice) path, which JAX fuses"),
         (not static.n_bonds, "no bonds")) if bad]
@@ -1076,23 +1073,30 @@ def _path_name(static: _Static) -> str:
                                                                      else "")
 
 
-def _resolved_checkpoint(checkpoint: str, kernel: bool) -> str:
-    """``"auto"``: ``"none"`` where the compiled kernel runs the bond passes (its calls keep only their
-    arguments for the backward pass), else ``"step"``. Gradient / forward of a 240-sphere 3D plastic crystal,
-    1000 steps, medians of three in one process (2026-12-17): smoothed law (JAX path) 6.7x with "none"
-    (3.4 GB of temporaries), 4.1x with "step" (78 MiB); exact law on the kernel 8.8x with "none" (192 MiB),
-    10.2x with "step"."""
+def _resolved_checkpoint(checkpoint: str, static: _Static) -> str:
+    """``"auto"``: ``"none"`` where the compiled kernel runs the bond passes with the law in C++ (its calls keep
+    only their arguments for the backward pass), else ``"step"`` (the JAX path, and the kernel with the smoothed
+    law in JAX, whose intermediates "none" would keep). Gradient / forward of a 240-sphere 3D plastic crystal
+    on a base, 1000 steps, medians of three in one process (2026-12-18, the kernel's own reverse passes):
+    exact law 7.1x with "none" (192 MiB of temporaries), 8.2x with "step" (76 MiB), 7.2x with "sqrt";
+    smoothed law 8.2x with "none" (1.27 GB), 6.8x with "step" (77 MiB), 9.0x with "sqrt". (The JAX path,
+    2026-12-17: smoothed 6.7x with "none", 3.4 GB, 4.1x with "step".)"""
     if checkpoint != "auto":
         return checkpoint
-    return "none" if kernel else "step"
+    return "none" if _law_in_kernel(static) else "step"
+
+
+def _law_in_kernel(static: _Static) -> bool:
+    """Whether the compiled kernel evaluates the bond law in C++ (the bond table's exact law or Hertz)."""
+    return static.kernel and not static.law.smoothing
 
 
 def _checkpoints_each_step(static: _Static) -> bool:
-    """Whether reverse mode recomputes each step from its state: ``"step"``, and ``"sqrt"`` on the JAX path
-    (inside each recomputed block; a block's backward then stores states, not every intermediate: 2.5 s
-    against 3.0 s and 9 MiB against 115 MiB for the 1000-step crystal above; on the kernel, whose calls
-    already store only their arguments, 1.68 s against 1.53 s, so not there)."""
-    return static.checkpoint == "step" or (static.checkpoint == "sqrt" and not static.kernel)
+    """Whether reverse mode recomputes each step from its state: ``"step"``, and ``"sqrt"`` unless the kernel
+    evaluates the law (inside each recomputed block; a block's backward then stores states, not every
+    intermediate: 2.5 s against 3.0 s and 9 MiB against 115 MiB for the 1000-step crystal above on the JAX
+    path; on the kernel, whose calls already store only their arguments, 1.68 s against 1.53 s, so not there)."""
+    return static.checkpoint == "step" or (static.checkpoint == "sqrt" and not _law_in_kernel(static))
 
 
 def _pass(static: _Static, arrays, mat: Material, thresholds):
@@ -1120,7 +1124,9 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
     previous0 = history0 if tracked else None
 
     kernel_forces = _kernel_forces(static, arrays) if static.kernel else None
-    grow = _kernel_history(static) if (static.kernel or static.law_kernel) and static.law.has_history else None
+    # the history kernel grows the exact law's history; the smoothed law's grows in JAX (its loading curve)
+    grow = _kernel_history(static) if ((static.kernel or static.law_kernel) and static.law.has_history
+                                       and not static.law.smoothing) else None
     measure = _kernel_kinematics(static, arrays, with_rate=tracked) if static.kernel else None
 
     def step(carry, n):
@@ -1301,8 +1307,8 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
     intermediate of every step (memory ~ T x the step's temporaries); ``"step"`` only each step's
     state, the step recomputed in the backward pass (memory ~ T x state, faster on CPU on the JAX path:
     less memory traffic); ``"sqrt"`` the state every ceil(sqrt(T)) steps, each block recomputed (memory ~
-    sqrt(T), for long runs); ``"auto"`` (default) ``"none"`` where the compiled bond kernel runs, else
-    ``"step"`` (:func:`_resolved_checkpoint`; ``run.checkpoint`` says which). ``gcjax bench`` measures
+    sqrt(T), for long runs); ``"auto"`` (default) ``"none"`` where the compiled bond kernel runs the law in
+    C++, else ``"step"`` (:func:`_resolved_checkpoint`; ``run.checkpoint`` says which). ``gcjax bench`` measures
     the three. ``run.path`` names how the step reaches the bonds (:func:`_path_name`).
 
     ``structured`` lets the step use the crystal's own indexing where it applies: a 1D chain (bond b joins
@@ -1344,7 +1350,7 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
                                  chunked=progress if chunked is None else chunked)
     bond_kernel, law_kernel = _kernel_choice(scene, static, kernel)
     static = dataclasses.replace(static, kernel=bond_kernel, law_kernel=law_kernel)
-    static = dataclasses.replace(static, checkpoint=_resolved_checkpoint(checkpoint, static.kernel))
+    static = dataclasses.replace(static, checkpoint=_resolved_checkpoint(checkpoint, static))
     fraction = observe.arrival_fraction
 
     def run(particle_material: Material, dt=None, load_scale=None, speed_scale=None) -> Observables:

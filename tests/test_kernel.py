@@ -15,12 +15,14 @@ import pytest
 
 import gcjax
 from gcjax import _kernel
-from gcjax._rollout import _prepare, _kernel_choice
+from gcjax._contact import loading_force, unloading_curve
+from gcjax._rollout import (_bond_forces, _bond_kinematics, _bond_rates, _kernel_choice, _kernel_forces,
+                            _kernel_kinematics, _parameters, _prepare)
 
 R = 3.175e-3
 STEEL = gcjax.material("ss440c")
 FP = float(gcjax.contact_parameters(STEEL, STEEL, R, R).force_p)
-PLASTIC, HERTZ = gcjax.ContactLaw(), gcjax.ContactLaw(kind="hertz")
+PLASTIC, HERTZ, SMOOTHED = gcjax.ContactLaw(), gcjax.ContactLaw(kind="hertz"), gcjax.ContactLaw(smoothing=0.02)
 OBSERVE = gcjax.Observe(peak_force=True, peak_speed=True, flat_force=True, energy=True, frames_every=40,
                         arrival_fraction=0.01)
 
@@ -55,6 +57,60 @@ def _scene(case, law):
                             flats=[gcjax.base_flat(lattice)], loads=[gcjax.wave_drive(lattice, 2 * FP, duration=5e-6)])
 
 
+def _assert_trees_close(a, b, tolerance, what):
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
+        x, y = np.asarray(x, float), np.asarray(y, float)
+        np.testing.assert_allclose(x, y, rtol=0, atol=tolerance * (np.max(np.abs(y), initial=0.0) or 1.0), err_msg=what)
+
+
+@pytest.mark.parametrize("law,dtype", [(PLASTIC, jnp.float64), (SMOOTHED, jnp.float64), (HERTZ, jnp.float64),
+                                       (SMOOTHED, jnp.float32)], ids=["plastic", "smoothed", "hertz", "smoothed-f32"])
+def test_kernel_reverse_passes_equal_the_jax_reference(law, dtype):
+    """The kernel's bond pass (the law in C++, or the smoothed law in JAX between the kinematics and push passes)
+    and its kinematics pass, forward and reverse (``push_vjp``, ``kinematics_vjp``), against jax.vjp of the
+    pure-JAX bond kinematics and law at random displacements, velocities and histories that reach every branch
+    of the law: the cotangents of u, v, every bond parameter and the history. Tolerance relative to each array's
+    largest entry: 1e-10 in float64 (different arithmetic for the same derivative), 1e-4 in float32."""
+    scene = _scene("hcp-free", law)
+    static, arrays = _prepare(scene, 10, 1e-8, gcjax.Observe(), dtype, "none", structured=False)
+    bond = _parameters(static, arrays, scene.particle_material())[0]
+    rng = np.random.default_rng(7)
+    scale = float(jnp.max(bond.delta_p))
+    n, b = static.n_particles, static.n_bonds
+    u = jnp.asarray(rng.normal(0.0, 0.6 * scale, (n, 3)), dtype)
+    v = jnp.asarray(rng.normal(0.0, 1.0, (n, 3)), dtype)
+    bond = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), bond)
+    delta_max = jnp.asarray(rng.uniform(0.0, 1.5, b), dtype) * bond.delta_p
+    curve = unloading_curve(delta_max, loading_force(delta_max, bond), bond) if law.kind == "plastic" else None
+    history = (delta_max, curve) if law.kind == "plastic" else (None, None)
+
+    def reference_forces(u, bond, delta_max, curve):
+        delta, normal = _bond_kinematics(static, arrays, u)
+        return _bond_forces(static, arrays, bond, (delta_max, None), (delta, normal, None), (curve, None))
+
+    def reference_kinematics(u, v):
+        delta, normal = _bond_kinematics(static, arrays, u)
+        return delta, _bond_rates(static, arrays, v, normal)
+
+    tolerance = 1e-10 if dtype == jnp.float64 else 1e-4
+    cotangent = (jnp.asarray(rng.normal(size=b), dtype), jnp.asarray(rng.normal(size=(n, 3)), dtype))
+    results = [jax.vjp(f, u, bond, *history) for f in (_kernel_forces(static, arrays), reference_forces)]
+    (kernel, pull), (general, pull_general) = results
+    delta = _bond_kinematics(static, arrays, u)[0]
+    if law.kind == "plastic":  # every branch: unloading, Hertz, the transition and the linear branch
+        assert np.any(np.asarray(delta > bond.delta_p)) and np.any(np.asarray((delta < delta_max) & (delta > 0)))
+        assert np.any(np.asarray((delta > bond.delta_y) & (delta < bond.delta_p) & (delta > delta_max)))
+    assert np.any(np.asarray(delta < 0)) and float(jnp.max(jnp.abs(general[0]))) > 0
+    _assert_trees_close(kernel, general, tolerance, "forward")
+    _assert_trees_close(pull(cotangent), pull_general(cotangent), tolerance, "reverse")
+
+    measure = _kernel_kinematics(static, arrays, with_rate=True)
+    (kernel, pull), (general, pull_general) = (jax.vjp(f, u, v) for f in (measure, reference_kinematics))
+    _assert_trees_close(kernel, general, tolerance, "kinematics")
+    rates_cotangent = (jnp.asarray(rng.normal(size=b), dtype), jnp.asarray(rng.normal(size=b), dtype))
+    _assert_trees_close(pull(rates_cotangent), pull_general(rates_cotangent), tolerance, "kinematics reverse")
+
+
 def _records_equal(a, b, tolerance):
     for name, x_, y_ in zip(a._fields, a, b):
         for x, y in zip(jax.tree_util.tree_leaves(x_), jax.tree_util.tree_leaves(y_)):
@@ -64,13 +120,14 @@ def _records_equal(a, b, tolerance):
 
 
 CASES = [("chain", PLASTIC, jnp.float64), ("hex-periodic", HERTZ, jnp.float64), ("hex-periodic", PLASTIC, jnp.float32),
+         ("hex-periodic", SMOOTHED, jnp.float64),
          ("hcp-free", PLASTIC, jnp.float64), ("hcp-free", HERTZ, jnp.float32), ("fcc-striker", PLASTIC, jnp.float64),
          ("hcp-large", PLASTIC, jnp.float64)]
-DEFAULT = {("hcp-free", HERTZ, jnp.float32), ("hcp-large", PLASTIC, jnp.float64)}  # the rest (11-19 s each): slow
+DEFAULT = {("hcp-free", HERTZ, jnp.float32), ("hcp-large", PLASTIC, jnp.float64), ("hex-periodic", SMOOTHED, jnp.float64)}  # the rest (11-19 s each): slow
 
 
 @pytest.mark.parametrize("case,law,dtype", [
-    pytest.param(c, law, d, id=f"{c}-{law.kind}-{jnp.dtype(d).name}",
+    pytest.param(c, law, d, id=f"{c}-{'smoothed' if law.smoothing else law.kind}-{jnp.dtype(d).name}",
                  marks=[] if (c, law, d) in DEFAULT else [pytest.mark.slow]) for c, law, d in CASES])
 def test_kernel_equals_the_bond_table(case, law, dtype):
     scene = _scene(case, law)
@@ -89,6 +146,7 @@ def test_kernel_equals_the_bond_table(case, law, dtype):
 
 
 @pytest.mark.parametrize("case,law", [("hex-periodic", HERTZ),
+                                      pytest.param("hex-periodic", SMOOTHED, marks=pytest.mark.slow),  # 52 s
                                       pytest.param("hcp-free", PLASTIC, marks=pytest.mark.slow)])  # 75 s
 def test_kernel_gives_the_bond_table_gradient(case, law):
     scene = _scene(case, law)
@@ -165,19 +223,21 @@ def _checkpoint_scene(law):
                             flats=[gcjax.base_flat(lattice)], loads=[gcjax.wave_drive(lattice, 2 * FP, duration=15e-6)])
 
 
-# the JAX path (the smoothed law) and the kernel (the exact law); "auto"'s measured choice on each
-CHECKPOINT_PATHS = [(gcjax.ContactLaw(smoothing=0.02), False, "step"), (PLASTIC, True, "none")]
+# the JAX path and the kernel with the smoothed law (in JAX between its passes) and the kernel with the exact law
+# (in C++); "auto"'s measured choice on each
+CHECKPOINT_PATHS = [(SMOOTHED, False, "step"), (SMOOTHED, True, "step"), (PLASTIC, True, "none")]
 
 
-def test_checkpoint_auto_is_step_on_the_jax_path_and_none_on_the_kernel():
-    """And ``run.path`` names the path each scene takes."""
+def test_checkpoint_auto_is_step_unless_the_kernel_runs_the_law():
+    """And ``run.path`` names the path each scene takes: the kernel by default for either law."""
     for law, kernel, auto in CHECKPOINT_PATHS:
         scene = _checkpoint_scene(law)
         for scheme, resolved in (("auto", auto), ("none", "none"), ("step", "step"), ("sqrt", "sqrt")):
-            assert gcjax.make_rollout(scene, steps=4, dt=1e-8, checkpoint=scheme, kernel=kernel).checkpoint == resolved
-        default = gcjax.make_rollout(scene, steps=4, dt=1e-8)  # the default, the kernel chosen where it applies
-        assert default.checkpoint == auto
-        assert default.path == ("compiled bond kernel" if kernel else "bond table")
+            run = gcjax.make_rollout(scene, steps=4, dt=1e-8, checkpoint=scheme, kernel=kernel)
+            assert run.checkpoint == resolved
+            assert run.path == ("compiled bond kernel" if kernel else "bond table")
+        assert gcjax.make_rollout(scene, steps=4, dt=1e-8).checkpoint == "step" if law.smoothing else "none"
+        assert gcjax.make_rollout(scene, steps=4, dt=1e-8).path == "compiled bond kernel"
     chain = gcjax.chain(8)
     along_z = gcjax.make_scene(chain, "ss440c", loads=[gcjax.wave_drive(chain, FP)])
     assert gcjax.make_rollout(along_z, steps=4, dt=1e-8).path == "axial slices, compiled plastic law"
