@@ -223,8 +223,8 @@ def bond_forces(kind: str, geometry: dict, law):
 
     Reverse mode (``push_vjp``): per bond, the cotangent of F, bar_F = (bar_force_j - bar_force_i).n +
     bar_bond_force, and of the separation, (F/|d|)(g - (g.n) n) - bar_F F' n, summed through the slot table by the
-    kernel; F and F' = dF/d delta from ``law``'s JAX-forward derivative and the parameters' and history's
-    cotangents from its JAX reverse derivative, both elementwise over the bonds (no gathers or scatters in XLA)."""
+    kernel; F' = dF/d delta and the parameters' and history's cotangents from ``law``'s JAX reverse derivative,
+    elementwise over the bonds (no gathers or scatters in XLA)."""
     _require()
     bonds = _Bonds(geometry)
 
@@ -238,10 +238,13 @@ def bond_forces(kind: str, geometry: dict, law):
     def backward(arguments, cotangent):
         u, *others = arguments
         delta = bonds.kinematics(u, u, with_rate=False)[0]
-        bond_force, slope = jax.jvp(lambda d: law(d, *others), (delta,), (jnp.ones_like(delta),))
+        bond_force, pull = jax.vjp(law, delta, *others)
+        # the law is elementwise: its slopes are the cotangent of ones pulled back to delta. Reverse mode, as the
+        # reference's: forward mode overflows where an unselected branch's tangent does (a far precursor,
+        # delta ~ 1e-302 m: the transition branch's (beta / delta) delta is inf there, times a switch weight of 0)
+        slope = pull(jnp.ones_like(bond_force))[0]
         bar_u, bar_bond_force = bonds.push_vjp(u, *(x.astype(u.dtype) for x in (bond_force, slope, *cotangent[::-1])))
-        _, pull = jax.vjp(lambda *a: law(delta, *a), *others)
-        return (bar_u, *pull(bar_bond_force))
+        return (bar_u, *pull(bar_bond_force.astype(bond_force.dtype))[1:])
 
     return _with_vjp(call, backward)
 

@@ -103,6 +103,14 @@ def test_kernel_reverse_passes_equal_the_jax_reference(law, dtype):
     assert np.any(np.asarray(delta < 0)) and float(jnp.max(jnp.abs(general[0]))) > 0
     _assert_trees_close(kernel, general, tolerance, "forward")
     _assert_trees_close(pull(cotangent), pull_general(cotangent), tolerance, "reverse")
+    if dtype == jnp.float64:  # a far precursor: bond 0 closed by 1e-302 m (the others of its particle j too)
+        tiny = jnp.zeros_like(u).at[int(arrays["bond_j"][0])].set(-1e-302 * arrays["d0"][0] / arrays["d0_norm"][0])
+        assert 0 < float(_bond_kinematics(static, arrays, tiny)[0][0]) < 1e-300
+        (_, pull), (_, pull_general) = (jax.vjp(f, tiny, bond, *history) for f in (_kernel_forces(static, arrays),
+                                                                                reference_forces))
+        reverse = pull(cotangent)
+        assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(reverse))
+        _assert_trees_close(reverse, pull_general(cotangent), tolerance, "reverse, far precursor")
 
     measure = _kernel_kinematics(static, arrays, with_rate=True)
     (kernel, pull), (general, pull_general) = (jax.vjp(f, u, v) for f in (measure, reference_kinematics))
