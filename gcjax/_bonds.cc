@@ -160,7 +160,7 @@ void table_sum(ffi::ThreadPool& pool, int64_t n, int64_t width, const int32_t* t
 template <typename T, typename Law>
 void bond_pass(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, const T* u, const int32_t* bond_i,
                const int32_t* bond_j, const T* d0, const T* d0_norm, const T* gap0, const int32_t* table,
-               const T* signs, const Law& law, T* force, T* bond_force) {
+               const T* signs, const Law& law, T* force, T* bond_force, T* overlap = nullptr) {
   static thread_local std::vector<T> scratch;
   T* __restrict push = padded_rows(scratch, b);  // the pushes F n
   in_chunks(pool, b, [&](int64_t first, int64_t last) {
@@ -176,6 +176,7 @@ void bond_pass(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, const
         dz[k] = g.z;
       }
       law.forces(begin, m, delta, bond_force + begin);
+      if (overlap) std::copy(delta, delta + m, overlap + begin);
       for (int64_t k = 0; k < m; ++k) {
         const T f = bond_force[begin + k], r = dist[k];
         T* p = push + 3 * (begin + k);
@@ -225,15 +226,16 @@ struct Given {
 };
 
 // The reverse pass of the bond pass for cotangents bar_force (N, 3) of the force sums and bar_bond_force (B,) of the
-// bond forces: per bond g = bar_force_j - bar_force_i, the cotangent of F, bar_F = g.n + bar_bond_force (returned,
-// for the law's parameters), and of d = d0 + u_j - u_i, bar_d = (F / |d|) (g - (g.n) n) - bar_F F'(delta) n
-// (delta = |d0| - gap0 - |d|, so d delta / d d = -n), summed through the slot table like the pushes. F and
-// F' = dF/d delta come from the law's JAX reference.
+// bond forces and bar_delta (B,) of the overlaps: per bond g = bar_force_j - bar_force_i, the cotangent of F,
+// bar_F = g.n + bar_bond_force (returned, for the law's parameters), and of d = d0 + u_j - u_i,
+// bar_d = (F / |d|) (g - (g.n) n) - (bar_F F'(delta) + bar_delta) n (delta = |d0| - gap0 - |d|, so
+// d delta / d d = -n), summed through the slot table like the pushes. F and F' = dF/d delta come from the law's
+// JAX reference.
 template <typename T>
 void push_vjp_pass(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, const T* u, const int32_t* bond_i,
                    const int32_t* bond_j, const T* d0, const T* d0_norm, const T* gap0, const int32_t* table,
                    const T* signs, const T* force, const T* slope, const T* bar_force, const T* bar_bond_force,
-                   T* bar_u, T* bar_f) {
+                   const T* bar_delta, T* bar_u, T* bar_f) {
   static thread_local std::vector<T> scratch;
   T* __restrict rows = padded_rows(scratch, b);
   in_chunks(pool, b, [&](int64_t begin, int64_t end) {
@@ -245,7 +247,7 @@ void push_vjp_pass(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, c
               gz = bar_force[3 * j + 2] - bar_force[3 * i + 2];
       const T along = gx * nx + gy * ny + gz * nz;
       const T bar = along + bar_bond_force[e];
-      const T bend = force[e] / s.dist, stretch = bar * slope[e];
+      const T bend = force[e] / s.dist, stretch = bar * slope[e] + bar_delta[e];
       bar_f[e] = bar;
       rows[3 * e] = bend * (gx - along * nx) - stretch * nx;
       rows[3 * e + 1] = bend * (gy - along * ny) - stretch * ny;
@@ -402,18 +404,21 @@ using Buf = ffi::Buffer<DT>;
 template <ffi::DataType DT, typename Law>
 void run(ffi::ThreadPool& pool, Buf<DT>& u, Buf<ffi::S32>& bond_i, Buf<ffi::S32>& bond_j, Buf<DT>& d0,
          Buf<DT>& d0_norm, Buf<DT>& gap0, Buf<ffi::S32>& table, Buf<DT>& signs, const Law& law,
-         ffi::ResultBuffer<DT>& force, ffi::ResultBuffer<DT>& bond_force) {
+         ffi::ResultBuffer<DT>& force, ffi::ResultBuffer<DT>& bond_force, ffi::ResultBuffer<DT>& overlap) {
   bond_pass(pool, u.dimensions()[0], bond_i.dimensions()[0], table.dimensions()[1], u.typed_data(),
             bond_i.typed_data(), bond_j.typed_data(), d0.typed_data(), d0_norm.typed_data(), gap0.typed_data(),
-            table.typed_data(), signs.typed_data(), law, force->typed_data(), bond_force->typed_data());
+            table.typed_data(), signs.typed_data(), law, force->typed_data(), bond_force->typed_data(),
+            overlap->typed_data());
 }
 
 template <ffi::DataType DT>
 ffi::Error hertz_forces(ffi::ThreadPool pool, Buf<DT> u, Buf<ffi::S32> bond_i, Buf<ffi::S32> bond_j, Buf<DT> d0,
                         Buf<DT> d0_norm, Buf<DT> gap0, Buf<ffi::S32> table, Buf<DT> signs, Buf<DT> hertz,
-                        ffi::ResultBuffer<DT> force, ffi::ResultBuffer<DT> bond_force) {
+                        ffi::ResultBuffer<DT> force, ffi::ResultBuffer<DT> bond_force,
+                        ffi::ResultBuffer<DT> overlap) {
   using T = ffi::NativeType<DT>;
-  run<DT>(pool, u, bond_i, bond_j, d0, d0_norm, gap0, table, signs, Hertz<T>{hertz.typed_data()}, force, bond_force);
+  run<DT>(pool, u, bond_i, bond_j, d0, d0_norm, gap0, table, signs, Hertz<T>{hertz.typed_data()}, force, bond_force,
+          overlap);
   return ffi::Error::Success();
 }
 
@@ -422,12 +427,13 @@ ffi::Error plastic_forces(ffi::ThreadPool pool, Buf<DT> u, Buf<ffi::S32> bond_i,
                           Buf<DT> d0_norm, Buf<DT> gap0, Buf<ffi::S32> table, Buf<DT> signs, Buf<DT> hertz,
                           Buf<DT> delta_y, Buf<DT> delta_p, Buf<DT> alpha, Buf<DT> beta, Buf<DT> linear_scale,
                           Buf<DT> two_radius, Buf<DT> c2, Buf<DT> delta_max, Buf<DT> k_un, Buf<DT> delta_r,
-                          ffi::ResultBuffer<DT> force, ffi::ResultBuffer<DT> bond_force) {
+                          ffi::ResultBuffer<DT> force, ffi::ResultBuffer<DT> bond_force,
+                          ffi::ResultBuffer<DT> overlap) {
   using T = ffi::NativeType<DT>;
   const Plastic<T> law{hertz.typed_data(), delta_y.typed_data(), delta_p.typed_data(), alpha.typed_data(),
                        beta.typed_data(), linear_scale.typed_data(), two_radius.typed_data(), c2.typed_data(),
                        delta_max.typed_data(), k_un.typed_data(), delta_r.typed_data()};
-  run<DT>(pool, u, bond_i, bond_j, d0, d0_norm, gap0, table, signs, law, force, bond_force);
+  run<DT>(pool, u, bond_i, bond_j, d0, d0_norm, gap0, table, signs, law, force, bond_force, overlap);
   return ffi::Error::Success();
 }
 
@@ -503,12 +509,13 @@ ffi::Error push_forces(ffi::ThreadPool pool, Buf<DT> u, Buf<ffi::S32> bond_i, Bu
 template <ffi::DataType DT>
 ffi::Error push_vjp(ffi::ThreadPool pool, Buf<DT> u, Buf<ffi::S32> bond_i, Buf<ffi::S32> bond_j, Buf<DT> d0,
                     Buf<DT> d0_norm, Buf<DT> gap0, Buf<ffi::S32> table, Buf<DT> signs, Buf<DT> bond_force,
-                    Buf<DT> slope, Buf<DT> bar_force, Buf<DT> bar_bond_force, ffi::ResultBuffer<DT> bar_u,
-                    ffi::ResultBuffer<DT> bar_f) {
+                    Buf<DT> slope, Buf<DT> bar_force, Buf<DT> bar_bond_force, Buf<DT> bar_delta,
+                    ffi::ResultBuffer<DT> bar_u, ffi::ResultBuffer<DT> bar_f) {
   push_vjp_pass(pool, u.dimensions()[0], bond_i.dimensions()[0], table.dimensions()[1], u.typed_data(),
                 bond_i.typed_data(), bond_j.typed_data(), d0.typed_data(), d0_norm.typed_data(), gap0.typed_data(),
                 table.typed_data(), signs.typed_data(), bond_force.typed_data(), slope.typed_data(),
-                bar_force.typed_data(), bar_bond_force.typed_data(), bar_u->typed_data(), bar_f->typed_data());
+                bar_force.typed_data(), bar_bond_force.typed_data(), bar_delta.typed_data(), bar_u->typed_data(),
+                bar_f->typed_data());
   return ffi::Error::Success();
 }
 
@@ -527,13 +534,13 @@ ffi::Error kinematics_vjp(ffi::ThreadPool pool, Buf<DT> u, Buf<DT> v, Buf<ffi::S
 }  // namespace
 
 // the pool; u, bond_i, bond_j, d0, d0_norm, gap0, table, signs; the law's per-bond operands;
-// returns (force (N, 3), bond force (B,))
+// returns (force (N, 3), bond force (B,), overlap (B,))
 #define GCJAX_GEOMETRY(DT) ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<Buf<DT>>().Arg<Buf<ffi::S32>>() \
     .Arg<Buf<ffi::S32>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<ffi::S32>>().Arg<Buf<DT>>()
-#define GCJAX_HERTZ(DT) GCJAX_GEOMETRY(DT).Arg<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>()
+#define GCJAX_HERTZ(DT) GCJAX_GEOMETRY(DT).Arg<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>()
 #define GCJAX_PLASTIC(DT) GCJAX_GEOMETRY(DT).Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
     .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
-    .Ret<Buf<DT>>().Ret<Buf<DT>>()
+    .Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>()
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_hertz_f64, hertz_forces<ffi::F64>, GCJAX_HERTZ(ffi::F64));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_hertz_f32, hertz_forces<ffi::F32>, GCJAX_HERTZ(ffi::F32));
@@ -574,10 +581,10 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_kinematics_f32, kinematics<ffi::F32>, GCJAX_
 XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_push_f64, push_forces<ffi::F64>, GCJAX_PUSH(ffi::F64));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_push_f32, push_forces<ffi::F32>, GCJAX_PUSH(ffi::F32));
 
-// the geometry; F, F' (B,), the cotangents of the force sums (N, 3) and of the bond forces (B,); returns the
-// cotangents of u (N, 3) and of F (B,)
+// the geometry; F, F' (B,), the cotangents of the force sums (N, 3), of the bond forces (B,) and of the overlaps
+// (B,); returns the cotangents of u (N, 3) and of F (B,)
 #define GCJAX_PUSH_VJP(DT) GCJAX_GEOMETRY(DT).Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
-    .Ret<Buf<DT>>().Ret<Buf<DT>>()
+    .Arg<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>()
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_push_vjp_f64, push_vjp<ffi::F64>, GCJAX_PUSH_VJP(ffi::F64));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_push_vjp_f32, push_vjp<ffi::F32>, GCJAX_PUSH_VJP(ffi::F32));

@@ -182,18 +182,18 @@ class _Bonds:
                           with_rate=with_rate)
 
     def forces(self, kind, u, law_operands):
-        """(force sums (N, 3), bond forces (B,)) of the C++ law ``kind`` ("hertz" or "plastic")."""
-        return self._call(kind, u, (u.shape, (self.n_bonds,)), *self._geometry(u), *law_operands)
+        """(force sums (N, 3), bond forces (B,), overlaps (B,)) of the C++ law ``kind`` ("hertz" or "plastic")."""
+        return self._call(kind, u, (u.shape, (self.n_bonds,), (self.n_bonds,)), *self._geometry(u), *law_operands)
 
     def push(self, u, bond_force):
         """The force sums (N, 3) of bond forces F (B,) given: the sums of F n."""
         return self._call("push", u, (u.shape,), *self._geometry(u), bond_force)[0]
 
-    def push_vjp(self, u, bond_force, slope, bar_force, bar_bond_force):
+    def push_vjp(self, u, bond_force, slope, bar_force, bar_bond_force, bar_delta):
         """(cotangent of u (N, 3), total cotangent of the bond forces (B,)) of the bond pass, for the cotangents
-        of its force sums and bond forces, given the forces F and their slopes dF/d delta (B,)."""
+        of its force sums, bond forces and overlaps, given the forces F and their slopes dF/d delta (B,)."""
         return self._call("push_vjp", u, (u.shape, (self.n_bonds,)), *self._geometry(u), bond_force, slope,
-                          bar_force, bar_bond_force)
+                          bar_force, bar_bond_force, bar_delta)
 
 
 def bond_kinematics(geometry: dict, *, with_rate: bool):
@@ -214,7 +214,7 @@ def bond_kinematics(geometry: dict, *, with_rate: bool):
 
 
 def bond_forces(kind: str, geometry: dict, law):
-    """The bond forces (B,) and their per-particle sums (N, 3) of displacements ``u`` as a function
+    """The bond forces (B,), their per-particle sums (N, 3) and the overlaps (B,) of displacements ``u`` as a function
     ``f(u, bond, delta_max, curve)`` run by the kernel: with ``kind`` "hertz" or "plastic" (the exact law) in
     one pass that evaluates the law in C++; with "given" the kinematics pass, ``law`` in JAX (the smoothed law)
     and the push pass. ``law(delta, bond, delta_max, curve)``: the contact law in JAX (the C++ laws' reference).
@@ -222,7 +222,7 @@ def bond_forces(kind: str, geometry: dict, law):
     ``table`` and ``signs`` (constants of the scene).
 
     Reverse mode (``push_vjp``): per bond, the cotangent of F, bar_F = (bar_force_j - bar_force_i).n +
-    bar_bond_force, and of the separation, (F/|d|)(g - (g.n) n) - bar_F F' n, summed through the slot table by the
+    bar_bond_force, and of the separation, (F/|d|)(g - (g.n) n) - (bar_F F' + bar_delta) n, summed through the slot table by the
     kernel; F' = dF/d delta and the parameters' and history's cotangents from ``law``'s JAX reverse derivative,
     elementwise over the bonds (no gathers or scatters in XLA)."""
     _require()
@@ -230,10 +230,12 @@ def bond_forces(kind: str, geometry: dict, law):
 
     def call(u, bond, delta_max, curve):
         if kind == "given":
-            bond_force = law(bonds.kinematics(u, u, with_rate=False)[0], bond, delta_max, curve).astype(u.dtype)
-            return bond_force, bonds.push(u, bond_force)
-        force, bond_force = bonds.forces(kind, u, _law_arrays(kind, bonds.n_bonds, bond, delta_max, curve, u.dtype))
-        return bond_force, force
+            delta = bonds.kinematics(u, u, with_rate=False)[0]
+            bond_force = law(delta, bond, delta_max, curve).astype(u.dtype)
+            return bond_force, bonds.push(u, bond_force), delta
+        force, bond_force, delta = bonds.forces(kind, u, _law_arrays(kind, bonds.n_bonds, bond, delta_max, curve,
+                                                                      u.dtype))
+        return bond_force, force, delta
 
     def backward(arguments, cotangent):
         u, *others = arguments
@@ -243,7 +245,9 @@ def bond_forces(kind: str, geometry: dict, law):
         # reference's: forward mode overflows where an unselected branch's tangent does (a far precursor,
         # delta ~ 1e-302 m: the transition branch's (beta / delta) delta is inf there, times a switch weight of 0)
         slope = pull(jnp.ones_like(bond_force))[0]
-        bar_u, bar_bond_force = bonds.push_vjp(u, *(x.astype(u.dtype) for x in (bond_force, slope, *cotangent[::-1])))
+        bar_bond_force, bar_force, bar_delta = cotangent
+        bar_u, bar_bond_force = bonds.push_vjp(u, *(x.astype(u.dtype) for x in (bond_force, slope, bar_force,
+                                                                                bar_bond_force, bar_delta)))
         return (bar_u, *pull(bar_bond_force.astype(bond_force.dtype))[1:])
 
     return _with_vjp(call, backward)

@@ -1011,7 +1011,8 @@ def _kernel_kinematics(static, arrays, *, with_rate):
 
 
 def _kernel_forces(static, arrays):
-    """The compiled kernel's bond forces ``f(u, bond, delta_max, curve)`` (gcjax._kernel): the exact law and
+    """The compiled kernel's bond forces, their sums and the overlaps ``f(u, bond, delta_max, curve)``
+    (gcjax._kernel): the exact law and
     Hertz in C++, the smoothed law in JAX between the kinematics and push passes; each differentiated through
     :func:`gcjax._contact.contact_force` elementwise and the kernel's reverse pass."""
     law = static.law
@@ -1127,7 +1128,9 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
     # the history kernel grows the exact law's history; the smoothed law's grows in JAX (its loading curve)
     grow = _kernel_history(static) if ((static.kernel or static.law_kernel) and static.law.has_history
                                        and not static.law.smoothing) else None
-    measure = _kernel_kinematics(static, arrays, with_rate=tracked) if static.kernel else None
+    # without a history or in-step peaks (Hertz, lean observers) the first stage's bond pass gives the step's
+    # overlaps: no kinematics pass
+    measure = _kernel_kinematics(static, arrays, with_rate=tracked) if static.kernel and tracked else None
 
     def step(carry, n):
         state, contacts, history, curves, previous, records, checks = carry
@@ -1135,11 +1138,17 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
             state, contacts, history, curves, previous = _refresh_contacts(static, arrays, base_params, mat, state,
                                                                            contacts, history, curves, previous)
         here, params = _with_contacts(arrays, base_params, contacts)
-        kin, peaks, history, previous, curves = _contact_history(static, here, params, state, history, curves,
-                                                                 previous, n, grow, measure)
-        external = _external_force(static, here, n, dtype)
+        bonds = None
+        if kernel_forces is not None and measure is None:  # the overlaps from the first stage's bond pass
+            *bonds, delta = kernel_forces(state.displacement, params[0], None, None)
+            kin, peaks = (delta, None, None, _wall_overlaps(static, here, state), None), None
+        else:
+            kin, peaks, history, previous, curves = _contact_history(static, here, params, state, history, curves,
+                                                                     previous, n, grow, measure)
         bond_law = (history[0], curves[0]) if static.law.has_history else (None, None)
-        bonds = None if kernel_forces is None else kernel_forces(state.displacement, params[0], *bond_law)
+        if kernel_forces is not None and bonds is None:
+            bonds = kernel_forces(state.displacement, params[0], *bond_law)[:2]
+        external = _external_force(static, here, n, dtype)
         k1, forces = _forces(static, here, params, state, history, external, kin, curves, bonds=bonds)
         if static.friction is not None:  # the slips returned to the tangent planes and Coulomb limits (k1 is theirs)
             state = state._replace(bond_slip=forces[4][0], wall_slip=forces[4][1])
@@ -1153,7 +1162,7 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
             if kernel_forces is None:
                 return _forces(static, here, params, s, history, external, _kinematics(static, here, s), curves)[0]
             kin_s = (None, None, None, _wall_overlaps(static, here, s), None)
-            bonds_s = kernel_forces(s.displacement, params[0], *bond_law)
+            bonds_s = kernel_forces(s.displacement, params[0], *bond_law)[:2]
             return _forces(static, here, params, s, history, external, kin_s, curves, bonds=bonds_s)[0]
 
         checks, new_state = guard(checks, view, external, _integrate(static, derivative, state, k1, dt))

@@ -66,8 +66,8 @@ def _assert_trees_close(a, b, tolerance, what):
 @pytest.mark.parametrize("law,dtype", [(PLASTIC, jnp.float64), (SMOOTHED, jnp.float64), (HERTZ, jnp.float64),
                                        (SMOOTHED, jnp.float32)], ids=["plastic", "smoothed", "hertz", "smoothed-f32"])
 def test_kernel_reverse_passes_equal_the_jax_reference(law, dtype):
-    """The kernel's bond pass (the law in C++, or the smoothed law in JAX between the kinematics and push passes)
-    and its kinematics pass, forward and reverse (``push_vjp``, ``kinematics_vjp``), against jax.vjp of the
+    """The kernel's bond pass (the law in C++, or the smoothed law in JAX between the kinematics and push passes:
+    bond forces, force sums and overlaps) and its kinematics pass, forward and reverse (``push_vjp``, ``kinematics_vjp``), against jax.vjp of the
     pure-JAX bond kinematics and law at random displacements, velocities and histories that reach every branch
     of the law: the cotangents of u, v, every bond parameter and the history. Tolerance relative to each array's
     largest entry: 1e-10 in float64 (different arithmetic for the same derivative), 1e-4 in float32."""
@@ -86,14 +86,15 @@ def test_kernel_reverse_passes_equal_the_jax_reference(law, dtype):
 
     def reference_forces(u, bond, delta_max, curve):
         delta, normal = _bond_kinematics(static, arrays, u)
-        return _bond_forces(static, arrays, bond, (delta_max, None), (delta, normal, None), (curve, None))
+        return *_bond_forces(static, arrays, bond, (delta_max, None), (delta, normal, None), (curve, None)), delta
 
     def reference_kinematics(u, v):
         delta, normal = _bond_kinematics(static, arrays, u)
         return delta, _bond_rates(static, arrays, v, normal)
 
     tolerance = 1e-10 if dtype == jnp.float64 else 1e-4
-    cotangent = (jnp.asarray(rng.normal(size=b), dtype), jnp.asarray(rng.normal(size=(n, 3)), dtype))
+    cotangent = (jnp.asarray(rng.normal(size=b), dtype), jnp.asarray(rng.normal(size=(n, 3)), dtype),
+                 jnp.asarray(rng.normal(size=b) * float(jnp.max(bond.stiffness)), dtype))  # forces, sums, overlaps
     results = [jax.vjp(f, u, bond, *history) for f in (_kernel_forces(static, arrays), reference_forces)]
     (kernel, pull), (general, pull_general) = results
     delta = _bond_kinematics(static, arrays, u)[0]
@@ -175,6 +176,29 @@ def test_kernel_gives_the_bond_table_gradient(case, law):
         assert np.all(np.isfinite(np.asarray(a))), name
         assert name == "yield_stress" and law.kind == "hertz" or float(jnp.max(jnp.abs(b))) > 0, name
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12 * float(jnp.max(jnp.abs(b))), err_msg=name)
+
+
+def test_without_history_or_peaks_the_first_bond_pass_gives_the_overlaps():
+    """Hertz with lean observers (no history, no in-step peaks): the step takes its overlaps from the first RK4
+    stage's bond pass, with no kinematics pass; the records (energies, frames, the guard's largest overlap ratio) and
+    a gradient equal the bond table's."""
+    scene = _scene("hex-periodic", HERTZ)
+    dt = gcjax.default_time_step(scene)
+    lean = gcjax.Observe(peak_force=False, peak_speed=False, energy=True, frames_every=40)
+    m0 = scene.particle_material()
+    runs = {k: gcjax.make_rollout(scene, steps=200, dt=dt, observe=lean, kernel=k) for k in (True, False)}
+    calls = str(jax.make_jaxpr(runs[True])(m0))
+    assert "gcjax_hertz" in calls and "gcjax_kinematics" not in calls
+    kernel, general = (jax.jit(run)(m0) for run in runs.values())
+    assert float(general.peak_overlap_ratio) > 0.01
+    _records_equal(kernel, general, 1e-12)
+
+    def loss(run):
+        return lambda e: jnp.sum(run(dataclasses.replace(m0, youngs_modulus=e)).velocity ** 2)
+
+    kernel, general = (jax.jit(jax.grad(loss(run)))(jnp.asarray(m0.youngs_modulus)) for run in runs.values())
+    assert float(jnp.max(jnp.abs(general))) > 0
+    np.testing.assert_allclose(kernel, general, rtol=1e-9, atol=1e-12 * float(jnp.max(jnp.abs(general))))
 
 
 @pytest.mark.slow  # 19 s
