@@ -741,17 +741,26 @@ def _peak_contact_forces(static, view):
                           curve=curves[1]))
 
 
-def _peak_force_observer(static):
-    """Largest contact force on each particle, at the in-step peak overlaps."""
+def _peak_force_observer(static, arrays):
+    """Largest contact force on each particle, at the in-step peak overlaps. The maximum over time and over a
+    particle's contacts commute, so with static bonds each bond and sphere-flat contact keeps its own running
+    maximum (elementwise, fused with the peak forces) and the per-particle maximum over the slot table is taken
+    once at the end (a gather of the (N, Z) table each step was 50 us of an 835 us drop-tower step); a neighbour
+    list's contacts change slots at a rebuild, so there the per-particle maximum is taken every step."""
 
-    def update(peak, view):
-        bond_peak, wall_peak = _peak_contact_forces(static, view)
-        per_particle = _bond_max(static, view.arrays, bond_peak)
-        if static.n_walls:
-            per_particle = per_particle.at[view.arrays["wall_particle"]].max(wall_peak)
-        return jnp.maximum(peak, per_particle), None
+    def per_particle(bond_peak, wall_peak, arrays):
+        peak = _bond_max(static, arrays, bond_peak)
+        return peak.at[arrays["wall_particle"]].max(wall_peak) if static.n_walls else peak
 
-    return _Observer(lambda n, dtype: jnp.zeros(n, dtype), update)
+    if static.neighbours is not None:
+        return _Observer(lambda n, dtype: jnp.zeros(n, dtype), lambda peak, view: (
+            jnp.maximum(peak, per_particle(*_peak_contact_forces(static, view), view.arrays)), None))
+
+    def update(peaks, view):
+        return tuple(jnp.maximum(a, b) for a, b in zip(peaks, _peak_contact_forces(static, view))), None
+
+    return _Observer(lambda n, dtype: (jnp.zeros(static.n_bonds, dtype), jnp.zeros(static.n_walls, dtype)), update,
+                     lambda peaks: per_particle(*peaks, arrays))
 
 
 def _flat_contact_observer(static, arrays):
@@ -780,7 +789,7 @@ def _observers(static, arrays, thresholds) -> dict:
     if thresholds is not None:
         observers["arrival_time"] = _arrival_observer(thresholds, arrays["dt"])
     if obs.peak_force:
-        observers["peak_force"] = _peak_force_observer(static)
+        observers["peak_force"] = _peak_force_observer(static, arrays)
     if obs.flat_force and static.n_flats:
         observers["flat_force"] = _series_observer(lambda view: view.forces[2])
     if obs.flat_contacts:
