@@ -8,7 +8,8 @@
 // thread pool share each pass in chunks (in_chunks). Within a chunk the geometry and the law's elastic branches
 // are straight-line loops that g++ vectorises (built with -fno-math-errno -fno-trapping-math, which change no
 // value, and -ffp-contract=off: no fused multiply-adds). Also here: the kinematics pass (overlaps and overlap
-// rates at a step's start) and the history pass.
+// rates at a step's start), the history pass, the push pass (forces given by a law in JAX) and the reverse passes
+// of the bond and kinematics passes.
 #include <algorithm>
 #include <atomic>
 #include <cmath>

@@ -7,8 +7,10 @@ use (``$CXX``, else ``g++``; the headers ship with jaxlib) into ``$GCJAX_KERNEL_
 ``~/.cache/gcjax/kernels``), once per source and jax version; ``GCJAX_KERNEL=0`` turns it off. Where it cannot
 be built, or JAX does not run on the CPU, the pure-JAX bond table runs instead (:func:`status` says why).
 
-Reverse mode differentiates the pure-JAX reference of the same step (:func:`bond_forces`), so gradients are
-the general path's; the forward values agree with it to round-off (``tests/test_kernel.py``).
+Reverse mode: the bond and kinematics passes have reverse passes of their own in C++ (the law's derivatives
+from its JAX reference, elementwise); the history pass and the plastic law alone are differentiated through
+their pure-JAX reference. Values and gradients agree with the pure-JAX path to round-off
+(``tests/test_kernel.py``).
 """
 
 from __future__ import annotations
@@ -214,17 +216,17 @@ def bond_kinematics(geometry: dict, *, with_rate: bool):
 
 
 def bond_forces(kind: str, geometry: dict, law):
-    """The bond forces (B,), their per-particle sums (N, 3) and the overlaps (B,) of displacements ``u`` as a function
-    ``f(u, bond, delta_max, curve)`` run by the kernel: with ``kind`` "hertz" or "plastic" (the exact law) in
+    """The bond forces (B,), their per-particle sums (N, 3) and the overlaps (B,) of displacements ``u`` as a
+    function ``f(u, bond, delta_max, curve)`` run by the kernel: with ``kind`` "hertz" or "plastic" (the exact law) in
     one pass that evaluates the law in C++; with "given" the kinematics pass, ``law`` in JAX (the smoothed law)
     and the push pass. ``law(delta, bond, delta_max, curve)``: the contact law in JAX (the C++ laws' reference).
     ``geometry``: the bond arrays ``bond_i``, ``bond_j``, ``d0``, ``d0_norm``, ``gap0`` and the (N, Z) slot
     ``table`` and ``signs`` (constants of the scene).
 
-    Reverse mode (``push_vjp``): per bond, the cotangent of F, bar_F = (bar_force_j - bar_force_i).n +
-    bar_bond_force, and of the separation, (F/|d|)(g - (g.n) n) - (bar_F F' + bar_delta) n, summed through the slot table by the
-    kernel; F' = dF/d delta and the parameters' and history's cotangents from ``law``'s JAX reverse derivative,
-    elementwise over the bonds (no gathers or scatters in XLA)."""
+    Reverse mode (``push_vjp``): per bond, with g = bar_force_j - bar_force_i, the cotangent of F,
+    bar_F = g.n + bar_bond_force, and of the separation, (F/|d|)(g - (g.n) n) - (bar_F F' + bar_delta) n, summed
+    through the slot table by the kernel; F' = dF/d delta and the parameters' and history's cotangents from
+    ``law``'s JAX reverse derivative, elementwise over the bonds (no gathers or scatters in XLA)."""
     _require()
     bonds = _Bonds(geometry)
 

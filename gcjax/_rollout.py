@@ -1021,9 +1021,8 @@ def _kernel_kinematics(static, arrays, *, with_rate):
 
 def _kernel_forces(static, arrays):
     """The compiled kernel's bond forces, their sums and the overlaps ``f(u, bond, delta_max, curve)``
-    (gcjax._kernel): the exact law and
-    Hertz in C++, the smoothed law in JAX between the kinematics and push passes; each differentiated through
-    :func:`gcjax._contact.contact_force` elementwise and the kernel's reverse pass."""
+    (gcjax._kernel): the exact law and Hertz in C++, the smoothed law in JAX between the kinematics and push
+    passes; differentiated by the kernel's reverse pass and :func:`gcjax._contact.contact_force` elementwise."""
     law = static.law
 
     def contact_law(delta, bond, delta_max, curve):
@@ -1344,9 +1343,11 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
     the stopping step). ``chunked`` (default: as ``progress``) runs that loop without the reports.
 
     ``kernel``: on the bond-table path the RK4 stages take their bond forces, and each step its bond history,
-    from the compiled C++ kernel (:mod:`gcjax._kernel`: one pass over the bonds; equal to the pure-JAX table to
-    round-off, differentiated through it; no forward mode) where it applies — the Hertz or exact plastic law without friction, rate dependence,
-    smoothing or a neighbour list — and builds (None, the default); True requires it, False keeps pure JAX.
+    from the compiled C++ kernel (:mod:`gcjax._kernel`: one pass over the bonds, with its own reverse pass; equal
+    to the pure-JAX table to round-off, gradients too; no forward mode) where it applies — the Hertz, exact
+    plastic or smoothed law (the smoothed law in JAX between the kernel's passes, its history in JAX) without
+    friction, rate dependence or a neighbour list — and builds (None, the default); True requires it, False
+    keeps pure JAX.
     On the structured paths the kernel evaluates the exact plastic law and the bond history only (the slices
     stay in JAX): 29.5 against 56.4 us per step for the 1000-bead plastic chain with default observers
     (2026-12-18, medians of three in one process); under ``vmap`` there the batch runs the pure-JAX law.
