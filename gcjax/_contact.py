@@ -240,10 +240,16 @@ def _plastic_branches(delta, safe, params: ContactParameters):
 
 
 def loading_force(delta, params: ContactParameters, *, smoothing: float = 0.0):
-    """Virgin loading curve of seed Eq. (3) with the factor pi (PHYSICS.md section 1), N; 0 for delta <= 0."""
-    positive, safe = _positive(delta)
+    """Virgin loading curve of seed Eq. (3) with the factor pi (PHYSICS.md section 1), N; 0 for delta <= 0.
+
+    The transition branch is evaluated at ``where(delta > delta_y / 2, delta, delta_y)``: it is selected
+    (or blended, smoothing < 1) only above delta_y (1 - smoothing / 2) > delta_y / 2, so the values are the same,
+    and its forward-mode tangent stays finite on far precursors (at delta ~ 1e-302 m, (beta / delta) delta
+    overflows to inf, which a switch weight of 0 turned into NaN: ``jax.jvp`` of the smoothed law)."""
+    positive = delta > 0
     hertz = params.hertz_coefficient * _pow15(delta)
-    transition, linear = _plastic_branches(delta, safe, params)
+    transition, linear = _plastic_branches(delta, jnp.where(delta > 0.5 * params.delta_y, delta, params.delta_y),
+                                           params)
     force = _switch(delta, params.delta_y, hertz, transition, smoothing)
     force = _switch(delta, params.delta_p, force, linear, smoothing)
     return jnp.where(positive, force, 0.0)

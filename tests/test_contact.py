@@ -263,6 +263,23 @@ def test_gradients_finite_at_switches(smoothing):
             assert all(np.isfinite(float(x)) for x in g), (d, history, g)
 
 
+@pytest.mark.parametrize("smoothing", [0.0, 0.02])
+def test_forward_mode_finite_on_far_precursors(smoothing):
+    """jax.jvp and jax.grad of the law agree and are finite from far precursors (1e-302 m, where the transition
+    branch's unguarded tangent (beta / delta) delta overflowed) through every branch, virgin and unloading."""
+    law = ContactLaw(smoothing=smoothing)
+    p0, dmax, fmax = _load_then("ss440c", 2.0)  # beta / delta overflows below ~2e-300 m for SS440c
+    dy, dp = float(p0.delta_y), float(p0.delta_p)
+    deltas = jnp.array([1e-306, 2e-302, 1e-200, 1e-12, 0.5 * dy, dy, 3.0 * dy, dp, 2.0 * dp])
+    zero = jnp.zeros_like(deltas)
+    for history in ((zero, zero), (zero + 1e-303, zero), (zero + dmax, zero + fmax)):  # virgin, a far precursor's, plastic
+        force = lambda d, history=history: contact_force(d, *history, p0, law)  # noqa: E731
+        _, tangent = jax.jvp(force, (deltas,), (jnp.ones_like(deltas),))
+        slope = jax.vmap(jax.grad(lambda d, h0, h1: contact_force(d, h0, h1, p0, law)))(deltas, *history)
+        assert np.all(np.isfinite(np.asarray(tangent))), (smoothing, tangent)
+        np.testing.assert_allclose(tangent, slope, rtol=1e-12, atol=0)
+
+
 def test_parameters_differentiable_in_material():
     def stiffness(yield_stress):
         m = gcjax.Material(youngs_modulus=200e9, poisson_ratio=0.3, density=7860.0, yield_stress=yield_stress)
