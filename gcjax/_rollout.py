@@ -574,9 +574,12 @@ def _forces(static, arrays, params, state, history, external, kin, curves, bonds
     flat_force = jnp.zeros(static.n_flats, force.dtype)
     wall_force = jnp.zeros(0, force.dtype)
     if static.n_walls:
-        wall_rate2 = None if wall_rate is None else 2.0 * wall_rate
-        wall_force = contact_force(2.0 * wall_delta, history[2], history[3], wall, law, approach_speed=wall_rate2,
-                                   curve=curves[1])
+        if _walls_in_kernel(static):
+            wall_force = _kernel_law(law)(2.0 * wall_delta, wall, history[2], curves[1])
+        else:
+            wall_rate2 = None if wall_rate is None else 2.0 * wall_rate
+            wall_force = contact_force(2.0 * wall_delta, history[2], history[3], wall, law,
+                                       approach_speed=wall_rate2, curve=curves[1])
         s = arrays["wall_normal"]
         force = force.at[arrays["wall_particle"], _z(static)].add(s * wall_force)
         flat_force = jax.ops.segment_sum(wall_force, arrays["wall_flat"], num_segments=static.n_flats)
@@ -935,21 +938,35 @@ def _grown_bond_history(static, bond, peak, delta_max, force_max, curve, dissipa
 
 
 def _kernel_grown(static, grow, params, history, curves, kin, rates, previous, n, dt):
-    """The in-step peaks, history and curves of a step, the bonds' from the kernel ``grow``, the sphere-flat
-    contacts' from the JAX path (their curves recomputed when one yields): (peaks, previous, history, curves)."""
+    """The in-step peaks, history and curves of a step from the kernel ``grow``: the bonds', and the sphere-flat
+    contacts' where :func:`_walls_in_kernel` (else from the JAX path, their curves recomputed when one yields):
+    (peaks, previous, history, curves)."""
     bond, wall, _ = params
-    law = static.law
     works = curves[2] if curves[2] is not None else (None, None)
-    peaks, now = _step_peaks(kin, rates, previous, n, dt, kinds=(2,))
-    bond_peak, delta_max, force_max, bond_curve, bond_work = grow(
-        now[:2], previous[:2], (n > 0).astype(jnp.int32), dt, bond, history[0], history[1], curves[0], works[0])
-    wall_max, wall_force = update_history(peaks[2], history[2], history[3], wall, law)
+    started = (n > 0).astype(jnp.int32)
     dissipation = curves[2] is not None
-    wall_curve, wall_work = _unless_all(~_grew_past_yield(wall_max, history[2], wall),
-                                        lambda: (curves[1], works[1]),
-                                        lambda: _contact_curves(static, wall, wall_max, wall_force, dissipation))
+    if _walls_in_kernel(static):
+        now = (kin[0], rates[0], 2.0 * kin[3], 2.0 * rates[1])
+        wall_peak, wall_max, wall_force, wall_curve, wall_work = grow(
+            now[2:], previous[2:], started, dt, wall, history[2], history[3], curves[1], works[1])
+        peaks = (None, None, wall_peak, None)
+    else:
+        peaks, now = _step_peaks(kin, rates, previous, n, dt, kinds=(2,))
+        wall_max, wall_force = update_history(peaks[2], history[2], history[3], wall, static.law)
+        wall_curve, wall_work = _unless_all(~_grew_past_yield(wall_max, history[2], wall),
+                                            lambda: (curves[1], works[1]),
+                                            lambda: _contact_curves(static, wall, wall_max, wall_force, dissipation))
+    bond_peak, delta_max, force_max, bond_curve, bond_work = grow(
+        now[:2], previous[:2], started, dt, bond, history[0], history[1], curves[0], works[0])
     return ((bond_peak, None, *peaks[2:]), now, (delta_max, force_max, wall_max, wall_force),
             (bond_curve, wall_curve, (bond_work, wall_work) if dissipation else None))
+
+
+def _walls_in_kernel(static) -> bool:
+    """Whether the sphere-flat contacts' exact plastic law and history run on the kernel's law and history passes
+    (on the bond table's kernel path; their overlaps and force sums stay in JAX, W elements): a drop tower's 1315
+    contacts cost a ``lax.cond`` and a dozen (W,) passes a stage on the JAX path."""
+    return bool(static.kernel and static.n_walls and static.law.has_history and not static.law.smoothing)
 
 
 def _contact_history(static, arrays, params, state, history, curves, previous, n, grow=None, measure=None):
@@ -1342,9 +1359,10 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
     loop the chunks after a stop are skipped, their per-step series left 0 (:func:`simulate` holds them at
     the stopping step). ``chunked`` (default: as ``progress``) runs that loop without the reports.
 
-    ``kernel``: on the bond-table path the RK4 stages take their bond forces, and each step its bond history,
-    from the compiled C++ kernel (:mod:`gcjax._kernel`: one pass over the bonds, with its own reverse pass; equal
-    to the pure-JAX table to round-off, gradients too; no forward mode) where it applies — the Hertz, exact
+    ``kernel``: on the bond-table path the RK4 stages take their bond forces, and each step its bond history
+    (with the exact plastic law the sphere-flat contacts' law and history too), from the compiled C++ kernel
+    (:mod:`gcjax._kernel`: one pass over the bonds, with its own reverse pass; equal to the pure-JAX table to
+    round-off, gradients too; no forward mode) where it applies — the Hertz, exact
     plastic or smoothed law (the smoothed law in JAX between the kernel's passes, its history in JAX) without
     friction, rate dependence or a neighbour list — and builds (None, the default); True requires it, False
     keeps pure JAX.

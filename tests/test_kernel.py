@@ -204,6 +204,25 @@ def test_without_history_or_peaks_the_first_bond_pass_gives_the_overlaps():
     np.testing.assert_allclose(kernel, general, rtol=1e-9, atol=1e-12 * float(jnp.max(jnp.abs(general))))
 
 
+def test_the_sphere_flat_contacts_take_the_kernel_law_and_history():
+    """With the exact plastic law on the kernel, the sphere-flat contacts' law and history run on the kernel's law and
+    history passes (a plastic-law call a stage, a second history call a step) and equal the bond table's: an
+    impactor on a free-sided HCP sample whose tip and base contacts load beyond first yield (checked)."""
+    scene = _scene("hcp-free", PLASTIC)
+    dt = gcjax.default_time_step(scene)
+    m0 = scene.particle_material()
+    runs = {k: gcjax.make_rollout(scene, steps=400, dt=dt, observe=OBSERVE, structured=False, kernel=k)
+            for k in (True, False)}
+    calls = str(jax.make_jaxpr(runs[True])(m0))
+    # the four RK4 stages and the frames' forces; the bonds' history and the walls'
+    assert calls.count("gcjax_plastic_law") == 5 and calls.count("gcjax_history") == 2
+    assert "gcjax_plastic_law" not in str(jax.make_jaxpr(runs[False])(m0))
+    kernel, general = (jax.jit(run)(m0) for run in runs.values())
+    wall = _parameters(*_prepare(scene, 400, dt, OBSERVE, jnp.float64, "auto")[:2], m0)[1]
+    assert np.sum(np.asarray(general.history[2]) > np.asarray(wall.delta_y)) >= 2  # tip and base contacts yielded
+    _records_equal(kernel, general, 1e-12)
+
+
 @pytest.mark.slow  # 19 s
 def test_kernel_under_vmap_equals_the_bond_table():
     scene = _scene("hcp-free", PLASTIC)
