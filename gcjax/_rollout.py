@@ -455,12 +455,18 @@ def _step_peaks(kin, rates, previous, n, dt, *, kinds=(0, 2)):
     """Largest bond and pair-unit sphere-flat overlap within the step that ended at t_n, and the rate
     d delta/dt there, from the Hermite cubic of (delta, rate) at t_{n-1} and t_n (the sample at n = 0).
     ``kinds``: 0 the bonds, 2 the sphere-flat contacts (None in the peaks for a kind left out)."""
-    now = (kin[0], rates[0], 2.0 * kin[3], 2.0 * rates[1])
+    now = _step_samples(kin, rates)
     peaks = [None] * 4
     for k in kinds:
         peak, slope = _hermite_step_peak(previous[k], previous[k + 1], now[k], now[k + 1], n, dt)
         peaks[k:k + 2] = peak, slope
     return tuple(peaks), now
+
+
+def _step_samples(kin, rates):
+    """The (overlap, rate) samples at t_n that the in-step peaks interpolate: the bonds', and the sphere-flat
+    contacts' in pair units (2 delta_w)."""
+    return kin[0], rates[0], 2.0 * kin[3], 2.0 * rates[1]
 
 
 def _hermite_step_peak(delta0, rate0, delta1, rate1, n, dt):
@@ -946,7 +952,7 @@ def _kernel_grown(static, grow, params, history, curves, kin, rates, previous, n
     started = (n > 0).astype(jnp.int32)
     dissipation = curves[2] is not None
     if _walls_in_kernel(static):
-        now = (kin[0], rates[0], 2.0 * kin[3], 2.0 * rates[1])
+        now = _step_samples(kin, rates)
         wall_peak, wall_max, wall_force, wall_curve, wall_work = grow(
             now[2:], previous[2:], started, dt, wall, history[2], history[3], curves[1], works[1])
         peaks = (None, None, wall_peak, None)
