@@ -38,6 +38,7 @@ def hermite_value(c, s):
     return c[0] + s * (c[1] + s * (c[2] + s * c[3]))
 
 
+@jax.custom_jvp
 def hermite_peak(y0, d0, y1, d1, h):
     """Elementwise maximum over a step of the Hermite cubic through (y0, d0) and (y1, d1), and the
     slope dy/dt there. Where the slope turns from rising (d0 > 0) to falling (d1 <= 0) the maximum is
@@ -49,7 +50,17 @@ def hermite_peak(y0, d0, y1, d1, h):
     only where that coefficient exceeds sqrt(tiny) of the dtype (1.5e-154 in float64): the stationary
     point of a slope below that (a precursor overlap of ~1e-200 m) is the larger end to all digits, and
     its squares and their derivatives would underflow or overflow. Every primal and cotangent is finite
-    for every finite input (guarded divisions and sqrt)."""
+    for every finite input (guarded divisions and sqrt).
+
+    Derivative (``custom_jvp``): the cubic's at the fixed s, sum_k s^k dc_k (the envelope theorem: at the
+    stationary point dy/ds = 0; at an end, or an s clipped to [0, 1], s does not move), so the reverse pass
+    does not differentiate the root: in a rollout's step it took 7 passes, each over ~75 arrays of the bonds'
+    size (~45 ns a bond each, 2026-12-18)."""
+    return _hermite_peak(y0, d0, y1, d1, h)[:2]
+
+
+def _hermite_peak(y0, d0, y1, d1, h):
+    """(peak, slope, interior, s, rising) of :func:`hermite_peak`."""
     c = hermite(y0, d0, y1, d1, h)
     a, b, q = 3.0 * c[3], 2.0 * c[2], c[1]
     scale = jnp.maximum(jnp.maximum(jnp.abs(a), jnp.abs(b)), jnp.abs(q))
@@ -63,4 +74,18 @@ def hermite_peak(y0, d0, y1, d1, h):
     s = jnp.clip(2.0 * q / jnp.where(interior, denominator, 1.0), 0.0, 1.0)
     rising = y1 >= y0
     peak = jnp.where(interior, hermite_value(c, s), jnp.where(rising, y1, y0))
-    return peak, jnp.where(interior, 0.0, jnp.where(rising, d1, d0))
+    return peak, jnp.where(interior, 0.0, jnp.where(rising, d1, d0)), interior, s, rising
+
+
+@hermite_peak.defjvp
+def _hermite_peak_jvp(primals, tangents):
+    y0, d0, y1, d1, h = primals
+    ty0, td0, ty1, td1, th = tangents
+    peak, slope, interior, s, rising = _hermite_peak(*primals)
+    # the coefficients' tangents (hermite is linear in y0, d0, y1, d1 and in h)
+    dc = (ty0, th * d0 + h * td0, 3.0 * (ty1 - ty0) - th * (2.0 * d0 + d1) - h * (2.0 * td0 + td1),
+          2.0 * (ty0 - ty1) + th * (d0 + d1) + h * (td0 + td1))
+    tangent_peak = jnp.where(interior, hermite_value(dc, s), jnp.where(rising, ty1, ty0))
+    tangent_slope = jnp.where(interior, 0.0, jnp.where(rising, td1, td0))
+    return (peak, slope), (jnp.broadcast_to(tangent_peak, peak.shape).astype(peak.dtype),
+                           jnp.broadcast_to(tangent_slope, slope.shape).astype(slope.dtype))

@@ -7,7 +7,7 @@ import pytest
 
 import gcjax
 from gcjax import ContactLaw, chain, collide, make_scene, simulate
-from gcjax._integrate import hermite, hermite_peak, hermite_value
+from gcjax._integrate import _hermite_peak, hermite, hermite_peak, hermite_value
 
 
 def test_hermite_peak_is_the_maximum_of_the_cubic():
@@ -24,6 +24,25 @@ def test_hermite_peak_is_the_maximum_of_the_cubic():
     # elsewhere the larger end (rising or falling over the step)
     monotone = (d0 > 0) & (d1 > 0) | (d0 <= 0) & (d1 <= 0)
     np.testing.assert_array_equal(peak[monotone & ~turning], np.maximum(y0, y1)[monotone & ~turning])
+
+
+def test_hermite_peak_derivative_is_the_chain_rule_through_the_root():
+    """The peak's custom derivative (the cubic's at fixed s: the envelope theorem) equals JAX's derivative of the
+    formula itself (through the root and the clip) for 2000 random steps, interior maxima and ends, in each of
+    y0, d0, y1, d1 and h: to 1e-11 of the largest entry (measured 5e-14; the two differ by dy/ds ds, dy/ds = 0 at
+    the root up to round-off); the slope's derivative equal too."""
+    rng = np.random.default_rng(5)
+    rows = jnp.asarray(np.column_stack([rng.normal(size=2000), 3 * rng.normal(size=2000), rng.normal(size=2000),
+                                        3 * rng.normal(size=2000), rng.uniform(0.1, 1.0, 2000)]))
+    turning = np.asarray((rows[:, 1] > 0) & (rows[:, 3] <= 0))
+    assert 300 < turning.sum() < 1700  # both kinds of step
+
+    for output in (0, 1):
+        custom, chain_rule = (jax.vmap(jax.grad(lambda r, f=f: f(*r)[output]))(rows)
+                              for f in (hermite_peak, _hermite_peak))
+        np.testing.assert_allclose(custom, chain_rule, rtol=0, atol=1e-11 * float(jnp.max(jnp.abs(chain_rule))))
+    jvp = jax.jvp(hermite_peak, tuple(rows.T), tuple(jnp.ones_like(rows.T)))[1][0]
+    assert np.all(np.isfinite(np.asarray(jvp))) and float(jnp.max(jnp.abs(jvp))) > 0
 
 
 def test_hermite_peak_is_fourth_order_and_differentiable():
