@@ -81,6 +81,105 @@ struct Plastic {
   }
 };
 
+// The C1 cubic blend of gcjax._contact._switch, below + s (above - below) with s = t^2 (3 - 2t),
+// t = clip((x - (at - h)) / 2h, 0, 1), h = c at (c = w / 2): s and its derivatives in x and in the switch point at.
+template <typename T>
+struct Blend {
+  T s, ds_dx, ds_dat;
+};
+
+template <typename T>
+inline Blend<T> blend(T x, T at, T c) {
+  const T half = c * at;
+  const bool wide = half > T(0);
+  const T width = wide ? T(2) * half : T(1);
+  const T r = (x - (at - half)) / width;
+  const T t = std::min(std::max(r, T(0)), T(1));
+  const T ds_dr = (r > T(0) && r < T(1)) ? T(6) * t * (T(1) - t) : T(0);  // clip's derivative: 1 strictly inside
+  return {t * t * (T(3) - T(2) * t), ds_dr / width, ds_dr * (-(T(1) - c) - (wide ? T(2) * c * r : T(0))) / width};
+}
+
+// The smoothed elastic-plastic law (gcjax._contact.contact_force with smoothing w > 0, the same arithmetic): the
+// loading curve's branches blended over delta_y (1 -/+ w/2) and delta_p (1 -/+ w/2), the unloading curve
+// k_un (delta - delta_r)^(3/2) blended into it over max(delta_max, floor delta_y) (1 -/+ w/2); 0 for delta <= 0. The
+// logarithm of the transition branch only where its blend weight is not 0. ``vjp``: the reverse derivative in
+// every operand for the cotangent g of the force (the same operands, in order, as the exact law's).
+template <typename T>
+struct Smoothed {
+  const T *hertz, *delta_y, *delta_p, *alpha, *beta, *linear_scale, *two_radius, *c2, *delta_max, *k_un, *delta_r;
+  T c, floor;  // half the relative blend width, and the switch floor (gcjax._contact.SWITCH_FLOOR)
+
+  struct Terms {  // the law's intermediate values at one bond
+    T hz, ts, lg, tr, lin, f1, load, xu, un, at;
+    Blend<T> b1, b2, b3;
+  };
+  Terms terms(int64_t e, T delta) const {
+    Terms q;
+    const T dy = delta_y[e];
+    q.hz = hertz[e] * pow15(delta);
+    q.ts = delta > T(0.5) * dy ? delta : dy;
+    q.b1 = blend(delta, dy, c);
+    const bool blended = q.b1.s != T(0) || q.b1.ds_dx != T(0);
+    q.lg = blended ? std::log(q.ts) : T(0);
+    q.tr = blended ? q.ts * (alpha[e] + beta[e] * q.lg) : T(0);
+    q.lin = linear_scale[e] * (two_radius[e] * delta + c2[e]);
+    q.f1 = q.hz + q.b1.s * (q.tr - q.hz);
+    q.b2 = blend(delta, delta_p[e], c);
+    q.load = q.f1 + q.b2.s * (q.lin - q.f1);
+    q.xu = delta - delta_r[e];
+    q.un = k_un[e] * pow15(q.xu);
+    const T lowest = floor * dy;
+    q.at = delta_max[e] > lowest ? delta_max[e] : lowest;
+    q.b3 = blend(delta, q.at, c);
+    return q;
+  }
+  T operator()(int64_t e, T delta) const {
+    if (!(delta > T(0))) return T(0);
+    const Terms q = terms(e, delta);
+    return q.un + q.b3.s * (q.load - q.un);
+  }
+  // out: the cotangents of delta and of the 11 operands (hertz, ..., delta_r), each at bond e
+  void vjp(int64_t e, T delta, T g, T* const* out) const {
+    for (int k = 0; k < 12; ++k) out[k][e] = T(0);
+    if (!(delta > T(0))) return;
+    const Terms q = terms(e, delta);
+    T g_delta = T(0), g_dy = T(0);
+    // F = un + s3 (load - un), s3 at max(delta_max, floor delta_y)
+    const T g_un = g * (T(1) - q.b3.s), g_load = g * q.b3.s, g3 = g * (q.load - q.un);
+    g_delta += g3 * q.b3.ds_dx;
+    if (delta_max[e] > floor * delta_y[e])
+      out[9][e] = g3 * q.b3.ds_dat;
+    else
+      g_dy += g3 * q.b3.ds_dat * floor;
+    // un = k_un (delta - delta_r)^(3/2)
+    const T g_xu = q.xu > T(0) ? g_un * k_un[e] * T(1.5) * std::sqrt(q.xu) : T(0);
+    out[10][e] = g_un * pow15(q.xu);
+    out[11][e] = -g_xu;
+    g_delta += g_xu;
+    // load = f1 + s2 (lin - f1), s2 at delta_p; lin = linear_scale (two_radius delta + c2)
+    const T g_f1 = g_load * (T(1) - q.b2.s), g_lin = g_load * q.b2.s, g2 = g_load * (q.lin - q.f1);
+    g_delta += g2 * q.b2.ds_dx + g_lin * linear_scale[e] * two_radius[e];
+    out[3][e] = g2 * q.b2.ds_dat;
+    out[6][e] = g_lin * (two_radius[e] * delta + c2[e]);
+    out[7][e] = g_lin * linear_scale[e] * delta;
+    out[8][e] = g_lin * linear_scale[e];
+    // f1 = hz + s1 (tr - hz), s1 at delta_y; hz = hertz delta^(3/2); tr = ts (alpha + beta ln ts)
+    const T g_hz = g_f1 * (T(1) - q.b1.s), g_tr = g_f1 * q.b1.s, g1 = g_f1 * (q.tr - q.hz);
+    g_delta += g1 * q.b1.ds_dx + g_hz * hertz[e] * T(1.5) * std::sqrt(delta);
+    g_dy += g1 * q.b1.ds_dat;
+    out[1][e] = g_hz * pow15(delta);
+    out[4][e] = g_tr * q.ts;
+    out[5][e] = g_tr * q.ts * q.lg;
+    const T g_ts = g_tr * (alpha[e] + beta[e] * q.lg + beta[e]);
+    if (delta > T(0.5) * delta_y[e])
+      g_delta += g_ts;
+    else
+      g_dy += g_ts;
+    out[0][e] = g_delta;
+    out[2][e] = g_dy;
+  }
+};
+
 // body(begin, end) over [0, n) in chunks, taken by this thread and by one task on XLA's intra-op pool from a
 // shared counter: a pool thread that wakes late takes what is left (or nothing), and the call never waits
 // on a busy pool, only for a chunk already begun.
@@ -457,6 +556,58 @@ ffi::Error plastic_law(ffi::ThreadPool pool, Buf<DT> delta, Buf<DT> hertz, Buf<D
 }
 
 template <ffi::DataType DT>
+Smoothed<ffi::NativeType<DT>> smoothed(Buf<DT>& hertz, Buf<DT>& delta_y, Buf<DT>& delta_p, Buf<DT>& alpha,
+                                       Buf<DT>& beta, Buf<DT>& linear_scale, Buf<DT>& two_radius, Buf<DT>& c2,
+                                       Buf<DT>& delta_max, Buf<DT>& k_un, Buf<DT>& delta_r, double half_width,
+                                       double floor) {
+  using T = ffi::NativeType<DT>;
+  return {hertz.typed_data(), delta_y.typed_data(), delta_p.typed_data(), alpha.typed_data(), beta.typed_data(),
+          linear_scale.typed_data(), two_radius.typed_data(), c2.typed_data(), delta_max.typed_data(),
+          k_un.typed_data(), delta_r.typed_data(), T(half_width), T(floor)};
+}
+
+// The smoothed law alone on given overlaps (the sphere-flat contacts): the forces (B,). Scalar code (a logarithm per
+// blended contact): per contact ~3x XLA's vectorised law, but one pass where XLA's reverse pass is ~25.
+template <ffi::DataType DT>
+ffi::Error smoothed_law(ffi::ThreadPool pool, Buf<DT> delta, Buf<DT> hertz, Buf<DT> delta_y, Buf<DT> delta_p,
+                        Buf<DT> alpha, Buf<DT> beta, Buf<DT> linear_scale, Buf<DT> two_radius, Buf<DT> c2,
+                        Buf<DT> delta_max, Buf<DT> k_un, Buf<DT> delta_r, ffi::ResultBuffer<DT> bond_force,
+                        double half_width, double floor) {
+  using T = ffi::NativeType<DT>;
+  const auto law = smoothed<DT>(hertz, delta_y, delta_p, alpha, beta, linear_scale, two_radius, c2, delta_max, k_un,
+                                delta_r, half_width, floor);
+  const T* overlap = delta.typed_data();
+  T* out = bond_force->typed_data();
+  in_chunks(pool, delta.dimensions()[0], [&](int64_t first, int64_t last) {
+    for (int64_t e = first; e < last; ++e) out[e] = law(e, overlap[e]);
+  });
+  return ffi::Error::Success();
+}
+
+// The smoothed law's reverse pass: for the cotangent of the forces (B,), those of delta and its 11 operands (B,).
+template <ffi::DataType DT>
+ffi::Error smoothed_law_vjp(ffi::ThreadPool pool, Buf<DT> delta, Buf<DT> hertz, Buf<DT> delta_y, Buf<DT> delta_p,
+                            Buf<DT> alpha, Buf<DT> beta, Buf<DT> linear_scale, Buf<DT> two_radius, Buf<DT> c2,
+                            Buf<DT> delta_max, Buf<DT> k_un, Buf<DT> delta_r, Buf<DT> bar_force,
+                            ffi::ResultBuffer<DT> o0, ffi::ResultBuffer<DT> o1, ffi::ResultBuffer<DT> o2,
+                            ffi::ResultBuffer<DT> o3, ffi::ResultBuffer<DT> o4, ffi::ResultBuffer<DT> o5,
+                            ffi::ResultBuffer<DT> o6, ffi::ResultBuffer<DT> o7, ffi::ResultBuffer<DT> o8,
+                            ffi::ResultBuffer<DT> o9, ffi::ResultBuffer<DT> o10, ffi::ResultBuffer<DT> o11,
+                            double half_width, double floor) {
+  using T = ffi::NativeType<DT>;
+  const auto law = smoothed<DT>(hertz, delta_y, delta_p, alpha, beta, linear_scale, two_radius, c2, delta_max, k_un,
+                                delta_r, half_width, floor);
+  T* const out[12] = {o0->typed_data(), o1->typed_data(), o2->typed_data(), o3->typed_data(),
+                      o4->typed_data(), o5->typed_data(), o6->typed_data(), o7->typed_data(),
+                      o8->typed_data(), o9->typed_data(), o10->typed_data(), o11->typed_data()};
+  const T *overlap = delta.typed_data(), *g = bar_force.typed_data();
+  in_chunks(pool, delta.dimensions()[0], [&](int64_t first, int64_t last) {
+    for (int64_t e = first; e < last; ++e) law.vjp(e, overlap[e], g[e], out);
+  });
+  return ffi::Error::Success();
+}
+
+template <ffi::DataType DT>
 ffi::Error grown_history(ffi::ThreadPool pool, Buf<DT> delta, Buf<DT> rate, Buf<DT> last_delta, Buf<DT> last_rate,
                          ffi::Buffer<ffi::S32, 0> started, Buf<DT> dt, Buf<DT> delta_max, Buf<DT> force_max,
                          Buf<DT> k_un, Buf<DT> delta_r, Buf<DT> dissipated, Buf<DT> hertz, Buf<DT> delta_y,
@@ -555,6 +706,22 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_plastic_f32, plastic_forces<ffi::F32>, GCJAX
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_plastic_law_f64, plastic_law<ffi::F64>, GCJAX_PLASTIC_LAW(ffi::F64));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_plastic_law_f32, plastic_law<ffi::F32>, GCJAX_PLASTIC_LAW(ffi::F32));
+
+// the smoothed law alone: as the exact law's, with the attributes half_width (w / 2) and floor; its reverse pass:
+// delta, the 11 operands and the cotangent of the forces, returning 12 cotangents
+#define GCJAX_SMOOTHED_ATTRS .Attr<double>("half_width").Attr<double>("floor")
+#define GCJAX_SMOOTHED_LAW_VJP(DT) ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
+    .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
+    .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>() \
+    .Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>() \
+    .Ret<Buf<DT>>().Ret<Buf<DT>>() GCJAX_SMOOTHED_ATTRS
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_smoothed_law_f64, smoothed_law<ffi::F64>,
+                              GCJAX_PLASTIC_LAW(ffi::F64) GCJAX_SMOOTHED_ATTRS);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_smoothed_law_f32, smoothed_law<ffi::F32>,
+                              GCJAX_PLASTIC_LAW(ffi::F32) GCJAX_SMOOTHED_ATTRS);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_smoothed_law_vjp_f64, smoothed_law_vjp<ffi::F64>, GCJAX_SMOOTHED_LAW_VJP(ffi::F64));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_smoothed_law_vjp_f32, smoothed_law_vjp<ffi::F32>, GCJAX_SMOOTHED_LAW_VJP(ffi::F32));
 
 // delta, rate, last delta, last rate (B,), started (s32[]), dt ([]), delta_max, force_max, k_un, delta_r, dissipated;
 // the law's 12 per-bond parameters; returns the in-step peak and the new five

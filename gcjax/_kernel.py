@@ -8,9 +8,9 @@ use (``$CXX``, else ``g++``; the headers ship with jaxlib) into ``$GCJAX_KERNEL_
 be built, or JAX does not run on the CPU, the pure-JAX bond table runs instead (:func:`status` says why).
 
 Reverse mode: the bond and kinematics passes have reverse passes of their own in C++ (the law's derivatives
-from its JAX reference, elementwise); the history pass and the plastic law alone are differentiated through
-their pure-JAX reference. Values and gradients agree with the pure-JAX path to round-off
-(``tests/test_kernel.py``).
+from its JAX reference, elementwise), and so has the smoothed law alone; the history pass and the exact plastic
+law alone are differentiated through their pure-JAX reference. Values and gradients agree with the pure-JAX path
+to round-off (``tests/test_kernel.py``).
 """
 
 from __future__ import annotations
@@ -25,15 +25,19 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-__all__ = ["available", "status", "bond_kinematics", "bond_forces", "plastic_law", "grown_history"]
+from ._contact import SWITCH_FLOOR
+
+__all__ = ["available", "status", "bond_kinematics", "bond_forces", "plastic_law", "smoothed_law", "grown_history"]
 
 SOURCE = Path(__file__).with_name("_bonds.cc")
 # IEEE arithmetic as written (no FMA contraction: the same round-off as the JAX reference), without errno or
 # trap bookkeeping, which keep the compiler from vectorising square roots and selects
 FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno", "-fno-trapping-math", "-ffp-contract=off")
-TARGETS = tuple(f"gcjax_{name}_{dtype}" for name in ("hertz", "plastic", "history", "kinematics", "plastic_law", "push",
-                                                    "push_vjp", "kinematics_vjp") for dtype in ("f64", "f32"))
+TARGETS = tuple(f"gcjax_{name}_{dtype}" for name in ("hertz", "plastic", "history", "kinematics", "plastic_law",
+                                                    "smoothed_law", "smoothed_law_vjp", "push", "push_vjp",
+                                                    "kinematics_vjp") for dtype in ("f64", "f32"))
 
 
 def _cache_dir() -> Path:
@@ -141,7 +145,8 @@ def _plastic_law_operands(bond):
 
 
 def _law_arrays(kind, n_bonds, bond, delta_max, curve, dtype):
-    """The per-bond law operands of the force kernel, each (B,), in :mod:`gcjax._bonds`'s order."""
+    """The per-bond law operands of the force kernel, each (B,), in :mod:`gcjax._bonds`'s order (the smoothed
+    law's are the exact law's)."""
     if kind == "hertz":
         return _per_bond((bond.hertz_coefficient,), n_bonds, dtype)
     return _per_bond((*_plastic_law_operands(bond), delta_max, *curve), n_bonds, dtype)
@@ -226,7 +231,9 @@ def bond_forces(kind: str, geometry: dict, law):
     Reverse mode (``push_vjp``): per bond, with g = bar_force_j - bar_force_i, the cotangent of F,
     bar_F = g.n + bar_bond_force, and of the separation, (F/|d|)(g - (g.n) n) - (bar_F F' + bar_delta) n, summed
     through the slot table by the kernel; F' = dF/d delta and the parameters' and history's cotangents from
-    ``law``'s JAX reverse derivative, elementwise over the bonds (no gathers or scatters in XLA)."""
+    ``law``'s JAX reverse derivative, elementwise over the bonds (no gathers or scatters in XLA). (Measured
+    2026-12-18: taking g.n from the kinematics pass first and the law's reverse pass once, for bar_F, with F' left
+    to it, was 10-15 % slower for the gradient of a 240-sphere crystal.)"""
     _require()
     bonds = _Bonds(geometry)
 
@@ -269,6 +276,40 @@ def plastic_law(reference):
                                 vmap_method="sequential")(delta, *law)
 
     return _differentiated_through(reference, call, batched_reference=True)
+
+
+def _smoothing_attributes(smoothing):
+    """The smoothed law's kernel attributes: half the relative blend width and the switch floor (both float64)."""
+    return dict(half_width=np.float64(0.5 * smoothing), floor=np.float64(SWITCH_FLOOR))
+
+
+def smoothed_law(smoothing: float):
+    """The smoothed plastic law of relative blend width ``smoothing`` (gcjax._contact.contact_force with
+    ``ContactLaw(smoothing=...)``) at given overlaps, ``f(delta, bond, delta_max, curve)``, with its reverse pass, both
+    in C++: one pass each over the contacts, for the sphere-flat contacts, few, whose law XLA runs as ~225 separate
+    passes a step with its reverse pass. Not for the bonds: scalar code with a logarithm per blended contact, it
+    takes 45 us for 1320 bonds where XLA's vectorised law takes 19 (2026-12-18). Equal to the JAX law, values and
+    derivatives, to round-off (tests/test_kernel.py)."""
+    _require()
+    attributes = _smoothing_attributes(smoothing)
+
+    def call(delta, *operands):
+        return jax.ffi.ffi_call(_target("smoothed_law", delta.dtype), jax.ShapeDtypeStruct(delta.shape, delta.dtype),
+                                vmap_method="sequential")(delta, *operands, **attributes)
+
+    def backward(arguments, bar_force):
+        delta = arguments[0]
+        shape = jax.ShapeDtypeStruct(delta.shape, delta.dtype)
+        return tuple(jax.ffi.ffi_call(_target("smoothed_law_vjp", delta.dtype), (shape,) * 12,
+                                      vmap_method="sequential")(*arguments, bar_force.astype(delta.dtype),
+                                                                **attributes))
+
+    kernel = _with_vjp(call, backward)
+
+    def law(delta, bond, delta_max, curve):
+        return kernel(delta, *_law_arrays("plastic", delta.shape[0], bond, delta_max, curve, delta.dtype))
+
+    return law
 
 
 def grown_history(*, energy_guard: bool, dissipation: bool, reference, batched_reference: bool = False):

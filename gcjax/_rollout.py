@@ -580,7 +580,7 @@ def _forces(static, arrays, params, state, history, external, kin, curves, bonds
     flat_force = jnp.zeros(static.n_flats, force.dtype)
     wall_force = jnp.zeros(0, force.dtype)
     if static.n_walls:
-        if _walls_in_kernel(static):
+        if _wall_law_in_kernel(static):
             wall_force = _kernel_law(law)(2.0 * wall_delta, wall, history[2], curves[1])
         else:
             wall_rate2 = None if wall_rate is None else 2.0 * wall_rate
@@ -968,11 +968,18 @@ def _kernel_grown(static, grow, params, history, curves, kin, rates, previous, n
             (bond_curve, wall_curve, (bond_work, wall_work) if dissipation else None))
 
 
+def _wall_law_in_kernel(static) -> bool:
+    """Whether the sphere-flat contacts' plastic law (exact or smoothed) runs on the kernel's law pass (on the bond
+    table's kernel path; in pair units, W elements): the smoothed law's reverse derivative in JAX is ~225 separate
+    passes a step however few the contacts (2026-12-18, a 240-sphere crystal on a base)."""
+    return bool(static.kernel and static.n_walls and static.law.has_history)
+
+
 def _walls_in_kernel(static) -> bool:
     """Whether the sphere-flat contacts' exact plastic law and history run on the kernel's law and history passes
     (on the bond table's kernel path; their overlaps and force sums stay in JAX, W elements): a drop tower's 1315
     contacts cost a ``lax.cond`` and a dozen (W,) passes a stage on the JAX path."""
-    return bool(static.kernel and static.n_walls and static.law.has_history and not static.law.smoothing)
+    return _wall_law_in_kernel(static) and not static.law.smoothing
 
 
 def _contact_history(static, arrays, params, state, history, curves, previous, n, grow=None, measure=None):
@@ -1056,9 +1063,13 @@ def _kernel_forces(static, arrays):
 
 @functools.cache
 def _kernel_law(law: ContactLaw):
-    """The compiled kernel's exact plastic law ``f(delta, bond, delta_max, curve)`` on the structured paths
-    (gcjax._kernel.plastic_law), differentiated through :func:`gcjax._contact.contact_force`: one function per
-    law, shared by every force evaluation of the step."""
+    """The compiled kernel's plastic law ``f(delta, bond, delta_max, curve)``, one function per law, shared by
+    every force evaluation of the step: the exact law (gcjax._kernel.plastic_law, differentiated through
+    :func:`gcjax._contact.contact_force`; the structured paths' bonds, the bond table's sphere-flat contacts), or
+    the smoothed law with its reverse pass in C++ (gcjax._kernel.smoothed_law; the bond table's sphere-flat
+    contacts)."""
+    if law.smoothing:
+        return _kernel.smoothed_law(law.smoothing)
 
     def reference(delta, bond, delta_max, curve):
         return contact_force(delta, delta_max, None, bond, law, curve=curve)

@@ -223,6 +223,61 @@ def test_the_sphere_flat_contacts_take_the_kernel_law_and_history():
     _records_equal(kernel, general, 1e-12)
 
 
+@pytest.mark.parametrize("dtype,tolerance", [(jnp.float64, 1e-10), (jnp.float32, 2e-3)], ids=["f64", "f32"])
+def test_the_smoothed_law_kernel_equals_the_jax_law(dtype, tolerance):
+    """gcjax._kernel.smoothed_law (C++, its reverse pass too) against gcjax._contact.contact_force with smoothing: the
+    forces and the cotangents of the overlaps, of every contact parameter and of the history, for overlaps across
+    every branch and blend (none, a far precursor, Hertz, the blends at delta_y, delta_p and delta_max, the
+    transition and linear branches, unloading; a history below the switch floor), two pairs of materials. Tolerance
+    relative to each array's largest entry: 1e-10 in float64, 2e-3 in float32 (measured 4.8e-13 and 5.2e-4, the
+    switch points' cotangents: within a blend the two branches, which meet at its centre, differ by little, and that
+    difference carries the last-bit differences of glibc's and XLA's logarithms; the forces 0 and 3e-9)."""
+    law = gcjax.ContactLaw(smoothing=0.02)
+    pairs = [gcjax.contact_parameters(STEEL, STEEL, R, R),
+             gcjax.contact_parameters(STEEL, gcjax.material("al2017"), R, 1.2 * R)]
+    delta_y, delta_p = float(pairs[0].delta_y), float(pairs[0].delta_p)
+    # within the blends, off their centres: at delta_y and delta_p the branches meet (the law is continuous there), so
+    # their difference, and the switch point's cotangent, is round-off at the centre
+    inside = np.array([0.992, 0.996, 1.003, 1.007])
+    delta = np.concatenate([[-1e-6, 0.0, 1e-300, 1e-20], np.linspace(0.01, 1.5, 40) * delta_y, inside * delta_y,
+                            np.linspace(0.8, 1.2, 8) * delta_p, inside * delta_p, np.linspace(1.1, 3.0, 10) * delta_p])
+    count = np.arange(delta.size)
+    bond = jax.tree_util.tree_map(lambda a, b: jnp.where(count % 2 == 0, a, b), *pairs)
+    # no history (the switch at its floor), a history just beyond the overlap (unloading), one below it (loading)
+    delta_max = np.where(count % 3 == 0, 0.0, delta * np.where(count % 3 == 1, 1.003, 0.9))
+    curve = unloading_curve(jnp.asarray(delta_max), loading_force(jnp.asarray(delta_max), bond, smoothing=0.02), bond)
+    arguments = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), (jnp.asarray(delta), bond, delta_max, curve))
+
+    def reference(delta, bond, delta_max, curve):
+        return gcjax.contact_force(delta, delta_max, None, bond, law, curve=curve)
+
+    (kernel, pull), (general, pull_general) = (jax.vjp(jax.jit(f), *arguments)
+                                               for f in (_kernel.smoothed_law(0.02), reference))
+    assert float(jnp.max(jnp.abs(general))) > 0
+    _assert_trees_close(kernel, general, tolerance, "forces")
+    cotangent = jnp.asarray(np.random.default_rng(1).normal(size=delta.size), dtype)
+    reverse, expected = pull(cotangent), pull_general(cotangent)
+    assert float(jnp.max(jnp.abs(expected[0]))) > 0 and float(jnp.max(jnp.abs(expected[2]))) > 0
+    _assert_trees_close(reverse, expected, tolerance, "reverse")
+
+
+def test_the_sphere_flat_contacts_take_the_smoothed_kernel_law():
+    """With the smoothed law on the kernel, the sphere-flat contacts' law runs on the kernel's smoothed-law pass (a
+    call a stage and one for the frames' forces; the bonds' law stays in JAX, vectorised) and the records equal the
+    bond table's (the JAX law throughout)."""
+    scene = _scene("hcp-free", SMOOTHED)
+    dt = gcjax.default_time_step(scene)
+    m0 = scene.particle_material()
+    runs = {k: gcjax.make_rollout(scene, steps=300, dt=dt, observe=OBSERVE, structured=False, kernel=k)
+            for k in (True, False)}
+    calls = str(jax.make_jaxpr(runs[True])(m0))
+    assert calls.count("gcjax_smoothed_law") == 5
+    assert "gcjax_smoothed_law" not in str(jax.make_jaxpr(runs[False])(m0))
+    kernel, general = (jax.jit(run)(m0) for run in runs.values())
+    assert float(jnp.max(general.flat_force)) > 0
+    _records_equal(kernel, general, 1e-12)
+
+
 @pytest.mark.slow  # 19 s
 def test_kernel_under_vmap_equals_the_bond_table():
     scene = _scene("hcp-free", PLASTIC)
