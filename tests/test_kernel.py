@@ -231,7 +231,7 @@ def test_the_smoothed_law_kernel_equals_the_jax_law(dtype, tolerance):
     transition and linear branches, unloading; a history below the switch floor), two pairs of materials. Tolerance
     relative to each array's largest entry: 1e-10 in float64, 2e-3 in float32 (measured 4.8e-13 and 5.2e-4, the
     switch points' cotangents: within a blend the two branches, which meet at its centre, differ by little, and that
-    difference carries the last-bit differences of glibc's and XLA's logarithms; the forces 0 and 3e-9)."""
+    difference carries the last-bit differences of glibc's and XLA's logarithms; the forces 1.8e-16 and 9.4e-8)."""
     law = gcjax.ContactLaw(smoothing=0.02)
     pairs = [gcjax.contact_parameters(STEEL, STEEL, R, R),
              gcjax.contact_parameters(STEEL, gcjax.material("al2017"), R, 1.2 * R)]
