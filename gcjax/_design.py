@@ -223,7 +223,11 @@ def transmitted_angle(scene: Scene, *, flat: int = 0, weight: str = "peak", impa
     def angle(observables, mass, dt):
         w = _flat_contact_weights(observables, weight)[contacts]
         total = jnp.sum(w)
-        centroid = jnp.sum(w * offset) / jnp.where(total > 0, total, 1.0)  # nothing arrived: angle 0
+        # nothing arrived (a total below sqrt(tiny), 1.5e-154 in float64: at most a far precursor): angle 0. A
+        # smaller total would give 1/total ~ inf in the derivative, NaN through the rollout (a steer run too
+        # short for the wave to reach the base had NaN gradients)
+        arrived = total > jnp.sqrt(jnp.finfo(total.dtype).tiny)
+        centroid = jnp.where(arrived, jnp.sum(w * offset) / jnp.where(arrived, total, 1.0), 0.0)
         return jnp.arctan(centroid / depth)
 
     return angle

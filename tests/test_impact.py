@@ -3,6 +3,7 @@ what reaches a flat (steering angle, protected patch, impulse) and the gradient-
 
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -142,6 +143,21 @@ def test_transmitted_angle_and_patch_objectives_against_hand_computation():
         g.transmitted_angle(scene, weight="mass")
     with pytest.raises(ValueError, match="widen the patch"):
         g.base_patch(scene, half_width=0.1 * R, center=(1.0, 0.0))
+
+
+def test_transmitted_angle_before_anything_arrives_is_zero_with_finite_gradients():
+    """A run too short for the wave to reach the base leaves only far precursors on it (peak forces ~1e-200 N or
+    0): the angle is 0 and its gradient finite (it was NaN: d centroid / dw = (offset - centroid) / total with
+    total ~1e-300); where a force arrived the angle is the centroid's, with a finite nonzero gradient."""
+    scene = _struck_scene()
+    count = len(g.flat_contacts(scene)[0])
+    angle = g.transmitted_angle(scene)
+    w = jnp.asarray(np.random.default_rng(1).uniform(0.5, 1.0, count))
+    for scale in (0.0, 1e-300, 1e-200):
+        value, grad = jax.value_and_grad(lambda x: angle(_Fake(scale * x, x), None, None))(w)
+        assert float(value) == 0.0 and np.all(np.asarray(grad) == 0.0), scale
+    value, grad = jax.value_and_grad(lambda x: angle(_Fake(10.0 * x, x), None, None))(w)
+    assert float(value) != 0.0 and np.all(np.isfinite(np.asarray(grad))) and float(jnp.max(jnp.abs(grad))) > 0
 
 
 @pytest.mark.slow  # ~20 s of compiles
