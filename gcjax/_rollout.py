@@ -1043,7 +1043,7 @@ def _refresh_contacts(static, arrays, params, mat, state, contacts, history, cur
                         lambda: (state, contacts, history, curves, previous))
 
 
-def _kernel_kinematics(static, arrays, *, with_rate):
+def _kernel_kinematics(arrays, *, with_rate):
     """The compiled kernel's bond overlaps and (``with_rate``) overlap rates ``f(u, v)`` (gcjax._kernel): the
     arithmetic of :func:`_bond_kinematics` and :func:`_bond_rates`."""
     return _kernel.bond_kinematics(arrays, with_rate=with_rate)
@@ -1172,7 +1172,7 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
                                        and not static.law.smoothing) else None
     # without a history or in-step peaks (Hertz, lean observers) the first stage's bond pass gives the step's
     # overlaps: no kinematics pass
-    measure = _kernel_kinematics(static, arrays, with_rate=tracked) if static.kernel and tracked else None
+    measure = _kernel_kinematics(arrays, with_rate=tracked) if static.kernel and tracked else None
 
     def step(carry, n):
         state, contacts, history, curves, previous, records, checks = carry

@@ -114,7 +114,7 @@ def test_kernel_reverse_passes_equal_the_jax_reference(law, dtype):
         assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(reverse))
         _assert_trees_close(reverse, pull_general(cotangent), tolerance, "reverse, far precursor")
 
-    measure = _kernel_kinematics(static, arrays, with_rate=True)
+    measure = _kernel_kinematics(arrays, with_rate=True)
     (kernel, pull), (general, pull_general) = (jax.vjp(f, u, v) for f in (measure, reference_kinematics))
     _assert_trees_close(kernel, general, tolerance, "kinematics")
     rates_cotangent = (jnp.asarray(rng.normal(size=b), dtype), jnp.asarray(rng.normal(size=b), dtype))
