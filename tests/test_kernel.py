@@ -204,19 +204,23 @@ def test_without_history_or_peaks_the_first_bond_pass_gives_the_overlaps():
     np.testing.assert_allclose(kernel, general, rtol=1e-9, atol=1e-12 * float(jnp.max(jnp.abs(general))))
 
 
-def test_the_sphere_flat_contacts_take_the_kernel_law_and_history():
-    """With the exact plastic law on the kernel, the sphere-flat contacts' law and history run on the kernel's law and
-    history passes (a plastic-law call a stage, a second history call a step) and equal the bond table's: an
-    impactor on a free-sided HCP sample whose tip and base contacts load beyond first yield (checked)."""
-    scene = _scene("hcp-free", PLASTIC)
+@pytest.mark.parametrize("law,expected", [(PLASTIC, {"gcjax_plastic_law": 5, "gcjax_history": 2}),
+                                           (SMOOTHED, {"gcjax_smoothed_law": 5, "gcjax_history": 0})],
+                         ids=["exact", "smoothed"])
+def test_the_sphere_flat_contacts_take_the_kernel_law(law, expected):
+    """On the kernel the sphere-flat contacts' law runs on the kernel's law pass (a call a stage and one for the
+    frames' forces): the exact law's, their history on a second history call a step; the smoothed law's with its
+    reverse pass in C++, the history in JAX (the bonds' smoothed law stays in JAX, vectorised). The records equal
+    the bond table's (the JAX law throughout): an impactor on a free-sided HCP sample whose tip and base contacts
+    load beyond first yield (checked)."""
+    scene = _scene("hcp-free", law)
     dt = gcjax.default_time_step(scene)
     m0 = scene.particle_material()
     runs = {k: gcjax.make_rollout(scene, steps=400, dt=dt, observe=OBSERVE, structured=False, kernel=k)
             for k in (True, False)}
-    calls = str(jax.make_jaxpr(runs[True])(m0))
-    # the four RK4 stages and the frames' forces; the bonds' history and the walls'
-    assert calls.count("gcjax_plastic_law") == 5 and calls.count("gcjax_history") == 2
-    assert "gcjax_plastic_law" not in str(jax.make_jaxpr(runs[False])(m0))
+    kernel_calls, jax_calls = (str(jax.make_jaxpr(run)(m0)) for run in runs.values())
+    for name, count in expected.items():
+        assert kernel_calls.count(name) == count and name not in jax_calls, name
     kernel, general = (jax.jit(run)(m0) for run in runs.values())
     wall = _parameters(*_prepare(scene, 400, dt, OBSERVE, jnp.float64, "auto")[:2], m0)[1]
     assert np.sum(np.asarray(general.history[2]) > np.asarray(wall.delta_y)) >= 2  # tip and base contacts yielded
@@ -259,23 +263,6 @@ def test_the_smoothed_law_kernel_equals_the_jax_law(dtype, tolerance):
     reverse, expected = pull(cotangent), pull_general(cotangent)
     assert float(jnp.max(jnp.abs(expected[0]))) > 0 and float(jnp.max(jnp.abs(expected[2]))) > 0
     _assert_trees_close(reverse, expected, tolerance, "reverse")
-
-
-def test_the_sphere_flat_contacts_take_the_smoothed_kernel_law():
-    """With the smoothed law on the kernel, the sphere-flat contacts' law runs on the kernel's smoothed-law pass (a
-    call a stage and one for the frames' forces; the bonds' law stays in JAX, vectorised) and the records equal the
-    bond table's (the JAX law throughout)."""
-    scene = _scene("hcp-free", SMOOTHED)
-    dt = gcjax.default_time_step(scene)
-    m0 = scene.particle_material()
-    runs = {k: gcjax.make_rollout(scene, steps=300, dt=dt, observe=OBSERVE, structured=False, kernel=k)
-            for k in (True, False)}
-    calls = str(jax.make_jaxpr(runs[True])(m0))
-    assert calls.count("gcjax_smoothed_law") == 5
-    assert "gcjax_smoothed_law" not in str(jax.make_jaxpr(runs[False])(m0))
-    kernel, general = (jax.jit(run)(m0) for run in runs.values())
-    assert float(jnp.max(general.flat_force)) > 0
-    _records_equal(kernel, general, 1e-12)
 
 
 @pytest.mark.slow  # 19 s
