@@ -1377,10 +1377,10 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
     the stopping step). ``chunked`` (default: as ``progress``) runs that loop without the reports.
 
     ``kernel``: on the bond-table path the RK4 stages take their bond forces, and each step its bond history
-    (with the exact plastic law the sphere-flat contacts' law and history too), from the compiled C++ kernel
+    (the sphere-flat contacts' plastic law too, and with the exact law their history), from the compiled C++ kernel
     (:mod:`gcjax._kernel`: one pass over the bonds, with its own reverse pass; equal to the pure-JAX table to
     round-off, gradients too; no forward mode) where it applies — the Hertz, exact
-    plastic or smoothed law (the smoothed law in JAX between the kernel's passes, its history in JAX) without
+    plastic or smoothed law (the bonds' smoothed law in JAX between the kernel's passes, its history in JAX) without
     friction, rate dependence or a neighbour list — and builds (None, the default); True requires it, False
     keeps pure JAX.
     On the structured paths the kernel evaluates the exact plastic law and the bond history only (the slices
