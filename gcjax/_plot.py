@@ -96,34 +96,65 @@ def plot_flat_force(times, force, names, path, *, title: str = "force on the fla
     return _save(fig, path)
 
 
-def _guide_axes(ax, result, frame, *, vmax_force, title):
-    """One Fig. 4 panel: spheres by material (dark SS440c, light Al2017) tinted red by contact force,
-    velocity direction lines (red steel, blue aluminium) scaled by the frame's largest speed."""
-    from matplotlib import patheffects
-    from matplotlib.collections import LineCollection, PatchCollection
-    from matplotlib.patches import Circle
+def _discs(ax, centres, radii, **style):
+    """Circles of ``radii`` at ``centres`` (K, 2), in data units, as one collection (no patch per circle)."""
+    from matplotlib.collections import EllipseCollection
 
+    diameters = 2.0 * np.asarray(radii)
+    return EllipseCollection(diameters, diameters, np.zeros_like(diameters), units="xy", offsets=centres,
+                             offset_transform=ax.transData, **style)
+
+
+def _guide_frame(result, frame, vmax_force):
+    """What a Fig. 4 panel shows at ``frame``: sphere centres (K, 2) in mm (x, z), their colours (dark SS440c,
+    light Al2017, tinted red by contact force), the velocity lines (K, 2, 2) scaled by the frame's largest speed,
+    and the axis limits."""
     lat = result["lattice"]
-    pos = (lat.positions + result["frame_displacement"][frame]) * 1e3
-    r = lat.radius * 1e3
+    pos = (lat.positions + result["frame_displacement"][frame])[:, [0, 2]] * 1e3
+    r = lat.radius.max() * 1e3
     base = np.where(result["layout"][:, None] == 0, np.array([0.35, 0.35, 0.4]), np.array([0.85, 0.85, 0.88]))
     level = 0.8 * np.clip(result["frame_force"][frame] / max(vmax_force, 1e-30), 0.0, 1.0)[:, None]
     colours = (1 - level) * base + level * np.array([0.95, 0.35, 0.3])
-    ax.add_collection(PatchCollection([Circle((x, z), rr) for (x, _, z), rr in zip(pos, r)], facecolor=colours,
-                                      edgecolor="0.2", linewidth=0.3))
     v = result["frame_velocity"][frame][:, [0, 2]]
-    speed = np.linalg.norm(v, axis=1)
-    scale = 1.8 * r.max() / max(speed.max(), 1e-30)
-    segments = np.stack([pos[:, [0, 2]], pos[:, [0, 2]] + v * scale], axis=1)
-    lines = LineCollection(segments, colors=np.where(result["layout"][:, None] == 0, [[0.6, 0, 0, 1]],
-                                                     [[0.0, 0.2, 1.0, 1]]), linewidths=1.6)
-    lines.set_path_effects([patheffects.Stroke(linewidth=3, foreground="white"), patheffects.Normal()])
-    ax.add_collection(lines)
-    ax.set_xlim(pos[:, 0].min() - 2 * r.max(), pos[:, 0].max() + 2 * r.max())
-    ax.set_ylim(pos[:, 2].min() - 2 * r.max(), pos[:, 2].max() + 2 * r.max())
+    scale = 1.8 * r / max(float(np.linalg.norm(v, axis=1).max()), 1e-30)
+    segments = np.stack([pos, pos + v * scale], axis=1)
+    limits = (pos[:, 0].min() - 2 * r, pos[:, 0].max() + 2 * r), (pos[:, 1].min() - 2 * r, pos[:, 1].max() + 2 * r)
+    return pos, colours, segments, limits
+
+
+def _guide_axes(ax, result, frame, *, vmax_force, title):
+    """One Fig. 4 panel (:func:`_guide_frame`): the spheres, and the velocity lines red (steel) or blue
+    (aluminium) over a white halo (a wider white collection below them; per-line path effects would make Agg
+    draw each segment on its own, 3/4 of a GIF's rendering time). Returns the artists that
+    :func:`_update_guide_axes` moves."""
+    from matplotlib.collections import LineCollection
+
+    pos, colours, segments, limits = _guide_frame(result, frame, vmax_force)
+    discs = ax.add_collection(_discs(ax, pos, result["lattice"].radius * 1e3, facecolors=colours, edgecolors="0.2",
+                                     linewidths=0.3))
+    halo = ax.add_collection(LineCollection(segments, colors="white", linewidths=3))
+    lines = ax.add_collection(LineCollection(segments, linewidths=1.6,
+                                             colors=np.where(result["layout"][:, None] == 0, [[0.6, 0, 0, 1]],
+                                                             [[0.0, 0.2, 1.0, 1]])))
+    ax.set_xlim(*limits[0])
+    ax.set_ylim(*limits[1])
     ax.set_aspect("equal")
     ax.set_xticks([])
     ax.set_yticks([])
+    ax.set_title(title, fontsize=9)
+    return discs, halo, lines
+
+
+def _update_guide_axes(ax, artists, result, frame, *, vmax_force, title):
+    """:func:`_guide_axes`'s panel moved to ``frame`` in place (the animation's frames)."""
+    discs, halo, lines = artists
+    pos, colours, segments, limits = _guide_frame(result, frame, vmax_force)
+    discs.set_offsets(pos)
+    discs.set_facecolor(colours)
+    halo.set_segments(segments)
+    lines.set_segments(segments)
+    ax.set_xlim(*limits[0])
+    ax.set_ylim(*limits[1])
     ax.set_title(title, fontsize=9)
 
 
@@ -156,10 +187,13 @@ def animate_guide(result, path, *, fps: int = 12):
     fig, ax = plt.subplots(figsize=(4, 6))
     vmax = float(np.max(result["frame_force"]))
 
+    def title(frame):
+        return f"{result['law']}: t = {result['frame_time'][frame] * 1e6:.0f} µs"
+
+    artists = _guide_axes(ax, result, 0, vmax_force=vmax, title=title(0))
+
     def draw(frame):
-        ax.clear()
-        _guide_axes(ax, result, frame, vmax_force=vmax,
-                    title=f"{result['law']}: t = {result['frame_time'][frame] * 1e6:.0f} µs")
+        _update_guide_axes(ax, artists, result, frame, vmax_force=vmax, title=title(frame))
 
     animation = FuncAnimation(fig, draw, frames=len(result["frame_time"]))
     animation.save(path, writer=PillowWriter(fps=fps))
@@ -172,8 +206,6 @@ def animate_frames(result, path, *, title: str = "", fps: int = 12, dpi: int = 8
     side (x-z; in 3D every sphere projected, the most loaded drawn on top), each sphere coloured by the sum
     of the contact-force magnitudes on it at that frame (one colour scale for the whole run)."""
     from matplotlib.animation import FuncAnimation, PillowWriter
-    from matplotlib.collections import PatchCollection
-    from matplotlib.patches import Circle
 
     from ._export import frame_fields
 
@@ -197,8 +229,8 @@ def animate_frames(result, path, *, title: str = "", fps: int = 12, dpi: int = 8
         force = fields[k]["contact_force"]
         order = np.argsort(force)
         centre = fields[k]["position"] * 1e3
-        collection = PatchCollection([Circle((centre[p, 0], centre[p, 2]), radius[p]) for p in order],
-                                     cmap="inferno", norm=norm, edgecolor="0.3", linewidth=0.3)
+        collection = _discs(ax, centre[order][:, [0, 2]], radius[order], cmap="inferno", norm=norm, edgecolors="0.3",
+                            linewidths=0.3)
         collection.set_array(force[order])
         while drawn:
             drawn.pop().remove()

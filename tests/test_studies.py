@@ -113,6 +113,40 @@ def test_guide_reduced_runs_both_laws():
     assert out["plastic"]["peak_force_per_layer"].max() < out["hertz"]["peak_force_per_layer"].max()
 
 
+def test_guide_animation_moves_the_panel_to_what_a_fresh_drawing_shows(tmp_path):
+    """The guide's GIF updates one panel's artists in place (3x faster than redrawing it): each frame equals, pixel
+    for pixel, the panel drawn afresh at that frame, and the GIF holds one image a stored frame. A made-up run (the
+    figure's inputs only) of a 6 x 8 crystal, 5 frames."""
+    import matplotlib.pyplot as plt
+    from PIL import Image
+
+    from gcjax import _plot
+
+    lattice = gcjax.hexagonal(6, 8)
+    rng = np.random.default_rng(0)
+    count, n = 5, lattice.n_particles
+    result = dict(lattice=lattice, law="plastic", layout=guide.stripe_layout(lattice), frame_time=np.arange(count) * 1e-5,
+                  frame_displacement=rng.normal(scale=2e-4, size=(count, n, 3)),
+                  frame_force=rng.uniform(0.0, 1e3, size=(count, n)), frame_velocity=rng.normal(size=(count, n, 3)))
+
+    def pixels(frame, *, moved):
+        fig, ax = plt.subplots(figsize=(4, 6))
+        artists = _plot._guide_axes(ax, result, 0 if moved else frame, vmax_force=1e3, title=f"t{frame}")
+        if moved:
+            _plot._update_guide_axes(ax, artists, result, frame, vmax_force=1e3, title=f"t{frame}")
+        fig.canvas.draw()
+        image = np.asarray(fig.canvas.buffer_rgba()).copy()
+        plt.close(fig)
+        return image
+
+    first = pixels(0, moved=False)
+    for frame in (2, 4):
+        moved = pixels(frame, moved=True)
+        assert np.array_equal(moved, pixels(frame, moved=False)) and not np.array_equal(moved, first)
+    with Image.open(_plot.animate_guide(result, tmp_path / "guide.gif")) as movie:
+        assert movie.n_frames == count
+
+
 def test_study_commands_json(capsys):
     assert main(["sweep", "--dim", "1", "--vary", "yield", "--layers", "10", "--json"]) == 0
     data = json.loads(capsys.readouterr().out)
