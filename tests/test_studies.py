@@ -66,6 +66,23 @@ def test_drop_tower_rejects_a_sample_smaller_than_its_tip():
         droptower.drop_tower("brass260", 3.0, cells=5)
 
 
+def test_extent_series_takes_a_known_run_only_where_its_inputs_are_the_same(monkeypatch):
+    """``gcjax paper`` hands the seed cases to the extent series, whose 36-cell run is one of them: a run with the
+    same inputs is taken as it is, and any other input (here the law) runs again."""
+    hertz = gcjax.ContactLaw(kind="hertz")
+    known = droptower.drop_tower("brass260", 3.0, cells=6, law=hertz)
+
+    def no_run(*args, **kwargs):
+        raise AssertionError("ran again")
+
+    monkeypatch.setattr(droptower, "drop_tower", no_run)
+    series = droptower.extent_series(law=hertz, extents=(6,), known=[known])
+    assert series["rows"][0]["force"] is known["force"] and series["rows"][0]["peak_force"] == known["peak_force"]
+    for other in (dict(law=gcjax.ContactLaw()), dict(law=hertz, velocity=4.0), dict(law=hertz, friction=0.3)):
+        with pytest.raises(AssertionError, match="ran again"):
+            droptower.extent_series(extents=(6,), known=[known], **other)
+
+
 @pytest.mark.slow  # ~40 s: two small samples
 def test_extent_series_reports_the_change_between_sizes():
     series = droptower.extent_series("brass260", 3.0, extents=(6, 8), tolerance=1.0)

@@ -95,8 +95,10 @@ def drop_tower(mat, velocity: float, *, law: ContactLaw = ContactLaw(), cells: i
     frames = result.observables.frames
     in_contact = np.asarray(frames.step) <= above[-1] + every
     displacement = np.linalg.norm(np.asarray(frames.displacement)[in_contact], axis=-1).max()
+    inputs = dict(material=mat, velocity=velocity, law=law, cells=cells, periodic=periodic, duration=duration,
+                  footprint_tolerance=footprint_tolerance, orientation=orientation, friction=friction)
     return dict(material=mat.name, velocity=velocity, law=law.kind, orientation=orientation, friction=friction,
-                time=result.times,
+                inputs=inputs, time=result.times,
                 force=force,
                 peak_force=float(force.max()), duration=pulse_duration(force, result.dt),
                 dissipated=float(energy[-1, 2]), rebound_speed=float(result.observables.flat_velocity[1]),
@@ -121,15 +123,21 @@ def orientation_series(mat="brass260", velocity: float = 3.0, *, law: ContactLaw
 
 def extent_series(mat="brass260", velocity: float = 3.0, *, law: ContactLaw = ContactLaw(),
                   extents=EXTENTS, tolerance: float = 0.01, orientation: str = "hcp",
-                  friction: float | None = None) -> dict:
+                  friction: float | None = None, known=()) -> dict:
     """The drop tower on free-edged samples of growing size ``extents`` (spheres a side): per size the
     peak force, duration, rebound speed, struck spheres, run time and the relative change of the peak
     and of the rebound speed from the previous size; ``converged``: the first size that the next one
     changes by less than ``tolerance`` in both (None if none), with the force traces for the figure.
-    ``friction``: as :func:`drop_tower`'s."""
+    ``friction``: as :func:`drop_tower`'s. ``known``: :func:`drop_tower` results already computed; a size
+    whose run is among them (the same inputs) is taken from there, not run again (``gcjax paper``: the
+    seed cases hold the default series' brass 3 m/s plastic run at ``CELLS``)."""
     rows, previous = [], None
     for cells in extents:
-        r = drop_tower(mat, velocity, law=law, cells=cells, orientation=orientation, friction=friction)
+        inputs = dict(material=material(mat), velocity=velocity, law=law, cells=cells, periodic=False,
+                      duration=DURATION, footprint_tolerance=FOOTPRINT_TOLERANCE, orientation=orientation,
+                      friction=friction)
+        r = next((k for k in known if k["inputs"] == inputs), None) or drop_tower(
+            mat, velocity, law=law, cells=cells, orientation=orientation, friction=friction)
         row = {k: r[k] for k in _SIZE_KEYS}
         row["time"], row["force"] = r["time"], r["force"]
         if previous is not None:

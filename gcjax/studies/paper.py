@@ -69,7 +69,7 @@ def run_paper(out_dir="results/paper", *, layers: int = 50, progress=print, quic
     _plot.plot_drop_tower(drops, out / "fig2_drop_tower.png")
     if not quick:
         step("drop tower lateral extent")
-        series = droptower.extent_series()
+        series = droptower.extent_series(known=drops)  # its 36-cell run is the first seed case
         _plot.plot_drop_tower_extent(series, out / "drop_tower_extent.png")
         summary["drop_tower_extent"] = droptower.extent_table(series)
 
