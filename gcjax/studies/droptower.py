@@ -95,8 +95,8 @@ def drop_tower(mat, velocity: float, *, law: ContactLaw = ContactLaw(), cells: i
     frames = result.observables.frames
     in_contact = np.asarray(frames.step) <= above[-1] + every
     displacement = np.linalg.norm(np.asarray(frames.displacement)[in_contact], axis=-1).max()
-    inputs = dict(material=mat, velocity=velocity, law=law, cells=cells, periodic=periodic, duration=duration,
-                  footprint_tolerance=footprint_tolerance, orientation=orientation, friction=friction)
+    inputs = _inputs(mat, velocity, law=law, cells=cells, periodic=periodic, duration=duration,
+                     footprint_tolerance=footprint_tolerance, orientation=orientation, friction=friction)
     return dict(material=mat.name, velocity=velocity, law=law.kind, orientation=orientation, friction=friction,
                 inputs=inputs, time=result.times,
                 force=force,
@@ -107,6 +107,14 @@ def drop_tower(mat, velocity: float, *, law: ContactLaw = ContactLaw(), cells: i
                 steps=result.steps, wall_time=wall_time,
                 max_displacement=float(displacement / lattice.radius.max()),
                 peak_force_map=np.asarray(result.observables.peak_force), lattice=lattice)
+
+
+def _inputs(mat, velocity, *, law, cells, periodic=False, duration=DURATION, footprint_tolerance=FOOTPRINT_TOLERANCE,
+            orientation="hcp", friction=None) -> dict:
+    """What a :func:`drop_tower` run depends on (its arguments, with its defaults), recorded in its result as
+    ``inputs``: a run with equal inputs is the same run (:func:`extent_series`'s ``known``)."""
+    return dict(material=material(mat), velocity=velocity, law=law, cells=cells, periodic=periodic, duration=duration,
+                footprint_tolerance=footprint_tolerance, orientation=orientation, friction=friction)
 
 
 def seed_cases(*, cells: int = CELLS) -> list[dict]:
@@ -133,9 +141,7 @@ def extent_series(mat="brass260", velocity: float = 3.0, *, law: ContactLaw = Co
     seed cases hold the default series' brass 3 m/s plastic run at ``CELLS``)."""
     rows, previous = [], None
     for cells in extents:
-        inputs = dict(material=material(mat), velocity=velocity, law=law, cells=cells, periodic=False,
-                      duration=DURATION, footprint_tolerance=FOOTPRINT_TOLERANCE, orientation=orientation,
-                      friction=friction)
+        inputs = _inputs(mat, velocity, law=law, cells=cells, orientation=orientation, friction=friction)
         r = next((k for k in known if k["inputs"] == inputs), None) or drop_tower(
             mat, velocity, law=law, cells=cells, orientation=orientation, friction=friction)
         row = {k: r[k] for k in _SIZE_KEYS}
