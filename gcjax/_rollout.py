@@ -986,7 +986,7 @@ def _contact_history(static, arrays, params, state, history, curves, previous, n
     """Kinematics at t_n, the in-step peaks of the step just taken, the history grown to them and its
     unloading curves (``curves``: those of ``history``): (kin, peaks, history, previous, curves). ``grow``
     and ``measure``: the compiled kernel's bond history (:func:`_kernel_history`) and bond kinematics
-    (:func:`_kernel_kinematics`; no normals in ``kin`` then), or None."""
+    (:func:`gcjax._kernel.bond_kinematics`; no normals in ``kin`` then), or None."""
     if measure is None:
         kin = _kinematics(static, arrays, state)
         rates = (kin[2], kin[4]) if static.rate_dependent else None
@@ -1041,12 +1041,6 @@ def _refresh_contacts(static, arrays, params, mat, state, contacts, history, cur
 
     return jax.lax.cond(search.moved(contacts, state.displacement, state.velocity, arrays["dt"]), rebuild,
                         lambda: (state, contacts, history, curves, previous))
-
-
-def _kernel_kinematics(arrays, *, with_rate):
-    """The compiled kernel's bond overlaps and (``with_rate``) overlap rates ``f(u, v)`` (gcjax._kernel): the
-    arithmetic of :func:`_bond_kinematics` and :func:`_bond_rates`."""
-    return _kernel.bond_kinematics(arrays, with_rate=with_rate)
 
 
 def _kernel_forces(static, arrays):
@@ -1170,9 +1164,9 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
     # the history kernel grows the exact law's history; the smoothed law's grows in JAX (its loading curve)
     grow = _kernel_history(static) if ((static.kernel or static.law_kernel) and static.law.has_history
                                        and not static.law.smoothing) else None
-    # without a history or in-step peaks (Hertz, lean observers) the first stage's bond pass gives the step's
-    # overlaps: no kinematics pass
-    measure = _kernel_kinematics(arrays, with_rate=tracked) if static.kernel and tracked else None
+    # the kernel's kinematics pass (the arithmetic of _bond_kinematics and _bond_rates); without a history or
+    # in-step peaks (Hertz, lean observers) the first stage's bond pass gives the step's overlaps: no such pass
+    measure = _kernel.bond_kinematics(arrays, with_rate=tracked) if static.kernel and tracked else None
 
     def step(carry, n):
         state, contacts, history, curves, previous, records, checks = carry

@@ -16,8 +16,8 @@ import pytest
 import gcjax
 from gcjax import _kernel
 from gcjax._contact import loading_force, unloading_curve
-from gcjax._rollout import (_bond_forces, _bond_kinematics, _bond_rates, _kernel_choice, _kernel_forces,
-                            _kernel_kinematics, _parameters, _prepare)
+from gcjax._rollout import (_bond_forces, _bond_kinematics, _bond_rates, _kernel_choice, _kernel_forces, _parameters,
+                            _prepare)
 
 R = 3.175e-3
 STEEL = gcjax.material("ss440c")
@@ -114,7 +114,7 @@ def test_kernel_reverse_passes_equal_the_jax_reference(law, dtype):
         assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(reverse))
         _assert_trees_close(reverse, pull_general(cotangent), tolerance, "reverse, far precursor")
 
-    measure = _kernel_kinematics(arrays, with_rate=True)
+    measure = _kernel.bond_kinematics(arrays, with_rate=True)
     (kernel, pull), (general, pull_general) = (jax.vjp(f, u, v) for f in (measure, reference_kinematics))
     _assert_trees_close(kernel, general, tolerance, "kinematics")
     rates_cotangent = (jnp.asarray(rng.normal(size=b), dtype), jnp.asarray(rng.normal(size=b), dtype))
