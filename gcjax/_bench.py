@@ -464,7 +464,7 @@ import gcjax
 from gcjax import _rollout
 from gcjax.cli import _enable_compilation_cache
 
-_enable_compilation_cache()  # the parent's cache (GCJAX_CACHE, GCJAX_CACHE_DIR), where it is on
+_enable_compilation_cache(measuring=True)  # as the parent: only where GCJAX_CACHE=1 or GCJAX_CACHE_DIR asks
 lattice = gcjax.hcp(layers, nx, nx)
 scene = gcjax.make_scene(lattice, "ss302", law=gcjax.ContactLaw(kind="hertz"),
                          loads=[gcjax.wave_drive(lattice, 2.0, duration=1e-4)])

@@ -669,7 +669,7 @@ def _parser():
     from ._bench import SECTIONS
 
     p = sub.add_parser("bench", help="benchmarks: speed against error, step cost, gradients, scaling, peers")
-    p.add_argument("--quick", action="store_true", help="smaller sizes (about 20 minutes here, all sections)")
+    p.add_argument("--quick", action="store_true", help="smaller sizes (all sections in about 8 minutes here)")
     p.add_argument("--out", default="results/bench")
     p.add_argument("--only", default=None, metavar="SECTION[,SECTION]",
                    help=f"run only these sections ({', '.join(SECTIONS)}), merged into an existing bench.json")
@@ -689,23 +689,32 @@ def _parser():
     return parser
 
 
-def compilation_cache_dir() -> str | None:
+CACHE_MAX_BYTES = 2 ** 30  # the least recently used programs go beyond this (JAX's LRU eviction)
+
+
+def compilation_cache_dir(*, measuring: bool = False) -> str | None:
     """Where the CLI keeps JAX's persistent compilation cache, so that a repeated command does not compile
-    again (measured: a 3D rollout's compile 2.2 s -> 0.36 s on the second run): ``$GCJAX_CACHE_DIR`` if
-    set, else ``$XDG_CACHE_HOME/gcjax/jax`` (``~/.cache/gcjax/jax``) when ``GCJAX_CACHE=1``; None (off)
-    otherwise. Off by default because on CPUs whose LLVM tuning flags include +prefer-no-gather (this
-    machine) jaxlib 0.10 logs two spurious ERROR lines ("could lead to SIGILL") for every program it loads
-    from the cache (jax issue 38445, openxla issue 44565), although the program is the one compiled here."""
+    again (measured: a 3D rollout's compile 2.2 s -> 0.36 s on the second run; ``gcjax run`` of the drop tower
+    12.9 -> 9.6 s): ``$GCJAX_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/gcjax/jax`` (``~/.cache/gcjax/jax``);
+    ``GCJAX_CACHE=0`` turns it off (None). ``measuring`` (``gcjax bench``, which reports compile times): off
+    unless ``GCJAX_CACHE=1`` or ``GCJAX_CACHE_DIR`` asks for it."""
     if os.environ.get("GCJAX_CACHE_DIR"):
         return os.environ["GCJAX_CACHE_DIR"]
-    if os.environ.get("GCJAX_CACHE", "") in ("", "0"):
+    switch = os.environ.get("GCJAX_CACHE", "")
+    if switch == "0" or (measuring and switch in ("", "0")):
         return None
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return os.path.join(base, "gcjax", "jax")
 
 
-def _enable_compilation_cache() -> None:
-    path = compilation_cache_dir()
+def _enable_compilation_cache(*, measuring: bool = False) -> None:
+    """Point JAX's persistent compilation cache at :func:`compilation_cache_dir` (capped at
+    ``CACHE_MAX_BYTES``). jaxlib 0.10 on CPUs with AVX-512 logs two spurious ERROR lines ("could lead to
+    SIGILL") for every program it loads from the cache, because it takes LLVM's tuning flags
+    ``+prefer-no-gather/+prefer-no-scatter`` for required CPU features (jax issue 38445, openxla issue
+    44565; the program is the one compiled on this machine), so while the cache is on XLA's C++ log shows
+    only fatal messages, unless ``TF_CPP_MIN_LOG_LEVEL=0`` asks for every message (jax itself sets it to 1)."""
+    path = compilation_cache_dir(measuring=measuring)
     if path is None:
         return
     import jax
@@ -713,6 +722,14 @@ def _enable_compilation_cache() -> None:
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)  # every rollout worth keeping
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
+    if os.environ.get("TF_CPP_MIN_LOG_LEVEL") != "0":
+        try:
+            from jax._src.lib import utils  # the setter behind jax_logging_level, for the C++ log alone
+
+            utils.absl_set_min_log_level(3)
+        except (ImportError, AttributeError):  # another jaxlib: its lines show, nothing else changes
+            pass
 
 
 def _run(args) -> None:
@@ -722,7 +739,7 @@ def _run(args) -> None:
     from ._rollout import use_host_cores
 
     use_host_cores()  # one XLA device per core, before the first computation: batches use both
-    _enable_compilation_cache()
+    _enable_compilation_cache(measuring=args.run is _cmd_bench)
     with warnings.catch_warnings():  # restores the warning display and the progress setting afterwards
         warnings.showwarning = _show_warning
         set_progress(False if args.quiet else None)

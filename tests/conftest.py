@@ -1,9 +1,10 @@
 import os
 
-# the CLI's persistent compilation cache stays off in tests (test_cli checks it in subprocesses), and so does
-# its one-device-per-core setting: main() called in a test process must not change the process's devices
+# the CLI's persistent compilation cache (on by default) stays off in tests (test_cli checks it in
+# subprocesses), and so does its one-device-per-core setting: main() called in a test process must not change
+# the process's devices
 os.environ.pop("GCJAX_CACHE_DIR", None)
-os.environ.pop("GCJAX_CACHE", None)
+os.environ["GCJAX_CACHE"] = "0"
 os.environ["GCJAX_HOST_DEVICES"] = "1"
 
 import gcjax  # noqa: E402,F401  (enables float64 before any test builds arrays)
@@ -114,6 +115,12 @@ SLOW = {
     "test_fast_accurate.py::test_impact_speeds_stay_stable_or_stop_clearly[0.01]",
     "test_outputs.py::test_a_run_that_stops_gives_one_line_exit_2_and_keeps_its_results",
 }
+# Later default runs (this VM has a normal and a slow mode, the bare plain-JAX stencil at ~9.7 against 24-26
+# us/step; the README quotes the latest): 2m35s for 229 (1 skipped) from a fresh clone late on 2026-12-17 (3m42s
+# with the install), 2m52s for 234 and 3m15-3m29 for 240 in the working tree on 2026-12-18 (normal mode); then,
+# in the slow mode that afternoon, 6m47s for 242, 5m38s for 243 in the working tree and 7m12s from a fresh
+# clone, 7m07s for 248 and 7m01s for 250 from fresh clones; 4m28s for 250 in the working tree on 2026-12-19
+# (normal mode).
 
 
 @pytest.hookimpl(tryfirst=True)

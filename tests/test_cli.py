@@ -67,16 +67,20 @@ def test_repeated_command_reuses_the_persistent_compilation_cache(tmp_path):
                      '[drive]\nforce_per_contact = "2Fp"\nduration = 1e-5\n[run]\nduration = 2e-5\n')
 
     def run(**env):  # JAX_LOG_COMPILES makes jax log every persistent-cache hit
-        environment = {k: v for k, v in os.environ.items() if not k.startswith("GCJAX_CACHE")}
+        environment = {k: v for k, v in os.environ.items()
+                       if not k.startswith("GCJAX_CACHE")}
         environment.update(JAX_LOG_COMPILES="1", **env)
         done = subprocess.run([sys.executable, "-m", "gcjax.cli", "run", str(scene), "--out", str(tmp_path / "o")],
                               capture_output=True, text=True, env=environment, timeout=300)
         assert done.returncode == 0, done.stderr
+        # jaxlib's spurious "could lead to SIGILL" lines for each program loaded (CPUs with AVX-512) are silenced
+        assert "cpu_aot_loader" not in done.stderr, done.stderr
         return done.stderr.count("Persistent compilation cache hit")
 
-    cache = tmp_path / "cache"
-    assert run(GCJAX_CACHE_DIR=str(cache)) == 0 and any(cache.iterdir())  # compiled and stored
-    assert run(GCJAX_CACHE_DIR=str(cache)) >= 1  # the repeated command loads what it compiled
+    home = tmp_path / "home"  # the default place: $XDG_CACHE_HOME/gcjax/jax
+    assert run(XDG_CACHE_HOME=str(home)) == 0 and any((home / "gcjax" / "jax").iterdir())  # compiled and stored
+    assert run(XDG_CACHE_HOME=str(home)) >= 1  # the repeated command loads what it compiled
+    assert run(XDG_CACHE_HOME=str(tmp_path / "off"), GCJAX_CACHE="0") == 0 and not (tmp_path / "off" / "gcjax").exists()
 
 
 def test_compilation_cache_directory_choice(monkeypatch, tmp_path):
@@ -85,11 +89,14 @@ def test_compilation_cache_directory_choice(monkeypatch, tmp_path):
     for name in ("GCJAX_CACHE", "GCJAX_CACHE_DIR"):
         monkeypatch.delenv(name, raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
-    assert compilation_cache_dir() is None  # off by default
+    assert compilation_cache_dir() == str(tmp_path / "gcjax" / "jax")  # on by default
+    assert compilation_cache_dir(measuring=True) is None  # gcjax bench: only when asked for
+    monkeypatch.setenv("GCJAX_CACHE", "0")
+    assert compilation_cache_dir() is None
     monkeypatch.setenv("GCJAX_CACHE", "1")
-    assert compilation_cache_dir() == str(tmp_path / "gcjax" / "jax")
+    assert compilation_cache_dir(measuring=True) == str(tmp_path / "gcjax" / "jax")
     monkeypatch.setenv("GCJAX_CACHE_DIR", str(tmp_path / "mine"))
-    assert compilation_cache_dir() == str(tmp_path / "mine")
+    assert compilation_cache_dir() == compilation_cache_dir(measuring=True) == str(tmp_path / "mine")
 
 
 def test_cli_gives_batches_one_device_per_core():
