@@ -511,6 +511,16 @@ void run(ffi::ThreadPool& pool, Buf<DT>& u, Buf<ffi::S32>& bond_i, Buf<ffi::S32>
             overlap->typed_data());
 }
 
+// The exact plastic law over the bonds' operands (the bond pass, and the law alone on the structured paths).
+template <ffi::DataType DT>
+Plastic<ffi::NativeType<DT>> plastic(Buf<DT>& hertz, Buf<DT>& delta_y, Buf<DT>& delta_p, Buf<DT>& alpha,
+                                     Buf<DT>& beta, Buf<DT>& linear_scale, Buf<DT>& two_radius, Buf<DT>& c2,
+                                     Buf<DT>& delta_max, Buf<DT>& k_un, Buf<DT>& delta_r) {
+  return {hertz.typed_data(), delta_y.typed_data(), delta_p.typed_data(), alpha.typed_data(), beta.typed_data(),
+          linear_scale.typed_data(), two_radius.typed_data(), c2.typed_data(), delta_max.typed_data(),
+          k_un.typed_data(), delta_r.typed_data()};
+}
+
 template <ffi::DataType DT>
 ffi::Error hertz_forces(ffi::ThreadPool pool, Buf<DT> u, Buf<ffi::S32> bond_i, Buf<ffi::S32> bond_j, Buf<DT> d0,
                         Buf<DT> d0_norm, Buf<DT> gap0, Buf<ffi::S32> table, Buf<DT> signs, Buf<DT> hertz,
@@ -529,10 +539,8 @@ ffi::Error plastic_forces(ffi::ThreadPool pool, Buf<DT> u, Buf<ffi::S32> bond_i,
                           Buf<DT> two_radius, Buf<DT> c2, Buf<DT> delta_max, Buf<DT> k_un, Buf<DT> delta_r,
                           ffi::ResultBuffer<DT> force, ffi::ResultBuffer<DT> bond_force,
                           ffi::ResultBuffer<DT> overlap) {
-  using T = ffi::NativeType<DT>;
-  const Plastic<T> law{hertz.typed_data(), delta_y.typed_data(), delta_p.typed_data(), alpha.typed_data(),
-                       beta.typed_data(), linear_scale.typed_data(), two_radius.typed_data(), c2.typed_data(),
-                       delta_max.typed_data(), k_un.typed_data(), delta_r.typed_data()};
+  const auto law = plastic<DT>(hertz, delta_y, delta_p, alpha, beta, linear_scale, two_radius, c2, delta_max, k_un,
+                               delta_r);
   run<DT>(pool, u, bond_i, bond_j, d0, d0_norm, gap0, table, signs, law, force, bond_force, overlap);
   return ffi::Error::Success();
 }
@@ -543,9 +551,8 @@ ffi::Error plastic_law(ffi::ThreadPool pool, Buf<DT> delta, Buf<DT> hertz, Buf<D
                        Buf<DT> alpha, Buf<DT> beta, Buf<DT> linear_scale, Buf<DT> two_radius, Buf<DT> c2,
                        Buf<DT> delta_max, Buf<DT> k_un, Buf<DT> delta_r, ffi::ResultBuffer<DT> bond_force) {
   using T = ffi::NativeType<DT>;
-  const Plastic<T> law{hertz.typed_data(), delta_y.typed_data(), delta_p.typed_data(), alpha.typed_data(),
-                       beta.typed_data(), linear_scale.typed_data(), two_radius.typed_data(), c2.typed_data(),
-                       delta_max.typed_data(), k_un.typed_data(), delta_r.typed_data()};
+  const auto law = plastic<DT>(hertz, delta_y, delta_p, alpha, beta, linear_scale, two_radius, c2, delta_max, k_un,
+                               delta_r);
   const T* overlap = delta.typed_data();
   T* out = bond_force->typed_data();
   in_chunks(pool, delta.dimensions()[0], [&](int64_t first, int64_t last) {
