@@ -67,8 +67,7 @@ def test_repeated_command_reuses_the_persistent_compilation_cache(tmp_path):
                      '[drive]\nforce_per_contact = "2Fp"\nduration = 1e-5\n[run]\nduration = 2e-5\n')
 
     def run(**env):  # JAX_LOG_COMPILES makes jax log every persistent-cache hit
-        environment = {k: v for k, v in os.environ.items()
-                       if not k.startswith("GCJAX_CACHE")}
+        environment = {k: v for k, v in os.environ.items() if not k.startswith("GCJAX_CACHE")}
         environment.update(JAX_LOG_COMPILES="1", **env)
         done = subprocess.run([sys.executable, "-m", "gcjax.cli", "run", str(scene), "--out", str(tmp_path / "o")],
                               capture_output=True, text=True, env=environment, timeout=300)
@@ -80,7 +79,8 @@ def test_repeated_command_reuses_the_persistent_compilation_cache(tmp_path):
     home = tmp_path / "home"  # the default place: $XDG_CACHE_HOME/gcjax/jax
     assert run(XDG_CACHE_HOME=str(home)) == 0 and any((home / "gcjax" / "jax").iterdir())  # compiled and stored
     assert run(XDG_CACHE_HOME=str(home)) >= 1  # the repeated command loads what it compiled
-    assert run(XDG_CACHE_HOME=str(tmp_path / "off"), GCJAX_CACHE="0") == 0 and not (tmp_path / "off" / "gcjax").exists()
+    off = tmp_path / "off"  # GCJAX_CACHE=0: nothing stored, nothing loaded
+    assert run(XDG_CACHE_HOME=str(off), GCJAX_CACHE="0") == 0 and not (off / "gcjax").exists()
 
 
 def test_compilation_cache_directory_choice(monkeypatch, tmp_path):
