@@ -487,6 +487,21 @@ def _curves(static, params, history, *, dissipation=None):
     return bond_curve, wall_curve, (bond_work, wall_work) if dissipation else None
 
 
+def _virgin_curves(static, params, history):
+    """:func:`_curves` of the empty ``history`` (every contact below first yield), in closed form: each unloading
+    curve is Hertz itself, (k_H, 0), and no contact has done plastic work (PHYSICS.md section 3); equal to
+    :func:`_curves` there, values and derivatives, without tracing the law (the start of every rollout)."""
+    if not static.law.has_history:
+        return None, None, None
+
+    def kind(p, delta_max):
+        zero = jnp.zeros_like(delta_max)
+        return (jnp.broadcast_to(p.hertz_coefficient, delta_max.shape).astype(delta_max.dtype), zero), zero
+
+    (bond_curve, bond_work), (wall_curve, wall_work) = kind(params[0], history[0]), kind(params[1], history[2])
+    return bond_curve, wall_curve, (bond_work, wall_work) if static.observe.energy else None
+
+
 def _contact_curves(static, params, delta_max, force_max, dissipation):
     """(k_un, delta_r) of one kind of contact, and its plastic work if ``dissipation`` (else None)."""
     guard = static.law.energy_guard
@@ -1219,7 +1234,7 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
         block = jax.checkpoint(block)
     n_blocks = static.steps // static.block
     starts = jnp.arange(n_blocks, dtype=jnp.int32) * static.block
-    carry0 = (state0, contacts0, history0, _curves(static, params0, history0), previous0, records0, guard0)
+    carry0 = (state0, contacts0, history0, _virgin_curves(static, params0, history0), previous0, records0, guard0)
     carry, (outputs, frames) = jax.lax.scan(block, carry0, starts)
     state, contacts, history, _, _, records, checks = carry
     state, history, frames = _scene_components(static, state, history, frames)

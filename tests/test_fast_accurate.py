@@ -268,3 +268,35 @@ def test_force_at_a_peak_equals_the_law_there(name):
     got = _force_at_peak(peak, *grown, curve)
     np.testing.assert_allclose(np.asarray(got), np.asarray(expected), rtol=1e-15, atol=0)
     assert np.any(np.asarray(peak) < 0) and np.any(np.asarray(peak) > dp) and np.any(np.asarray(peak) < old)
+
+
+@pytest.mark.parametrize("energy", [False, True])
+def test_a_rollout_starts_from_the_closed_form_curves_of_the_empty_history(energy):
+    """_virgin_curves (every contact below first yield: the Hertz curve (k_H, 0), no plastic work) equals the
+    general _curves of the empty history exactly, values and derivatives with respect to the materials, for
+    bonds and sphere-flat contacts of two materials (energy observer on: the plastic work too)."""
+    import jax
+
+    from gcjax._bench import base_flat
+    from gcjax._rollout import _curves, _empty_history, _parameters, _prepare, _virgin_curves
+
+    lattice = hcp(3, 3, 4)
+    scene = make_scene(lattice, ["ss302", "al2017"], np.arange(lattice.n_particles) % 2, flats=[base_flat(lattice)])
+    static, arrays = _prepare(scene, 10, 1e-8, Observe(energy=energy), jnp.float64, "auto")
+    history = _empty_history(static, jnp.float64)
+    assert static.n_bonds and static.n_walls
+
+    def curves(weight, closed_form):
+        params = _parameters(static, arrays, scene.particle_material(jnp.stack([1 - weight, weight], axis=1)))
+        return (_virgin_curves if closed_form else _curves)(static, params, history)
+
+    weight = jnp.full(lattice.n_particles, 0.3)
+    general, closed = curves(weight, False), curves(weight, True)
+    assert jax.tree_util.tree_structure(general) == jax.tree_util.tree_structure(closed)
+    for a, b in zip(jax.tree_util.tree_leaves(general), jax.tree_util.tree_leaves(closed)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert np.all(np.asarray(closed[0][0]) > 0) and (closed[2] is not None) == energy
+    tangent = jnp.linspace(-1.0, 1.0, lattice.n_particles)
+    for a, b in zip(jax.tree_util.tree_leaves(jax.jvp(lambda w: curves(w, False), (weight,), (tangent,))[1]),
+                    jax.tree_util.tree_leaves(jax.jvp(lambda w: curves(w, True), (weight,), (tangent,))[1])):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
