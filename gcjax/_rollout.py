@@ -202,6 +202,7 @@ class _Static:
     chunked: bool = False  # steps in chunks of ~1 %, those after a stop skipped (on whenever progress is)
     neighbours: object = None  # a gcjax._neighbours.NeighbourSearch where contacts form during the run
     friction: object = None  # the scene's gcjax.Friction: tangential forces and rotations; None: frictionless
+    starts_apart: bool = False  # no contact overlaps at the start (_starts_apart): the energy given is kinetic
     kernel: bool = False  # bond forces and bond history from the compiled kernel (gcjax._kernel)
     law_kernel: bool = False  # structured paths: the plastic law and the bond history from the compiled kernel
 
@@ -386,7 +387,8 @@ def _prepare(scene: Scene, steps, dt, observe, dtype, checkpoint, structured=Tru
     static = _Static(scene.law, observe, steps, block, checkpoint, lat.n_particles, n_bonds,
                      len(wall_particle), n_flats, len(loads), lat.n_layers, scene.law.rate_dependent,
                      scene.small_strain, topology=topology, bonds_per_link=bonds_per_link, axial=axial,
-                     bond_copies=copies, axial_sign=sign, neighbours=search, friction=scene.friction)
+                     bond_copies=copies, axial_sign=sign, neighbours=search, friction=scene.friction,
+                     starts_apart=_starts_apart(scene, arrays))
     return static, arrays
 
 
@@ -835,7 +837,25 @@ class _Guard(NamedTuple):
 
 
 def _energy_given(static, arrays, params, state0):
-    """Energy the scene is given at the start: kinetic and the loading work of initial overlaps, J."""
+    """Energy the scene is given at the start, J: kinetic and the loading work of initial overlaps
+    (:func:`_initial_energy`); where every contact starts apart (``static.starts_apart``) that work is 0 and the
+    kinetic energy is the whole of it, exactly, without tracing the law."""
+    if static.starts_apart:
+        return _kinetic_energy(arrays, params[2], state0)[1]
+    return _initial_energy(static, arrays, params, state0)
+
+
+def _starts_apart(scene: Scene, arrays) -> bool:
+    """Whether no bond and no sphere-flat contact overlaps at the start: at zero initial displacement the
+    overlaps are -gap0 and -wall_gap exactly (:func:`_kinematics`); False with an initial displacement or a
+    neighbour list (its contacts are found in the run)."""
+    if scene.neighbour_list is not None or np.any(np.asarray(arrays["displacement"]) != 0):
+        return False
+    return bool(np.all(np.asarray(arrays["gap0"]) >= 0) and np.all(np.asarray(arrays["wall_gap"]) >= 0))
+
+
+def _initial_energy(static, arrays, params, state0):
+    """Kinetic energy and the loading work of the initial overlaps (the history grown to them), J."""
     history0 = _empty_history(static, state0.displacement.dtype)
     kin0 = _kinematics(static, arrays, state0)
     if static.law.has_history:

@@ -300,3 +300,43 @@ def test_a_rollout_starts_from_the_closed_form_curves_of_the_empty_history(energ
     for a, b in zip(jax.tree_util.tree_leaves(jax.jvp(lambda w: curves(w, False), (weight,), (tangent,))[1]),
                     jax.tree_util.tree_leaves(jax.jvp(lambda w: curves(w, True), (weight,), (tangent,))[1])):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_the_energy_given_of_a_scene_that_starts_apart_is_its_kinetic_energy():
+    """static.starts_apart (no contact overlaps at the start: zero initial displacement, every gap >= 0) makes
+    the energy guard's budget the kinetic energy alone: equal to _initial_energy (the history grown to the
+    initial overlaps, their loading work) exactly, value and JVP, for a two-material crystal on a base, moving,
+    with the energy observer; a chain squeezed by an initial displacement keeps the general path, whose budget
+    there exceeds the kinetic energy."""
+    import jax
+
+    from gcjax._bench import base_flat
+    from gcjax._rollout import _State, _energy_given, _initial_energy, _kinetic_energy, _parameters, _prepare
+
+    def budget(scene, weight, general):
+        static, arrays = _prepare(scene, 10, 1e-8, Observe(energy=True), jnp.float64, "auto")
+        mat = scene.particle_material(jnp.stack([1 - weight, weight], axis=1))
+        params = _parameters(static, arrays, mat)
+        state0 = _State(arrays["displacement"], arrays["velocity"], jnp.zeros(static.n_flats), arrays["flat_velocity"])
+        energy = (_initial_energy if general else _energy_given)(static, arrays, params, state0)
+        return static.starts_apart, energy, _kinetic_energy(arrays, params[2], state0)[1]
+
+    lattice = hcp(3, 3, 4)
+    velocity = np.zeros((lattice.n_particles, 3))
+    velocity[:, 2] = -np.linspace(0.0, 2.0, lattice.n_particles)
+    apart = make_scene(lattice, ["ss302", "al2017"], np.arange(lattice.n_particles) % 2, flats=[base_flat(lattice)],
+                       velocity=velocity)
+    weight, tangent = jnp.full(lattice.n_particles, 0.3), jnp.linspace(-1.0, 1.0, lattice.n_particles)
+    assert budget(apart, weight, False)[0]
+    for general in (False, True):
+        value, slope = jax.jvp(lambda w, g=general: budget(apart, w, g)[1], (weight,), (tangent,))
+        if general:
+            assert float(value) == float(shortcut[0]) and float(slope) == float(shortcut[1])
+        shortcut = (value, slope)
+    assert float(shortcut[0]) > 0 and float(shortcut[1]) != 0
+
+    squeeze = np.zeros((6, 3))
+    squeeze[:, 2] = 2e-7 * (np.arange(6) - 2.5)
+    squeezed = make_scene(chain(6), ["ss302", "al2017"], np.arange(6) % 2, displacement=squeeze)
+    starts_apart, energy, kinetic = budget(squeezed, jnp.full(6, 0.3), False)
+    assert not starts_apart and float(energy) > float(kinetic) == 0.0
