@@ -120,7 +120,8 @@ SLOW = {
 # with the install), 2m52s for 234 and 3m15-3m29 for 240 in the working tree on 2026-12-18 (normal mode); then,
 # in the slow mode that afternoon, 6m47s for 242, 5m38s for 243 in the working tree and 7m12s from a fresh
 # clone, 7m07s for 248 and 7m01s for 250 from fresh clones; 4m28s for 250 in the working tree on 2026-12-19
-# (normal mode).
+# (normal mode), then, after that session's compile-time cuts, 3m25s for 253 in the working tree and 4m27s from a
+# fresh clone.
 
 
 @pytest.hookimpl(tryfirst=True)
