@@ -701,7 +701,7 @@ def compilation_cache_dir(*, measuring: bool = False) -> str | None:
     if os.environ.get("GCJAX_CACHE_DIR"):
         return os.environ["GCJAX_CACHE_DIR"]
     switch = os.environ.get("GCJAX_CACHE", "")
-    if switch == "0" or (measuring and switch in ("", "0")):
+    if switch == "0" or (measuring and not switch):
         return None
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return os.path.join(base, "gcjax", "jax")

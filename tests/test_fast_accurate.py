@@ -328,11 +328,9 @@ def test_the_energy_given_of_a_scene_that_starts_apart_is_its_kinetic_energy():
                        velocity=velocity)
     weight, tangent = jnp.full(lattice.n_particles, 0.3), jnp.linspace(-1.0, 1.0, lattice.n_particles)
     assert budget(apart, weight, False)[0]
-    for general in (False, True):
-        value, slope = jax.jvp(lambda w, g=general: budget(apart, w, g)[1], (weight,), (tangent,))
-        if general:
-            assert float(value) == float(shortcut[0]) and float(slope) == float(shortcut[1])
-        shortcut = (value, slope)
+    shortcut = jax.jvp(lambda w: budget(apart, w, False)[1], (weight,), (tangent,))
+    general = jax.jvp(lambda w: budget(apart, w, True)[1], (weight,), (tangent,))
+    assert float(shortcut[0]) == float(general[0]) and float(shortcut[1]) == float(general[1])
     assert float(shortcut[0]) > 0 and float(shortcut[1]) != 0
 
     squeeze = np.zeros((6, 3))
