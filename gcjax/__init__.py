@@ -58,6 +58,7 @@ from ._rollout import make_rollout as make_rollout
 from ._rollout import run_batch as run_batch
 from ._rollout import use_host_cores as use_host_cores
 from ._rollout import simulate as simulate
+from ._rollout import simulate_many as simulate_many
 from ._rollout import stability_limit as stability_limit
 from ._neighbours import NeighbourList as NeighbourList
 from ._friction import Friction as Friction

@@ -535,6 +535,54 @@ def cores(quick: bool) -> list[dict]:
     return rows
 
 
+def side_by_side(quick: bool) -> list[dict]:
+    """Two independent runs at once (what :func:`gcjax.simulate_many` does): the drop tower (plastic, its
+    observers) at 3 and 4 m/s, compiled beforehand, one after the other on the first device (each on both cores:
+    XLA's intra-op threads and the kernel's) against side by side, one per host device. Seconds per step of one
+    run (medians of three alternations), the speed-up, CPU time over wall time, and whether the two ways give the
+    same records (bit for bit). Needs two host devices, which the CLI makes (one per core)."""
+    from .studies import droptower
+
+    devices = jax.local_devices()
+    if len(devices) < 2:
+        return [dict(skipped="one host device: run it through the CLI (gcjax bench), which makes one per core")]
+    rows = []
+    for cells in (36,) if quick else (20, 36, 44):
+        steps = 1000 if quick else 3000
+        compiled = {}
+        for k, speed in enumerate((3.0, 4.0)):
+            scene = droptower._tower_scene(**droptower._inputs("brass260", speed, law=ContactLaw(), cells=cells))
+            run = make_rollout(scene, steps=steps, dt=stability_limit(scene) / DEFAULT_SAFETY,
+                               observe=droptower.OBSERVE, chunked=True)
+            for d in (0, 1):
+                materials = jax.device_put(scene.particle_material(), devices[d])
+                compiled[k, d] = jax.jit(run).lower(materials).compile(), materials
+
+        def one_after_the_other():
+            return [jax.block_until_ready(compiled[k, 0][0](compiled[k, 0][1])) for k in (0, 1)]
+
+        def side_by_side_():  # each call returns at once (asynchronous dispatch): the two runs overlap
+            return jax.block_until_ready([compiled[k, k][0](compiled[k, k][1]) for k in (0, 1)])
+
+        ways = {"one_after_the_other": one_after_the_other, "side_by_side": side_by_side_}
+        times, cpu, records = {name: [] for name in ways}, {name: [] for name in ways}, {}
+        for _ in range(3):
+            for name, way in ways.items():
+                wall, process = time.perf_counter(), time.process_time()
+                records[name] = way()
+                times[name].append(time.perf_counter() - wall)
+                cpu[name].append((time.process_time() - process) / times[name][-1])
+        leaves = [jax.tree_util.tree_leaves(records[name]) for name in ways]
+        same = all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(*leaves))
+        row = dict(cells=cells, particles=int(scene.n_particles), steps=steps, same_records=bool(same))
+        for name in ways:
+            row[f"{name}_seconds_per_run_step"] = float(np.median(times[name])) / (2 * steps)
+            row[f"{name}_cpu_per_wall"] = float(np.median(cpu[name]))
+        row["speedup"] = row["one_after_the_other_seconds_per_run_step"] / row["side_by_side_seconds_per_run_step"]
+        rows.append(row)
+    return rows
+
+
 # -------------------------------------------------------------------------------------- wave-front window
 
 def symmetry(quick: bool) -> list[dict]:
@@ -859,7 +907,7 @@ def peers(quick: bool) -> dict:
 SECTIONS = {"work_precision": work_precision, "throughput": throughput, "gradients": gradients,
             "batching": batching, "step_cost": step_cost, "progress_cost": progress_cost,
             "specialisation": specialisation, "symmetry": symmetry, "neighbour_list": neighbour_list,
-            "friction": friction, "cores": cores,
+            "friction": friction, "cores": cores, "side_by_side": side_by_side,
             "wave_front_window": wave_front_window, "stability": stability, "peers": peers}
 
 

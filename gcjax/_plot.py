@@ -501,6 +501,23 @@ def plot_bench(report, out):
         ax.legend(fontsize=7)
         _save(fig, out / "cores.png")
 
+    if "side_by_side" in report and "skipped" not in report["side_by_side"][0]:
+        rows = report["side_by_side"]
+        fig, ax = plt.subplots(figsize=(6, 4))
+        x = np.arange(len(rows))
+        for shift, (way, label) in zip((-0.2, 0.2), (("one_after_the_other", "one after the other, each on both cores"),
+                                                     ("side_by_side", "side by side, one per host device"))):
+            ax.bar(x + shift, [1e6 * r[f"{way}_seconds_per_run_step"] for r in rows], 0.4, label=label)
+        for k, r in enumerate(rows):
+            ax.annotate(f"{r['speedup']:.2f}x", (k, 1e6 * r["one_after_the_other_seconds_per_run_step"]),
+                        ha="center", va="bottom", fontsize=8)
+        ax.set_xticks(x, [f"{r['particles']} spheres" for r in rows])
+        ax.set_ylabel("wall time per step of one run (us)")
+        ax.set_title("two drop-tower runs (plastic, its observers) on this machine's two cores", fontsize=9)
+        ax.set_ylim(0, 1.35e6 * max(r["one_after_the_other_seconds_per_run_step"] for r in rows))
+        ax.legend(fontsize=7, loc="upper right")
+        _save(fig, out / "side_by_side.png")
+
     if "gradients" in report:
         rows = report["gradients"]
         fig, axes = plt.subplots(1, 2, figsize=(9.5, 3.8))

@@ -27,6 +27,7 @@ import dataclasses
 import functools
 import math
 import os
+import time
 from typing import NamedTuple
 
 import jax
@@ -46,7 +47,7 @@ from ._symmetry import expand_observables, reduce_scene
 from ._validity import warn_validity
 
 __all__ = ["Observe", "Observables", "Frames", "SimulationResult", "SimulationError", "make_rollout", "simulate",
-           "run_batch", "use_host_cores",
+           "simulate_many", "run_batch", "use_host_cores",
            "stability_limit", "default_time_step", "RK4_STABILITY", "DEFAULT_SAFETY", "MAX_OVERLAP_RATIO"]
 
 RK4_STABILITY = 2.0 * math.sqrt(2.0)  # classic RK4 is stable on the imaginary axis for |omega dt| <= 2 sqrt 2
@@ -149,6 +150,7 @@ class SimulationResult:
     steps: int
     scene: Scene
     reduction: object = None  # a gcjax._symmetry.Reduction where the smallest periodic cell was simulated
+    wall_time: float = math.nan  # s from the call to the results, compile included (simulate_many: this run's)
 
     @property
     def simulated_particles(self) -> int:
@@ -1558,7 +1560,78 @@ def simulate(scene: Scene, *, duration: float | None = None, steps: int | None =
     ``progress`` shows a bar on stderr once the compiled run has lasted 2 s; by default (None) for runs of
     at least ``gcjax._progress.MIN_WORK`` particle-steps unless :func:`gcjax.set_progress` or
     ``GCJAX_PROGRESS=0`` turned bars off. ``kernel``: the compiled bond kernel, as in :func:`make_rollout`
-    (``GCJAX_KERNEL=0`` turns it off everywhere)."""
+    (``GCJAX_KERNEL=0`` turns it off everywhere). :func:`simulate_many` runs several scenes at once."""
+    job = _compiled_job(scene, duration=duration, steps=steps, dt=dt, observe=observe, dtype=dtype,
+                        checkpoint=checkpoint, check_time_step=check_time_step, integrator=integrator,
+                        symmetry=symmetry, progress=progress, kernel=kernel)
+    with rollout_progress(job.steps, desc=f"{scene.n_particles} spheres"):
+        observables = jax.block_until_ready(job.compiled(job.materials))
+    return _finished(job, observables)
+
+
+def simulate_many(scenes, *, devices=None, **options) -> list[SimulationResult]:
+    """:func:`simulate` of each of ``scenes`` with the keyword ``options`` (an item of ``scenes`` may be a pair
+    (scene, dict of options for it alone, over the shared ones)), one run on each of
+    ``devices`` at a time (default: the local devices; :func:`use_host_cores`, which the CLI calls, makes one per
+    core): a thread per device compiles its next scene and runs it there, so runs overlap each other and the
+    compiles. On this 2-core machine two drop-tower runs (2592 spheres) side by side, one per host device, take
+    1.5x less time than one after the other on both cores (``gcjax bench --only side_by_side``). Results in the order of
+    ``scenes``, each the same as :func:`simulate`'s (the same program; tested bit for bit), without progress
+    bars; the scenes with the most particles start first. A run that stops (:class:`SimulationError`) or a bad
+    argument (``ValueError``) is raised once the runs already started have finished, and none starts after it
+    (where several, the first in the order of ``scenes``)."""
+    import concurrent.futures
+    import threading
+
+    scenes, devices = list(scenes), jax.local_devices() if devices is None else list(devices)
+    if not devices:
+        raise ValueError("devices: got an empty list; give at least one device (default: jax.local_devices())")
+    _kernel.available()  # build and register the kernel once, before the threads trace
+    options = dict(options, progress=False)
+    size = [(s[0] if isinstance(s, tuple) else s).n_particles for s in scenes]
+    # the largest first, so that the last runs to finish are short ones (results keep the order of scenes)
+    queue = iter(sorted(range(len(scenes)), key=lambda k: -size[k]))
+    results, errors, lock = [None] * len(scenes), {}, threading.Lock()
+
+    def worker(device):
+        while True:
+            with lock:
+                k = None if errors else next(queue, None)
+            if k is None:
+                return
+            scene, own = scenes[k] if isinstance(scenes[k], tuple) else (scenes[k], {})
+            try:
+                job = _compiled_job(scene, device=device, **dict(options, **own))
+                results[k] = _finished(job, jax.block_until_ready(job.compiled(job.materials)))
+            except Exception as error:  # a stop, or a bad argument: no run starts after it
+                with lock:
+                    errors[k] = error
+
+    with concurrent.futures.ThreadPoolExecutor(len(devices)) as pool:
+        for done in [pool.submit(worker, device) for device in devices[:max(len(scenes), 1)]]:
+            done.result()
+    if errors:
+        raise errors[min(errors)]
+    return results
+
+
+class _Job(NamedTuple):
+    """A compiled :func:`simulate` run before it runs: what :func:`_finished` needs to make its result."""
+
+    scene: Scene
+    compiled: object
+    materials: Material  # the compiled run's argument, on its device
+    dt: float
+    steps: int
+    reduction: object  # a gcjax._symmetry.Reduction, or None where the scene itself runs
+    started: float  # time.perf_counter() at the start of the preparation
+
+
+def _compiled_job(scene: Scene, *, duration=None, steps=None, dt=None, observe=Observe(), dtype=jnp.float64,
+                  checkpoint="auto", check_time_step=True, integrator="rk4", symmetry=True, progress=None,
+                  kernel=None, device=None) -> _Job:
+    """Check :func:`simulate`'s arguments, choose dt and the cell, compile the rollout (for ``device``)."""
+    started = time.perf_counter()
     if (duration is None) == (steps is None):
         raise ValueError("simulate: give exactly one of duration (s) or steps")
     limit = stability_limit(scene)
@@ -1584,12 +1657,20 @@ def simulate(scene: Scene, *, duration: float | None = None, steps: int | None =
     run = make_rollout(target, steps=steps, dt=dt, observe=observe, dtype=dtype, checkpoint=checkpoint,
                        integrator=integrator, progress=progress, chunked=progress or long_run, kernel=kernel)
     materials = target.particle_material()
+    if device is not None:
+        materials = jax.device_put(materials, device)
     compiled = jax.jit(run).lower(materials).compile()
-    with rollout_progress(run.steps, desc=f"{scene.n_particles} spheres"):
-        observables = jax.block_until_ready(compiled(materials))
-    if reduced is not None:
-        observables = expand_observables(observables, reduction)
-    result = SimulationResult(observables, float(dt), run.steps, scene, reduction if reduced is not None else None)
+    return _Job(scene, compiled, materials, float(dt), run.steps, reduction if reduced is not None else None,
+                started)
+
+
+def _finished(job: _Job, observables: Observables) -> SimulationResult:
+    """The :class:`SimulationResult` of a job's run, or its :class:`SimulationError` where it stopped."""
+    scene, dt = job.scene, job.dt
+    if job.reduction is not None:
+        observables = expand_observables(observables, job.reduction)
+    result = SimulationResult(observables, dt, job.steps, scene, job.reduction,
+                              wall_time=time.perf_counter() - job.started)
     step, code, index = (int(x) for x in np.asarray(observables.error))
     if code:
         observables = _hold_after(observables, step)

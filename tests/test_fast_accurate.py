@@ -198,6 +198,64 @@ print("ok")
     assert "ok" in out.stdout
 
 
+def test_simulate_many_on_two_devices_equals_simulate_bit_for_bit():
+    """simulate_many runs scenes side by side, one per host device, each compiling while the other runs: every
+    record of every run equals simulate's bit for bit (the same program), with per-scene options and the smallest
+    periodic cell; both devices ran; a run that stops raises simulate's error (the first in order) and a bad
+    argument its ValueError."""
+    code = """
+import os
+os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+import jax, numpy as np, gcjax
+assert len(jax.devices()) == 2
+hexagonal = gcjax.hexagonal(6, 4, periodic=(False, False, False))
+flats = [gcjax.base_flat(hexagonal), gcjax.impactor(hexagonal, mass=0.05, speed=2.0)]
+struck = gcjax.make_scene(hexagonal, ["ss440c", "al2017"], np.arange(hexagonal.n_particles) % 2, flats=flats)
+wave = gcjax.hexagonal(8, 3)  # layer-uniform and periodic: the smallest periodic cell runs
+driven = gcjax.make_scene(wave, "ss302", loads=[gcjax.wave_drive(wave, 50.0)])
+velocity = np.zeros((12, 3))
+velocity[0, 2] = -1.0
+chain = gcjax.make_scene(gcjax.chain(12), "ss440c", law=gcjax.ContactLaw(kind="hertz"), velocity=velocity)
+observe = gcjax.Observe(energy=True, frames_every=50)
+jobs = [(struck, {}), (driven, dict(duration=2e-5)), (chain, dict(dt=1e-8, duration=1e-5))]
+many = gcjax.simulate_many([j if own else j[0] for j, own in zip(jobs, (False, True, True))], duration=3e-5,
+                           observe=observe)
+for (scene, own), result in zip(jobs, many):
+    alone = gcjax.simulate(scene, **dict(dict(duration=3e-5, observe=observe), **own))
+    assert (result.dt, result.steps) == (alone.dt, alone.steps) and (result.reduction is None) == (alone.reduction is None)
+    pairs = zip(jax.tree_util.tree_leaves(result.observables), jax.tree_util.tree_leaves(alone.observables))
+    assert all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in pairs)
+    assert result.wall_time > 0
+assert many[1].reduction is not None
+ran_on = {d for r in many for x in jax.tree_util.tree_leaves(r.observables) if isinstance(x, jax.Array)
+          for d in x.devices()}  # the smallest cell's records are expanded on the host
+assert ran_on == set(jax.devices())
+fast = np.zeros((12, 3))
+fast[0, 2] = -300.0  # beyond the law's range: the run stops at a bond
+stops = gcjax.make_scene(gcjax.chain(12), ["ss440c", "al2017"], np.arange(12) % 2, velocity=fast)
+try:
+    gcjax.simulate(stops, duration=8e-5)
+except gcjax.SimulationError as error:
+    expected = (error.step, error.code, error.index, str(error))
+try:
+    gcjax.simulate_many([chain, stops], duration=8e-5)
+except gcjax.SimulationError as error:
+    assert (error.step, error.code, error.index, str(error)) == expected and error.code == 2
+else:
+    raise AssertionError("no error")
+try:
+    gcjax.simulate_many([chain], duration=-1.0)
+except ValueError as error:
+    assert "duration: got -1.0" in str(error)
+else:
+    raise AssertionError("no error")
+print("ok")
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "ok" in out.stdout
+
+
 def test_plastic_chain_converges_with_a_drive_ending_inside_a_step():
     """A plastic chain driven for 100 us (not a whole number of steps), final state against a
     reference at dt = limit / 160: within 2e-5 at the default dt (measured 2.9e-6) and converging

@@ -75,7 +75,7 @@ def test_extent_series_takes_a_known_run_only_where_its_inputs_are_the_same(monk
     def no_run(*args, **kwargs):
         raise AssertionError("ran again")
 
-    monkeypatch.setattr(droptower, "drop_tower", no_run)
+    monkeypatch.setattr(droptower, "simulate_many", no_run)
     series = droptower.extent_series(law=hertz, extents=(6,), known=[known])
     assert series["rows"][0]["force"] is known["force"] and series["rows"][0]["peak_force"] == known["peak_force"]
     for other in (dict(law=gcjax.ContactLaw()), dict(law=hertz, velocity=4.0), dict(law=hertz, friction=0.3)):

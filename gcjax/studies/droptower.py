@@ -26,8 +26,6 @@ round(1.22 ``cells``) basal planes (even) of ``cells`` // 2 spheres a layer.
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
 from .._analysis import pulse_duration
@@ -35,11 +33,11 @@ from .._contact import ContactLaw
 from .._friction import Friction
 from .._lattice import fcc, hcp
 from .._materials import material
-from .._rollout import Observe, simulate
+from .._rollout import Observe, simulate_many
 from .._scene import FOOTPRINT_TOLERANCE, base_flat, central_sphere, flat_contacts, hexagon, impactor, make_scene
 
-__all__ = ["drop_tower", "seed_cases", "extent_series", "extent_table", "orientation_series", "IMPACTOR_MASS",
-           "TIP_SIDE", "CELLS", "EXTENTS", "ORIENTATIONS"]
+__all__ = ["drop_tower", "drop_towers", "seed_cases", "extent_series", "extent_cases", "extent_table",
+           "orientation_series", "SEED_CASES", "IMPACTOR_MASS", "TIP_SIDE", "CELLS", "EXTENTS", "ORIENTATIONS"]
 
 IMPACTOR_MASS = 2.3  # kg
 TIP_SIDE = 12.7e-3  # m
@@ -74,7 +72,29 @@ def drop_tower(mat, velocity: float, *, law: ContactLaw = ContactLaw(), cells: i
     the force is zero over the last tenth of the run); energy dissipated in the spheres (J); the number of
     spheres under the tip (``struck``); wall time of the run including compilation (s). ``friction``: a
     Coulomb coefficient for every contact, tip and base included (:class:`gcjax.Friction`; None: frictionless)."""
-    mat = material(mat)
+    return drop_towers([dict(mat=mat, velocity=velocity, law=law, cells=cells, periodic=periodic, duration=duration,
+                             footprint_tolerance=footprint_tolerance, orientation=orientation, friction=friction)])[0]
+
+
+def drop_towers(cases) -> list[dict]:
+    """:func:`drop_tower` of each case (a dict of its arguments), the runs side by side on the host devices
+    (:func:`gcjax.simulate_many`; ``wall_time`` is then each run's, overlapping the others); the same results as
+    one :func:`drop_tower` at a time. Cases with the same inputs run once and share their result."""
+    inputs = [_inputs(**case) for case in cases]
+    unique = [case for k, case in enumerate(inputs) if case not in inputs[:k]]
+    scenes = [_tower_scene(**case) for case in unique]  # every case checked before any run
+    runs = simulate_many([(scene, dict(duration=case["duration"])) for case, scene in zip(unique, scenes)],
+                         observe=OBSERVE)
+    results = [_tower_result(case, scene, run) for case, scene, run in zip(unique, scenes, runs)]
+    return [results[unique.index(case)] for case in inputs]
+
+
+OBSERVE = Observe(peak_force=True, energy=True, frames_every=200)  # what a drop-tower run records
+
+
+def _tower_scene(*, material, velocity, law, cells, periodic, duration, footprint_tolerance, orientation,
+                 friction):
+    """The drop tower's scene: the sample, its base and the impactor's tip on the central sphere."""
     if isinstance(cells, bool) or int(cells) != cells or cells < 6:
         raise ValueError(f"cells: got {cells!r}; the tip covers 19 spheres up to 2 diameters from its centre, "
                          "so the sample needs at least 6 spheres a side (default CELLS = 36, converged)")
@@ -82,29 +102,28 @@ def drop_tower(mat, velocity: float, *, law: ContactLaw = ContactLaw(), cells: i
     center = lattice.positions[central_sphere(lattice), :2]
     tip = impactor(lattice, mass=IMPACTOR_MASS, speed=velocity, footprint=hexagon(TIP_SIDE, center),
                    footprint_tolerance=footprint_tolerance)
-    scene = make_scene(lattice, mat, law=law, flats=[base_flat(lattice), tip],
-                       friction=None if friction is None else Friction(friction))
-    struck = int(np.sum(flat_contacts(scene)[1] == 1))
-    every = 200
-    start = time.perf_counter()
-    result = simulate(scene, duration=duration, observe=Observe(peak_force=True, energy=True, frames_every=every))
+    return make_scene(lattice, material, law=law, flats=[base_flat(lattice), tip],
+                      friction=None if friction is None else Friction(friction))
+
+
+def _tower_result(inputs, scene, result) -> dict:
+    """What :func:`drop_tower` reports of a run of ``scene``."""
+    lattice = scene.lattice
     force = np.asarray(result.observables.flat_force)[:, 1]
-    wall_time = time.perf_counter() - start
     above = np.flatnonzero(force > 0.01 * force.max())
     energy = np.asarray(result.observables.energy)
     frames = result.observables.frames
-    in_contact = np.asarray(frames.step) <= above[-1] + every
+    in_contact = np.asarray(frames.step) <= above[-1] + OBSERVE.frames_every
     displacement = np.linalg.norm(np.asarray(frames.displacement)[in_contact], axis=-1).max()
-    inputs = _inputs(mat, velocity, law=law, cells=cells, periodic=periodic, duration=duration,
-                     footprint_tolerance=footprint_tolerance, orientation=orientation, friction=friction)
-    return dict(material=mat.name, velocity=velocity, law=law.kind, orientation=orientation, friction=friction,
-                inputs=inputs, time=result.times,
+    return dict(material=inputs["material"].name, velocity=inputs["velocity"], law=inputs["law"].kind,
+                orientation=inputs["orientation"], friction=inputs["friction"], inputs=inputs, time=result.times,
                 force=force,
                 peak_force=float(force.max()), duration=pulse_duration(force, result.dt),
                 dissipated=float(energy[-1, 2]), rebound_speed=float(result.observables.flat_velocity[1]),
                 separated=bool(np.all(force[-max(1, force.size // 10):] == 0.0)),
-                particles=lattice.n_particles, cells=cells, periodic=periodic, struck=struck, dt=result.dt,
-                steps=result.steps, wall_time=wall_time,
+                particles=lattice.n_particles, cells=inputs["cells"], periodic=inputs["periodic"],
+                struck=int(np.sum(flat_contacts(scene)[1] == 1)), dt=result.dt,
+                steps=result.steps, wall_time=result.wall_time,
                 max_displacement=float(displacement / lattice.radius.max()),
                 peak_force_map=np.asarray(result.observables.peak_force), lattice=lattice)
 
@@ -117,16 +136,20 @@ def _inputs(mat, velocity, *, law, cells, periodic=False, duration=DURATION, foo
                 footprint_tolerance=footprint_tolerance, orientation=orientation, friction=friction)
 
 
+SEED_CASES = [dict(mat=name, velocity=velocity, law=ContactLaw(kind=kind), cells=CELLS)  # seed Fig. 2
+              for name in ("brass260", "ss302") for velocity in (3.0, 4.0) for kind in ("plastic", "hertz")]
+
+
 def seed_cases(*, cells: int = CELLS) -> list[dict]:
-    """Seed Fig. 2: Brass 260 and SS302 at 3 and 4 m/s, the plastic law and Hertz."""
-    return [drop_tower(name, velocity, law=ContactLaw(kind=kind), cells=cells)
-            for name in ("brass260", "ss302") for velocity in (3.0, 4.0) for kind in ("plastic", "hertz")]
+    """Seed Fig. 2: Brass 260 and SS302 at 3 and 4 m/s, the plastic law and Hertz (:data:`SEED_CASES`)."""
+    return drop_towers([dict(case, cells=cells) for case in SEED_CASES])
 
 
 def orientation_series(mat="brass260", velocity: float = 3.0, *, law: ContactLaw = ContactLaw(),
                        cells: int = CELLS) -> list[dict]:
     """:func:`drop_tower` for every orientation of :data:`ORIENTATIONS` (the force traces for the figure)."""
-    return [drop_tower(mat, velocity, law=law, cells=cells, orientation=name) for name in ORIENTATIONS]
+    return drop_towers([dict(mat=mat, velocity=velocity, law=law, cells=cells, orientation=name)
+                        for name in ORIENTATIONS])
 
 
 def extent_series(mat="brass260", velocity: float = 3.0, *, law: ContactLaw = ContactLaw(),
@@ -139,11 +162,13 @@ def extent_series(mat="brass260", velocity: float = 3.0, *, law: ContactLaw = Co
     ``friction``: as :func:`drop_tower`'s. ``known``: :func:`drop_tower` results already computed; a size
     whose run is among them (the same inputs) is taken from there, not run again (``gcjax paper``: the
     seed cases hold the default series' brass 3 m/s plastic run at ``CELLS``)."""
+    cases = extent_cases(mat, velocity, law=law, extents=extents, orientation=orientation, friction=friction)
+    runs = [next((k for k in known if k["inputs"] == _inputs(**case)), None) for case in cases]
+    missing = [k for k, r in enumerate(runs) if r is None]
+    for k, r in zip(missing, drop_towers([cases[k] for k in missing]) if missing else []):
+        runs[k] = r
     rows, previous = [], None
-    for cells in extents:
-        inputs = _inputs(mat, velocity, law=law, cells=cells, orientation=orientation, friction=friction)
-        r = next((k for k in known if k["inputs"] == inputs), None) or drop_tower(
-            mat, velocity, law=law, cells=cells, orientation=orientation, friction=friction)
+    for r in runs:
         row = {k: r[k] for k in _SIZE_KEYS}
         row["time"], row["force"] = r["time"], r["force"]
         if previous is not None:
@@ -153,6 +178,13 @@ def extent_series(mat="brass260", velocity: float = 3.0, *, law: ContactLaw = Co
         previous = row
     return dict(material=material(mat).name, velocity=velocity, law=law.kind, orientation=orientation,
                 friction=friction, tolerance=tolerance, rows=rows, converged=_first_converged(rows, tolerance))
+
+
+def extent_cases(mat="brass260", velocity: float = 3.0, *, law: ContactLaw = ContactLaw(), extents=EXTENTS,
+                 orientation: str = "hcp", friction: float | None = None) -> list[dict]:
+    """The :func:`drop_tower` arguments of :func:`extent_series`'s sizes."""
+    return [dict(mat=mat, velocity=velocity, law=law, cells=cells, orientation=orientation, friction=friction)
+            for cells in extents]
 
 
 def extent_table(series) -> dict:

@@ -21,10 +21,10 @@ from .._analysis import momentum_weighted_angle, series_arrival_times
 from .._contact import ContactLaw, contact_parameters
 from .._lattice import hexagonal
 from .._materials import material, sphere_mass
-from .._rollout import Observe, simulate
+from .._rollout import Observe, default_time_step, simulate_many
 from .._scene import make_scene, wave_drive
 
-__all__ = ["stripe_layout", "guide_scene", "guide", "GUIDE_LAYERS", "GUIDE_WIDTH", "FIRST_STRIPED_ROW"]
+__all__ = ["stripe_layout", "guide_scene", "guide", "guides", "GUIDE_LAYERS", "GUIDE_WIDTH", "FIRST_STRIPED_ROW"]
 
 GUIDE_LAYERS, GUIDE_WIDTH, FIRST_STRIPED_ROW = 25, 15, 10
 WINDOW_ROWS = (12, 22)
@@ -53,14 +53,27 @@ def guide_scene(*, law: ContactLaw = ContactLaw(), layers: int = GUIDE_LAYERS, w
 def guide(*, law: ContactLaw = ContactLaw(), layers: int = GUIDE_LAYERS, width: int = GUIDE_WIDTH,
           duration: float = 2.6e-4, frames: int = 130, layout=None) -> dict:
     """Run the guide; returns the velocity angle (deg), the peak force per row (N) and the frames."""
-    scene = guide_scene(law=law, layers=layers, width=width, layout=layout)
-    lattice = scene.lattice
-    from .._rollout import default_time_step
+    return guides([dict(law=law, layers=layers, width=width, duration=duration, frames=frames, layout=layout)])[0]
 
-    dt = default_time_step(scene)
-    every = max(1, int(round(duration / dt / frames)))
-    result = simulate(scene, duration=duration, dt=dt,
-                      observe=Observe(peak_force=True, layer_speed=True, frames_every=every))
+
+def guides(cases) -> list[dict]:
+    """:func:`guide` of each case (a dict of its arguments), the runs side by side on the host devices
+    (:func:`gcjax.simulate_many`); the same results as one :func:`guide` at a time."""
+    runs = []
+    for case in cases:
+        case = dict(dict(law=ContactLaw(), layers=GUIDE_LAYERS, width=GUIDE_WIDTH, duration=2.6e-4, frames=130,
+                         layout=None), **case)
+        scene = guide_scene(law=case["law"], layers=case["layers"], width=case["width"], layout=case["layout"])
+        dt = default_time_step(scene)
+        every = max(1, int(round(case["duration"] / dt / case["frames"])))
+        runs.append((scene, dict(duration=case["duration"], dt=dt,
+                                 observe=Observe(peak_force=True, layer_speed=True, frames_every=every))))
+    return [_guide_result(scene, result) for (scene, _), result in zip(runs, simulate_many(runs))]
+
+
+def _guide_result(scene, result) -> dict:
+    """What :func:`guide` reports of a run of ``scene``: the velocity angle, the window, the peak forces."""
+    lattice = scene.lattice
     obs = result.observables
     arrival = series_arrival_times(np.asarray(obs.layer_speed), result.dt, 0.005)
     frame_time = np.asarray(obs.frames.step) * result.dt
@@ -72,7 +85,7 @@ def guide(*, law: ContactLaw = ContactLaw(), layers: int = GUIDE_LAYERS, width: 
     velocity = np.asarray(obs.frames.velocity)
     angle = momentum_weighted_angle(velocity[window][:, region], mass[region]) if window.any() else float("nan")
     peak = np.asarray(obs.peak_force)
-    return dict(law=law.kind, velocity_angle_deg=angle, window=(float(t0), float(t1)),
+    return dict(law=scene.law.kind, velocity_angle_deg=angle, window=(float(t0), float(t1)),
                 peak_force_per_layer=np.array([peak[lattice.layer == k].max() for k in range(lattice.n_layers)]),
                 peak_force=peak, layout=scene.layout.argmax(axis=1), lattice=lattice, frame_time=frame_time,
                 frame_velocity=velocity, frame_displacement=np.asarray(obs.frames.displacement),

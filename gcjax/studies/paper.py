@@ -63,22 +63,23 @@ def run_paper(out_dir="results/paper", *, layers: int = 50, progress=print, quic
     _plot.plot_real_materials(real, out / "fig3c_real_materials.png", normalized=False)
     _plot.plot_real_materials(real, out / "fig3d_real_materials_normalized.png", normalized=True)
 
-    step("drop tower: brass260 and ss302 at 3 and 4 m/s, plastic and hertz")
-    drops = droptower.seed_cases(cells=8 if quick else droptower.CELLS)
+    step("drop tower: brass260 and ss302 at 3 and 4 m/s, plastic and hertz" + ("" if quick else
+                                                                              ", and its lateral extent"))
+    seeds = droptower.SEED_CASES if not quick else [dict(case, cells=8) for case in droptower.SEED_CASES]
+    runs = droptower.drop_towers(seeds + ([] if quick else droptower.extent_cases()))  # side by side; the
+    # extent series' 36-cell run is the first seed case, run once
+    drops = runs[:len(seeds)]
     summary["drop_tower"] = [{k: r[k] for k in droptower.SUMMARY_KEYS} for r in drops]
     _plot.plot_drop_tower(drops, out / "fig2_drop_tower.png")
     if not quick:
-        step("drop tower lateral extent")
-        series = droptower.extent_series(known=drops)  # its 36-cell run is the first seed case
+        series = droptower.extent_series(known=runs)  # every size among the runs (its 36 cells: a seed case)
         _plot.plot_drop_tower_extent(series, out / "drop_tower_extent.png")
         summary["drop_tower_extent"] = droptower.extent_table(series)
 
-    guides = []
-    for kind in ("plastic", "hertz"):
-        step(f"stripe guide {kind}")
-        g = guide.guide(law=ContactLaw(kind=kind))
-        guides.append(g)
-        _plot.animate_guide(g, out / f"fig4_guide_{kind}.gif")
+    step("stripe guide, plastic and hertz")
+    guides = guide.guides([dict(law=ContactLaw(kind=kind)) for kind in ("plastic", "hertz")])
+    for g in guides:
+        _plot.animate_guide(g, out / f"fig4_guide_{g['law']}.gif")
     summary["guide"] = {g["law"]: dict(velocity_angle_deg=g["velocity_angle_deg"], window=g["window"],
                                        peak_force_per_layer=g["peak_force_per_layer"]) for g in guides}
     _plot.plot_guide(guides, out / "fig4_guide.png")
