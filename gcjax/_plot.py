@@ -180,10 +180,28 @@ def plot_guide(results, path, *, times_us=(40, 70, 100)):
     return _save(fig, path)
 
 
-def animate_guide(result, path, *, fps: int = 12):
-    """Animated GIF of one guide run (matplotlib's Pillow writer)."""
-    from matplotlib.animation import FuncAnimation, PillowWriter
+def _write_gif(fig, update, count, path, *, fps: int, dpi: float | None = None):
+    """Animated GIF of ``count`` frames, ``update(k)`` setting ``fig`` to frame k: one canvas draw a frame, and each
+    frame reduced to its own 256 colours by Pillow's fast octree. For the guide's 130 frames: 4.8 against 13 s with
+    matplotlib's ``PillowWriter``, which draws every frame twice (the animation's draw, then the writer's) and
+    reduces the colours by median cut (23 against 4 ms a frame)."""
+    from PIL import Image
 
+    if dpi is not None:
+        fig.set_dpi(dpi)
+    frames = []
+    for k in range(count):
+        update(k)
+        fig.canvas.draw()
+        rgb = np.asarray(fig.canvas.buffer_rgba())[..., :3]
+        frames.append(Image.fromarray(rgb).quantize(method=Image.Quantize.FASTOCTREE))
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=round(1000 / fps), loop=0)
+    plt.close(fig)
+    return path
+
+
+def animate_guide(result, path, *, fps: int = 12):
+    """Animated GIF of one guide run."""
     fig, ax = plt.subplots(figsize=(4, 6))
     vmax = float(np.max(result["frame_force"]))
 
@@ -195,18 +213,13 @@ def animate_guide(result, path, *, fps: int = 12):
     def draw(frame):
         _update_guide_axes(ax, artists, result, frame, vmax_force=vmax, title=title(frame))
 
-    animation = FuncAnimation(fig, draw, frames=len(result["frame_time"]))
-    animation.save(path, writer=PillowWriter(fps=fps))
-    plt.close(fig)
-    return path
+    return _write_gif(fig, draw, len(result["frame_time"]), path, fps=fps)
 
 
 def animate_frames(result, path, *, title: str = "", fps: int = 12, dpi: int = 80):
     """Animated GIF of the stored frames of a :class:`gcjax.SimulationResult`: the crystal seen from the
     side (x-z; in 3D every sphere projected, the most loaded drawn on top), each sphere coloured by the sum
     of the contact-force magnitudes on it at that frame (one colour scale for the whole run)."""
-    from matplotlib.animation import FuncAnimation, PillowWriter
-
     from ._export import frame_fields
 
     times, fields = frame_fields(result)
@@ -236,12 +249,8 @@ def animate_frames(result, path, *, title: str = "", fps: int = 12, dpi: int = 8
             drawn.pop().remove()
         drawn.append(ax.add_collection(collection))
         ax.set_title(f"{title}  t = {times[k] * 1e6:.1f} µs".strip())
-        return (collection,)
 
-    animation = FuncAnimation(fig, draw, frames=len(times))
-    animation.save(path, writer=PillowWriter(fps=fps), dpi=dpi)
-    plt.close(fig)
-    return path
+    return _write_gif(fig, draw, len(times), path, fps=fps, dpi=dpi)
 
 
 _DIM_COLOURS = {1: "tab:blue", 2: "tab:orange", 3: "tab:purple"}
