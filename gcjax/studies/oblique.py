@@ -27,10 +27,10 @@ from .._contact import ContactLaw
 from .._design import transmitted_angle
 from .._friction import Friction
 from .._materials import sphere_mass
-from .._rollout import Observe, simulate
+from .._rollout import Observe, simulate_many
 from .impact import RADIUS, impact_scene
 
-__all__ = ["oblique_impact", "oblique_series", "ANGLES", "EVERY"]
+__all__ = ["oblique_impact", "oblique_impacts", "oblique_series", "ANGLES", "EVERY"]
 
 ANGLES = (0.0, 15.0, 30.0, 45.0, 60.0)  # degrees from the surface normal
 EVERY = 4  # steps between the samples of the striker's contact force
@@ -43,14 +43,31 @@ def oblique_impact(angle_deg: float, *, target: str = "valley", law: ContactLaw 
     its +x neighbour, touching both); the measures of the module docstring. ``friction``: a Coulomb
     coefficient for every contact (:class:`gcjax.Friction`), or None (frictionless); with it the result adds
     the striker's final ``spin`` about y (rad/s)."""
-    if target not in TARGETS:
-        raise ValueError(f"target: got {target!r}; use 'sphere' or 'valley'")
-    scene = impact_scene(rows=rows, width=width, materials=("ss440c",), striker_speed=speed,
-                         striker_angle_deg=angle_deg, striker_offset=TARGETS[target], law=law,
-                         friction=None if friction is None else Friction(friction))
-    result = simulate(scene, duration=duration,
-                      observe=Observe(peak_force=True, flat_contacts=True, frames_every=EVERY))
+    return oblique_impacts([dict(angle_deg=angle_deg, target=target, law=law, speed=speed, rows=rows, width=width,
+                                 duration=duration, friction=friction)])[0]
+
+
+def oblique_impacts(cases) -> list[dict]:
+    """:func:`oblique_impact` of each case (a dict of its arguments), the runs side by side on the host devices
+    (:func:`gcjax.simulate_many`); the same results as one :func:`oblique_impact` at a time."""
+    cases = [dict(dict(target="valley", law=ContactLaw(), speed=5.0, rows=13, width=25, duration=1.5e-4,
+                       friction=None), **case) for case in cases]
+    for case in cases:
+        if case["target"] not in TARGETS:
+            raise ValueError(f"target: got {case['target']!r}; use 'sphere' or 'valley'")
+    scenes = [impact_scene(rows=case["rows"], width=case["width"], materials=("ss440c",), striker_speed=case["speed"],
+                           striker_angle_deg=case["angle_deg"], striker_offset=TARGETS[case["target"]],
+                           law=case["law"], friction=None if case["friction"] is None else Friction(case["friction"]))
+              for case in cases]
+    runs = simulate_many([(scene, dict(duration=case["duration"])) for case, scene in zip(cases, scenes)],
+                         observe=Observe(peak_force=True, flat_contacts=True, frames_every=EVERY))
+    return [_impact_result(case, scene, result) for case, scene, result in zip(cases, scenes, runs)]
+
+
+def _impact_result(case, scene, result) -> dict:
+    """What :func:`oblique_impact` reports of a run of ``scene``."""
     obs = result.observables
+    speed = case["speed"]
     mass = float(sphere_mass(scene.materials[0].density, RADIUS))
     v_in = speed * scene.striker.direction()
     v_out = np.asarray(obs.velocity)[-1]
@@ -59,8 +76,8 @@ def oblique_impact(angle_deg: float, *, target: str = "valley", law: ContactLaw 
     in_contact = np.flatnonzero(force > 0.01 * force.max())
     lateral = np.asarray(obs.frames.displacement)[in_contact[0]:in_contact[-1] + 1, -1, 0]
     base_angle = transmitted_angle(scene, weight="peak")
-    return dict(angle_deg=float(angle_deg), target=target, law=law.kind, speed=speed, friction=friction,
-                spin=None if obs.spin is None else float(np.asarray(obs.spin)[-1, 1]),
+    return dict(angle_deg=float(case["angle_deg"]), target=case["target"], law=case["law"].kind, speed=speed,
+                friction=case["friction"], spin=None if obs.spin is None else float(np.asarray(obs.spin)[-1, 1]),
                 time=np.asarray(obs.frames.step) * result.dt,
                 striker_force=force, peak_force=float(np.asarray(obs.peak_force)[-1]),
                 **_contact_episodes(force, EVERY * result.dt),
@@ -83,12 +100,12 @@ def _contact_episodes(force, dt):
 
 
 def oblique_series(angles=ANGLES, *, laws=("plastic", "hertz"), targets=("valley", "sphere"), **options) -> list[dict]:
-    """:func:`oblique_impact` for every target, law and angle."""
+    """:func:`oblique_impact` for every target, law and angle (side by side: :func:`oblique_impacts`)."""
     for angle in angles:
         if not (math.isfinite(angle) and 0.0 <= angle < 90.0):
             raise ValueError(f"angles: got {angle!r}; an impact angle from the surface normal is in [0, 90) degrees")
     for target in targets:
         if target not in TARGETS:
             raise ValueError(f"targets: got {target!r}; use 'sphere' or 'valley'")
-    return [oblique_impact(angle, target=target, law=ContactLaw(kind=kind), **options)
-            for target in targets for kind in laws for angle in angles]
+    return oblique_impacts([dict(options, angle_deg=angle, target=target, law=ContactLaw(kind=kind))
+                            for target in targets for kind in laws for angle in angles])
