@@ -1563,7 +1563,7 @@ def simulate(scene: Scene, *, duration: float | None = None, steps: int | None =
     (``GCJAX_KERNEL=0`` turns it off everywhere). :func:`simulate_many` runs several scenes at once."""
     job = _compiled_job(scene, duration=duration, steps=steps, dt=dt, observe=observe, dtype=dtype,
                         checkpoint=checkpoint, check_time_step=check_time_step, integrator=integrator,
-                        symmetry=symmetry, progress=progress, kernel=kernel)
+                        symmetry=symmetry, progress=progress, kernel=kernel, warn_at=4)
     with rollout_progress(job.steps, desc=f"{scene.n_particles} spheres"):
         observables = jax.block_until_ready(job.compiled(job.materials))
     return _finished(job, observables)
@@ -1587,7 +1587,9 @@ def simulate_many(scenes, *, devices=None, **options) -> list[SimulationResult]:
     if not devices:
         raise ValueError("devices: got an empty list; give at least one device (default: jax.local_devices())")
     _kernel.available()  # build and register the kernel once, before the threads trace
-    options = dict(options, progress=False)
+    options = dict(options, progress=False, warn_at=None)
+    for item in scenes:  # here, so that a warning points at the caller (the runs' threads have no caller)
+        warn_validity(item[0] if isinstance(item, tuple) else item)
     size = [(s[0] if isinstance(s, tuple) else s).n_particles for s in scenes]
     # the largest first, so that the last runs to finish are short ones (results keep the order of scenes)
     queue = iter(sorted(range(len(scenes)), key=lambda k: -size[k]))
@@ -1629,8 +1631,9 @@ class _Job(NamedTuple):
 
 def _compiled_job(scene: Scene, *, duration=None, steps=None, dt=None, observe=Observe(), dtype=jnp.float64,
                   checkpoint="auto", check_time_step=True, integrator="rk4", symmetry=True, progress=None,
-                  kernel=None, device=None) -> _Job:
-    """Check :func:`simulate`'s arguments, choose dt and the cell, compile the rollout (for ``device``)."""
+                  kernel=None, device=None, warn_at: int | None = 3) -> _Job:
+    """Check :func:`simulate`'s arguments, choose dt and the cell, compile the rollout (for ``device``); the
+    :class:`ValidityWarning` points ``warn_at`` frames up (None: no warning, the caller gave it)."""
     started = time.perf_counter()
     if (duration is None) == (steps is None):
         raise ValueError("simulate: give exactly one of duration (s) or steps")
@@ -1648,7 +1651,8 @@ def _compiled_job(scene: Scene, *, duration=None, steps=None, dt=None, observe=O
         if not (math.isfinite(duration) and duration > 0):
             raise ValueError(f"duration: got {duration!r}; it must be positive (s)")
         steps = int(math.ceil(duration / dt - 1e-9))
-    warn_validity(scene)
+    if warn_at is not None:
+        warn_validity(scene, stacklevel=warn_at)
     reduced, reduction = reduce_scene(scene) if symmetry else (None, None)
     target = scene if reduced is None else reduced
     long_run = steps * target.n_particles >= _progress.MIN_WORK  # chunked: a stop returns early
