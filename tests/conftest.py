@@ -121,7 +121,8 @@ SLOW = {
 # in the slow mode that afternoon, 6m47s for 242, 5m38s for 243 in the working tree and 7m12s from a fresh
 # clone, 7m07s for 248 and 7m01s for 250 from fresh clones; 4m28s for 250 in the working tree on 2026-12-19
 # (normal mode), then, after that session's compile-time cuts, 3m25s for 253 in the working tree and 4m27s from a
-# fresh clone.
+# fresh clone; on the same day in session 22 (the VM ~25 % slower for an hour) 5m20s for 254 in the working tree,
+# then 4m01s, and 4m37s from a fresh clone.
 
 
 @pytest.hookimpl(tryfirst=True)
