@@ -182,7 +182,7 @@ def plot_guide(results, path, *, times_us=(40, 70, 100)):
 
 def _write_gif(fig, update, count, path, *, fps: int, dpi: float | None = None):
     """Animated GIF of ``count`` frames, ``update(k)`` setting ``fig`` to frame k: one canvas draw a frame, and each
-    frame reduced to its own 256 colours by Pillow's fast octree. For the guide's 130 frames: 4.8 against 13 s with
+    frame reduced to its own 256 colours by Pillow's fast octree. For the guide's 133 frames: 3.4 against ~10 s with
     matplotlib's ``PillowWriter``, which draws every frame twice (the animation's draw, then the writer's) and
     reduces the colours by median cut (23 against 4 ms a frame)."""
     from PIL import Image
