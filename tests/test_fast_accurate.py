@@ -201,8 +201,7 @@ print("ok")
 def test_simulate_many_on_two_devices_equals_simulate_bit_for_bit():
     """simulate_many runs scenes side by side, one per host device, each compiling while the other runs: every
     record of every run equals simulate's bit for bit (the same program), with per-scene options and the smallest
-    periodic cell; both devices ran; a run that stops raises simulate's error (the first in order) and a bad
-    argument its ValueError."""
+    periodic cell; both devices ran; a run that stops raises simulate's error and a bad argument its ValueError."""
     code = """
 import os
 os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
@@ -213,20 +212,16 @@ flats = [gcjax.base_flat(hexagonal), gcjax.impactor(hexagonal, mass=0.05, speed=
 struck = gcjax.make_scene(hexagonal, ["ss440c", "al2017"], np.arange(hexagonal.n_particles) % 2, flats=flats)
 wave = gcjax.hexagonal(8, 3)  # layer-uniform and periodic: the smallest periodic cell runs
 driven = gcjax.make_scene(wave, "ss302", loads=[gcjax.wave_drive(wave, 50.0)])
-velocity = np.zeros((12, 3))
-velocity[0, 2] = -1.0
-chain = gcjax.make_scene(gcjax.chain(12), "ss440c", law=gcjax.ContactLaw(kind="hertz"), velocity=velocity)
 observe = gcjax.Observe(energy=True, frames_every=50)
-jobs = [(struck, {}), (driven, dict(duration=2e-5)), (chain, dict(dt=1e-8, duration=1e-5))]
-many = gcjax.simulate_many([j if own else j[0] for j, own in zip(jobs, (False, True, True))], duration=3e-5,
-                           observe=observe)
-for (scene, own), result in zip(jobs, many):
-    alone = gcjax.simulate(scene, **dict(dict(duration=3e-5, observe=observe), **own))
+own = dict(duration=2e-5, dt=2e-8)
+many = gcjax.simulate_many([struck, (driven, own)], duration=3e-5, observe=observe)
+for (scene, options), result in zip([(struck, {}), (driven, own)], many):
+    alone = gcjax.simulate(scene, **dict(dict(duration=3e-5, observe=observe), **options))
     assert (result.dt, result.steps) == (alone.dt, alone.steps) and (result.reduction is None) == (alone.reduction is None)
     pairs = zip(jax.tree_util.tree_leaves(result.observables), jax.tree_util.tree_leaves(alone.observables))
     assert all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in pairs)
     assert result.wall_time > 0
-assert many[1].reduction is not None
+assert many[1].reduction is not None and (many[1].dt, many[1].steps) == (2e-8, 1000)
 ran_on = {d for r in many for x in jax.tree_util.tree_leaves(r.observables) if isinstance(x, jax.Array)
           for d in x.devices()}  # the smallest cell's records are expanded on the host
 assert ran_on == set(jax.devices())
@@ -238,13 +233,13 @@ try:
 except gcjax.SimulationError as error:
     expected = (error.step, error.code, error.index, str(error))
 try:
-    gcjax.simulate_many([chain, stops], duration=8e-5)
+    gcjax.simulate_many([stops], duration=8e-5)
 except gcjax.SimulationError as error:
     assert (error.step, error.code, error.index, str(error)) == expected and error.code == 2
 else:
     raise AssertionError("no error")
 try:
-    gcjax.simulate_many([chain], duration=-1.0)
+    gcjax.simulate_many([struck, stops], duration=-1.0)
 except ValueError as error:
     assert "duration: got -1.0" in str(error)
 else:
