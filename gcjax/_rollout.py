@@ -1583,17 +1583,17 @@ def simulate_many(scenes, *, devices=None, **options) -> list[SimulationResult]:
     import concurrent.futures
     import threading
 
-    scenes, devices = list(scenes), jax.local_devices() if devices is None else list(devices)
+    jobs = [item if isinstance(item, tuple) else (item, {}) for item in scenes]  # (scene, its own options)
+    devices = jax.local_devices() if devices is None else list(devices)
     if not devices:
         raise ValueError("devices: got an empty list; give at least one device (default: jax.local_devices())")
     _kernel.available()  # build and register the kernel once, before the threads trace
-    options = dict(options, progress=False, warn_at=None)
-    for item in scenes:  # here, so that a warning points at the caller (the runs' threads have no caller)
-        warn_validity(item[0] if isinstance(item, tuple) else item)
-    size = [(s[0] if isinstance(s, tuple) else s).n_particles for s in scenes]
+    options = dict(options, progress=False)
+    for scene, _ in jobs:  # here, so that a warning points at the caller (the runs' threads have no caller)
+        warn_validity(scene)
     # the largest first, so that the last runs to finish are short ones (results keep the order of scenes)
-    queue = iter(sorted(range(len(scenes)), key=lambda k: -size[k]))
-    results, errors, lock = [None] * len(scenes), {}, threading.Lock()
+    queue = iter(sorted(range(len(jobs)), key=lambda k: -jobs[k][0].n_particles))
+    results, errors, lock = [None] * len(jobs), {}, threading.Lock()
 
     def worker(device):
         while True:
@@ -1601,7 +1601,7 @@ def simulate_many(scenes, *, devices=None, **options) -> list[SimulationResult]:
                 k = None if errors else next(queue, None)
             if k is None:
                 return
-            scene, own = scenes[k] if isinstance(scenes[k], tuple) else (scenes[k], {})
+            scene, own = jobs[k]
             try:
                 job = _compiled_job(scene, device=device, **dict(options, **own))
                 results[k] = _finished(job, jax.block_until_ready(job.compiled(job.materials)))
@@ -1610,7 +1610,7 @@ def simulate_many(scenes, *, devices=None, **options) -> list[SimulationResult]:
                     errors[k] = error
 
     with concurrent.futures.ThreadPoolExecutor(len(devices)) as pool:
-        for done in [pool.submit(worker, device) for device in devices[:max(len(scenes), 1)]]:
+        for done in [pool.submit(worker, device) for device in devices[:max(len(jobs), 1)]]:
             done.result()
     if errors:
         raise errors[min(errors)]
@@ -1631,7 +1631,7 @@ class _Job(NamedTuple):
 
 def _compiled_job(scene: Scene, *, duration=None, steps=None, dt=None, observe=Observe(), dtype=jnp.float64,
                   checkpoint="auto", check_time_step=True, integrator="rk4", symmetry=True, progress=None,
-                  kernel=None, device=None, warn_at: int | None = 3) -> _Job:
+                  kernel=None, device=None, warn_at: int | None = None) -> _Job:
     """Check :func:`simulate`'s arguments, choose dt and the cell, compile the rollout (for ``device``); the
     :class:`ValidityWarning` points ``warn_at`` frames up (None: no warning, the caller gave it)."""
     started = time.perf_counter()

@@ -23,6 +23,7 @@ from .._lattice import hexagonal
 from .._materials import material, sphere_mass
 from .._rollout import Observe, default_time_step, simulate_many
 from .._scene import make_scene, wave_drive
+from . import defaults_of
 
 __all__ = ["stripe_layout", "guide_scene", "guide", "guides", "GUIDE_LAYERS", "GUIDE_WIDTH", "FIRST_STRIPED_ROW"]
 
@@ -61,8 +62,7 @@ def guides(cases) -> list[dict]:
     (:func:`gcjax.simulate_many`); the same results as one :func:`guide` at a time."""
     runs = []
     for case in cases:
-        case = dict(dict(law=ContactLaw(), layers=GUIDE_LAYERS, width=GUIDE_WIDTH, duration=2.6e-4, frames=130,
-                         layout=None), **case)
+        case = {**defaults_of(guide), **case}
         scene = guide_scene(law=case["law"], layers=case["layers"], width=case["width"], layout=case["layout"])
         dt = default_time_step(scene)
         every = max(1, int(round(case["duration"] / dt / case["frames"])))

@@ -28,6 +28,7 @@ from .._design import transmitted_angle
 from .._friction import Friction
 from .._materials import sphere_mass
 from .._rollout import Observe, simulate_many
+from . import defaults_of
 from .impact import RADIUS, impact_scene
 
 __all__ = ["oblique_impact", "oblique_impacts", "oblique_series", "ANGLES", "EVERY"]
@@ -50,8 +51,7 @@ def oblique_impact(angle_deg: float, *, target: str = "valley", law: ContactLaw 
 def oblique_impacts(cases) -> list[dict]:
     """:func:`oblique_impact` of each case (a dict of its arguments), the runs side by side on the host devices
     (:func:`gcjax.simulate_many`); the same results as one :func:`oblique_impact` at a time."""
-    cases = [dict(dict(target="valley", law=ContactLaw(), speed=5.0, rows=13, width=25, duration=1.5e-4,
-                       friction=None), **case) for case in cases]
+    cases = [{**defaults_of(oblique_impact), **case} for case in cases]
     for case in cases:
         if case["target"] not in TARGETS:
             raise ValueError(f"target: got {case['target']!r}; use 'sphere' or 'valley'")
