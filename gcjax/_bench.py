@@ -170,24 +170,27 @@ def gradients(quick: bool) -> list[dict]:
         dt = stability_limit(scene) / 20
         weight = jnp.full(lattice.n_particles, 0.3)
         for steps in step_counts:
-            for scheme in CHECKPOINTS:
-                run = make_rollout(scene, steps=steps, dt=dt, observe=Observe(flat_force=True, peak_force=False,
-                                                                              peak_speed=False), checkpoint=scheme)
+            def loss_of(scheme):
+                run = make_rollout(scene, steps=steps, dt=dt, checkpoint=scheme,
+                                   observe=Observe(flat_force=True, peak_force=False, peak_speed=False))
 
-                def loss(weight, run=run, scene=scene):
+                def loss(weight):
                     mat = scene.particle_material(jnp.stack([1 - weight, weight], axis=1))
                     return jnp.max(run(mat).flat_force)
+                return loss
 
-                forward = jax.jit(loss).lower(weight).compile()
-                gradient = jax.jit(jax.grad(loss)).lower(weight).compile()
-                t_forward = _median_time(forward, weight, repeats=repeats)
+            # one forward for every scheme: checkpointing changes only what the reverse pass keeps
+            forward = jax.jit(loss_of("auto")).lower(weight).compile()
+            t_forward = _median_time(forward, weight, repeats=repeats)
+            objective = float(forward(weight))  # a zero objective would time nothing real
+            for scheme in CHECKPOINTS:
+                gradient = jax.jit(jax.grad(loss_of(scheme))).lower(weight).compile()
                 # a gradient whose temporaries would not fit (no checkpointing at 1e5 steps: ~24 GB) is
                 # compiled for its memory figure but not run
                 fits = gradient.memory_analysis().temp_size_in_bytes < GRADIENT_MEMORY_LIMIT
                 t_gradient = _median_time(gradient, weight, repeats=repeats) if fits else math.nan
                 rows.append(dict(scene=label, particles=lattice.n_particles, steps=steps, scheme=scheme,
-                                 objective_N=float(forward(weight)),  # a zero objective would time nothing real
-                                 forward_seconds=t_forward, gradient_seconds=t_gradient,
+                                 objective_N=objective, forward_seconds=t_forward, gradient_seconds=t_gradient,
                                  time_ratio=t_gradient / t_forward,
                                  gradient_temp_bytes=int(gradient.memory_analysis().temp_size_in_bytes),
                                  forward_temp_bytes=int(forward.memory_analysis().temp_size_in_bytes)))

@@ -150,7 +150,7 @@ class SimulationResult:
     steps: int
     scene: Scene
     reduction: object = None  # a gcjax._symmetry.Reduction where the smallest periodic cell was simulated
-    wall_time: float = math.nan  # s from the call to the results, compile included (simulate_many: this run's)
+    wall_time: float = math.nan  # s from the start of the compile to the results (simulate_many: this run's)
 
     @property
     def simulated_particles(self) -> int:
@@ -1561,9 +1561,9 @@ def simulate(scene: Scene, *, duration: float | None = None, steps: int | None =
     at least ``gcjax._progress.MIN_WORK`` particle-steps unless :func:`gcjax.set_progress` or
     ``GCJAX_PROGRESS=0`` turned bars off. ``kernel``: the compiled bond kernel, as in :func:`make_rollout`
     (``GCJAX_KERNEL=0`` turns it off everywhere). :func:`simulate_many` runs several scenes at once."""
-    job = _compiled_job(scene, duration=duration, steps=steps, dt=dt, observe=observe, dtype=dtype,
-                        checkpoint=checkpoint, check_time_step=check_time_step, integrator=integrator,
-                        symmetry=symmetry, progress=progress, kernel=kernel, warn_at=4)
+    job = _compiled_job(_planned_job(scene, duration=duration, steps=steps, dt=dt, observe=observe, dtype=dtype,
+                                     checkpoint=checkpoint, check_time_step=check_time_step, integrator=integrator,
+                                     symmetry=symmetry, progress=progress, kernel=kernel, warn_at=4))
     with rollout_progress(job.steps, desc=f"{scene.n_particles} spheres"):
         observables = jax.block_until_ready(job.compiled(job.materials))
     return _finished(job, observables)
@@ -1577,44 +1577,72 @@ def simulate_many(scenes, *, devices=None, **options) -> list[SimulationResult]:
     compiles. On this 2-core machine two drop-tower runs (2592 spheres) side by side, one per host device, take
     1.5x less time than one after the other on both cores (``gcjax bench --only side_by_side``). Results in the order of
     ``scenes``, each the same as :func:`simulate`'s (the same program; tested bit for bit), without progress
-    bars; the scenes with the most particles start first. A run that stops (:class:`SimulationError`) or a bad
-    argument (``ValueError``) is raised once the runs already started have finished, and none starts after it
-    (where several, the first in the order of ``scenes``)."""
+    bars. Every run is checked before any compiles (a bad argument raises its ``ValueError`` at once) and shared
+    out among the devices beforehand (:func:`_shared_out`), so that the same call compiles each run for the same
+    device again and finds it in JAX's persistent compilation cache (whose key holds the device). A run that
+    stops (:class:`SimulationError`) is raised once the runs already started have finished, and none starts after
+    it (where several, the first in the order of ``scenes``)."""
     import concurrent.futures
     import threading
 
-    jobs = [item if isinstance(item, tuple) else (item, {}) for item in scenes]  # (scene, its own options)
     devices = jax.local_devices() if devices is None else list(devices)
     if not devices:
         raise ValueError("devices: got an empty list; give at least one device (default: jax.local_devices())")
-    _kernel.available()  # build and register the kernel once, before the threads trace
     options = dict(options, progress=False)
-    for scene, _ in jobs:  # here, so that a warning points at the caller (the runs' threads have no caller)
-        warn_validity(scene)
-    # the largest first, so that the last runs to finish are short ones (results keep the order of scenes)
-    queue = iter(sorted(range(len(jobs)), key=lambda k: -jobs[k][0].n_particles))
-    results, errors, lock = [None] * len(jobs), {}, threading.Lock()
+    jobs = [item if isinstance(item, tuple) else (item, {}) for item in scenes]  # (scene, its own options)
+    plans = []
+    for scene, own in jobs:  # the ValidityWarning points at the caller (the runs' threads have none)
+        plans.append(_planned_job(scene, **dict(options, **own), warn_at=4))
+    _kernel.available()  # build and register the kernel once, before the threads trace
+    results, errors, lock = [None] * len(plans), {}, threading.Lock()
 
-    def worker(device):
-        while True:
+    def worker(device, queue):
+        for k in queue:
             with lock:
-                k = None if errors else next(queue, None)
-            if k is None:
-                return
-            scene, own = jobs[k]
+                if errors:
+                    return
             try:
-                job = _compiled_job(scene, device=device, **dict(options, **own))
+                job = _compiled_job(plans[k], device=device)
                 results[k] = _finished(job, jax.block_until_ready(job.compiled(job.materials)))
-            except Exception as error:  # a stop, or a bad argument: no run starts after it
+            except Exception as error:  # a stop, or an argument make_rollout refuses: no run starts after it
                 with lock:
                     errors[k] = error
 
+    queues = _shared_out([plan.work for plan in plans], len(devices))
     with concurrent.futures.ThreadPoolExecutor(len(devices)) as pool:
-        for done in [pool.submit(worker, device) for device in devices[:max(len(jobs), 1)]]:
+        for done in [pool.submit(worker, device, queue) for device, queue in zip(devices, queues) if queue]:
             done.result()
     if errors:
         raise errors[min(errors)]
     return results
+
+
+def _shared_out(costs, n_devices: int) -> list[list[int]]:
+    """Indices of ``costs`` shared out among ``n_devices`` queues: the largest first, each to the queue with
+    the least cost so far (the first of equals), so that the last runs to finish are short ones (longest
+    processing time first, within 4/3 of the best split). Deterministic: the same costs give the same queues."""
+    queues, loads = [[] for _ in range(n_devices)], [0] * n_devices
+    for k in sorted(range(len(costs)), key=lambda k: -costs[k]):  # a stable sort: equal costs keep their order
+        least = loads.index(min(loads))
+        queues[least].append(k)
+        loads[least] += costs[k]
+    return queues
+
+
+class _Plan(NamedTuple):
+    """A checked :func:`simulate` run before it compiles: its scene, dt, step count and the cell that runs."""
+
+    scene: Scene
+    target: Scene  # what runs: the scene, or its smallest periodic cell
+    reduction: object  # a gcjax._symmetry.Reduction, or None where the scene itself runs
+    dt: float
+    steps: int
+    rollout_options: dict  # make_rollout's keyword options (observe, dtype, checkpoint, ...)
+
+    @property
+    def work(self) -> int:
+        """Particle-steps: what a run costs, near enough to share runs out among devices."""
+        return self.target.n_particles * self.steps
 
 
 class _Job(NamedTuple):
@@ -1626,15 +1654,14 @@ class _Job(NamedTuple):
     dt: float
     steps: int
     reduction: object  # a gcjax._symmetry.Reduction, or None where the scene itself runs
-    started: float  # time.perf_counter() at the start of the preparation
+    started: float  # time.perf_counter() at the start of the compilation
 
 
-def _compiled_job(scene: Scene, *, duration=None, steps=None, dt=None, observe=Observe(), dtype=jnp.float64,
-                  checkpoint="auto", check_time_step=True, integrator="rk4", symmetry=True, progress=None,
-                  kernel=None, device=None, warn_at: int | None = None) -> _Job:
-    """Check :func:`simulate`'s arguments, choose dt and the cell, compile the rollout (for ``device``); the
+def _planned_job(scene: Scene, *, duration=None, steps=None, dt=None, observe=Observe(), dtype=jnp.float64,
+                 checkpoint="auto", check_time_step=True, integrator="rk4", symmetry=True, progress=None,
+                 kernel=None, warn_at: int | None = None) -> _Plan:
+    """Check :func:`simulate`'s arguments, choose dt, the step count and the cell; the
     :class:`ValidityWarning` points ``warn_at`` frames up (None: no warning, the caller gave it)."""
-    started = time.perf_counter()
     if (duration is None) == (steps is None):
         raise ValueError("simulate: give exactly one of duration (s) or steps")
     limit = stability_limit(scene)
@@ -1658,14 +1685,20 @@ def _compiled_job(scene: Scene, *, duration=None, steps=None, dt=None, observe=O
     long_run = steps * target.n_particles >= _progress.MIN_WORK  # chunked: a stop returns early
     if progress is None:
         progress = progress_enabled() and long_run
-    run = make_rollout(target, steps=steps, dt=dt, observe=observe, dtype=dtype, checkpoint=checkpoint,
-                       integrator=integrator, progress=progress, chunked=progress or long_run, kernel=kernel)
-    materials = target.particle_material()
+    return _Plan(scene, target, reduction if reduced is not None else None, float(dt), int(steps),
+                 dict(observe=observe, dtype=dtype, checkpoint=checkpoint, integrator=integrator, progress=progress,
+                      chunked=progress or long_run, kernel=kernel))
+
+
+def _compiled_job(plan: _Plan, *, device=None) -> _Job:
+    """Compile a planned run (for ``device``; None: the default device)."""
+    started = time.perf_counter()
+    run = make_rollout(plan.target, steps=plan.steps, dt=plan.dt, **plan.rollout_options)
+    materials = plan.target.particle_material()
     if device is not None:
         materials = jax.device_put(materials, device)
     compiled = jax.jit(run).lower(materials).compile()
-    return _Job(scene, compiled, materials, float(dt), run.steps, reduction if reduced is not None else None,
-                started)
+    return _Job(plan.scene, compiled, materials, plan.dt, run.steps, plan.reduction, started)
 
 
 def _finished(job: _Job, observables: Observables) -> SimulationResult:

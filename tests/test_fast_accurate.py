@@ -225,6 +225,11 @@ assert many[1].reduction is not None and (many[1].dt, many[1].steps) == (2e-8, 1
 ran_on = {d for r in many for x in jax.tree_util.tree_leaves(r.observables) if isinstance(x, jax.Array)
           for d in x.devices()}  # the smallest cell's records are expanded on the host
 assert ran_on == set(jax.devices())
+plans = [gcjax._rollout._planned_job(scene, **dict(dict(duration=3e-5, observe=observe), **options))
+         for scene, options in [(struck, {}), (driven, own)]]
+assert plans[0].work > plans[1].work  # so the struck scene ran first, on the first device, as every time
+assert {d for x in jax.tree_util.tree_leaves(many[0].observables) if isinstance(x, jax.Array)
+        for d in x.devices()} == {jax.devices()[0]}
 fast = np.zeros((12, 3))
 fast[0, 2] = -300.0  # beyond the law's range: the run stops at a bond
 stops = gcjax.make_scene(gcjax.chain(12), ["ss440c", "al2017"], np.arange(12) % 2, velocity=fast)
@@ -249,6 +254,21 @@ print("ok")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     assert "ok" in out.stdout
+
+
+def test_runs_are_shared_out_among_devices_largest_first_to_the_least_loaded():
+    """simulate_many's schedule (longest processing time first), fixed before any run so that a repeated call
+    compiles each run for the same device (the compilation cache's key holds it)."""
+    from gcjax._rollout import _shared_out
+
+    assert _shared_out([3, 9, 4, 4, 2, 8], 2) == [[1, 3, 4], [5, 2, 0]]  # loads 15 and 15
+    assert _shared_out([1, 1, 1], 1) == [[0, 1, 2]]
+    assert _shared_out([5], 3) == [[0], [], []]
+    costs = np.random.default_rng(0).integers(1, 100, 40).tolist()
+    queues = _shared_out(costs, 3)
+    assert sorted(sum(queues, [])) == list(range(40))
+    loads = [sum(costs[k] for k in q) for q in queues]
+    assert max(loads) - min(loads) <= max(costs)  # no queue more than one run longer than another
 
 
 def test_plastic_chain_converges_with_a_drive_ending_inside_a_step():

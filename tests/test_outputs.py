@@ -180,6 +180,7 @@ def test_validity_limits_are_the_speeds_reaching_the_small_strain_overlap(wall):
 
 
 def test_scenes_beyond_the_range_warn_and_others_do_not(monkeypatch):
+    """simulate and simulate_many warn (at the caller's line) before compiling a scene beyond the law's range."""
     def compiled(*args, **kwargs):  # the warning comes first: stop simulate where it would compile
         raise RuntimeError("compiling")
 
@@ -187,9 +188,11 @@ def test_scenes_beyond_the_range_warn_and_others_do_not(monkeypatch):
     lattice = gcjax.hexagonal(4, 3)
     fast = gcjax.make_scene(lattice, "ss302", flats=[gcjax.impactor(lattice, mass=0.1, speed=50.0)])
     slow = gcjax.make_scene(lattice, "ss302", flats=[gcjax.impactor(lattice, mass=0.1, speed=5.0)])
-    with pytest.warns(gcjax.ValidityWarning, match="flat 'impactor' speed 50 m/s is above"):
-        with pytest.raises(RuntimeError, match="compiling"):
-            gcjax.simulate(fast, steps=2)
+    for run in (gcjax.simulate, lambda scene, **options: gcjax.simulate_many([scene], **options)):
+        with pytest.warns(gcjax.ValidityWarning, match="flat 'impactor' speed 50 m/s is above") as caught:
+            with pytest.raises(RuntimeError, match="compiling"):
+                run(fast, steps=2)
+        assert caught[0].filename == __file__  # the warning points at the caller's line
     with warnings.catch_warnings():
         warnings.simplefilter("error", gcjax.ValidityWarning)
         with pytest.raises(RuntimeError, match="compiling"):
