@@ -162,7 +162,7 @@ def gradients(quick: bool) -> list[dict]:
     scenes = [("1D chain", chain_lattice, Load(np.array([0]), np.array([0.0, 0.0, -500.0]), 1.0),
                (5000,) if quick else (5000, 10000, 100000)),  # the load's wave reaches the base after ~3000 steps
               ("3D HCP", crystal, wave_drive(crystal, drive), (500,) if quick else (1000, 10000))]
-    repeats = 1 if quick else 2
+    repeats = 3 if quick else 2  # medians: one repeat of a 0.05 s run is one sample of the VM's two speeds
     rows = []
     for label, lattice, load, step_counts in scenes:
         scene = make_scene(lattice, ["ss440c", "al2017"], np.zeros(lattice.n_particles, int),

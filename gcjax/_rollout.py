@@ -1173,6 +1173,21 @@ def _checkpoints_each_step(static: _Static) -> bool:
     return static.checkpoint == "step" or (static.checkpoint == "sqrt" and not _law_in_kernel(static))
 
 
+KERNEL_FORCES = "gcjax_kernel_forces"  # what a step recomputed in reverse mode keeps: the kernel's force passes
+
+
+def _kept_in_reverse(values) -> list:
+    """The compiled kernel's bond forces, per-particle sums (and overlaps), named :data:`KERNEL_FORCES` so that a
+    step checkpointed with ``"step"`` keeps them: its recomputation in the backward pass then runs no force pass
+    (their reverse pass needs only their arguments, the step's state). Measured (240-sphere 3D crystal, smoothed
+    law, base, T = 500, five alternating processes, session 23): the gradient 0.216-0.223 s against 0.238-0.268 s
+    recomputing them (gradient / forward ~3.7 against ~4.2; with two host devices, three alternations, 0.232-0.271
+    against 0.263-0.279 s), bit-identical, 50.6 against 39.6 MiB of temporaries."""
+    from jax.ad_checkpoint import checkpoint_name
+
+    return [checkpoint_name(x, KERNEL_FORCES) for x in values]
+
+
 def _pass(static: _Static, arrays, mat: Material, thresholds):
     """One rollout over ``static.steps`` steps of ``arrays["dt"]``; ``thresholds`` (N,) for arrival
     crossings or None. Each step reads as: contacts (the neighbour list, kinematics, peaks, history),
@@ -1213,14 +1228,14 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
         here, params = _with_contacts(arrays, base_params, contacts)
         bonds = None
         if kernel_forces is not None and measure is None:  # the overlaps from the first stage's bond pass
-            *bonds, delta = kernel_forces(state.displacement, params[0], None, None)
+            *bonds, delta = _kept_in_reverse(kernel_forces(state.displacement, params[0], None, None))
             kin, peaks = (delta, None, None, _wall_overlaps(static, here, state), None), None
         else:
             kin, peaks, history, previous, curves = _contact_history(static, here, params, state, history, curves,
                                                                      previous, n, grow, measure)
         bond_law = (history[0], curves[0]) if static.law.has_history else (None, None)
         if kernel_forces is not None and bonds is None:
-            bonds = kernel_forces(state.displacement, params[0], *bond_law)[:2]
+            bonds = _kept_in_reverse(kernel_forces(state.displacement, params[0], *bond_law)[:2])
         external = _external_force(static, here, n, dtype)
         k1, forces = _forces(static, here, params, state, history, external, kin, curves, bonds=bonds)
         if static.friction is not None:  # the slips returned to the tangent planes and Coulomb limits (k1 is theirs)
@@ -1235,14 +1250,14 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
             if kernel_forces is None:
                 return _forces(static, here, params, s, history, external, _kinematics(static, here, s), curves)[0]
             kin_s = (None, None, None, _wall_overlaps(static, here, s), None)
-            bonds_s = kernel_forces(s.displacement, params[0], *bond_law)[:2]
+            bonds_s = _kept_in_reverse(kernel_forces(s.displacement, params[0], *bond_law)[:2])
             return _forces(static, here, params, s, history, external, kin_s, curves, bonds=bonds_s)[0]
 
         checks, new_state = guard(checks, view, external, _integrate(static, derivative, state, k1, dt))
         return (new_state, contacts, history, curves, previous, records, checks), outputs
 
     def block(carry, first):
-        body = jax.checkpoint(step, policy=jax.checkpoint_policies.nothing_saveable) \
+        body = jax.checkpoint(step, policy=jax.checkpoint_policies.save_only_these_names(KERNEL_FORCES)) \
             if _checkpoints_each_step(static) else step
         carry, outputs = _scan_steps(static, body, carry, first, static.block,
                                      stopped=lambda c: c[6].error[0] >= 0)
@@ -1387,8 +1402,8 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
 
     ``checkpoint`` sets what reverse mode keeps (forward runs are unaffected): ``"none"`` every
     intermediate of every step (memory ~ T x the step's temporaries); ``"step"`` only each step's
-    state, the step recomputed in the backward pass (memory ~ T x state, faster on CPU on the JAX path:
-    less memory traffic); ``"sqrt"`` the state every ceil(sqrt(T)) steps, each block recomputed (memory ~
+    state (and on the compiled kernel its force passes' results, :func:`_kept_in_reverse`), the step recomputed
+    in the backward pass (memory ~ T x state, faster on CPU on the JAX path: less memory traffic); ``"sqrt"`` the state every ceil(sqrt(T)) steps, each block recomputed (memory ~
     sqrt(T), for long runs); ``"auto"`` (default) ``"none"`` where the compiled bond kernel runs the law in
     C++, else ``"step"`` (:func:`_resolved_checkpoint`; ``run.checkpoint`` says which). ``gcjax bench`` measures
     the three. ``run.path`` names how the step reaches the bonds (:func:`_path_name`).

@@ -343,6 +343,28 @@ def test_checkpoint_auto_is_step_unless_the_kernel_runs_the_law():
         gcjax.make_rollout(scene, steps=4, dt=1e-8, checkpoint="steps")
 
 
+def test_a_step_recomputed_in_reverse_keeps_the_kernels_force_passes():
+    """With ``"step"`` the backward pass recomputes each step from its state but keeps the kernel's force passes
+    (``_kept_in_reverse``): the gradient's program calls the push pass as often as the forward's (once per RK4
+    stage; 8 when the recomputation ran them again) beside its reverse passes. (Lowered, not compiled: the
+    gradients of every scheme are compared in the slow test below.)"""
+    scene = _checkpoint_scene(SMOOTHED)
+    dt = gcjax.default_time_step(scene)
+    m0 = scene.particle_material()
+    e = jnp.asarray(m0.youngs_modulus)
+
+    def loss(scheme):
+        run = gcjax.make_rollout(scene, steps=16, dt=dt, observe=gcjax.Observe(flat_force=True), checkpoint=scheme,
+                                 kernel=True)
+        return lambda e: jnp.sum(run(dataclasses.replace(m0, youngs_modulus=e)).flat_force ** 2)
+
+    def push_calls(f):
+        return jax.jit(f).lower(e).as_text().count("@gcjax_push_f64(")
+
+    assert push_calls(loss("step")) == 4
+    assert push_calls(jax.grad(loss("step"))) == 4
+
+
 @pytest.mark.slow  # 80 s: six gradient compiles
 def test_every_checkpoint_scheme_gives_one_gradient_on_both_paths():
     """Whatever each scheme stores (``"sqrt"`` recomputes each step inside its blocks on the JAX path only),
