@@ -123,7 +123,7 @@ SLOW = {
 # (normal mode), then, after that session's compile-time cuts, 3m25s for 253 in the working tree and 4m27s from a
 # fresh clone; on the same day in session 22 (the VM ~25 % slower for an hour) 5m20s for 254 in the working tree,
 # then 4m01s, and 4m37s from a fresh clone; in session 23 (2026-12-20) 4m08s for 255 in the working tree and 3m13s
-# from a fresh clone (slow set: 122 in 12m10s).
+# from a fresh clone (slow set: 122 in 12m10s), then 256 in 3m36s from a fresh clone (slow set 12m56s).
 
 
 @pytest.hookimpl(tryfirst=True)
