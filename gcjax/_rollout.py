@@ -1182,7 +1182,8 @@ def _kept_in_reverse(values) -> list:
     (their reverse pass needs only their arguments, the step's state). Measured (240-sphere 3D crystal, smoothed
     law, base, T = 500, five alternating processes, session 23): the gradient 0.216-0.223 s against 0.238-0.268 s
     recomputing them (gradient / forward ~3.7 against ~4.2; with two host devices, three alternations, 0.232-0.271
-    against 0.263-0.279 s), bit-identical, 50.6 against 39.6 MiB of temporaries."""
+    against 0.263-0.279 s), bit-identical, 50.6 against 39.6 MiB of temporaries. With ``"sqrt"`` (each step
+    recomputed inside its blocks) the same to round-off: 9.4e-17 relative on the design tests' smoothed problem."""
     from jax.ad_checkpoint import checkpoint_name
 
     return [checkpoint_name(x, KERNEL_FORCES) for x in values]
