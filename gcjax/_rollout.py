@@ -33,6 +33,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.ad_checkpoint import checkpoint_name
 
 from ._contact import (ContactLaw, ContactParameters, _curve_and_dissipation, _pow15, _pow25, _stored_on_curve,
                        _unless_all, contact_force, contact_parameters, unloading_curve, update_history)
@@ -1184,8 +1185,6 @@ def _kept_in_reverse(values) -> list:
     recomputing them (gradient / forward ~3.7 against ~4.2; with two host devices, three alternations, 0.232-0.271
     against 0.263-0.279 s), bit-identical, 50.6 against 39.6 MiB of temporaries. With ``"sqrt"`` (each step
     recomputed inside its blocks) the same to round-off: 9.4e-17 relative on the design tests' smoothed problem."""
-    from jax.ad_checkpoint import checkpoint_name
-
     return [checkpoint_name(x, KERNEL_FORCES) for x in values]
 
 
@@ -1664,12 +1663,10 @@ class _Plan(NamedTuple):
 class _Job(NamedTuple):
     """A compiled :func:`simulate` run before it runs: what :func:`_finished` needs to make its result."""
 
-    scene: Scene
+    plan: _Plan
     compiled: object
     materials: Material  # the compiled run's argument, on its device
-    dt: float
-    steps: int
-    reduction: object  # a gcjax._symmetry.Reduction, or None where the scene itself runs
+    steps: int  # the plan's steps rounded up to the rollout's block
     started: float  # time.perf_counter() at the start of the compilation
 
 
@@ -1714,15 +1711,15 @@ def _compiled_job(plan: _Plan, *, device=None) -> _Job:
     if device is not None:
         materials = jax.device_put(materials, device)
     compiled = jax.jit(run).lower(materials).compile()
-    return _Job(plan.scene, compiled, materials, plan.dt, run.steps, plan.reduction, started)
+    return _Job(plan, compiled, materials, run.steps, started)
 
 
 def _finished(job: _Job, observables: Observables) -> SimulationResult:
     """The :class:`SimulationResult` of a job's run, or its :class:`SimulationError` where it stopped."""
-    scene, dt = job.scene, job.dt
-    if job.reduction is not None:
-        observables = expand_observables(observables, job.reduction)
-    result = SimulationResult(observables, dt, job.steps, scene, job.reduction,
+    scene, dt, reduction = job.plan.scene, job.plan.dt, job.plan.reduction
+    if reduction is not None:
+        observables = expand_observables(observables, reduction)
+    result = SimulationResult(observables, dt, job.steps, scene, reduction,
                               wall_time=time.perf_counter() - job.started)
     step, code, index = (int(x) for x in np.asarray(observables.error))
     if code:
