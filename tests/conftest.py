@@ -114,6 +114,9 @@ SLOW = {
     "test_neighbours.py::test_a_flat_meets_spheres_that_start_away_from_it",
     "test_fast_accurate.py::test_impact_speeds_stay_stable_or_stop_clearly[0.01]",
     "test_outputs.py::test_a_run_that_stops_gives_one_line_exit_2_and_keeps_its_results",
+    # and 5m14s for 256 (1 skipped) from a fresh clone at the end of session 23: the slowest (29 s) moves here; the
+    # kernel's reverse passes against their JAX reference and the slices' gradient against the table stay
+    "test_structured.py::test_the_compiled_plastic_law_gives_the_jax_gradient_and_vmaps",
 }
 # Later default runs (this VM has a normal and a slow mode, the bare plain-JAX stencil at ~9.7 against 24-26
 # us/step; the README quotes the latest): 2m35s for 229 (1 skipped) from a fresh clone late on 2026-12-17 (3m42s
