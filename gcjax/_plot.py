@@ -332,8 +332,7 @@ def _draw_layout(ax, lattice, layout, materials, title):
         section = np.abs(pos[:, 1] - pos[-1, 1]) < 0.8 * r
         pos, r, layout = pos[section], r[section], layout[section]
         title = f"{title}\nsection y = {pos[-1, 1]:.1f} mm"
-    horizontal = 0 if lattice.kind != "chain" else 2
-    vertical = 2 if lattice.kind != "chain" else 0
+    horizontal, vertical = 0, 2  # x across, z (the drive axis) up; a chain is a column
     cmap = ListedColormap(["0.25", "0.85", "tab:orange", "tab:cyan"][: len(materials)])
     patches = PatchCollection([Circle((p[horizontal], p[vertical]), rr) for p, rr in zip(pos, r)], cmap=cmap,
                               edgecolor="0.3", linewidth=0.3)
@@ -344,6 +343,11 @@ def _draw_layout(ax, lattice, layout, materials, title):
     ax.set_ylim(pos[:, vertical].min() - 2 * r.max(), pos[:, vertical].max() + 2 * r.max())
     ax.set_aspect("equal")
     ax.set_title(title)
+    ax.set_ylabel("z (mm)")
+    if lattice.kind == "chain":  # every bead at x = 0
+        ax.set_xticks([])
+    else:
+        ax.set_xlabel("x (mm)")
     bar = ax.figure.colorbar(patches, ax=ax, ticks=range(len(materials)), shrink=0.7)
     bar.ax.set_yticklabels(materials)
 
@@ -354,14 +358,29 @@ def plot_design(lattice, layout, history, hard, path, *, materials, title=""):
     _draw_layout(axes[0], lattice, layout, materials, f"{title}: optimised layout")
     axes[1].plot([h["iteration"] for h in history], [h["objective"] for h in history], "o-")
     axes[1].set_xlabel("iteration")
+    axes[1].xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
     axes[1].set_ylabel("soft objective")
     axes[1].set_title("optimisation")
     names = [n if hard[n] is not None else f"{n} (run left the law's range)" for n in hard]
     axes[2].barh(names, [hard[n] if hard[n] is not None else 0.0 for n in hard],
                  color=["tab:green"] + ["0.6"] * (len(names) - 1))
     axes[2].invert_yaxis()
-    axes[2].set_xlabel("objective, hard materials, exact law (lower is better)")
+    _value_labels(axes[2], [hard[n] for n in hard])
+    axes[2].set_xlabel("objective, hard materials, exact law\n(lower is better)")
     return _save(fig, path)
+
+
+def _value_labels(ax, values):
+    """Each horizontal bar's value beyond its end (bars that differ by less than a bar's width stay readable);
+    the x range widened to hold the labels."""
+    for k, value in enumerate(values):
+        if value is not None:
+            ax.annotate(f"{value:.5g}", (value, k), xytext=(3 if value >= 0 else -3, 0), textcoords="offset points",
+                        va="center", ha="left" if value >= 0 else "right", fontsize=8)
+    shown = [v for v in values if v is not None]
+    if shown:
+        low, high = min(min(shown), 0.0), max(max(shown), 0.0)
+        ax.set_xlim(low - 0.2 * (high - low) * (low < 0), high + 0.15 * (high - low))
 
 
 def _search_curves(ax, summary, history, *, against):
@@ -429,6 +448,7 @@ def plot_search_design(scene, layout, history, summary, path):
         ax.barh(names, [hard[n] if hard[n] is not None else 0.0 for n in names],
                 color=["tab:green"] + ["0.6"] * (len(names) - 1))
         ax.invert_yaxis()
+        _value_labels(ax, [hard[n] for n in names])
         ax.set_xlabel("objective, hard materials, exact law (lower is better)")
         return _save(fig, path)
     particle, _, _ = flat_contacts(scene)
@@ -455,6 +475,7 @@ def plot_search_design(scene, layout, history, summary, path):
     ax.barh(names, [rows[n][key] if rows[n]["ok"] else 0.0 for n in names],
             color=["tab:green"] + ["0.6"] * (len(names) - 1))
     ax.invert_yaxis()
+    _value_labels(ax, [rows[n][key] if rows[n]["ok"] else None for n in names])
     ax.set_xlabel({"steering_angle_deg": "steering angle, deg", "protected_peak_force": "protected peak force, N"}[key])
     ax.set_title("hard layouts, exact law")
     return _save(fig, path)

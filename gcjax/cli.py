@@ -460,8 +460,11 @@ def _cmd_paper(args):
 
 
 def _cmd_design(args):
-    from .studies.design import cli_summary, run_study
+    from .studies.design import cli_summary, replot_study, run_study
 
+    if args.replot:
+        print(f"redrew {replot_study(args.study, args.out)}")
+        return
     summary = run_study(args.study, args.out, resume=args.resume,
                         progress=_progress_lines(args))
     out = cli_summary(summary)
@@ -663,6 +666,8 @@ def _parser():
     p.add_argument("study")
     p.add_argument("--out", default=None, help="output folder (default: results/ beside the study file)")
     p.add_argument("--resume", action="store_true", help="continue from the checkpoint in the output folder")
+    p.add_argument("--replot", action="store_true",
+                   help="only redraw design.png from the output folder's result.json and history.json")
     p.add_argument("--json", action="store_true")
     p.set_defaults(run=_cmd_design)
 

@@ -3,6 +3,7 @@ checkpointing schemes, and the optax loop with atomic checkpoints and resume."""
 
 import json
 import pickle
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -310,3 +311,34 @@ def test_steering_angle_gradient_matches_central_differences():
     step = jnp.zeros_like(logits).at[k].set(h)
     central = (float(jax.jit(f)(logits + step)) - float(jax.jit(f)(logits - step))) / (2 * h)
     assert abs(gradient[k]) > 1e-4 and gradient[k] == pytest.approx(central, rel=1e-5)
+
+
+def test_replot_redraws_a_finished_study_without_simulating(tmp_path, monkeypatch):
+    """``gcjax design STUDY --replot`` redraws design.png from the committed result.json and history.json of
+    design/graded_chain (no optimisation: the optimiser is made to fail); a missing result file and a result
+    of another study are refused with errors that name the file and the fix."""
+    import shutil
+
+    import gcjax.studies.design as design_study
+
+    root = Path(__file__).resolve().parents[1] / "design" / "graded_chain"
+    study = tmp_path / "config.toml"
+    shutil.copy(root / "config.toml", study)
+    (tmp_path / "results").mkdir()
+    for name in ("result.json", "history.json"):
+        shutil.copy(root / "results" / name, tmp_path / "results" / name)
+
+    def no_simulation(*args, **kwargs):
+        raise AssertionError("--replot optimised")
+
+    monkeypatch.setattr(design_study, "optimize", no_simulation)
+    assert main(["design", str(study), "--replot"]) == 0
+    assert (tmp_path / "results" / "design.png").stat().st_size > 30_000
+    (tmp_path / "results" / "history.json").unlink()
+    with pytest.raises(FileNotFoundError, match="history.json.*run the study first"):
+        design_study.replot_study(study)
+    shutil.copy(root / "results" / "history.json", tmp_path / "results" / "history.json")
+    other = tmp_path / "steer.toml"
+    other.write_text("[study]\nkind='steer'\n[parameters]\nrows=5\nwidth=7\n")
+    with pytest.raises(ValueError, match="'graded_chain' study of 51 particles.*give its own study file"):
+        design_study.replot_study(other, tmp_path / "results")

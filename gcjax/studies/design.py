@@ -594,11 +594,35 @@ def run_study(path, out_dir=None, *, resume: bool = False, progress=print) -> di
     summary["wall_time"] = time.perf_counter() - start
     (out / "result.json").write_text(json.dumps(summary, indent=1))
     (out / "history.json").write_text(json.dumps(result.history, indent=1))
+    _figure(design, settings, summary, result.history, out / "design.png")
+    return summary
+
+
+def _figure(design, settings, summary, history, path):
+    """``design.png``: the multi-start figure (starts > 1) or the single-start one."""
     from .._plot import plot_design, plot_search_design
 
+    layout = np.asarray(summary["layout"])
     if settings["starts"] > 1:
-        plot_search_design(design.scene, layout, result.history, summary, out / "design.png")
-    else:
-        plot_design(design.scene.lattice, layout, result.history, hard, out / "design.png",
-                    materials=summary["materials"], title=settings["name"])
-    return summary
+        return plot_search_design(design.scene, layout, history, summary, path)
+    return plot_design(design.scene.lattice, layout, history, summary["hard_objectives"], path,
+                       materials=summary["materials"], title=settings["name"])
+
+
+def replot_study(path, out_dir=None) -> Path:
+    """Redraw ``design.png`` from a finished study's ``result.json`` and ``history.json`` (in ``out_dir``,
+    default ``results/`` beside the study file) without simulating: for figures made before a change of the
+    plotting code. Returns the figure's path."""
+    problem, settings = load_study(path)
+    out = Path(out_dir) if out_dir else Path(path).parent / "results"
+    files = {name: out / f"{name}.json" for name in ("result", "history")}
+    for name, file in files.items():
+        if not file.exists():
+            raise FileNotFoundError(f"--replot: {str(file)!r} does not exist; run the study first "
+                                    f"(gcjax design {path}{'' if out_dir is None else f' --out {out_dir}'})")
+    summary, history = (json.loads(file.read_text()) for file in files.values())
+    if summary.get("kind") != settings["kind"] or len(summary["layout"]) != problem.design.scene.lattice.n_particles:
+        raise ValueError(f"--replot: {str(files['result'])!r} is a {summary.get('kind')!r} study of "
+                         f"{len(summary['layout'])} particles, not this study file's {settings['kind']!r} of "
+                         f"{problem.design.scene.lattice.n_particles}; give its own study file")
+    return _figure(problem.design, settings, summary, history, out / "design.png")
