@@ -313,7 +313,7 @@ def test_steering_angle_gradient_matches_central_differences():
     assert abs(gradient[k]) > 1e-4 and gradient[k] == pytest.approx(central, rel=1e-5)
 
 
-def test_replot_redraws_a_finished_study_without_simulating(tmp_path, monkeypatch):
+def test_replot_redraws_a_finished_study_without_optimising(tmp_path, monkeypatch):
     """``gcjax design STUDY --replot`` redraws design.png from the committed result.json and history.json of
     design/graded_chain (no optimisation: the optimiser is made to fail); a missing result file and a result
     of another study are refused with errors that name the file and the fix."""
@@ -328,10 +328,10 @@ def test_replot_redraws_a_finished_study_without_simulating(tmp_path, monkeypatc
     for name in ("result.json", "history.json"):
         shutil.copy(root / "results" / name, tmp_path / "results" / name)
 
-    def no_simulation(*args, **kwargs):
+    def no_optimisation(*args, **kwargs):
         raise AssertionError("--replot optimised")
 
-    monkeypatch.setattr(design_study, "optimize", no_simulation)
+    monkeypatch.setattr(design_study, "optimize", no_optimisation)
     assert main(["design", str(study), "--replot"]) == 0
     assert (tmp_path / "results" / "design.png").stat().st_size > 30_000
     (tmp_path / "results" / "history.json").unlink()
