@@ -98,6 +98,7 @@ from ._design import flat_peak_force as flat_peak_force
 from ._design import fraction_penalty as fraction_penalty
 from ._design import mass_penalty as mass_penalty
 from ._design import optimize as optimize
+from ._profile import profile_compiled as profile_compiled
 from ._design import particle_peak_force as particle_peak_force
 from ._design import side_momentum as side_momentum
 from ._design import smooth_max as smooth_max
