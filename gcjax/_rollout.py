@@ -1403,10 +1403,11 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
     ``checkpoint`` sets what reverse mode keeps (forward runs are unaffected): ``"none"`` every
     intermediate of every step (memory ~ T x the step's temporaries); ``"step"`` only each step's
     state (and on the compiled kernel its force passes' results, :func:`_kept_in_reverse`), the step recomputed
-    in the backward pass (memory ~ T x state, faster on CPU on the JAX path: less memory traffic); ``"sqrt"`` the state every ceil(sqrt(T)) steps, each block recomputed (memory ~
-    sqrt(T), for long runs); ``"auto"`` (default) ``"none"`` where the compiled bond kernel runs the law in
-    C++, else ``"step"`` (:func:`_resolved_checkpoint`; ``run.checkpoint`` says which). ``gcjax bench`` measures
-    the three. ``run.path`` names how the step reaches the bonds (:func:`_path_name`).
+    in the backward pass (memory ~ T x state, faster on CPU on the JAX path: less memory traffic); ``"sqrt"``
+    the state every ceil(sqrt(T)) steps, each block recomputed (memory ~ sqrt(T), for long runs); ``"auto"``
+    (default) ``"none"`` where the compiled bond kernel runs the law in C++, else ``"step"``
+    (:func:`_resolved_checkpoint`; ``run.checkpoint`` says which). ``gcjax bench`` measures the three.
+    ``run.path`` names how the step reaches the bonds (:func:`_path_name`).
 
     ``structured`` lets the step use the crystal's own indexing where it applies: a 1D chain (bond b joins
     particles b and b + 1) takes its bond differences and per-particle force sums as shifted slices

@@ -547,7 +547,7 @@ def cli_summary(summary: dict) -> dict:
 def run_study(path, out_dir=None, *, resume: bool = False, progress=print) -> dict:
     """Optimise, project, re-simulate; write ``result.json``, ``history.json``, ``checkpoint.pkl`` and figures."""
     problem, settings = load_study(path)
-    out = Path(out_dir) if out_dir else Path(path).parent / "results"
+    out = _results_folder(path, out_dir)
     out.mkdir(parents=True, exist_ok=True)
     design = problem.design
     start = time.perf_counter()
@@ -614,15 +614,21 @@ def replot_study(path, out_dir=None) -> Path:
     default ``results/`` beside the study file) without simulating: for figures made before a change of the
     plotting code. Returns the figure's path."""
     problem, settings = load_study(path)
-    out = Path(out_dir) if out_dir else Path(path).parent / "results"
-    files = {name: out / f"{name}.json" for name in ("result", "history")}
-    for name, file in files.items():
+    out = _results_folder(path, out_dir)
+    files = [out / "result.json", out / "history.json"]
+    for file in files:
         if not file.exists():
             raise FileNotFoundError(f"--replot: {str(file)!r} does not exist; run the study first "
                                     f"(gcjax design {path}{'' if out_dir is None else f' --out {out_dir}'})")
-    summary, history = (json.loads(file.read_text()) for file in files.values())
-    if summary.get("kind") != settings["kind"] or len(summary["layout"]) != problem.design.scene.lattice.n_particles:
-        raise ValueError(f"--replot: {str(files['result'])!r} is a {summary.get('kind')!r} study of "
+    summary, history = (json.loads(file.read_text()) for file in files)
+    n_particles = problem.design.scene.lattice.n_particles
+    if summary.get("kind") != settings["kind"] or len(summary["layout"]) != n_particles:
+        raise ValueError(f"--replot: {str(files[0])!r} is a {summary.get('kind')!r} study of "
                          f"{len(summary['layout'])} particles, not this study file's {settings['kind']!r} of "
-                         f"{problem.design.scene.lattice.n_particles}; give its own study file")
+                         f"{n_particles}; give its own study file")
     return _figure(problem.design, settings, summary, history, out / "design.png")
+
+
+def _results_folder(path, out_dir) -> Path:
+    """A study's output folder: ``out_dir``, default ``results/`` beside the study file ``path``."""
+    return Path(out_dir) if out_dir else Path(path).parent / "results"
