@@ -303,6 +303,24 @@ def _cached_bonds(positions, radius, periodic, box, margin):
     return bonds
 
 
+def _bond_vectors(side, ends, starts):
+    """jax-md's periodic displacement ``ends - starts`` (minimum image in a box of sides ``side``) of each pair,
+    compiled once per power of two of the pair count (op by op, its vmap compiled each primitive for each
+    lattice's bond count: 0.28 s a lattice)."""
+    size = max(8, 1 << (len(ends) - 1).bit_length())
+    pad = ((0, size - len(ends)), (0, 0))
+    return np.asarray(_compiled_bond_vectors()(side, np.pad(ends, pad), np.pad(starts, pad)))[:len(ends)]
+
+
+@functools.cache
+def _compiled_bond_vectors():
+    """The compiled pair displacement of :func:`_bond_vectors` (side traced: one program for every box)."""
+    import jax
+
+    space, _ = _jax_md_geometry()
+    return jax.jit(lambda side, ends, starts: space.map_bond(space.periodic(side)[0])(ends, starts))
+
+
 def _search_bonds(positions, radius, periodic, box, margin):
     import jax.numpy as jnp
 
@@ -326,7 +344,7 @@ def _search_bonds(positions, radius, periodic, box, margin):
     i, j = idx[0], idx[1]
     keep = (i < n) & (j < n)
     i, j = i[keep], j[keep]
-    d0 = np.asarray(space.map_bond(displacement)(jnp.asarray(shifted[j]), jnp.asarray(shifted[i])))
+    d0 = _bond_vectors(side, shifted[j], shifted[i])
     gap = np.linalg.norm(d0, axis=1) - (radius[i] + radius[j])
     close = gap <= margin * (radius[i] + radius[j])
     i, j, d0 = i[close], j[close], d0[close]

@@ -40,7 +40,7 @@ from ._contact import (ContactLaw, ContactParameters, _curve_and_dissipation, _p
 from ._friction import ROTATIONAL_INERTIA, returned_slip, tangential_stiffness
 from ._integrate import hermite_peak, rk4_step
 from ._materials import Material, gather_material, sphere_mass
-from ._neighbours import carried, make_search, slot_table
+from ._neighbours import carried, make_search
 from . import _kernel, _progress
 from ._progress import REPORTS, progress_enabled, report_step, rollout_progress
 from ._scene import TOUCHING, Scene, flat_contacts
@@ -212,11 +212,18 @@ class _Static:
 
 def _neighbour_table(n, i, j):
     """(N, Z) bond indices (padded with B) and signs (+1 for j, -1 for i, 0 pad): gathers, not scatters
-    (:func:`gcjax._neighbours.slot_table`, the table a neighbour list rebuilds, with Z the largest count)."""
-    width = max(int(np.bincount(np.concatenate([i, j]).astype(np.int64), minlength=n).max(initial=0)), 1)
-    table, signs, _ = slot_table(jnp.asarray(i, jnp.int32), jnp.asarray(j, jnp.int32), jnp.ones(len(i), bool), n,
-                                 width, jnp.float64)
-    return np.asarray(table), np.asarray(signs)
+    (the table of :func:`gcjax._neighbours.slot_table`, which a neighbour list rebuilds, with Z the largest
+    count; the same, tested)."""
+    owner = np.concatenate([i, j]).astype(np.int64)
+    width = max(int(np.bincount(owner, minlength=n).max(initial=0)), 1)
+    slot = np.tile(np.arange(len(i), dtype=np.int32), 2)
+    sign = np.repeat([-1.0, 1.0], len(i))
+    order = np.argsort(owner, kind="stable")  # on the host: slot_table compiled for every bond count (0.3 s)
+    owner, slot, sign = owner[order], slot[order], sign[order]
+    rank = np.arange(len(owner)) - np.searchsorted(owner, owner, side="left")
+    table, signs = np.full((n, width), len(i), np.int32), np.zeros((n, width))
+    table[owner, rank], signs[owner, rank] = slot, sign
+    return table, signs
 
 
 def _topology(n, i, j, *, structured: bool = True) -> tuple[str, int]:
@@ -1188,10 +1195,10 @@ def _kept_in_reverse(values) -> list:
     return [checkpoint_name(x, KERNEL_FORCES) for x in values]
 
 
-def _pass(static: _Static, arrays, mat: Material, thresholds):
-    """One rollout over ``static.steps`` steps of ``arrays["dt"]``; ``thresholds`` (N,) for arrival
-    crossings or None. Each step reads as: contacts (the neighbour list, kinematics, peaks, history),
-    forces, observers, integrator, guards."""
+def _pass(static: _Static, arrays, mat: Material, thresholds, end=None):
+    """One rollout over ``static.steps`` steps of ``arrays["dt"]`` (``end``, traced: the blocks from step ``end``
+    on skipped, their outputs 0); ``thresholds`` (N,) for arrival crossings or None. Each step reads as:
+    contacts (the neighbour list, kinematics, peaks, history), forces, observers, integrator, guards."""
     base_params = _parameters(static, arrays, mat)
     obs = static.observe
     dtype = arrays["d0"].dtype
@@ -1267,6 +1274,8 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
             frame = _frame(static, here, params, carry[0], carry[2], first + static.block)
         return carry, (outputs, frame)
 
+    if end is not None:
+        block = _until(block, end)
     if static.checkpoint == "sqrt":
         block = jax.checkpoint(block)
     n_blocks = static.steps // static.block
@@ -1289,6 +1298,16 @@ def _pass(static: _Static, arrays, mat: Material, thresholds):
         contact_pairs=None if contacts is None else _listed_pairs(contacts),
         rebuilds=None if contacts is None else contacts.rebuilds, spin=state.spin,
         flat_lateral_velocity=state.flat_lateral_velocity)
+
+
+def _until(block, end):
+    """``block(carry, first)`` for the blocks that start before step ``end`` (traced); a later one leaves the
+    carry as it is and its outputs 0 (one ``lax.cond`` a block)."""
+    def skipped(carry, first):
+        shapes = jax.eval_shape(block, carry, first)[1]
+        return carry, jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+
+    return lambda carry, first: jax.lax.cond(first < end, block, skipped, carry, first)
 
 
 def _listed_pairs(contacts):
@@ -1390,13 +1409,15 @@ def _frame(static, arrays, params, state, history, n) -> Frames:
 def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Observe(), dtype=jnp.float64,
                  checkpoint: str = "auto", integrator: str = "rk4", structured: bool = True,
                  progress: bool = False, chunked: bool | None = None, kernel: bool | None = None):
-    """A pure function ``run(particle_material, dt=None, load_scale=None, speed_scale=None) -> Observables``
-    of the per-particle materials (a :class:`Material` with (N,) fields) and optionally the time step, a
-    factor on every load and a factor on every initial velocity, of particles and moving flats (traced
-    scalars, so each member of a sweep can have its own dt, drive and impact speed with the same step
-    count), for ``jax.jit``, ``jax.vmap`` (sweeps of
-    the same structure compile once) and ``jax.grad``. ``steps`` is rounded up to a multiple of the
-    block (``observe.frames_every``, or ceil(sqrt(steps)) with ``checkpoint="sqrt"``). ``integrator``
+    """A pure function ``run(particle_material, dt=None, load_scale=None, speed_scale=None, steps=None) ->
+    Observables`` of the per-particle materials (a :class:`Material` with (N,) fields) and optionally the time
+    step, a factor on every load, a factor on every initial velocity, of particles and moving flats, and the
+    number of steps to run (traced scalars, so each member of a sweep can have its own dt, drive and impact
+    speed, and runs of one structure share a program: :func:`simulate_many`), for ``jax.jit``, ``jax.vmap``
+    (sweeps of the same structure compile once) and ``jax.grad``. ``steps`` is rounded up to a multiple of the
+    block (``observe.frames_every``, or ceil(sqrt(steps)) with ``checkpoint="sqrt"``); the run's own ``steps``,
+    a multiple of ``observe.frames_every`` (> 0) and at most ``run.steps``, skips the blocks from there on:
+    their per-step series and frames are 0, the final state and records those at that step. ``integrator``
     is classic RK4 (default, the seed's) or velocity Verlet (2nd order, for work-precision comparisons;
     it updates velocities with the start- and end-of-step forces).
 
@@ -1454,7 +1475,11 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
     static = dataclasses.replace(static, checkpoint=_resolved_checkpoint(checkpoint, static))
     fraction = observe.arrival_fraction
 
-    def run(particle_material: Material, dt=None, load_scale=None, speed_scale=None) -> Observables:
+    def run(particle_material: Material, dt=None, load_scale=None, speed_scale=None, steps=None) -> Observables:
+        if steps is not None and not observe.frames_every:
+            raise ValueError("steps: a run's own step count skips whole blocks of frames; give "
+                             "observe.frames_every > 0 (the run is one block without frames)")
+        end = None if steps is None else jnp.asarray(steps, jnp.int32)
         mat = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), particle_material)
         here = arrays if dt is None else dict(arrays, dt=jnp.asarray(dt, dtype))
         if load_scale is not None:
@@ -1465,10 +1490,10 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
             if "flat_lateral_velocity" in here:
                 here["flat_lateral_velocity"] = here["flat_lateral_velocity"] * scale
         if fraction is None:
-            return _pass(static, here, mat, None)
+            return _pass(static, here, mat, None, end)
 
         def one(thresholds, _):
-            result = _pass(static, here, mat, thresholds)
+            result = _pass(static, here, mat, thresholds, end)
             peak = result.peak_speed
             return jnp.where(peak > 0, fraction * peak, jnp.inf), result
 
@@ -1503,10 +1528,33 @@ def _force_scale(scene: Scene, params: ContactParameters, masses) -> float:
     return max(max(estimates), 1e-3)
 
 
+def _pair_parameters(mat: Material, owners, partners, radius, constants) -> ContactParameters:
+    """Contact parameters (numpy, one entry per pair) of the pairs (owners, partners) of particles with
+    per-particle properties ``mat`` and ``radius``, evaluated once per distinct pair of particle kinds
+    (material and radius), the kinds and pairs padded to a power of two (at least 8): one compiled
+    :func:`_kind_parameters` serves almost every scene (compiled per number of bonds, it took 2.2 of the drop
+    tower's 4.1 s of planning in ``gcjax paper``; the same values, tested)."""
+    fields = [np.broadcast_to(np.asarray(getattr(mat, f.name), np.float64), radius.shape)
+              for f in dataclasses.fields(Material) if f.name != "name"]
+    kinds, kind = np.unique(np.column_stack(fields + [radius]), axis=0, return_inverse=True)
+    pairs, pair = np.unique(np.column_stack([kind.reshape(-1)[owners], kind.reshape(-1)[partners]]), axis=0,
+                            return_inverse=True)
+    kinds, pairs = _padded(kinds), _padded(pairs)
+    properties = Material(*kinds[:, :-1].T)
+    params = _kind_parameters(properties, pairs[:, 0], pairs[:, 1], kinds[:, -1], constants)
+    return ContactParameters(*(np.asarray(x)[pair.reshape(-1)] for x in params))
+
+
+def _padded(rows):
+    """``rows`` with its first row repeated up to a power of two of at least 8 rows (a few compiled shapes)."""
+    size = max(8, 1 << (len(rows) - 1).bit_length())
+    return np.concatenate([rows, np.repeat(rows[:1], size - len(rows), axis=0)])
+
+
 @functools.partial(jax.jit, static_argnums=4)
-def _pair_parameters(mat: Material, owners, partners, radius, constants):
-    """Contact parameters of the pairs (owners, partners), compiled once per shape (op by op, the ~50
-    operations of :func:`contact_parameters` would each compile on first use: ~2 s of a sweep)."""
+def _kind_parameters(mat: Material, owners, partners, radius, constants):
+    """Contact parameters of the pairs (owners, partners) of particle kinds, compiled once per shape (op by
+    op, the ~50 operations of :func:`contact_parameters` would each compile on first use)."""
     return contact_parameters(gather_material(mat, owners), gather_material(mat, partners), radius[owners],
                               radius[partners], constants=constants)
 
@@ -1591,11 +1639,17 @@ def simulate_many(scenes, *, devices=None, **options) -> list[SimulationResult]:
     ``devices`` at a time (default: the local devices; :func:`use_host_cores`, which the CLI calls, makes one per
     core): a thread per device compiles its next scene and runs it there, so runs overlap each other and the
     compiles. On this 2-core machine two drop-tower runs (2592 spheres) side by side, one per host device, take
-    1.5x less time than one after the other on both cores (``gcjax bench --only side_by_side``). Results in the order of
-    ``scenes``, each the same as :func:`simulate`'s (the same program; tested bit for bit), without progress
-    bars. Every run is checked before any compiles (a bad argument raises its ``ValueError`` at once) and shared
-    out among the devices beforehand (:func:`_shared_out`), so that the same call compiles each run for the same
-    device again and finds it in JAX's persistent compilation cache (whose key holds the device). A run that
+    1.5x less time than one after the other on both cores (``gcjax bench --only side_by_side``). Runs with frames
+    that differ only in their materials, dt, duration and an exact factor on every initial velocity (the drop
+    tower's materials and impact speeds) share one program a device, compiled for the longest of them
+    (:func:`_shared_programs`: their own dt, factor and step count are its arguments, the blocks after a run's
+    steps skipped): the paper's 13 drop-tower runs compile 9 programs instead of 13. Results in the order of
+    ``scenes``, each the same as :func:`simulate`'s: bit for bit where a run has a program of its own (the
+    same program), to round-off where it shares one (differently fused; 2e-14 of the largest value, tested to
+    1e-12), without progress bars. Every run is checked before any compiles (a bad argument raises its
+    ``ValueError`` at once) and shared out among the devices beforehand (:func:`_shared_out`), so that the same
+    call compiles each run for the same device again and finds it in JAX's persistent compilation cache
+    (whose key holds the device). A run that
     stops (:class:`SimulationError`) is raised once the runs already started have finished, and none starts after
     it (where several, the first in the order of ``scenes``)."""
     import concurrent.futures
@@ -1611,20 +1665,25 @@ def simulate_many(scenes, *, devices=None, **options) -> list[SimulationResult]:
         plans.append(_planned_job(scene, **dict(options, **own), warn_at=4))
     _kernel.available()  # build and register the kernel once, before the threads trace
     results, errors, lock = [None] * len(plans), {}, threading.Lock()
+    programs = _shared_programs(plans)
 
     def worker(device, queue):
+        compiled = {}  # this device's programs of the groups of runs that share one
         for k in queue:
             with lock:
                 if errors:
                     return
             try:
-                job = _compiled_job(plans[k], device=device)
-                results[k] = _finished(job, jax.block_until_ready(job.compiled(job.materials)))
+                job = _compiled_job(plans[k], device=device) if programs[k] is None else \
+                    _shared_job(plans[k], programs[k], device, compiled)
+                observables = jax.block_until_ready(job.compiled(job.materials, *job.arguments))
+                results[k] = _finished(job, _trimmed(observables, job) if job.arguments else observables)
             except Exception as error:  # a stop, or an argument make_rollout refuses: no run starts after it
                 with lock:
                     errors[k] = error
 
-    queues = _shared_out([plan.work for plan in plans], len(devices))
+    groups = [k if program is None else program.group for k, program in enumerate(programs)]
+    queues = _shared_out([plan.work for plan in plans], len(devices), groups=groups, compile_cost=COMPILE_WORK)
     with concurrent.futures.ThreadPoolExecutor(len(devices)) as pool:
         for done in [pool.submit(worker, device, queue) for device, queue in zip(devices, queues) if queue]:
             done.result()
@@ -1633,16 +1692,139 @@ def simulate_many(scenes, *, devices=None, **options) -> list[SimulationResult]:
     return results
 
 
-def _shared_out(costs, n_devices: int) -> list[list[int]]:
-    """Indices of ``costs`` shared out among ``n_devices`` queues: the largest first, each to the queue with
-    the least cost so far (the first of equals), so that the last runs to finish are short ones (longest
-    processing time first, within 4/3 of the best split). Deterministic: the same costs give the same queues."""
-    queues, loads = [[] for _ in range(n_devices)], [0] * n_devices
+def _shared_out(costs, n_devices: int, *, groups=None, compile_cost=0) -> list[list[int]]:
+    """Indices of ``costs`` shared out among ``n_devices`` queues: the largest first, each to the queue where
+    it would end first (the first of equals): its cost so far plus this one's, plus ``compile_cost`` unless
+    the queue already holds a run of the same ``groups`` entry (runs that share a program compile once a
+    device; default: every run its own), so that the last runs to finish are short ones (longest processing
+    time first, within 4/3 of the best split). Deterministic: the same costs give the same queues."""
+    groups = range(len(costs)) if groups is None else groups
+    queues, loads, held = [[] for _ in range(n_devices)], [0] * n_devices, [set() for _ in range(n_devices)]
     for k in sorted(range(len(costs)), key=lambda k: -costs[k]):  # a stable sort: equal costs keep their order
-        least = loads.index(min(loads))
-        queues[least].append(k)
-        loads[least] += costs[k]
+        ends = [load + costs[k] + (0 if groups[k] in have else compile_cost) for load, have in zip(loads, held)]
+        best = ends.index(min(ends))
+        queues[best].append(k)
+        loads[best] = ends[best]
+        held[best].add(groups[k])
     return queues
+
+
+COMPILE_WORK = 12_000_000  # particle-steps that one compile costs, for _shared_out: the drop tower's ~2.5 s
+# against its 3D plastic step's ~4.7e6 particle-steps/s on one host device (2026-12-20)
+
+
+class _Program(NamedTuple):
+    """The program that several :func:`simulate_many` runs share: its group, first run and step count."""
+
+    group: int  # index of the group's first run
+    base: _Plan  # the run whose scene the program is made from
+    steps: int  # the longest run's steps, rounded up to the block
+    speed_scale: float  # this run's initial velocities over the base's
+
+
+def _shared_programs(plans) -> list:
+    """For each plan, the :class:`_Program` it shares with others (the same structure, :func:`_speed_scale`),
+    or None where it is the only run of its structure (it compiles as :func:`simulate` would)."""
+    found = []  # (group, base plan, members)
+    for k, plan in enumerate(plans):
+        for group, base, members in found:
+            scale = _speed_scale(base, plan)
+            if scale is not None:
+                members.append((k, scale))
+                break
+        else:
+            found.append((k, plan, [(k, 1.0)]))
+    programs = [None] * len(plans)
+    for group, base, members in found:
+        if len(members) > 1:
+            block = int(base.rollout_options["observe"].frames_every)
+            steps = max(-(-plans[k].steps // block) * block for k, _ in members)
+            for k, scale in members:
+                programs[k] = _Program(group, base, steps, scale)
+    return programs
+
+
+def _speed_scale(base: _Plan, plan: _Plan) -> float | None:
+    """The factor on ``base``'s initial velocities (particles' and moving flats') with which ``plan`` runs
+    ``base``'s program, its materials, dt and step count given as arguments (:func:`make_rollout`'s ``run``),
+    or None where it needs a program of its own: other rollout options, no frames (the step count skips
+    blocks of frames), a cell that differs in anything but its materials and initial velocities, or
+    velocities that the factor does not give exactly in the run's dtype."""
+    options = base.rollout_options
+    if plan.rollout_options != options or not options["observe"].frames_every:
+        return None
+    a, b = base.target, plan.target
+    moving = ("materials", "layout", "velocity", "flats")
+    still = lambda flat: dataclasses.replace(flat, velocity=0.0, lateral_velocity=(0.0, 0.0))  # noqa: E731
+    if not (all(_identical(getattr(a, f.name), getattr(b, f.name)) for f in dataclasses.fields(a)
+                if f.name not in moving)
+            and _identical([still(flat) for flat in a.flats], [still(flat) for flat in b.flats])):
+        return None
+    dtype = np.dtype(options["dtype"])
+    va, vb = (np.asarray(_initial_velocities(scene), dtype) for scene in (a, b))
+    if not np.any(va):
+        return None if np.any(vb) else 1.0
+    k = int(np.argmax(np.abs(va)))
+    scale = float(vb[k]) / float(va[k])
+    exact = scale != 0.0 and math.isfinite(scale) and np.array_equal(va * np.asarray(scale, dtype), vb)
+    return scale if exact else None
+
+
+def _initial_velocities(scene: Scene) -> np.ndarray:
+    """Every initial velocity that ``speed_scale`` scales: the particles', the moving flats' (normal and lateral)."""
+    particles = np.zeros(3 * scene.n_particles) if scene.velocity is None else np.ravel(scene.velocity)
+    flats = [[flat.velocity, *flat.lateral_velocity] if flat.moving else [0.0, 0.0, 0.0] for flat in scene.flats]
+    return np.concatenate([particles, np.ravel(np.asarray(flats, float))])
+
+
+def _identical(a, b) -> bool:
+    """Deep equality of scene parts: dataclasses field by field, sequences item by item, arrays by value."""
+    if a is b:
+        return True
+    if dataclasses.is_dataclass(a) and not isinstance(a, type):
+        return type(a) is type(b) and all(_identical(getattr(a, f.name), getattr(b, f.name))
+                                          for f in dataclasses.fields(a))
+    if isinstance(a, (tuple, list)):
+        return type(a) is type(b) and len(a) == len(b) and all(map(_identical, a, b))
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return (isinstance(a, np.ndarray) and isinstance(b, np.ndarray) and a.shape == b.shape
+                and a.dtype == b.dtype and bool(np.array_equal(a, b)))
+    return type(a) is type(b) and bool(a == b)
+
+
+def _shared_job(plan: _Plan, program: _Program, device, compiled: dict) -> "_Job":
+    """A run of a shared ``program`` on ``device``, compiled there once (``compiled``: this device's, by group):
+    the run's own materials, dt, velocity factor and step count are the program's arguments."""
+    started = time.perf_counter()
+    if program.group not in compiled:
+        run = make_rollout(program.base.target, steps=program.steps, dt=program.base.dt,
+                           **program.base.rollout_options)
+        own = jax.jit(lambda materials, dt, speed_scale, steps: run(materials, dt=dt, speed_scale=speed_scale,
+                                                                     steps=steps))
+        compiled[program.group] = own.lower(*_placed(program.base.target.particle_material(), program.base.dt,
+                                                     1.0, program.steps, device=device)).compile()
+    block = int(plan.rollout_options["observe"].frames_every)
+    steps = -(-plan.steps // block) * block
+    materials, *arguments = _placed(plan.target.particle_material(), plan.dt, program.speed_scale, steps,
+                                    device=device)
+    return _Job(plan, compiled[program.group], materials, steps, started, tuple(arguments))
+
+
+def _placed(materials, dt, speed_scale, steps, *, device):
+    """A shared program's arguments on ``device`` (None: the default device)."""
+    values = (materials, np.float64(dt), np.float64(speed_scale), np.int32(steps))
+    return jax.device_put(values, device) if device is not None else values
+
+
+def _trimmed(observables: Observables, job: "_Job") -> Observables:
+    """A shared program's records cut to the job's own steps (the later blocks were skipped: zeros)."""
+    cut = lambda series: None if series is None else series[:job.steps]  # noqa: E731
+    frames = observables.frames
+    if frames is not None:
+        frames = jax.tree_util.tree_map(lambda x: x[:job.steps // int(job.plan.rollout_options["observe"]
+                                                                     .frames_every)], frames)
+    return observables._replace(flat_force=cut(observables.flat_force), energy=cut(observables.energy),
+                                layer_speed=cut(observables.layer_speed), frames=frames)
 
 
 class _Plan(NamedTuple):
@@ -1669,6 +1851,7 @@ class _Job(NamedTuple):
     materials: Material  # the compiled run's argument, on its device
     steps: int  # the plan's steps rounded up to the rollout's block
     started: float  # time.perf_counter() at the start of the compilation
+    arguments: tuple = ()  # a shared program's further arguments: dt, speed scale, steps (_shared_job)
 
 
 def _planned_job(scene: Scene, *, duration=None, steps=None, dt=None, observe=Observe(), dtype=jnp.float64,

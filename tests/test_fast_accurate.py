@@ -256,6 +256,76 @@ print("ok")
     assert "ok" in out.stdout
 
 
+def test_runs_of_one_structure_share_a_program_and_equal_simulate():
+    """simulate_many compiles one program a device for runs that differ only in materials, impact speed (an
+    exact factor), dt and duration (each run's dt, speed factor and step count are arguments; the blocks after
+    a run's own steps are skipped): 4 runs make 3 programs on two devices here; every record equals
+    simulate's to round-off (1e-12 of its largest value: the program is fused differently; measured 2e-14)
+    with simulate's shapes, steps and dt; the run of another law compiles as simulate's, bit for bit."""
+    code = """
+import os
+os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+import jax, numpy as np, gcjax
+from gcjax import _rollout
+lattice = gcjax.hexagonal(6, 4, periodic=(False, False, False))
+def struck(layout, speed, kind="plastic"):
+    flats = [gcjax.base_flat(lattice), gcjax.impactor(lattice, mass=0.05, speed=speed)]
+    return gcjax.make_scene(lattice, ["ss440c", "al2017"], layout, flats=flats, law=gcjax.ContactLaw(kind=kind))
+half = np.arange(lattice.n_particles) % 2
+runs = [(struck(half, 2.0), dict(duration=3e-5)), (struck(1 - half, 3.0), dict(duration=4e-5)),
+        (struck(half, 3.0), dict(duration=2e-5)), (struck(half, 2.0, "hertz"), dict(duration=3e-5))]
+observe = gcjax.Observe(energy=True, frames_every=50)
+made = []
+original = _rollout.make_rollout
+_rollout.make_rollout = lambda *a, **k: made.append(1) or original(*a, **k)
+many = gcjax.simulate_many(runs, observe=observe)
+_rollout.make_rollout = original
+assert len(made) == 3, len(made)  # the three plastic runs: one program on each device; the Hertz run its own
+# (a uniform layout would run on its smallest periodic cell: another structure, a program of its own)
+for (scene, options), result in zip(runs, many):
+    alone = gcjax.simulate(scene, observe=observe, progress=False, **options)
+    assert (result.dt, result.steps) == (alone.dt, alone.steps)
+    for a, b in zip(jax.tree_util.tree_leaves(result.observables), jax.tree_util.tree_leaves(alone.observables)):
+        a, b = np.asarray(a, float), np.asarray(b, float)
+        assert a.shape == b.shape
+        if scene.law.kind == "hertz":
+            assert np.array_equal(a, b)
+        else:
+            assert np.max(np.abs(a - b)) <= 1e-12 * max(np.max(np.abs(b)), 1e-300), np.max(np.abs(a - b))
+print("ok")
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "ok" in out.stdout
+
+
+def test_runs_share_a_program_only_where_it_gives_their_own_run():
+    """_speed_scale: the factor on the first run's initial velocities, only where it gives the other's exactly
+    in the run's dtype and nothing else but materials differs; a traced step count needs frames."""
+    from gcjax._rollout import _planned_job, _speed_scale
+
+    lattice = gcjax.hexagonal(5, 3, periodic=(False, False, False))
+
+    def plan(speed=2.0, mass=0.05, materials="ss302", observe=Observe(frames_every=50), **options):
+        flats = [gcjax.base_flat(lattice), gcjax.impactor(lattice, mass=mass, speed=speed)]
+        return _planned_job(make_scene(lattice, materials, flats=flats), duration=1e-5, observe=observe,
+                            **options)
+
+    base = plan()
+    assert _speed_scale(base, plan(3.0, materials="al2017")) == 1.5
+    assert _speed_scale(base, plan()) == 1.0
+    inexact = next(v for v in np.linspace(0.1, 3.0, 300) if 3.0 * (v / 3.0) != v)
+    assert _speed_scale(plan(3.0), plan(inexact)) is None  # no factor gives it exactly: its own program
+    assert _speed_scale(base, plan(mass=0.06)) is None  # another impactor
+    assert _speed_scale(base, plan(observe=Observe())) is None  # other options
+    assert _speed_scale(plan(observe=Observe()), plan(observe=Observe())) is None  # no frames to skip
+    assert _speed_scale(base, plan(dtype=jnp.float32)) is None
+    scene = make_scene(lattice, "ss302")
+    run = gcjax.make_rollout(scene, steps=100, dt=1e-8)
+    with pytest.raises(ValueError, match="steps: a run's own step count"):
+        run(scene.particle_material(), steps=50)
+
+
 def test_runs_are_shared_out_among_devices_largest_first_to_the_least_loaded():
     """simulate_many's schedule (longest processing time first), fixed before any run so that a repeated call
     compiles each run for the same device (the compilation cache's key holds it)."""
@@ -269,6 +339,9 @@ def test_runs_are_shared_out_among_devices_largest_first_to_the_least_loaded():
     assert sorted(sum(queues, [])) == list(range(40))
     loads = [sum(costs[k] for k in q) for q in queues]
     assert max(loads) - min(loads) <= max(costs)  # no queue more than one run longer than another
+    # runs of one program (groups) compile once a device: a queue that holds the program is cheaper
+    assert _shared_out([10, 9, 2], 2, groups=[0, 1, 0], compile_cost=5) == [[0, 2], [1]]  # ends 17 and 14
+    assert _shared_out([10, 9, 2], 2, groups=[0, 1, 2], compile_cost=5) == [[0], [1, 2]]  # 15 and 21, as without
 
 
 def test_plastic_chain_converges_with_a_drive_ending_inside_a_step():
@@ -411,3 +484,36 @@ def test_the_energy_given_of_a_scene_that_starts_apart_is_its_kinetic_energy():
     squeezed = make_scene(chain(6), ["ss302", "al2017"], np.arange(6) % 2, displacement=squeeze)
     starts_apart, energy, kinetic = budget(squeezed, jnp.full(6, 0.3), False)
     assert not starts_apart and float(energy) > float(kinetic) == 0.0
+
+
+def test_planning_on_the_host_equals_the_compiled_originals_bit_for_bit():
+    """The planning shortcuts of a scene (ahead of any run) give exactly what they replace: contact parameters
+    once per pair of particle kinds (:func:`_pair_parameters`) equal the compiled :func:`contact_parameters`
+    of every pair's gathered materials (:func:`_kind_parameters` of all pairs); the compiled, padded pair displacements equal jax-md's ``map_bond`` op by op;
+    the numpy neighbour table equals :func:`slot_table`'s."""
+    import jax
+    from jax_md import space
+
+    from gcjax._lattice import _bond_vectors
+    from gcjax._neighbours import slot_table
+    from gcjax._rollout import _kind_parameters, _neighbour_table, _pair_parameters
+
+    lattice = gcjax.hexagonal(7, 5, periodic=(True, False, False))
+    layout = np.random.default_rng(3).integers(0, 3, lattice.n_particles)
+    scene = make_scene(lattice, ["ss440c", "al2017", "brass260"], layout)
+    i, j, _ = scene.bonds
+    mat, radius = scene.particle_material(), np.asarray(lattice.radius)
+    expected = _kind_parameters(mat, i, j, radius, scene.law.constants)  # every pair: the previous path
+    got = _pair_parameters(mat, i, j, radius, scene.law.constants)
+    for a, b in zip(got, expected):
+        assert np.array_equal(a, np.broadcast_to(np.asarray(b), a.shape))
+    rng = np.random.default_rng(4)
+    side = np.array([0.03, 0.02, 0.05])
+    ends, starts = rng.uniform(0, 0.03, (37, 3)), rng.uniform(0, 0.03, (37, 3))
+    eager = space.map_bond(space.periodic(jax.numpy.asarray(side))[0])(ends, starts)
+    assert np.array_equal(_bond_vectors(side, ends, starts), np.asarray(eager))
+    width = int(np.bincount(np.concatenate([i, j]), minlength=lattice.n_particles).max())
+    table, signs, crowded = slot_table(jnp.asarray(i, jnp.int32), jnp.asarray(j, jnp.int32),
+                                       jnp.ones(len(i), bool), lattice.n_particles, width, jnp.float64)
+    mine = _neighbour_table(lattice.n_particles, i, j)
+    assert np.array_equal(mine[0], table) and np.array_equal(mine[1], signs) and not bool(crowded)

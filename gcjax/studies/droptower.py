@@ -78,8 +78,9 @@ def drop_tower(mat, velocity: float, *, law: ContactLaw = ContactLaw(), cells: i
 
 def drop_towers(cases) -> list[dict]:
     """:func:`drop_tower` of each case (a dict of its arguments), the runs side by side on the host devices
-    (:func:`gcjax.simulate_many`; ``wall_time`` is then each run's, overlapping the others); the same results as
-    one :func:`drop_tower` at a time. Cases with the same inputs run once and share their result."""
+    (:func:`gcjax.simulate_many`; ``wall_time`` is then each run's, overlapping the others; cases that differ only
+    in material, impact speed and duration share a compiled program); the same results as one
+    :func:`drop_tower` at a time, to round-off. Cases with the same inputs run once and share their result."""
     inputs = [_inputs(**case) for case in cases]
     unique = [case for k, case in enumerate(inputs) if case not in inputs[:k]]
     scenes = [_tower_scene(**case) for case in unique]  # every case checked before any run
