@@ -1714,12 +1714,14 @@ COMPILE_WORK = 12_000_000  # particle-steps that one compile costs, for _shared_
 
 
 class _Program(NamedTuple):
-    """The program that several :func:`simulate_many` runs share: its group, first run and step count."""
+    """The program that several :func:`simulate_many` runs share (its group, first run and step count) and what
+    one of them gives it."""
 
     group: int  # index of the group's first run
     base: _Plan  # the run whose scene the program is made from
     steps: int  # the longest run's steps, rounded up to the block
     speed_scale: float  # this run's initial velocities over the base's
+    run_steps: int  # this run's steps, rounded up to the block
 
 
 def _shared_programs(plans) -> list:
@@ -1738,9 +1740,9 @@ def _shared_programs(plans) -> list:
     for group, base, members in found:
         if len(members) > 1:
             block = int(base.rollout_options["observe"].frames_every)
-            steps = max(-(-plans[k].steps // block) * block for k, _ in members)
+            own = {k: -(-plans[k].steps // block) * block for k, _ in members}
             for k, scale in members:
-                programs[k] = _Program(group, base, steps, scale)
+                programs[k] = _Program(group, base, max(own.values()), scale, own[k])
     return programs
 
 
@@ -1803,11 +1805,9 @@ def _shared_job(plan: _Plan, program: _Program, device, compiled: dict) -> "_Job
                                                                      steps=steps))
         compiled[program.group] = own.lower(*_placed(program.base.target.particle_material(), program.base.dt,
                                                      1.0, program.steps, device=device)).compile()
-    block = int(plan.rollout_options["observe"].frames_every)
-    steps = -(-plan.steps // block) * block
-    materials, *arguments = _placed(plan.target.particle_material(), plan.dt, program.speed_scale, steps,
-                                    device=device)
-    return _Job(plan, compiled[program.group], materials, steps, started, tuple(arguments))
+    materials, *arguments = _placed(plan.target.particle_material(), plan.dt, program.speed_scale,
+                                    program.run_steps, device=device)
+    return _Job(plan, compiled[program.group], materials, program.run_steps, started, tuple(arguments))
 
 
 def _placed(materials, dt, speed_scale, steps, *, device):
