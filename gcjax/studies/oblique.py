@@ -50,7 +50,8 @@ def oblique_impact(angle_deg: float, *, target: str = "valley", law: ContactLaw 
 
 def oblique_impacts(cases) -> list[dict]:
     """:func:`oblique_impact` of each case (a dict of its arguments), the runs side by side on the host devices
-    (:func:`gcjax.simulate_many`); the same results as one :func:`oblique_impact` at a time."""
+    (:func:`gcjax.simulate_many`); the same results as one :func:`oblique_impact` at a time (to round-off where
+    runs of one structure share a compiled program)."""
     cases = [{**defaults_of(oblique_impact), **case} for case in cases]
     for case in cases:
         if case["target"] not in TARGETS:
