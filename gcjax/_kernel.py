@@ -283,13 +283,16 @@ def _smoothing_attributes(smoothing):
     return dict(half_width=np.float64(0.5 * smoothing), floor=np.float64(SWITCH_FLOOR))
 
 
-def smoothed_law(smoothing: float):
+def smoothed_law(smoothing: float, reference=None):
     """The smoothed plastic law of relative blend width ``smoothing`` (gcjax._contact.contact_force with
     ``ContactLaw(smoothing=...)``) at given overlaps, ``f(delta, bond, delta_max, curve)``, with its reverse pass, both
     in C++: one pass each over the contacts, for the sphere-flat contacts, few, whose law XLA runs as ~225 separate
-    passes a step with its reverse pass. Not for the bonds: scalar code with a logarithm per blended contact, it
-    takes 45 us for 1320 bonds where XLA's vectorised law takes 19 (2026-12-18). Equal to the JAX law, values and
-    derivatives, to round-off (tests/test_kernel.py)."""
+    passes a step with its reverse pass. Not for the bonds of the bond table: scalar code with a logarithm per blended
+    contact, it takes 45 us for 1320 bonds where XLA's vectorised law takes 19 (2026-12-18). With ``reference`` (the
+    pure-JAX law of the same arguments) the forward pass is ``reference``'s, which XLA fuses, and only the reverse
+    pass is C++: the structured paths' bonds and sphere-flat contacts, whose reverse derivative XLA runs as ~430
+    separate passes a step (1D chain, 2026-12-22). Equal to the JAX law, values and derivatives, to round-off
+    (tests/test_kernel.py)."""
     _require()
     attributes = _smoothing_attributes(smoothing)
 
@@ -304,10 +307,21 @@ def smoothed_law(smoothing: float):
                                       vmap_method="sequential")(*arguments, bar_force.astype(delta.dtype),
                                                                 **attributes))
 
-    kernel = _with_vjp(call, backward)
+    def operands(delta, bond, delta_max, curve):
+        return _law_arrays("plastic", delta.shape[0], bond, delta_max, curve, delta.dtype)
+
+    def reverse(arguments, bar_force):
+        delta, *rest = arguments
+        law_arrays, pull = jax.vjp(lambda *r: operands(delta, *r), *rest)
+        bar = backward((delta, *law_arrays), bar_force)
+        return (bar[0], *pull(bar[1:]))
+
+    kernel = _with_vjp(call, backward) if reference is None else _with_vjp(reference, reverse)
 
     def law(delta, bond, delta_max, curve):
-        return kernel(delta, *_law_arrays("plastic", delta.shape[0], bond, delta_max, curve, delta.dtype))
+        if reference is None:
+            return kernel(delta, *operands(delta, bond, delta_max, curve))
+        return kernel(delta, bond, delta_max, curve)
 
     return law
 

@@ -207,7 +207,7 @@ class _Static:
     friction: object = None  # the scene's gcjax.Friction: tangential forces and rotations; None: frictionless
     starts_apart: bool = False  # no contact overlaps at the start (_starts_apart): the energy given is kinetic
     kernel: bool = False  # bond forces and bond history from the compiled kernel (gcjax._kernel)
-    law_kernel: bool = False  # structured paths: the plastic law and the bond history from the compiled kernel
+    law_kernel: bool = False  # structured paths: the exact law and its history, or the smoothed law's reverse pass, in C++
 
 
 def _neighbour_table(n, i, j):
@@ -582,7 +582,7 @@ def _bond_forces(static, arrays, bond, history, kin, curves):
     """The bond forces (B,) and their per-particle sums (N, 3) (z only on the axial path)."""
     delta, normal, rate = kin[:3]
     if static.law_kernel:
-        bond_force = _kernel_law(static.law)(delta, bond, history[0], curves[0])
+        bond_force = _kernel_law(static.law, structured=True)(delta, bond, history[0], curves[0])
     else:
         bond_force = contact_force(delta, history[0], history[1], bond, static.law, approach_speed=rate,
                                    curve=curves[0])
@@ -608,7 +608,7 @@ def _forces(static, arrays, params, state, history, external, kin, curves, bonds
     wall_force = jnp.zeros(0, force.dtype)
     if static.n_walls:
         if _wall_law_in_kernel(static):
-            wall_force = _kernel_law(law)(2.0 * wall_delta, wall, history[2], curves[1])
+            wall_force = _kernel_law(law, structured=not static.kernel)(2.0 * wall_delta, wall, history[2], curves[1])
         else:
             wall_rate2 = None if wall_rate is None else 2.0 * wall_rate
             wall_force = contact_force(2.0 * wall_delta, history[2], history[3], wall, law,
@@ -1014,10 +1014,12 @@ def _kernel_grown(static, grow, params, history, curves, kin, rates, previous, n
 
 
 def _wall_law_in_kernel(static) -> bool:
-    """Whether the sphere-flat contacts' plastic law (exact or smoothed) runs on the kernel's law pass (on the bond
-    table's kernel path; in pair units, W elements): the smoothed law's reverse derivative in JAX is ~225 separate
-    passes a step however few the contacts (2026-12-18, a 240-sphere crystal on a base)."""
-    return bool(static.kernel and static.n_walls and static.law.has_history)
+    """Whether the sphere-flat contacts' plastic law runs on the kernel's law pass (in pair units, W elements): the
+    exact or smoothed law on the bond table's kernel path, the smoothed law's reverse pass on the structured paths
+    (:func:`_kernel_law`). The smoothed law's reverse derivative in JAX is ~225 separate passes a step however few
+    the contacts (2026-12-18, a 240-sphere crystal on a base; 215 for a chain's base contact, 2026-12-22)."""
+    return bool(static.n_walls and static.law.has_history and (static.kernel or (static.law_kernel
+                                                                                  and static.law.smoothing)))
 
 
 def _walls_in_kernel(static) -> bool:
@@ -1101,18 +1103,23 @@ def _kernel_forces(static, arrays):
 
 
 @functools.cache
-def _kernel_law(law: ContactLaw):
-    """The compiled kernel's plastic law ``f(delta, bond, delta_max, curve)``, one function per law, shared by
-    every force evaluation of the step: the exact law (gcjax._kernel.plastic_law, differentiated through
-    :func:`gcjax._contact.contact_force`; the structured paths' bonds, the bond table's sphere-flat contacts), or
-    the smoothed law with its reverse pass in C++ (gcjax._kernel.smoothed_law; the bond table's sphere-flat
-    contacts)."""
-    if law.smoothing:
-        return _kernel.smoothed_law(law.smoothing)
-
+def _kernel_law(law: ContactLaw, *, structured: bool):
+    """The compiled kernel's plastic law ``f(delta, bond, delta_max, curve)``, one function per law and path,
+    shared by every force evaluation of the step: the exact law (gcjax._kernel.plastic_law, differentiated through
+    :func:`gcjax._contact.contact_force`; the structured paths' bonds, the bond table's sphere-flat contacts), or the
+    smoothed law (gcjax._kernel.smoothed_law), on the bond table's sphere-flat contacts in C++ with its reverse pass,
+    on the structured paths (bonds and sphere-flat contacts) :func:`gcjax._contact.contact_force` with the reverse
+    pass in C++: XLA ran the reverse derivative as ~430 passes a step on a 100-bead chain on a base (501 fusions
+    in the backward loop body; 245 now). Measured on the gradient bench's chain (under a load, 5000 steps,
+    ``"step"``, 2026-12-22, README "Gradients"): 100 beads 132-136 -> 98-103 us a step (the pure-JAX slices
+    against this in one process), 1000 beads 533 -> 404-406; the compile 14-16 -> 12-14 s; the forward unchanged.
+    On the bond table's crystal (240 spheres) the JAX forward for the sphere-flat contacts measured the same as the
+    C++ one, so the bond table keeps its C++ law there (and its results bit for bit)."""
     def reference(delta, bond, delta_max, curve):
         return contact_force(delta, delta_max, None, bond, law, curve=curve)
 
+    if law.smoothing:
+        return _kernel.smoothed_law(law.smoothing, reference if structured else None)
     return _kernel.plastic_law(reference)
 
 
@@ -1120,7 +1127,8 @@ def _kernel_choice(scene, static, kernel):
     """(bond kernel, law kernel): whether the step takes its bond forces and bond history from the compiled
     kernel. On the bond table the kernel runs the whole bond pass; on the structured (slice) paths, whose slices
     stay in JAX, it runs the exact plastic law and the bond history (no whole-array ``lax.cond``: the logarithm
-    only for the bonds loading beyond first yield). ``kernel`` None (where it applies and builds), True
+    only for the bonds loading beyond first yield), or the smoothed law's reverse pass (:func:`_kernel_law`; its
+    history stays in JAX). ``kernel`` None (where it applies and builds), True
     (required: a ValueError gives the reasons it does not apply) or False."""
     law = scene.law
     structured = static.topology != "table" or bool(static.axial)
@@ -1129,7 +1137,6 @@ def _kernel_choice(scene, static, kernel):
         (static.friction is not None, "the scene has friction"),
         (static.small_strain and not structured, "small-strain kinematics"),
         (law.rate_dependent, "the rate-dependent law"),
-        (law.smoothing and structured, "the smoothed law on the structured (slice) path"),
         (static.integrator != "rk4" and not structured, "the velocity-Verlet integrator"),
         (structured and law.kind == "hertz", "the Hertz law on the structured (slice) path, which JAX fuses"),
         (not static.n_bonds, "no bonds")) if bad]
@@ -1146,13 +1153,15 @@ def _kernel_choice(scene, static, kernel):
 def _path_name(static: _Static) -> str:
     """How the step reaches the bonds (``run.path``): "compiled bond kernel", "axial slices" (a chain along z,
     one component a particle), "shifted slices" (a chain topology in 3D) or "bond table" (gathers); the
-    slices with ", compiled plastic law" where the kernel evaluates the law and the history."""
+    slices with ", compiled plastic law" where the kernel evaluates the exact law and the history, ", compiled law
+    reverse pass" where it differentiates the smoothed law."""
     if static.kernel:
         return "compiled bond kernel"
     if not static.axial and static.topology != "chain":
         return "bond table"
-    return ("axial slices" if static.axial else "shifted slices") + (", compiled plastic law" if static.law_kernel
-                                                                     else "")
+    law = "" if not static.law_kernel else ", compiled law reverse pass" if static.law.smoothing else \
+        ", compiled plastic law"
+    return ("axial slices" if static.axial else "shifted slices") + law
 
 
 def _resolved_checkpoint(checkpoint: str, static: _Static) -> str:
@@ -1453,7 +1462,9 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
     keeps pure JAX.
     On the structured paths the kernel evaluates the exact plastic law and the bond history only (the slices
     stay in JAX): 29.5 against 56.4 us per step for the 1000-bead plastic chain with default observers
-    (2026-12-18, medians of three in one process); under ``vmap`` there the batch runs the pure-JAX law.
+    (2026-12-18, medians of three in one process); under ``vmap`` there the batch runs the pure-JAX law. With the
+    smoothed law it runs the law's reverse pass only, bonds and sphere-flat contacts (the forward and the history
+    stay in JAX): the chain gradient 0.74-0.82 of the pure-JAX one's time (2026-12-22, :func:`_kernel_law`).
 
     A scene with a :class:`gcjax.NeighbourList` runs on the bond-table path with the list rebuilt in the loop
     (``structured`` does not apply); its Observables add ``contact_pairs`` (the final pairs of the history's

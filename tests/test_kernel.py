@@ -229,7 +229,8 @@ def test_the_sphere_flat_contacts_take_the_kernel_law(law, expected):
 
 @pytest.mark.parametrize("dtype,tolerance", [(jnp.float64, 1e-10), (jnp.float32, 2e-3)], ids=["f64", "f32"])
 def test_the_smoothed_law_kernel_equals_the_jax_law(dtype, tolerance):
-    """gcjax._kernel.smoothed_law (C++, its reverse pass too) against gcjax._contact.contact_force with smoothing: the
+    """gcjax._kernel.smoothed_law (C++, its reverse pass too; or only its reverse pass) against
+    gcjax._contact.contact_force with smoothing: the
     forces and the cotangents of the overlaps, of every contact parameter and of the history, for overlaps across
     every branch and blend (none, a far precursor, Hertz, the blends at delta_y, delta_p and delta_max, the
     transition and linear branches, unloading; a history below the switch floor), two pairs of materials. Tolerance
@@ -255,14 +256,16 @@ def test_the_smoothed_law_kernel_equals_the_jax_law(dtype, tolerance):
     def reference(delta, bond, delta_max, curve):
         return gcjax.contact_force(delta, delta_max, None, bond, law, curve=curve)
 
-    (kernel, pull), (general, pull_general) = (jax.vjp(jax.jit(f), *arguments)
-                                               for f in (_kernel.smoothed_law(0.02), reference))
+    general, pull_general = jax.vjp(jax.jit(reference), *arguments)
     assert float(jnp.max(jnp.abs(general))) > 0
-    _assert_trees_close(kernel, general, tolerance, "forces")
     cotangent = jnp.asarray(np.random.default_rng(1).normal(size=delta.size), dtype)
-    reverse, expected = pull(cotangent), pull_general(cotangent)
+    expected = pull_general(cotangent)
     assert float(jnp.max(jnp.abs(expected[0]))) > 0 and float(jnp.max(jnp.abs(expected[2]))) > 0
-    _assert_trees_close(reverse, expected, tolerance, "reverse")
+    # both in C++ (the bond table's sphere-flat contacts), and the reference with the C++ reverse pass (the slices')
+    for name, kernel in (("kernel", _kernel.smoothed_law(0.02)), ("reverse", _kernel.smoothed_law(0.02, reference))):
+        forces, pull = jax.vjp(jax.jit(kernel), *arguments)
+        _assert_trees_close(forces, general, tolerance, f"{name} forces")
+        _assert_trees_close(pull(cotangent), expected, tolerance, f"{name} reverse")
 
 
 @pytest.mark.slow  # 19 s

@@ -157,3 +157,49 @@ def test_the_compiled_plastic_law_gives_the_jax_gradient_and_vmaps():
     np.testing.assert_allclose(fast.displacement, general.displacement, rtol=0,
                                atol=1e-12 * float(jnp.max(jnp.abs(general.displacement))))
     assert float(jnp.max(jnp.abs(fast.displacement[0] - fast.displacement[1]))) > 0
+
+
+@pytest.mark.parametrize("case,dtype,batched", [
+    ("impact", jnp.float64, False), pytest.param("load", jnp.float32, False, marks=pytest.mark.slow),  # ~30 s each
+    pytest.param("load", jnp.float64, True, marks=pytest.mark.slow),
+    pytest.param("cell2d", jnp.float64, False, marks=pytest.mark.slow)],  # n_c = 2 bonds a link
+    ids=["impact-f64", "load-f32", "load-f64-vmap", "cell2d-f64"])
+def test_the_smoothed_law_reverse_pass_in_cpp_gives_the_jax_gradient(case, dtype, batched):
+    """The structured paths run the smoothed law (the design studies' law) in JAX and its reverse pass, bonds and
+    sphere-flat contacts, in C++ (gcjax._kernel.smoothed_law with a reference): the records equal the pure-JAX
+    slices' (kernel=False) bit for bit, and the gradient of a loss that reads the base force, the final state and
+    the plastic work equals theirs, alone and under vmap, to 1e-10 in float64 and 1e-4 in float32 relative to each
+    gradient's largest entry (measured 5e-16 and 1.6e-15 in float64, 3.3e-6 in float32)."""
+    law = gcjax.ContactLaw(smoothing=0.02)
+    scene = _chain_scene(case, law)
+    dt = gcjax.default_time_step(scene)
+    m0 = scene.particle_material()
+    observe = gcjax.Observe(flat_force=True, energy=True)
+    runs = {k: gcjax.make_rollout(scene, steps=300, dt=dt, observe=observe, dtype=dtype, kernel=k)
+            for k in (None, False)}
+    assert runs[None].path == "axial slices, compiled law reverse pass" and runs[False].path == "axial slices"
+    fast, general = (jax.jit(run)(m0) for run in runs.values())
+    assert int(fast.error[1]) == int(general.error[1]) == 0
+    assert float(jnp.max(general.history[0])) > float(jnp.min(gcjax.contact_parameters(  # the plastic branches
+        STEEL, gcjax.material("al2017"), R, R).delta_y))
+    for name, a, b in zip(fast._fields, fast, general):
+        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+            np.testing.assert_array_equal(x, y, err_msg=name)
+
+    def loss(kernel):
+        def value(e, y):
+            out = runs[kernel](dataclasses.replace(m0, youngs_modulus=e, yield_stress=y))
+            return jnp.max(out.flat_force[:, 0]) * 1e-3 + jnp.sum(out.velocity ** 2) + out.energy[-1, 2]
+        return jax.grad(value, argnums=(0, 1))
+
+    args = (jnp.asarray(m0.youngs_modulus, dtype), jnp.asarray(m0.yield_stress, dtype))
+    tolerance = 1e-10 if dtype == jnp.float64 else 1e-4
+    if batched:  # two members: the first is the unbatched run, the second its own
+        fast = [g[0] for g in jax.jit(jax.vmap(loss(None)))(*(jnp.stack([a, 1.1 * a]) for a in args))]
+    else:
+        fast = jax.jit(loss(None))(*args)
+    general = jax.jit(loss(False))(*args)
+    for a, b in zip(fast, general):
+        scale = float(jnp.max(jnp.abs(b)))
+        assert np.all(np.isfinite(np.asarray(a))) and scale > 0
+        np.testing.assert_allclose(a, b, rtol=0, atol=tolerance * scale)
