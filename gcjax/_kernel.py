@@ -8,8 +8,9 @@ use (``$CXX``, else ``g++``; the headers ship with jaxlib) into ``$GCJAX_KERNEL_
 be built, or JAX does not run on the CPU, the pure-JAX bond table runs instead (:func:`status` says why).
 
 Reverse mode: the bond and kinematics passes have reverse passes of their own in C++ (the law's derivatives
-from its JAX reference, elementwise), and so has the smoothed law alone; the history pass and the exact plastic
-law alone are differentiated through their pure-JAX reference. Values and gradients agree with the pure-JAX path
+from its JAX reference, elementwise), and so has the smoothed law alone (also used as the reverse pass of the
+structured paths' JAX smoothed law); the history pass and the exact plastic law alone are differentiated through
+their pure-JAX reference. Values and gradients agree with the pure-JAX path
 to round-off (``tests/test_kernel.py``).
 """
 
