@@ -311,20 +311,18 @@ def smoothed_law(smoothing: float, reference=None):
     def operands(delta, bond, delta_max, curve):
         return _law_arrays("plastic", delta.shape[0], bond, delta_max, curve, delta.dtype)
 
+    if reference is None:
+        kernel = _with_vjp(call, backward)
+        return lambda delta, bond, delta_max, curve: kernel(delta, *operands(delta, bond, delta_max, curve))
+
     def reverse(arguments, bar_force):
         delta, *rest = arguments
         law_arrays, pull = jax.vjp(lambda *r: operands(delta, *r), *rest)
         bar = backward((delta, *law_arrays), bar_force)
         return (bar[0], *pull(bar[1:]))
 
-    kernel = _with_vjp(call, backward) if reference is None else _with_vjp(reference, reverse)
-
-    def law(delta, bond, delta_max, curve):
-        if reference is None:
-            return kernel(delta, *operands(delta, bond, delta_max, curve))
-        return kernel(delta, bond, delta_max, curve)
-
-    return law
+    hybrid = _with_vjp(reference, reverse)
+    return lambda delta, bond, delta_max, curve: hybrid(delta, bond, delta_max, curve)
 
 
 def grown_history(*, energy_guard: bool, dissipation: bool, reference, batched_reference: bool = False):

@@ -194,7 +194,7 @@ def test_the_smoothed_law_reverse_pass_in_cpp_gives_the_jax_gradient(case, dtype
 
     args = (jnp.asarray(m0.youngs_modulus, dtype), jnp.asarray(m0.yield_stress, dtype))
     tolerance = 1e-10 if dtype == jnp.float64 else 1e-4
-    if batched:  # two members: the first is the unbatched run, the second its own
+    if batched:  # two members (a second, other material, beside it): the first is compared
         fast = [g[0] for g in jax.jit(jax.vmap(loss(None)))(*(jnp.stack([a, 1.1 * a]) for a in args))]
     else:
         fast = jax.jit(loss(None))(*args)
