@@ -289,6 +289,63 @@ void bond_pass(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, const
   table_sum(pool, n, width, table, signs, push, force);
 }
 
+// One classic RK4 step (gcjax._integrate.rk4_step, the same arithmetic) of m = n c state components (c per
+// particle) under forces(x, sums, stage) (the force sums at displacements x; stage 0 the step's start): the stage
+// states u + h k, a = (F + F_load) / m_p and the weighted increment (k1 + 2 k2 + 2 k3 + k4) / 6, in one call.
+template <int64_t c, typename T, typename Forces>
+void rk4_steps(int64_t n, const T* u, const T* v, const T* load, const T* mass, T dt, const Forces& forces, T* u_new,
+               T* v_new) {
+  const int64_t m = c * n;
+  static thread_local std::vector<T> scratch;
+  scratch.resize(9 * m);
+  T* __restrict a[4] = {scratch.data(), scratch.data() + m, scratch.data() + 2 * m, scratch.data() + 3 * m};
+  T* __restrict stage_v[3] = {scratch.data() + 4 * m, scratch.data() + 5 * m, scratch.data() + 6 * m};
+  T* __restrict stage_u = scratch.data() + 7 * m;
+  T* __restrict sums = scratch.data() + 8 * m;
+  const auto acceleration = [&](T* __restrict out) {  // straight-line loops (vectorised)
+    if (load)
+      for (int64_t k = 0; k < m; ++k) sums[k] += load[k];
+    for (int64_t k = 0; k < m; ++k) out[k] = sums[k] / mass[k / c];
+  };
+  forces(u, sums, 0);
+  acceleration(a[0]);
+  const T half = T(0.5) * dt, coefficient[3] = {half, half, dt};
+  const T* previous_v = v;  // the displacement part of the previous stage's derivative
+  for (int s = 0; s < 3; ++s) {
+    const T h = coefficient[s];
+    for (int64_t k = 0; k < m; ++k) {
+      stage_u[k] = u[k] + h * previous_v[k];
+      stage_v[s][k] = v[k] + h * a[s][k];
+    }
+    forces(stage_u, sums, s + 1);
+    acceleration(a[s + 1]);
+    previous_v = stage_v[s];
+  }
+  for (int64_t k = 0; k < m; ++k) {
+    const T du = (v[k] + T(2) * stage_v[0][k] + T(2) * stage_v[1][k] + stage_v[2][k]) / T(6);
+    const T dv = (a[0][k] + T(2) * a[1][k] + T(2) * a[2][k] + a[3][k]) / T(6);
+    u_new[k] = u[k] + dt * du;
+    v_new[k] = v[k] + dt * dv;
+  }
+}
+
+// The collinear chain's forces (gcjax._rollout._bond_kinematics and _bond_sum on the axial path): overlaps
+// delta_k = -gap0_k - s (u_{k+1} - u_k) of the n - 1 bonds (s the sign of every d0_z), the law, and the sums
+// s F_{p-1} - s F_p, z only.
+template <typename T, typename Law>
+void chain_forces(int64_t n, const T* u, const T* gap0, T sign, const Law& law, T* delta, T* bond_force, T* force) {
+  const int64_t b = n - 1;
+  for (int64_t k = 0; k < b; ++k) delta[k] = -gap0[k] - sign * (u[k + 1] - u[k]);
+  law.forces(0, b, delta, bond_force);
+  T previous = T(0);
+  for (int64_t p = 0; p < b; ++p) {
+    const T push = bond_force[p] * sign;
+    force[p] = previous - push;
+    previous = push;
+  }
+  force[b] = previous;
+}
+
 // The kinematics kernel: each bond's overlap and, with ``rate``, its overlap rate
 // d delta/dt = -(v_j - v_i).n (gcjax._rollout._bond_kinematics and _overlap_rates), for the step's start.
 template <typename T, bool kRate>
@@ -545,6 +602,24 @@ ffi::Error plastic_forces(ffi::ThreadPool pool, Buf<DT> u, Buf<ffi::S32> bond_i,
   return ffi::Error::Success();
 }
 
+// The Hertz chain's RK4 step: u, v (N, 1), the load (N, 1; unread without with_load), the masses (N,), dt (),
+// gap0 and the Hertz coefficients (B,); returns the new (u, v).
+template <ffi::DataType DT>
+ffi::Error chain_hertz_rk4(Buf<DT> u, Buf<DT> v, Buf<DT> load, Buf<DT> mass, Buf<DT> dt, Buf<DT> gap0, Buf<DT> hertz,
+                           ffi::ResultBuffer<DT> u_new, ffi::ResultBuffer<DT> v_new, bool with_load, double sign) {
+  using T = ffi::NativeType<DT>;
+  const int64_t n = u.dimensions()[0];
+  static thread_local std::vector<T> scratch;
+  scratch.resize(2 * n);
+  T *delta = scratch.data(), *bond_force = scratch.data() + n;
+  const Hertz<T> law{hertz.typed_data()};
+  const T* g = gap0.typed_data();
+  const auto forces = [&](const T* x, T* sums, int) { chain_forces(n, x, g, T(sign), law, delta, bond_force, sums); };
+  rk4_steps<1>(n, u.typed_data(), v.typed_data(), with_load ? load.typed_data() : nullptr, mass.typed_data(),
+               dt.typed_data()[0], forces, u_new->typed_data(), v_new->typed_data());
+  return ffi::Error::Success();
+}
+
 // The exact plastic law alone on given overlaps (the structured paths, whose slices stay in JAX): the bond forces (B,).
 template <ffi::DataType DT>
 ffi::Error plastic_law(ffi::ThreadPool pool, Buf<DT> delta, Buf<DT> hertz, Buf<DT> delta_y, Buf<DT> delta_p,
@@ -705,6 +780,14 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_hertz_f64, hertz_forces<ffi::F64>, GCJAX_HER
 XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_hertz_f32, hertz_forces<ffi::F32>, GCJAX_HERTZ(ffi::F32));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_plastic_f64, plastic_forces<ffi::F64>, GCJAX_PLASTIC(ffi::F64));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_plastic_f32, plastic_forces<ffi::F32>, GCJAX_PLASTIC(ffi::F32));
+
+// u, v (N, 1), the load (N, 1), the masses (N,), dt (), gap0 and the Hertz coefficients (B,); returns the new (u, v)
+#define GCJAX_CHAIN_HERTZ_RK4(DT) ffi::Ffi::Bind().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
+    .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Attr<bool>("with_load") \
+    .Attr<double>("sign")
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_chain_hertz_rk4_f64, chain_hertz_rk4<ffi::F64>, GCJAX_CHAIN_HERTZ_RK4(ffi::F64));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_chain_hertz_rk4_f32, chain_hertz_rk4<ffi::F32>, GCJAX_CHAIN_HERTZ_RK4(ffi::F32));
 
 // delta (B,) and the plastic law's 11 per-bond operands; returns the bond forces (B,)
 #define GCJAX_PLASTIC_LAW(DT) ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \

@@ -30,7 +30,8 @@ import numpy as np
 
 from ._contact import SWITCH_FLOOR
 
-__all__ = ["available", "status", "bond_kinematics", "bond_forces", "plastic_law", "smoothed_law", "grown_history"]
+__all__ = ["available", "status", "bond_kinematics", "bond_forces", "chain_rk4_step", "plastic_law", "smoothed_law",
+           "grown_history"]
 
 SOURCE = Path(__file__).with_name("_bonds.cc")
 # IEEE arithmetic as written (no FMA contraction: the same round-off as the JAX reference), without errno or
@@ -38,7 +39,7 @@ SOURCE = Path(__file__).with_name("_bonds.cc")
 FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno", "-fno-trapping-math", "-ffp-contract=off")
 TARGETS = tuple(f"gcjax_{name}_{dtype}" for name in ("hertz", "plastic", "history", "kinematics", "plastic_law",
                                                     "smoothed_law", "smoothed_law_vjp", "push", "push_vjp",
-                                                    "kinematics_vjp") for dtype in ("f64", "f32"))
+                                                    "kinematics_vjp", "chain_hertz_rk4") for dtype in ("f64", "f32"))
 
 
 def _cache_dir() -> Path:
@@ -261,6 +262,38 @@ def bond_forces(kind: str, geometry: dict, law):
         return (bar_u, *pull(bar_bond_force.astype(bond_force.dtype))[1:])
 
     return _with_vjp(call, backward)
+
+
+def chain_rk4_step(gap0, sign: float, reference):
+    """One RK4 step of a collinear Hertz chain along z (the axial path: one component a particle, bond k joining
+    k and k + 1 with d0_z of sign ``sign``; no flats, no friction) in one kernel call, ``f(u, v, bond, load, mass,
+    dt) -> (u, v)`` after the step (``u``, ``v``, ``load`` (N, 1); ``load`` or None): per stage the overlaps
+    -gap0 - sign (u_k+1 - u_k), F = k_H delta^(3/2), the sums and a = (F + load) / m, with the stage states and
+    increment of :func:`gcjax._integrate.rk4_step`, in its arithmetic. ``reference``: the same function in JAX
+    (the path's shifted slices and ``rk4_step``); reverse mode is its own, taken where the forward runs (its
+    residuals kept, nothing recomputed), so the C++ step runs only where nothing is differentiated; so is a
+    ``vmap`` batch's, vectorised (the kernel once per member was 1.4-2.4x slower: 8 chains of 1000 beads, 64 of
+    50, 2026-12-22)."""
+    _require()
+
+    def call(u, v, bond, load, mass, dt):
+        shape = jax.ShapeDtypeStruct(u.shape, u.dtype)
+        hertz = _law_arrays("hertz", u.shape[0] - 1, bond, None, None, u.dtype)
+        return tuple(jax.ffi.ffi_call(_target("chain_hertz_rk4", u.dtype), (shape, shape), vmap_method="sequential")(
+            u, v, u if load is None else load, mass.astype(u.dtype), jnp.asarray(dt, u.dtype),
+            jnp.asarray(gap0, u.dtype), *hertz, with_load=load is not None, sign=np.float64(sign)))
+
+    batched = jax.custom_batching.custom_vmap(call)
+
+    @batched.def_vmap
+    def _rule(axis_size, in_batched, *args):  # a batch runs the reference, vectorised
+        axes = jax.tree_util.tree_map(lambda b: 0 if b else None, list(in_batched))
+        out = jax.vmap(reference, in_axes=tuple(axes), axis_size=axis_size)(*args)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    function = jax.custom_vjp(batched)
+    function.defvjp(lambda *args: jax.vjp(reference, *args), lambda pull, cotangent: pull(cotangent))
+    return function
 
 
 def plastic_law(reference):

@@ -208,6 +208,7 @@ class _Static:
     starts_apart: bool = False  # no contact overlaps at the start (_starts_apart): the energy given is kinetic
     kernel: bool = False  # bond forces and bond history from the compiled kernel (gcjax._kernel)
     law_kernel: bool = False  # structured paths: the exact law and its history, or the smoothed law's reverse pass, in C++
+    step_kernel: bool = False  # a collinear chain's whole RK4 step in one kernel call (_fused_chain)
 
 
 def _neighbour_table(n, i, j):
@@ -1154,13 +1155,13 @@ def _path_name(static: _Static) -> str:
     """How the step reaches the bonds (``run.path``): "compiled bond kernel", "axial slices" (a chain along z,
     one component a particle), "shifted slices" (a chain topology in 3D) or "bond table" (gathers); the
     slices with ", compiled plastic law" where the kernel evaluates the exact law and the history, ", compiled law
-    reverse pass" where it differentiates the smoothed law."""
+    reverse pass" where it differentiates the smoothed law, ", compiled step" where it runs the whole RK4 step."""
     if static.kernel:
         return "compiled bond kernel"
     if not static.axial and static.topology != "chain":
         return "bond table"
-    law = "" if not static.law_kernel else ", compiled law reverse pass" if static.law.smoothing else \
-        ", compiled plastic law"
+    law = ", compiled step" if static.step_kernel else "" if not static.law_kernel else \
+        ", compiled law reverse pass" if static.law.smoothing else ", compiled plastic law"
     return ("axial slices" if static.axial else "shifted slices") + law
 
 
@@ -1204,6 +1205,32 @@ def _kept_in_reverse(values) -> list:
     return [checkpoint_name(x, KERNEL_FORCES) for x in values]
 
 
+def _fused_chain(static: _Static) -> bool:
+    """Whether the step's RK4 runs as one kernel call (:func:`gcjax._kernel.chain_rk4_step`): a collinear Hertz
+    chain on the axial path with bonds and loads alone (no flats, no friction), RK4. Measured (2026-12-22, one
+    process, alternating, medians of seven, observers off): 1000 beads 19.8 -> 15.0 us a step, 100 beads 4.0 -> 3.4;
+    the same call for the exact law (its C++ law on the history) was slower at 1000 beads (27.6 -> 30.8 us, default
+    observers), so that law keeps the slices."""
+    return (static.axial == "collinear" and static.law.kind == "hertz" and static.integrator == "rk4"
+            and not static.n_flats and not static.n_walls and static.friction is None and static.neighbours is None
+            and not static.rate_dependent and static.n_bonds > 0)
+
+
+def _fused_step(static: _Static, arrays):
+    """The step's RK4 as one kernel call, ``f(u, v, bond, load, mass, dt) -> (u, v)``; its reference (and reverse
+    pass) what the step runs without it: :func:`_bond_kinematics` and :func:`_bond_forces` on the shifted slices,
+    :func:`_forces`'s a = (F + load) / m and :func:`gcjax._integrate.rk4_step`."""
+    def reference(u, v, bond, load, mass, dt):
+        def acceleration(x):
+            kin = (*_bond_kinematics(static, arrays, x), None)
+            force = _bond_forces(static, arrays, bond, (None, None), kin, (None,))[1]
+            return (force if load is None else force + load) / mass[:, None]
+
+        return rk4_step(lambda s: (s[1], acceleration(s[0])), (u, v), dt, k1=(v, acceleration(u)))[0]
+
+    return _kernel.chain_rk4_step(arrays["gap0"], static.axial_sign, reference)
+
+
 def _pass(static: _Static, arrays, mat: Material, thresholds, end=None):
     """One rollout over ``static.steps`` steps of ``arrays["dt"]`` (``end``, traced: the blocks from step ``end``
     on skipped, their outputs 0); ``thresholds`` (N,) for arrival crossings or None. Each step reads as:
@@ -1235,6 +1262,7 @@ def _pass(static: _Static, arrays, mat: Material, thresholds, end=None):
     # the kernel's kinematics pass (the arithmetic of _bond_kinematics and _bond_rates); without a history or
     # in-step peaks (Hertz, lean observers) the first stage's bond pass gives the step's overlaps: no such pass
     measure = _kernel.bond_kinematics(arrays, with_rate=tracked) if static.kernel and tracked else None
+    fused = _fused_step(static, arrays) if static.step_kernel else None
 
     def step(carry, n):
         state, contacts, history, curves, previous, records, checks = carry
@@ -1269,7 +1297,12 @@ def _pass(static: _Static, arrays, mat: Material, thresholds, end=None):
             bonds_s = _kept_in_reverse(kernel_forces(s.displacement, params[0], *bond_law)[:2])
             return _forces(static, here, params, s, history, external, kin_s, curves, bonds=bonds_s)[0]
 
-        checks, new_state = guard(checks, view, external, _integrate(static, derivative, state, k1, dt))
+        if fused is None:
+            stepped = _integrate(static, derivative, state, k1, dt)
+        else:  # the same step in one kernel call
+            moved = fused(state.displacement, state.velocity, params[0], external, params[2], dt)
+            stepped = state._replace(displacement=moved[0], velocity=moved[1])
+        checks, new_state = guard(checks, view, external, stepped)
         return (new_state, contacts, history, curves, previous, records, checks), outputs
 
     def block(carry, first):
@@ -1481,8 +1514,10 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
     steps = -(-steps // static.block) * static.block
     static = dataclasses.replace(static, steps=steps, integrator=integrator, progress=progress,
                                  chunked=progress if chunked is None else chunked)
-    bond_kernel, law_kernel = _kernel_choice(scene, static, kernel)
-    static = dataclasses.replace(static, kernel=bond_kernel, law_kernel=law_kernel)
+    step_kernel = kernel is not False and _fused_chain(static) and _kernel.available()
+    # a collinear chain whose whole step the kernel runs has the kernel it requires
+    bond_kernel, law_kernel = _kernel_choice(scene, static, None if step_kernel else kernel)
+    static = dataclasses.replace(static, kernel=bond_kernel, law_kernel=law_kernel, step_kernel=step_kernel)
     static = dataclasses.replace(static, checkpoint=_resolved_checkpoint(checkpoint, static))
     fraction = observe.arrival_fraction
 

@@ -203,3 +203,57 @@ def test_the_smoothed_law_reverse_pass_in_cpp_gives_the_jax_gradient(case, dtype
         scale = float(jnp.max(jnp.abs(b)))
         assert np.all(np.isfinite(np.asarray(a))) and scale > 0
         np.testing.assert_allclose(a, b, rtol=0, atol=tolerance * scale)
+
+
+def _free_hertz_chain():
+    """A two-material Hertz chain without flats, struck along -z and driven by a load: the collinear chain whose
+    whole RK4 step the kernel runs (gcjax._kernel.chain_rk4_step)."""
+    lattice = gcjax.chain(12)
+    velocity = np.zeros((12, 3))
+    velocity[0, 2] = -1.5
+    return gcjax.make_scene(lattice, ["ss440c", "al2017"], np.arange(12) % 2, law=HERTZ, velocity=velocity,
+                            loads=[gcjax.wave_drive(lattice, FP, duration=20e-6)])
+
+
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+def test_the_compiled_hertz_chain_step_equals_the_slices(dtype):
+    """A collinear Hertz chain without flats runs each RK4 step as one kernel call; the pure-JAX slices
+    (kernel=False) are the reference: every record (observers from the step's start, the final state) to 1e-12
+    (float64) or 2e-5 (float32) of each field's largest value."""
+    scene = _free_hertz_chain()
+    dt = gcjax.default_time_step(scene)
+    runs = [gcjax.make_rollout(scene, steps=400, dt=dt, observe=OBSERVE, dtype=dtype, kernel=k) for k in (None, False)]
+    assert runs[0].path == "axial slices, compiled step" and runs[1].path == "axial slices"
+    fast, general = (jax.jit(run)(scene.particle_material()) for run in runs)
+    assert int(fast.error[1]) == int(general.error[1]) == 0
+    assert float(jnp.max(jnp.abs(general.velocity[-1]))) > 0  # the wave crossed the chain
+    tolerance = 1e-12 if dtype == jnp.float64 else 2e-5
+    for name, a, b in zip(fast._fields, fast, general):
+        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+            x, y = np.asarray(x, float), np.asarray(y, float)
+            scale = np.nanmax(np.abs(y), initial=0.0) or 1.0
+            np.testing.assert_allclose(x, y, rtol=0, atol=tolerance * scale, err_msg=name)
+
+
+def test_the_compiled_hertz_chain_step_gives_the_jax_gradient_and_vmaps():
+    """Reverse mode through the compiled step is its JAX reference's (taken where the forward runs): the gradient
+    equals the pure-JAX slices' to 1e-10; a vmap batch runs the reference vectorised and equals the slices."""
+    scene = _free_hertz_chain()
+    dt = gcjax.default_time_step(scene)
+    m0 = scene.particle_material()
+    runs = {k: gcjax.make_rollout(scene, steps=200, dt=dt, kernel=k) for k in (None, False)}
+
+    def loss(kernel):
+        return jax.grad(lambda e, y: jnp.sum(runs[kernel](dataclasses.replace(m0, youngs_modulus=e, density=y))
+                                             .velocity ** 2), argnums=(0, 1))
+
+    args = (jnp.asarray(m0.youngs_modulus), jnp.asarray(m0.density))
+    fast, general = (jax.jit(loss(k))(*args) for k in (None, False))
+    for a, b in zip(fast, general):
+        assert np.all(np.isfinite(np.asarray(a))) and float(jnp.max(jnp.abs(b))) > 0
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12 * float(jnp.max(jnp.abs(b))))
+    batch = jax.tree_util.tree_map(lambda x: jnp.stack([x, 1.3 * x]), m0)
+    fast, general = (jax.jit(jax.vmap(runs[k]))(batch) for k in (None, False))
+    np.testing.assert_allclose(fast.displacement, general.displacement, rtol=0,
+                               atol=1e-12 * float(jnp.max(jnp.abs(general.displacement))))
+    assert float(jnp.max(jnp.abs(fast.displacement[0] - fast.displacement[1]))) > 0
