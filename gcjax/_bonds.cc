@@ -8,8 +8,8 @@
 // thread pool share each pass in chunks (in_chunks). Within a chunk the geometry and the law's elastic branches
 // are straight-line loops that g++ vectorises (built with -fno-math-errno -fno-trapping-math, which change no
 // value, and -ffp-contract=off: no fused multiply-adds). Also here: the kinematics pass (overlaps and overlap
-// rates at a step's start), the history pass, the push pass (forces given by a law in JAX) and the reverse passes
-// of the bond and kinematics passes.
+// rates at a step's start), the history pass, the push pass (forces given by a law in JAX), the reverse passes
+// of the bond and kinematics passes, and a collinear Hertz chain's whole RK4 step.
 #include <algorithm>
 #include <atomic>
 #include <cmath>
@@ -290,8 +290,8 @@ void bond_pass(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, const
 }
 
 // One classic RK4 step (gcjax._integrate.rk4_step, the same arithmetic) of m = n c state components (c per
-// particle) under forces(x, sums, stage) (the force sums at displacements x; stage 0 the step's start): the stage
-// states u + h k, a = (F + F_load) / m_p and the weighted increment (k1 + 2 k2 + 2 k3 + k4) / 6, in one call.
+// particle) under forces(x, sums) (the force sums at displacements x): the stage states u + h k,
+// a = (F + F_load) / m_p and the weighted increment (k1 + 2 k2 + 2 k3 + k4) / 6, in one call.
 template <int64_t c, typename T, typename Forces>
 void rk4_steps(int64_t n, const T* u, const T* v, const T* load, const T* mass, T dt, const Forces& forces, T* u_new,
                T* v_new) {
@@ -307,7 +307,7 @@ void rk4_steps(int64_t n, const T* u, const T* v, const T* load, const T* mass, 
       for (int64_t k = 0; k < m; ++k) sums[k] += load[k];
     for (int64_t k = 0; k < m; ++k) out[k] = sums[k] / mass[k / c];
   };
-  forces(u, sums, 0);
+  forces(u, sums);
   acceleration(a[0]);
   const T half = T(0.5) * dt, coefficient[3] = {half, half, dt};
   const T* previous_v = v;  // the displacement part of the previous stage's derivative
@@ -317,7 +317,7 @@ void rk4_steps(int64_t n, const T* u, const T* v, const T* load, const T* mass, 
       stage_u[k] = u[k] + h * previous_v[k];
       stage_v[s][k] = v[k] + h * a[s][k];
     }
-    forces(stage_u, sums, s + 1);
+    forces(stage_u, sums);
     acceleration(a[s + 1]);
     previous_v = stage_v[s];
   }
@@ -614,7 +614,7 @@ ffi::Error chain_hertz_rk4(Buf<DT> u, Buf<DT> v, Buf<DT> load, Buf<DT> mass, Buf
   T *delta = scratch.data(), *bond_force = scratch.data() + n;
   const Hertz<T> law{hertz.typed_data()};
   const T* g = gap0.typed_data();
-  const auto forces = [&](const T* x, T* sums, int) { chain_forces(n, x, g, T(sign), law, delta, bond_force, sums); };
+  const auto forces = [&](const T* x, T* sums) { chain_forces(n, x, g, T(sign), law, delta, bond_force, sums); };
   rk4_steps<1>(n, u.typed_data(), v.typed_data(), with_load ? load.typed_data() : nullptr, mass.typed_data(),
                dt.typed_data()[0], forces, u_new->typed_data(), v_new->typed_data());
   return ffi::Error::Success();

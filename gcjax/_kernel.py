@@ -7,6 +7,9 @@ use (``$CXX``, else ``g++``; the headers ship with jaxlib) into ``$GCJAX_KERNEL_
 ``~/.cache/gcjax/kernels``), once per source and jax version; ``GCJAX_KERNEL=0`` turns it off. Where it cannot
 be built, or JAX does not run on the CPU, the pure-JAX bond table runs instead (:func:`status` says why).
 
+A collinear Hertz chain without flats runs its whole RK4 step as one call (:func:`chain_rk4_step`; derivatives,
+forward and reverse, and ``vmap`` take its JAX reference).
+
 Reverse mode: the bond and kinematics passes have reverse passes of their own in C++ (the law's derivatives
 from its JAX reference, elementwise), and so has the smoothed law alone (also used as the reverse pass of the
 structured paths' JAX smoothed law); the history pass and the exact plastic law alone are differentiated through
@@ -270,10 +273,10 @@ def chain_rk4_step(gap0, sign: float, reference):
     dt) -> (u, v)`` after the step (``u``, ``v``, ``load`` (N, 1); ``load`` or None): per stage the overlaps
     -gap0 - sign (u_k+1 - u_k), F = k_H delta^(3/2), the sums and a = (F + load) / m, with the stage states and
     increment of :func:`gcjax._integrate.rk4_step`, in its arithmetic. ``reference``: the same function in JAX
-    (the path's shifted slices and ``rk4_step``); reverse mode is its own, taken where the forward runs (its
-    residuals kept, nothing recomputed), so the C++ step runs only where nothing is differentiated; so is a
-    ``vmap`` batch's, vectorised (the kernel once per member was 1.4-2.4x slower: 8 chains of 1000 beads, 64 of
-    50, 2026-12-22)."""
+    (the path's shifted slices and ``rk4_step``); its derivatives are the reference's (``custom_jvp``: forward and
+    reverse mode, the reference's primal and tangents where anything is differentiated, nothing recomputed), so the
+    C++ step runs only where nothing is; so is a ``vmap`` batch's, vectorised (the kernel once per member was
+    1.4-2.4x slower: 8 chains of 1000 beads, 64 of 50, 2026-12-22)."""
     _require()
 
     def call(u, v, bond, load, mass, dt):
@@ -291,8 +294,8 @@ def chain_rk4_step(gap0, sign: float, reference):
         out = jax.vmap(reference, in_axes=tuple(axes), axis_size=axis_size)(*args)
         return out, jax.tree_util.tree_map(lambda _: True, out)
 
-    function = jax.custom_vjp(batched)
-    function.defvjp(lambda *args: jax.vjp(reference, *args), lambda pull, cotangent: pull(cotangent))
+    function = jax.custom_jvp(batched)
+    function.defjvp(lambda primals, tangents: jax.jvp(reference, primals, tangents))
     return function
 
 

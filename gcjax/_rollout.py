@@ -1497,7 +1497,9 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
     stay in JAX): 29.5 against 56.4 us per step for the 1000-bead plastic chain with default observers
     (2026-12-18, medians of three in one process); under ``vmap`` there the batch runs the pure-JAX law. With the
     smoothed law it runs the law's reverse pass only, bonds and sphere-flat contacts (the forward and the history
-    stay in JAX): the chain gradient 0.74-0.82 of the pure-JAX one's time (2026-12-22, :func:`_kernel_law`).
+    stay in JAX): the chain gradient 0.74-0.82 of the pure-JAX one's time (2026-12-22, :func:`_kernel_law`). A
+    collinear Hertz chain without flats or friction runs each whole RK4 step as one kernel call (:func:`_fused_chain`;
+    forward and reverse mode and ``vmap`` through the slices).
 
     A scene with a :class:`gcjax.NeighbourList` runs on the bond-table path with the list rebuilt in the loop
     (``structured`` does not apply); its Observables add ``contact_pairs`` (the final pairs of the history's

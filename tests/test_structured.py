@@ -236,8 +236,9 @@ def test_the_compiled_hertz_chain_step_equals_the_slices(dtype):
 
 
 def test_the_compiled_hertz_chain_step_gives_the_jax_gradient_and_vmaps():
-    """Reverse mode through the compiled step is its JAX reference's (taken where the forward runs): the gradient
-    equals the pure-JAX slices' to 1e-10; a vmap batch runs the reference vectorised and equals the slices."""
+    """The compiled step's derivatives are its JAX reference's (custom_jvp): the gradient and a forward-mode
+    derivative equal the pure-JAX slices' to 1e-10; a vmap batch runs the reference vectorised and equals the
+    slices."""
     scene = _free_hertz_chain()
     dt = gcjax.default_time_step(scene)
     m0 = scene.particle_material()
@@ -252,6 +253,15 @@ def test_the_compiled_hertz_chain_step_gives_the_jax_gradient_and_vmaps():
     for a, b in zip(fast, general):
         assert np.all(np.isfinite(np.asarray(a))) and float(jnp.max(jnp.abs(b))) > 0
         np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12 * float(jnp.max(jnp.abs(b))))
+
+    def tangent(kernel):  # d(final velocities)/d(Young's moduli) along a layout of +1 / -1
+        direction = jnp.where(jnp.arange(12) % 2 == 0, 1.0, -1.0) * 1e9
+        return jax.jvp(lambda e: runs[kernel](dataclasses.replace(m0, youngs_modulus=e)).velocity,
+                       (args[0],), (direction,))[1]
+
+    fast, general = (jax.jit(lambda: tangent(k))() for k in (None, False))
+    assert float(jnp.max(jnp.abs(general))) > 0
+    np.testing.assert_allclose(fast, general, rtol=0, atol=1e-10 * float(jnp.max(jnp.abs(general))))
     batch = jax.tree_util.tree_map(lambda x: jnp.stack([x, 1.3 * x]), m0)
     fast, general = (jax.jit(jax.vmap(runs[k]))(batch) for k in (None, False))
     np.testing.assert_allclose(fast.displacement, general.displacement, rtol=0,
