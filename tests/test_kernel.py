@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 import gcjax
+from _records import assert_records_close
 from gcjax import _kernel
 from gcjax._contact import loading_force, unloading_curve
 from gcjax._rollout import (_bond_forces, _bond_kinematics, _bond_rates, _kernel_choice, _kernel_forces, _parameters,
@@ -121,13 +122,6 @@ def test_kernel_reverse_passes_equal_the_jax_reference(law, dtype):
     _assert_trees_close(pull(rates_cotangent), pull_general(rates_cotangent), tolerance, "kinematics reverse")
 
 
-def _records_equal(a, b, tolerance):
-    for name, x_, y_ in zip(a._fields, a, b):
-        for x, y in zip(jax.tree_util.tree_leaves(x_), jax.tree_util.tree_leaves(y_)):
-            x, y = np.asarray(x, float), np.asarray(y, float)
-            scale = np.nanmax(np.abs(y), initial=0.0) or 1.0
-            np.testing.assert_allclose(x, y, rtol=0, atol=tolerance * scale, err_msg=name)
-
 
 CASES = [("chain", PLASTIC, jnp.float64), ("hex-periodic", HERTZ, jnp.float64), ("hex-periodic", PLASTIC, jnp.float32),
          ("hex-periodic", SMOOTHED, jnp.float64),
@@ -154,7 +148,7 @@ def test_kernel_equals_the_bond_table(case, law, dtype):
             gcjax.material("ss302"), gcjax.material("ss302"), R, R).delta_p)) * 0.1
     # float64: the per-particle sums' order and the library's log differ in the last bits; float32: the
     # same round-off, grown over the run (2e-5 as for the structured paths, tests/test_structured.py)
-    _records_equal(kernel, general, 1e-12 if dtype == jnp.float64 else 2e-5)
+    assert_records_close(kernel, general, 1e-12 if dtype == jnp.float64 else 2e-5)
 
 
 @pytest.mark.parametrize("case,law", [("hex-periodic", HERTZ),
@@ -194,7 +188,7 @@ def test_without_history_or_peaks_the_first_bond_pass_gives_the_overlaps():
     assert "gcjax_hertz" in calls and "gcjax_kinematics" not in calls
     kernel, general = (jax.jit(run)(m0) for run in runs.values())
     assert float(general.peak_overlap_ratio) > 0.01
-    _records_equal(kernel, general, 1e-12)
+    assert_records_close(kernel, general, 1e-12)
 
     def loss(run):
         return lambda e: jnp.sum(run(dataclasses.replace(m0, youngs_modulus=e)).velocity ** 2)
@@ -224,7 +218,7 @@ def test_the_sphere_flat_contacts_take_the_kernel_law(law, expected):
     kernel, general = (jax.jit(run)(m0) for run in runs.values())
     wall = _parameters(*_prepare(scene, 400, dt, OBSERVE, jnp.float64, "auto")[:2], m0)[1]
     assert np.sum(np.asarray(general.history[2]) > np.asarray(wall.delta_y)) >= 2  # tip and base contacts yielded
-    _records_equal(kernel, general, 1e-12)
+    assert_records_close(kernel, general, 1e-12)
 
 
 @pytest.mark.parametrize("dtype,tolerance", [(jnp.float64, 1e-10), (jnp.float32, 2e-3)], ids=["f64", "f32"])
@@ -276,7 +270,7 @@ def test_kernel_under_vmap_equals_the_bond_table():
     batch = jax.tree_util.tree_map(lambda x: jnp.stack([x, 1.3 * x]), m0)
     runs = [jax.jit(jax.vmap(gcjax.make_rollout(scene, steps=200, dt=dt, kernel=k))) for k in (True, False)]
     kernel, general = (run(batch) for run in runs)
-    _records_equal(kernel, general, 1e-12)
+    assert_records_close(kernel, general, 1e-12)
     assert float(jnp.max(jnp.abs(kernel.displacement[0] - kernel.displacement[1]))) > 0  # two different runs
 
 

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import gcjax
+from _records import assert_records_close
 from gcjax._rollout import _prepare
 from gcjax._symmetry import reduce_scene
 
@@ -63,6 +64,7 @@ OBSERVE = gcjax.Observe(peak_force=True, peak_speed=True, flat_force=True, energ
                         arrival_fraction=0.01)
 
 
+
 PLASTIC, HERTZ = gcjax.ContactLaw(), gcjax.ContactLaw(kind="hertz")
 SMOOTH_RATE = gcjax.ContactLaw(smoothing=0.02, rate_dependent=True)
 # every case, law and dtype appears at least once (each case costs two compiles)
@@ -86,11 +88,7 @@ def test_chain_slices_equal_the_bond_table(case, law, dtype):
     fast, general = (run(scene.particle_material()) for run in runs)
     assert int(fast.error[1]) == int(general.error[1]) == 0
     tolerance = 1e-12 if dtype == jnp.float64 else 2e-5  # relative to each field's largest value
-    for name, a, b in zip(fast._fields, fast, general):
-        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
-            x, y = np.asarray(x, float), np.asarray(y, float)
-            scale = np.nanmax(np.abs(y), initial=0.0) or 1.0
-            np.testing.assert_allclose(x, y, rtol=0, atol=tolerance * scale, err_msg=name)
+    assert_records_close(fast, general, tolerance)
 
 
 @pytest.mark.parametrize("case", ["load", pytest.param("cell3d", marks=pytest.mark.slow)])  # cell3d: ~30 s
@@ -125,11 +123,7 @@ def test_the_compiled_plastic_law_equals_the_jax_law_on_the_slices(case, dtype):
         scene.particle_material())))
     assert float(jnp.max(general.history[0])) > yield_overlap  # the law's plastic branches were reached
     tolerance = 1e-12 if dtype == jnp.float64 else 2e-5
-    for name, a, b in zip(fast._fields, fast, general):
-        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
-            x, y = np.asarray(x, float), np.asarray(y, float)
-            scale = np.nanmax(np.abs(y), initial=0.0) or 1.0
-            np.testing.assert_allclose(x, y, rtol=0, atol=tolerance * scale, err_msg=name)
+    assert_records_close(fast, general, tolerance)
 
 
 def test_the_compiled_plastic_law_gives_the_jax_gradient_and_vmaps():
@@ -228,11 +222,7 @@ def test_the_compiled_hertz_chain_step_equals_the_slices(dtype):
     assert int(fast.error[1]) == int(general.error[1]) == 0
     assert float(jnp.max(jnp.abs(general.velocity[-1]))) > 0  # the wave crossed the chain
     tolerance = 1e-12 if dtype == jnp.float64 else 2e-5
-    for name, a, b in zip(fast._fields, fast, general):
-        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
-            x, y = np.asarray(x, float), np.asarray(y, float)
-            scale = np.nanmax(np.abs(y), initial=0.0) or 1.0
-            np.testing.assert_allclose(x, y, rtol=0, atol=tolerance * scale, err_msg=name)
+    assert_records_close(fast, general, tolerance)
 
 
 def test_the_compiled_hertz_chain_step_gives_the_jax_gradient_and_vmaps():
