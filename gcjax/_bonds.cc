@@ -290,11 +290,12 @@ void bond_pass(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, const
 }
 
 // One classic RK4 step (gcjax._integrate.rk4_step, the same arithmetic) of m = n c state components (c per
-// particle) under forces(x, sums) (the force sums at displacements x): the stage states u + h k,
-// a = (F + F_load) / m_p and the weighted increment (k1 + 2 k2 + 2 k3 + k4) / 6, in one call.
+// particle) under forces(x, sums, stage) (the force sums at displacements x in stage 0-3; those of stage 0, the
+// step's start, are returned): the stage states u + h k, a = (F + F_load) / m_p and the weighted increment
+// (k1 + 2 k2 + 2 k3 + k4) / 6, in one call.
 template <int64_t c, typename T, typename Forces>
-void rk4_steps(int64_t n, const T* u, const T* v, const T* load, const T* mass, T dt, const Forces& forces, T* u_new,
-               T* v_new) {
+void rk4_steps(int64_t n, const T* u, const T* v, const T* load, const T* mass, T dt, const Forces& forces,
+               T* first_force, T* u_new, T* v_new) {
   const int64_t m = c * n;
   static thread_local std::vector<T> scratch;
   scratch.resize(9 * m);
@@ -302,13 +303,11 @@ void rk4_steps(int64_t n, const T* u, const T* v, const T* load, const T* mass, 
   T* __restrict stage_v[3] = {scratch.data() + 4 * m, scratch.data() + 5 * m, scratch.data() + 6 * m};
   T* __restrict stage_u = scratch.data() + 7 * m;
   T* __restrict sums = scratch.data() + 8 * m;
-  const auto acceleration = [&](T* __restrict out) {  // straight-line loops (vectorised)
-    if (load)
-      for (int64_t k = 0; k < m; ++k) sums[k] += load[k];
-    for (int64_t k = 0; k < m; ++k) out[k] = sums[k] / mass[k / c];
+  const auto acceleration = [&](const T* __restrict force, T* __restrict out) {  // straight-line (vectorised)
+    for (int64_t k = 0; k < m; ++k) out[k] = (load ? force[k] + load[k] : force[k]) / mass[k / c];
   };
-  forces(u, sums);
-  acceleration(a[0]);
+  forces(u, first_force, 0);
+  acceleration(first_force, a[0]);
   const T half = T(0.5) * dt, coefficient[3] = {half, half, dt};
   const T* previous_v = v;  // the displacement part of the previous stage's derivative
   for (int s = 0; s < 3; ++s) {
@@ -317,8 +316,8 @@ void rk4_steps(int64_t n, const T* u, const T* v, const T* load, const T* mass, 
       stage_u[k] = u[k] + h * previous_v[k];
       stage_v[s][k] = v[k] + h * a[s][k];
     }
-    forces(stage_u, sums);
-    acceleration(a[s + 1]);
+    forces(stage_u, sums, s + 1);
+    acceleration(sums, a[s + 1]);
     previous_v = stage_v[s];
   }
   for (int64_t k = 0; k < m; ++k) {
@@ -603,9 +602,11 @@ ffi::Error plastic_forces(ffi::ThreadPool pool, Buf<DT> u, Buf<ffi::S32> bond_i,
 }
 
 // The Hertz chain's RK4 step: u, v (N, 1), the load (N, 1; unread without with_load), the masses (N,), dt (),
-// gap0 and the Hertz coefficients (B,); returns the new (u, v).
+// gap0 and the Hertz coefficients (B,); returns the bond forces (B,) and force sums (N, 1) at the step's start
+// and the new (u, v).
 template <ffi::DataType DT>
 ffi::Error chain_hertz_rk4(Buf<DT> u, Buf<DT> v, Buf<DT> load, Buf<DT> mass, Buf<DT> dt, Buf<DT> gap0, Buf<DT> hertz,
+                           ffi::ResultBuffer<DT> first_bond_force, ffi::ResultBuffer<DT> first_force,
                            ffi::ResultBuffer<DT> u_new, ffi::ResultBuffer<DT> v_new, bool with_load, double sign) {
   using T = ffi::NativeType<DT>;
   const int64_t n = u.dimensions()[0];
@@ -614,9 +615,11 @@ ffi::Error chain_hertz_rk4(Buf<DT> u, Buf<DT> v, Buf<DT> load, Buf<DT> mass, Buf
   T *delta = scratch.data(), *bond_force = scratch.data() + n;
   const Hertz<T> law{hertz.typed_data()};
   const T* g = gap0.typed_data();
-  const auto forces = [&](const T* x, T* sums) { chain_forces(n, x, g, T(sign), law, delta, bond_force, sums); };
+  const auto forces = [&](const T* x, T* sums, int stage) {
+    chain_forces(n, x, g, T(sign), law, delta, stage ? bond_force : first_bond_force->typed_data(), sums);
+  };
   rk4_steps<1>(n, u.typed_data(), v.typed_data(), with_load ? load.typed_data() : nullptr, mass.typed_data(),
-               dt.typed_data()[0], forces, u_new->typed_data(), v_new->typed_data());
+               dt.typed_data()[0], forces, first_force->typed_data(), u_new->typed_data(), v_new->typed_data());
   return ffi::Error::Success();
 }
 
@@ -781,10 +784,11 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_hertz_f32, hertz_forces<ffi::F32>, GCJAX_HER
 XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_plastic_f64, plastic_forces<ffi::F64>, GCJAX_PLASTIC(ffi::F64));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_plastic_f32, plastic_forces<ffi::F32>, GCJAX_PLASTIC(ffi::F32));
 
-// u, v (N, 1), the load (N, 1), the masses (N,), dt (), gap0 and the Hertz coefficients (B,); returns the new (u, v)
+// u, v (N, 1), the load (N, 1), the masses (N,), dt (), gap0 and the Hertz coefficients (B,); returns the first
+// stage's bond forces (B,) and force sums (N, 1) and the new (u, v)
 #define GCJAX_CHAIN_HERTZ_RK4(DT) ffi::Ffi::Bind().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
-    .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Attr<bool>("with_load") \
-    .Attr<double>("sign")
+    .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>() \
+    .Attr<bool>("with_load").Attr<double>("sign")
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_chain_hertz_rk4_f64, chain_hertz_rk4<ffi::F64>, GCJAX_CHAIN_HERTZ_RK4(ffi::F64));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_chain_hertz_rk4_f32, chain_hertz_rk4<ffi::F32>, GCJAX_CHAIN_HERTZ_RK4(ffi::F32));

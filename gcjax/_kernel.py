@@ -270,7 +270,8 @@ def bond_forces(kind: str, geometry: dict, law):
 def chain_rk4_step(gap0, sign: float, reference):
     """One RK4 step of a collinear Hertz chain along z (the axial path: one component a particle, bond k joining
     k and k + 1 with d0_z of sign ``sign``; no flats, no friction) in one kernel call, ``f(u, v, bond, load, mass,
-    dt) -> (u, v)`` after the step (``u``, ``v``, ``load`` (N, 1); ``load`` or None): per stage the overlaps
+    dt) -> ((bond forces (B,), force sums (N, 1)) at the step's start, (u, v) after the step)`` (``u``, ``v``,
+    ``load`` (N, 1); ``load`` or None): per stage the overlaps
     -gap0 - sign (u_k+1 - u_k), F = k_H delta^(3/2), the sums and a = (F + load) / m, with the stage states and
     increment of :func:`gcjax._integrate.rk4_step`, in its arithmetic. ``reference``: the same function in JAX
     (the path's shifted slices and ``rk4_step``); its derivatives are the reference's (``custom_jvp``: forward and
@@ -280,11 +281,14 @@ def chain_rk4_step(gap0, sign: float, reference):
     _require()
 
     def call(u, v, bond, load, mass, dt):
-        shape = jax.ShapeDtypeStruct(u.shape, u.dtype)
-        hertz = _law_arrays("hertz", u.shape[0] - 1, bond, None, None, u.dtype)
-        return tuple(jax.ffi.ffi_call(_target("chain_hertz_rk4", u.dtype), (shape, shape), vmap_method="sequential")(
-            u, v, u if load is None else load, mass.astype(u.dtype), jnp.asarray(dt, u.dtype),
-            jnp.asarray(gap0, u.dtype), *hertz, with_load=load is not None, sign=np.float64(sign)))
+        shape, n_bonds = jax.ShapeDtypeStruct(u.shape, u.dtype), u.shape[0] - 1
+        hertz = _law_arrays("hertz", n_bonds, bond, None, None, u.dtype)
+        bond_force, force, u_new, v_new = jax.ffi.ffi_call(
+            _target("chain_hertz_rk4", u.dtype), (jax.ShapeDtypeStruct((n_bonds,), u.dtype), shape, shape, shape),
+            vmap_method="sequential")(u, v, u if load is None else load, mass.astype(u.dtype), jnp.asarray(dt, u.dtype),
+                                      jnp.asarray(gap0, u.dtype), *hertz, with_load=load is not None,
+                                      sign=np.float64(sign))
+        return (bond_force, force), (u_new, v_new)
 
     batched = jax.custom_batching.custom_vmap(call)
 

@@ -1208,25 +1208,31 @@ def _kept_in_reverse(values) -> list:
 def _fused_chain(static: _Static) -> bool:
     """Whether the step's RK4 runs as one kernel call (:func:`gcjax._kernel.chain_rk4_step`): a collinear Hertz
     chain on the axial path with bonds and loads alone (no flats, no friction), RK4. Measured (2026-12-22, one
-    process, alternating, medians of seven, observers off): 1000 beads 19.8 -> 15.0 us a step, 100 beads 4.0 -> 3.4;
-    the same call for the exact law (its C++ law on the history) was slower at 1000 beads (27.6 -> 30.8 us, default
-    observers), so that law keeps the slices."""
+    process, alternating, medians of seven): 1000 beads 19.8 -> 15.0 us a step (observers off), 29.2 -> 24.3 (default
+    observers), 100 beads 4.0 -> 3.4 and 4.5 -> 4.1; a first version of the call for the exact law (its C++ law on the
+    history, the observers' first stage again in JAX) was slower at 1000 beads (27.6 -> 30.8 us, default observers),
+    so that law keeps the slices."""
     return (static.axial == "collinear" and static.law.kind == "hertz" and static.integrator == "rk4"
             and not static.n_flats and not static.n_walls and static.friction is None and static.neighbours is None
             and not static.rate_dependent and static.n_bonds > 0)
 
 
 def _fused_step(static: _Static, arrays):
-    """The step's RK4 as one kernel call, ``f(u, v, bond, load, mass, dt) -> (u, v)``; its reference (and reverse
-    pass) what the step runs without it: :func:`_bond_kinematics` and :func:`_bond_forces` on the shifted slices,
-    :func:`_forces`'s a = (F + load) / m and :func:`gcjax._integrate.rk4_step`."""
+    """The step's RK4 as one kernel call, ``f(u, v, bond, load, mass, dt) -> ((bond forces, force sums) at the
+    step's start, (u, v) after it)``; its reference (and derivatives) what the step runs without it:
+    :func:`_bond_kinematics` and :func:`_bond_forces` on the shifted slices, :func:`_forces`'s a = (F + load) / m
+    and :func:`gcjax._integrate.rk4_step`."""
     def reference(u, v, bond, load, mass, dt):
-        def acceleration(x):
-            kin = (*_bond_kinematics(static, arrays, x), None)
-            force = _bond_forces(static, arrays, bond, (None, None), kin, (None,))[1]
+        def forces(x):
+            return _bond_forces(static, arrays, bond, (None, None), (*_bond_kinematics(static, arrays, x), None),
+                                (None,))
+
+        def acceleration(force):
             return (force if load is None else force + load) / mass[:, None]
 
-        return rk4_step(lambda s: (s[1], acceleration(s[0])), (u, v), dt, k1=(v, acceleration(u)))[0]
+        first = forces(u)
+        return first, rk4_step(lambda s: (s[1], acceleration(forces(s[0])[1])), (u, v), dt,
+                               k1=(v, acceleration(first[1])))[0]
 
     return _kernel.chain_rk4_step(arrays["gap0"], static.axial_sign, reference)
 
@@ -1281,6 +1287,8 @@ def _pass(static: _Static, arrays, mat: Material, thresholds, end=None):
         if kernel_forces is not None and bonds is None:
             bonds = _kept_in_reverse(kernel_forces(state.displacement, params[0], *bond_law)[:2])
         external = _external_force(static, here, n, dtype)
+        if fused is not None:  # the whole step in one kernel call: its first stage's forces feed the observers
+            bonds, moved = fused(state.displacement, state.velocity, params[0], external, params[2], dt)
         k1, forces = _forces(static, here, params, state, history, external, kin, curves, bonds=bonds)
         if static.friction is not None:  # the slips returned to the tangent planes and Coulomb limits (k1 is theirs)
             state = state._replace(bond_slip=forces[4][0], wall_slip=forces[4][1])
@@ -1297,11 +1305,8 @@ def _pass(static: _Static, arrays, mat: Material, thresholds, end=None):
             bonds_s = _kept_in_reverse(kernel_forces(s.displacement, params[0], *bond_law)[:2])
             return _forces(static, here, params, s, history, external, kin_s, curves, bonds=bonds_s)[0]
 
-        if fused is None:
-            stepped = _integrate(static, derivative, state, k1, dt)
-        else:  # the same step in one kernel call
-            moved = fused(state.displacement, state.velocity, params[0], external, params[2], dt)
-            stepped = state._replace(displacement=moved[0], velocity=moved[1])
+        stepped = _integrate(static, derivative, state, k1, dt) if fused is None else \
+            state._replace(displacement=moved[0], velocity=moved[1])
         checks, new_state = guard(checks, view, external, stepped)
         return (new_state, contacts, history, curves, previous, records, checks), outputs
 
