@@ -9,7 +9,7 @@
 // are straight-line loops that g++ vectorises (built with -fno-math-errno -fno-trapping-math, which change no
 // value, and -ffp-contract=off: no fused multiply-adds). Also here: the kinematics pass (overlaps and overlap
 // rates at a step's start), the history pass, the push pass (forces given by a law in JAX), the reverse passes
-// of the bond and kinematics passes, and a collinear Hertz chain's whole RK4 step.
+// of the bond and kinematics passes, and a collinear chain's whole RK4 step.
 #include <algorithm>
 #include <atomic>
 #include <cmath>
@@ -335,7 +335,8 @@ template <typename T, typename Law>
 void chain_forces(int64_t n, const T* u, const T* gap0, T sign, const Law& law, T* delta, T* bond_force, T* force) {
   const int64_t b = n - 1;
   for (int64_t k = 0; k < b; ++k) delta[k] = -gap0[k] - sign * (u[k + 1] - u[k]);
-  law.forces(0, b, delta, bond_force);
+  for (int64_t begin = 0; begin < b; begin += kChunk)  // the plastic law's logarithms only in chunks that yield
+    law.forces(begin, std::min(b - begin, kChunk), delta + begin, bond_force + begin);
   T previous = T(0);
   for (int64_t p = 0; p < b; ++p) {
     const T push = bond_force[p] * sign;
@@ -601,25 +602,43 @@ ffi::Error plastic_forces(ffi::ThreadPool pool, Buf<DT> u, Buf<ffi::S32> bond_i,
   return ffi::Error::Success();
 }
 
-// The Hertz chain's RK4 step: u, v (N, 1), the load (N, 1; unread without with_load), the masses (N,), dt (),
-// gap0 and the Hertz coefficients (B,); returns the bond forces (B,) and force sums (N, 1) at the step's start
-// and the new (u, v).
-template <ffi::DataType DT>
-ffi::Error chain_hertz_rk4(Buf<DT> u, Buf<DT> v, Buf<DT> load, Buf<DT> mass, Buf<DT> dt, Buf<DT> gap0, Buf<DT> hertz,
-                           ffi::ResultBuffer<DT> first_bond_force, ffi::ResultBuffer<DT> first_force,
-                           ffi::ResultBuffer<DT> u_new, ffi::ResultBuffer<DT> v_new, bool with_load, double sign) {
+// A collinear chain's RK4 step under ``law``: u, v (N, 1), the load (N, 1; unread without with_load), the masses
+// (N,), dt (), gap0 (B,); returns the bond forces (B,) and force sums (N, 1) at the step's start and the new (u, v).
+template <ffi::DataType DT, typename Law>
+void chain_rk4(Buf<DT>& u, Buf<DT>& v, Buf<DT>& load, Buf<DT>& mass, Buf<DT>& dt, Buf<DT>& gap0, const Law& law,
+               ffi::ResultBuffer<DT>& first_bond_force, ffi::ResultBuffer<DT>& first_force,
+               ffi::ResultBuffer<DT>& u_new, ffi::ResultBuffer<DT>& v_new, bool with_load, double sign) {
   using T = ffi::NativeType<DT>;
   const int64_t n = u.dimensions()[0];
   static thread_local std::vector<T> scratch;
   scratch.resize(2 * n);
   T *delta = scratch.data(), *bond_force = scratch.data() + n;
-  const Hertz<T> law{hertz.typed_data()};
   const T* g = gap0.typed_data();
   const auto forces = [&](const T* x, T* sums, int stage) {
     chain_forces(n, x, g, T(sign), law, delta, stage ? bond_force : first_bond_force->typed_data(), sums);
   };
   rk4_steps<1>(n, u.typed_data(), v.typed_data(), with_load ? load.typed_data() : nullptr, mass.typed_data(),
                dt.typed_data()[0], forces, first_force->typed_data(), u_new->typed_data(), v_new->typed_data());
+}
+
+template <ffi::DataType DT>
+ffi::Error chain_hertz_rk4(Buf<DT> u, Buf<DT> v, Buf<DT> load, Buf<DT> mass, Buf<DT> dt, Buf<DT> gap0, Buf<DT> hertz,
+                           ffi::ResultBuffer<DT> first_bond_force, ffi::ResultBuffer<DT> first_force,
+                           ffi::ResultBuffer<DT> u_new, ffi::ResultBuffer<DT> v_new, bool with_load, double sign) {
+  chain_rk4<DT>(u, v, load, mass, dt, gap0, Hertz<ffi::NativeType<DT>>{hertz.typed_data()}, first_bond_force,
+                first_force, u_new, v_new, with_load, sign);
+  return ffi::Error::Success();
+}
+
+template <ffi::DataType DT>
+ffi::Error chain_plastic_rk4(Buf<DT> u, Buf<DT> v, Buf<DT> load, Buf<DT> mass, Buf<DT> dt, Buf<DT> gap0,
+                             Buf<DT> hertz, Buf<DT> delta_y, Buf<DT> delta_p, Buf<DT> alpha, Buf<DT> beta,
+                             Buf<DT> linear_scale, Buf<DT> two_radius, Buf<DT> c2, Buf<DT> delta_max, Buf<DT> k_un,
+                             Buf<DT> delta_r, ffi::ResultBuffer<DT> first_bond_force, ffi::ResultBuffer<DT> first_force,
+                             ffi::ResultBuffer<DT> u_new, ffi::ResultBuffer<DT> v_new, bool with_load, double sign) {
+  const auto law = plastic<DT>(hertz, delta_y, delta_p, alpha, beta, linear_scale, two_radius, c2, delta_max, k_un,
+                               delta_r);
+  chain_rk4<DT>(u, v, load, mass, dt, gap0, law, first_bond_force, first_force, u_new, v_new, with_load, sign);
   return ffi::Error::Success();
 }
 
@@ -784,14 +803,23 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_hertz_f32, hertz_forces<ffi::F32>, GCJAX_HER
 XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_plastic_f64, plastic_forces<ffi::F64>, GCJAX_PLASTIC(ffi::F64));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_plastic_f32, plastic_forces<ffi::F32>, GCJAX_PLASTIC(ffi::F32));
 
-// u, v (N, 1), the load (N, 1), the masses (N,), dt (), gap0 and the Hertz coefficients (B,); returns the first
-// stage's bond forces (B,) and force sums (N, 1) and the new (u, v)
-#define GCJAX_CHAIN_HERTZ_RK4(DT) ffi::Ffi::Bind().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
-    .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>() \
+// u, v (N, 1), the load (N, 1), the masses (N,), dt (), gap0 (B,) and the law's per-bond operands; returns the
+// first stage's bond forces (B,) and force sums (N, 1) and the new (u, v)
+#define GCJAX_CHAIN_RK4(DT) ffi::Ffi::Bind().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
+    .Arg<Buf<DT>>().Arg<Buf<DT>>()
+#define GCJAX_CHAIN_RK4_RETURNS(DT) .Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>() \
     .Attr<bool>("with_load").Attr<double>("sign")
+#define GCJAX_CHAIN_HERTZ_RK4(DT) GCJAX_CHAIN_RK4(DT).Arg<Buf<DT>>() GCJAX_CHAIN_RK4_RETURNS(DT)
+#define GCJAX_CHAIN_PLASTIC_RK4(DT) GCJAX_CHAIN_RK4(DT).Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
+    .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
+    .Arg<Buf<DT>>() GCJAX_CHAIN_RK4_RETURNS(DT)
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_chain_hertz_rk4_f64, chain_hertz_rk4<ffi::F64>, GCJAX_CHAIN_HERTZ_RK4(ffi::F64));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_chain_hertz_rk4_f32, chain_hertz_rk4<ffi::F32>, GCJAX_CHAIN_HERTZ_RK4(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_chain_plastic_rk4_f64, chain_plastic_rk4<ffi::F64>,
+                              GCJAX_CHAIN_PLASTIC_RK4(ffi::F64));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_chain_plastic_rk4_f32, chain_plastic_rk4<ffi::F32>,
+                              GCJAX_CHAIN_PLASTIC_RK4(ffi::F32));
 
 // delta (B,) and the plastic law's 11 per-bond operands; returns the bond forces (B,)
 #define GCJAX_PLASTIC_LAW(DT) ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \

@@ -7,8 +7,8 @@ use (``$CXX``, else ``g++``; the headers ship with jaxlib) into ``$GCJAX_KERNEL_
 ``~/.cache/gcjax/kernels``), once per source and jax version; ``GCJAX_KERNEL=0`` turns it off. Where it cannot
 be built, or JAX does not run on the CPU, the pure-JAX bond table runs instead (:func:`status` says why).
 
-A collinear Hertz chain without flats runs its whole RK4 step as one call (:func:`chain_rk4_step`; derivatives,
-forward and reverse, and ``vmap`` take its JAX reference).
+A collinear chain without flats runs its whole RK4 step as one call (:func:`chain_rk4_step`; its derivatives and
+``vmap`` take its JAX reference).
 
 Reverse mode: the bond and kinematics passes have reverse passes of their own in C++ (the law's derivatives
 from its JAX reference, elementwise), and so has the smoothed law alone (also used as the reverse pass of the
@@ -42,7 +42,8 @@ SOURCE = Path(__file__).with_name("_bonds.cc")
 FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno", "-fno-trapping-math", "-ffp-contract=off")
 TARGETS = tuple(f"gcjax_{name}_{dtype}" for name in ("hertz", "plastic", "history", "kinematics", "plastic_law",
                                                     "smoothed_law", "smoothed_law_vjp", "push", "push_vjp",
-                                                    "kinematics_vjp", "chain_hertz_rk4") for dtype in ("f64", "f32"))
+                                                    "kinematics_vjp", "chain_hertz_rk4",
+                                                    "chain_plastic_rk4") for dtype in ("f64", "f32"))
 
 
 def _cache_dir() -> Path:
@@ -267,26 +268,27 @@ def bond_forces(kind: str, geometry: dict, law):
     return _with_vjp(call, backward)
 
 
-def chain_rk4_step(gap0, sign: float, reference):
-    """One RK4 step of a collinear Hertz chain along z (the axial path: one component a particle, bond k joining
-    k and k + 1 with d0_z of sign ``sign``; no flats, no friction) in one kernel call, ``f(u, v, bond, load, mass,
-    dt) -> ((bond forces (B,), force sums (N, 1)) at the step's start, (u, v) after the step)`` (``u``, ``v``,
-    ``load`` (N, 1); ``load`` or None): per stage the overlaps
-    -gap0 - sign (u_k+1 - u_k), F = k_H delta^(3/2), the sums and a = (F + load) / m, with the stage states and
-    increment of :func:`gcjax._integrate.rk4_step`, in its arithmetic. ``reference``: the same function in JAX
-    (the path's shifted slices and ``rk4_step``); its derivatives are the reference's (``custom_jvp``: forward and
-    reverse mode, the reference's primal and tangents where anything is differentiated, nothing recomputed), so the
-    C++ step runs only where nothing is; so is a ``vmap`` batch's, vectorised (the kernel once per member was
-    1.4-2.4x slower: 8 chains of 1000 beads, 64 of 50, 2026-12-22)."""
+def chain_rk4_step(kind: str, gap0, sign: float, reference):
+    """One RK4 step of a collinear chain along z (the axial path: one component a particle, bond k joining k and
+    k + 1 with d0_z of sign ``sign``; no flats, no friction) in one kernel call, ``f(u, v, bond, delta_max, curve,
+    load, mass, dt) -> ((bond forces (B,), force sums (N, 1)) at the step's start, (u, v) after the step)`` (``u``,
+    ``v``, ``load`` (N, 1); ``load`` or None): per stage the overlaps -gap0 - sign (u_k+1 - u_k), the C++ law
+    ``kind`` ("hertz" or "plastic", the exact law, its history fixed over the step), the sums and
+    a = (F + load) / m, with the stage states and increment of :func:`gcjax._integrate.rk4_step`, in its
+    arithmetic. ``reference``: the same function in JAX (the path's shifted slices and ``rk4_step``). Its
+    derivatives are the reference's, whose primal then runs in place of the call (nothing recomputed): for Hertz a
+    ``custom_jvp`` (forward and reverse mode), for the plastic law a ``custom_vjp`` (its compiled law has reverse
+    mode only); so is a ``vmap`` batch's, vectorised (the kernel once per member was 1.4-2.4x slower: 8 chains of
+    1000 beads, 64 of 50, 2026-12-22)."""
     _require()
 
-    def call(u, v, bond, load, mass, dt):
+    def call(u, v, bond, delta_max, curve, load, mass, dt):
         shape, n_bonds = jax.ShapeDtypeStruct(u.shape, u.dtype), u.shape[0] - 1
-        hertz = _law_arrays("hertz", n_bonds, bond, None, None, u.dtype)
+        law = _law_arrays(kind, n_bonds, bond, delta_max, curve, u.dtype)
         bond_force, force, u_new, v_new = jax.ffi.ffi_call(
-            _target("chain_hertz_rk4", u.dtype), (jax.ShapeDtypeStruct((n_bonds,), u.dtype), shape, shape, shape),
+            _target(f"chain_{kind}_rk4", u.dtype), (jax.ShapeDtypeStruct((n_bonds,), u.dtype), shape, shape, shape),
             vmap_method="sequential")(u, v, u if load is None else load, mass.astype(u.dtype), jnp.asarray(dt, u.dtype),
-                                      jnp.asarray(gap0, u.dtype), *hertz, with_load=load is not None,
+                                      jnp.asarray(gap0, u.dtype), *law, with_load=load is not None,
                                       sign=np.float64(sign))
         return (bond_force, force), (u_new, v_new)
 
@@ -298,8 +300,12 @@ def chain_rk4_step(gap0, sign: float, reference):
         out = jax.vmap(reference, in_axes=tuple(axes), axis_size=axis_size)(*args)
         return out, jax.tree_util.tree_map(lambda _: True, out)
 
-    function = jax.custom_jvp(batched)
-    function.defjvp(lambda primals, tangents: jax.jvp(reference, primals, tangents))
+    if kind == "hertz":
+        function = jax.custom_jvp(batched)
+        function.defjvp(lambda primals, tangents: jax.jvp(reference, primals, tangents))
+    else:
+        function = jax.custom_vjp(batched)
+        function.defvjp(lambda *args: jax.vjp(reference, *args), lambda pull, cotangent: pull(cotangent))
     return function
 
 

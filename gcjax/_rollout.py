@@ -1206,26 +1206,24 @@ def _kept_in_reverse(values) -> list:
 
 
 def _fused_chain(static: _Static) -> bool:
-    """Whether the step's RK4 runs as one kernel call (:func:`gcjax._kernel.chain_rk4_step`): a collinear Hertz
-    chain on the axial path with bonds and loads alone (no flats, no friction), RK4. Measured (2026-12-22, one
-    process, alternating, medians of seven): 1000 beads 19.8 -> 15.0 us a step (observers off), 29.2 -> 24.3 (default
-    observers), 100 beads 4.0 -> 3.4 and 4.5 -> 4.1; a first version of the call for the exact law (its C++ law on the
-    history, the observers' first stage again in JAX) was slower at 1000 beads (27.6 -> 30.8 us, default observers),
-    so that law keeps the slices."""
-    return (static.axial == "collinear" and static.law.kind == "hertz" and static.integrator == "rk4"
-            and not static.n_flats and not static.n_walls and static.friction is None and static.neighbours is None
-            and not static.rate_dependent and static.n_bonds > 0)
+    """Whether the step's RK4 runs as one kernel call (:func:`gcjax._kernel.chain_rk4_step`): a collinear chain
+    on the axial path with bonds and loads alone (no flats, no friction), Hertz or the exact plastic law, RK4.
+    Measured (2026-12-22, one process, alternating, medians of seven): Hertz 1000 beads 19.8 -> 15.0 us a step
+    (observers off), 29.2 -> 24.3 (default observers), 100 beads 4.0 -> 3.4 and 4.5 -> 4.1."""
+    return (static.axial == "collinear" and static.law.kind in ("hertz", "plastic") and not static.law.smoothing
+            and static.integrator == "rk4" and not static.n_flats and not static.n_walls and static.friction is None
+            and static.neighbours is None and not static.rate_dependent and static.n_bonds > 0)
 
 
 def _fused_step(static: _Static, arrays):
-    """The step's RK4 as one kernel call, ``f(u, v, bond, load, mass, dt) -> ((bond forces, force sums) at the
-    step's start, (u, v) after it)``; its reference (and derivatives) what the step runs without it:
-    :func:`_bond_kinematics` and :func:`_bond_forces` on the shifted slices, :func:`_forces`'s a = (F + load) / m
-    and :func:`gcjax._integrate.rk4_step`."""
-    def reference(u, v, bond, load, mass, dt):
+    """The step's RK4 as one kernel call, ``f(u, v, bond, delta_max, curve, load, mass, dt) -> ((bond forces, force
+    sums) at the step's start, (u, v) after it)``; its reference (and derivatives) what the step runs without it:
+    :func:`_bond_kinematics` and :func:`_bond_forces` on the shifted slices (the history fixed over the step),
+    :func:`_forces`'s a = (F + load) / m and :func:`gcjax._integrate.rk4_step`."""
+    def reference(u, v, bond, delta_max, curve, load, mass, dt):
         def forces(x):
-            return _bond_forces(static, arrays, bond, (None, None), (*_bond_kinematics(static, arrays, x), None),
-                                (None,))
+            return _bond_forces(static, arrays, bond, (delta_max, None), (*_bond_kinematics(static, arrays, x), None),
+                                (curve,))
 
         def acceleration(force):
             return (force if load is None else force + load) / mass[:, None]
@@ -1234,7 +1232,7 @@ def _fused_step(static: _Static, arrays):
         return first, rk4_step(lambda s: (s[1], acceleration(forces(s[0])[1])), (u, v), dt,
                                k1=(v, acceleration(first[1])))[0]
 
-    return _kernel.chain_rk4_step(arrays["gap0"], static.axial_sign, reference)
+    return _kernel.chain_rk4_step(static.law.kind, arrays["gap0"], static.axial_sign, reference)
 
 
 def _pass(static: _Static, arrays, mat: Material, thresholds, end=None):
@@ -1288,7 +1286,7 @@ def _pass(static: _Static, arrays, mat: Material, thresholds, end=None):
             bonds = _kept_in_reverse(kernel_forces(state.displacement, params[0], *bond_law)[:2])
         external = _external_force(static, here, n, dtype)
         if fused is not None:  # the whole step in one kernel call: its first stage's forces feed the observers
-            bonds, moved = fused(state.displacement, state.velocity, params[0], external, params[2], dt)
+            bonds, moved = fused(state.displacement, state.velocity, params[0], *bond_law, external, params[2], dt)
         k1, forces = _forces(static, here, params, state, history, external, kin, curves, bonds=bonds)
         if static.friction is not None:  # the slips returned to the tangent planes and Coulomb limits (k1 is theirs)
             state = state._replace(bond_slip=forces[4][0], wall_slip=forces[4][1])
@@ -1503,8 +1501,8 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
     (2026-12-18, medians of three in one process); under ``vmap`` there the batch runs the pure-JAX law. With the
     smoothed law it runs the law's reverse pass only, bonds and sphere-flat contacts (the forward and the history
     stay in JAX): the chain gradient 0.74-0.82 of the pure-JAX one's time (2026-12-22, :func:`_kernel_law`). A
-    collinear Hertz chain without flats or friction runs each whole RK4 step as one kernel call (:func:`_fused_chain`;
-    forward and reverse mode and ``vmap`` through the slices).
+    collinear chain without flats or friction (Hertz or the exact law) runs each whole RK4 step as one kernel call
+    (:func:`_fused_chain`; derivatives and ``vmap`` through the slices).
 
     A scene with a :class:`gcjax.NeighbourList` runs on the bond-table path with the list rebuilt in the loop
     (``structured`` does not apply); its Observables add ``contact_pairs`` (the final pairs of the history's

@@ -199,50 +199,46 @@ def test_the_smoothed_law_reverse_pass_in_cpp_gives_the_jax_gradient(case, dtype
         np.testing.assert_allclose(a, b, rtol=0, atol=tolerance * scale)
 
 
-def _free_hertz_chain():
-    """A two-material Hertz chain without flats, struck along -z and driven by a load: the collinear chain whose
-    whole RK4 step the kernel runs (gcjax._kernel.chain_rk4_step)."""
+def _free_chain(law):
+    """A two-material chain without flats, struck along -z at 1.5 m/s (the Al2017 contacts yield) and driven by a
+    load: the collinear chain whose whole RK4 step the kernel runs (gcjax._kernel.chain_rk4_step)."""
     lattice = gcjax.chain(12)
     velocity = np.zeros((12, 3))
     velocity[0, 2] = -1.5
-    return gcjax.make_scene(lattice, ["ss440c", "al2017"], np.arange(12) % 2, law=HERTZ, velocity=velocity,
+    return gcjax.make_scene(lattice, ["ss440c", "al2017"], np.arange(12) % 2, law=law, velocity=velocity,
                             loads=[gcjax.wave_drive(lattice, FP, duration=20e-6)])
 
 
-@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
-def test_the_compiled_hertz_chain_step_equals_the_slices(dtype):
-    """A collinear Hertz chain without flats runs each RK4 step as one kernel call; the pure-JAX slices
-    (kernel=False) are the reference: every record (observers from the step's start, the final state) to 1e-12
+@pytest.mark.parametrize("law,dtype", [(HERTZ, jnp.float64), (HERTZ, jnp.float32), (PLASTIC, jnp.float64),
+                                       pytest.param(PLASTIC, jnp.float32, marks=pytest.mark.slow)],
+                         ids=["hertz-f64", "hertz-f32", "plastic-f64", "plastic-f32"])
+def test_the_compiled_chain_step_equals_the_slices(law, dtype):
+    """A collinear chain without flats runs each RK4 step as one kernel call; the pure-JAX slices (kernel=False)
+    are the reference: every record (observers fed the call's first stage, the history, the final state) to 1e-12
     (float64) or 2e-5 (float32) of each field's largest value."""
-    scene = _free_hertz_chain()
+    scene = _free_chain(law)
     dt = gcjax.default_time_step(scene)
     runs = [gcjax.make_rollout(scene, steps=400, dt=dt, observe=OBSERVE, dtype=dtype, kernel=k) for k in (None, False)]
     assert runs[0].path == "axial slices, compiled step" and runs[1].path == "axial slices"
     fast, general = (jax.jit(run)(scene.particle_material()) for run in runs)
     assert int(fast.error[1]) == int(general.error[1]) == 0
     assert float(jnp.max(jnp.abs(general.velocity[-1]))) > 0  # the wave crossed the chain
-    tolerance = 1e-12 if dtype == jnp.float64 else 2e-5
-    assert_records_close(fast, general, tolerance)
+    if law.has_history:  # the plastic branches were reached
+        assert float(jnp.max(general.history[0])) > float(gcjax.contact_parameters(
+            STEEL, gcjax.material("al2017"), R, R).delta_y)
+    assert_records_close(fast, general, 1e-12 if dtype == jnp.float64 else 2e-5)
 
 
 def test_the_compiled_hertz_chain_step_gives_the_jax_gradient_and_vmaps():
     """The compiled step's derivatives are its JAX reference's (custom_jvp): the gradient and a forward-mode
     derivative equal the pure-JAX slices' to 1e-10; a vmap batch runs the reference vectorised and equals the
     slices."""
-    scene = _free_hertz_chain()
+    scene = _free_chain(HERTZ)
     dt = gcjax.default_time_step(scene)
     m0 = scene.particle_material()
     runs = {k: gcjax.make_rollout(scene, steps=200, dt=dt, kernel=k) for k in (None, False)}
-
-    def loss(kernel):
-        return jax.grad(lambda e, y: jnp.sum(runs[kernel](dataclasses.replace(m0, youngs_modulus=e, density=y))
-                                             .velocity ** 2), argnums=(0, 1))
-
     args = (jnp.asarray(m0.youngs_modulus), jnp.asarray(m0.density))
-    fast, general = (jax.jit(loss(k))(*args) for k in (None, False))
-    for a, b in zip(fast, general):
-        assert np.all(np.isfinite(np.asarray(a))) and float(jnp.max(jnp.abs(b))) > 0
-        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12 * float(jnp.max(jnp.abs(b))))
+    _assert_gradients_equal(runs, m0, args, "density")
 
     def tangent(kernel):  # d(final velocities)/d(Young's moduli) along a layout of +1 / -1
         direction = jnp.where(jnp.arange(12) % 2 == 0, 1.0, -1.0) * 1e9
@@ -257,3 +253,28 @@ def test_the_compiled_hertz_chain_step_gives_the_jax_gradient_and_vmaps():
     np.testing.assert_allclose(fast.displacement, general.displacement, rtol=0,
                                atol=1e-12 * float(jnp.max(jnp.abs(general.displacement))))
     assert float(jnp.max(jnp.abs(fast.displacement[0] - fast.displacement[1]))) > 0
+
+
+@pytest.mark.slow  # ~20 s
+def test_the_compiled_plastic_chain_step_gives_the_jax_gradient():
+    """With the exact law the compiled step's reverse pass is its JAX reference's (custom_vjp: the compiled law on
+    the slices has reverse mode only): the gradient in the Young's moduli and yield stresses equals the pure-JAX
+    slices' to 1e-10."""
+    scene = _free_chain(PLASTIC)
+    dt = gcjax.default_time_step(scene)
+    m0 = scene.particle_material()
+    runs = {k: gcjax.make_rollout(scene, steps=200, dt=dt, kernel=k) for k in (None, False)}
+    _assert_gradients_equal(runs, m0, (jnp.asarray(m0.youngs_modulus), jnp.asarray(m0.yield_stress)), "yield_stress")
+
+
+def _assert_gradients_equal(runs, m0, args, second):
+    """The gradients of the final velocities' sum of squares in the Young's moduli and the field ``second`` equal
+    between the compiled step (kernel None) and the pure-JAX slices (False), to 1e-10 of their largest entry."""
+    def loss(kernel):
+        return jax.grad(lambda e, y: jnp.sum(runs[kernel](dataclasses.replace(m0, youngs_modulus=e, **{second: y}))
+                                             .velocity ** 2), argnums=(0, 1))
+
+    fast, general = (jax.jit(loss(k))(*args) for k in (None, False))
+    for a, b in zip(fast, general):
+        assert np.all(np.isfinite(np.asarray(a))) and float(jnp.max(jnp.abs(b))) > 0
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12 * float(jnp.max(jnp.abs(b))))
