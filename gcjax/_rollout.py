@@ -1209,7 +1209,8 @@ def _fused_chain(static: _Static) -> bool:
     """Whether the step's RK4 runs as one kernel call (:func:`gcjax._kernel.chain_rk4_step`): a collinear chain
     on the axial path with bonds and loads alone (no flats, no friction), Hertz or the exact plastic law, RK4.
     Measured (2026-12-22, one process, alternating, medians of seven): Hertz 1000 beads 19.8 -> 15.0 us a step
-    (observers off), 29.2 -> 24.3 (default observers), 100 beads 4.0 -> 3.4 and 4.5 -> 4.1."""
+    (observers off), 29.2 -> 24.3 (default observers), 100 beads 4.0 -> 3.4 and 4.5 -> 4.1; the exact law against
+    the slices with its compiled law 28.4 -> 28.4 (1000 beads, default observers), 7.6 -> 6.3 (100 beads)."""
     return (static.axial == "collinear" and static.law.kind in ("hertz", "plastic") and not static.law.smoothing
             and static.integrator == "rk4" and not static.n_flats and not static.n_walls and static.friction is None
             and static.neighbours is None and not static.rate_dependent and static.n_bonds > 0)

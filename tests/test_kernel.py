@@ -333,7 +333,9 @@ def test_checkpoint_auto_is_step_unless_the_kernel_runs_the_law():
         assert gcjax.make_rollout(scene, steps=4, dt=1e-8).path == "compiled bond kernel"
     chain = gcjax.chain(8)
     along_z = gcjax.make_scene(chain, "ss440c", loads=[gcjax.wave_drive(chain, FP)])
-    assert gcjax.make_rollout(along_z, steps=4, dt=1e-8).path == "axial slices, compiled plastic law"
+    assert gcjax.make_rollout(along_z, steps=4, dt=1e-8).path == "axial slices, compiled step"
+    on_a_base = gcjax.make_scene(chain, "ss440c", loads=[gcjax.wave_drive(chain, FP)], flats=[gcjax.base_flat(chain)])
+    assert gcjax.make_rollout(on_a_base, steps=4, dt=1e-8).path == "axial slices, compiled plastic law"
     assert gcjax.make_rollout(along_z, steps=4, dt=1e-8, kernel=False).path == "axial slices"
     assert gcjax.make_rollout(along_z, steps=4, dt=1e-8, structured=False, kernel=False).path == "bond table"
     with pytest.raises(ValueError, match="checkpoint: got 'steps'; use 'auto'"):
