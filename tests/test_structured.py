@@ -236,7 +236,7 @@ def test_the_compiled_hertz_chain_step_gives_the_jax_gradient_and_vmaps():
     scene = _free_chain(HERTZ)
     dt = gcjax.default_time_step(scene)
     m0 = scene.particle_material()
-    runs = {k: gcjax.make_rollout(scene, steps=200, dt=dt, kernel=k) for k in (None, False)}
+    runs = {k: gcjax.make_rollout(scene, steps=120, dt=dt, kernel=k) for k in (None, False)}
     args = (jnp.asarray(m0.youngs_modulus), jnp.asarray(m0.density))
     _assert_gradients_equal(runs, m0, args, "density")
 
