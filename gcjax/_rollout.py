@@ -1129,7 +1129,8 @@ def _kernel_choice(scene, static, kernel):
     kernel. On the bond table the kernel runs the whole bond pass; on the structured (slice) paths, whose slices
     stay in JAX, it runs the exact plastic law and the bond history (no whole-array ``lax.cond``: the logarithm
     only for the bonds loading beyond first yield), or the smoothed law's reverse pass (:func:`_kernel_law`; its
-    history stays in JAX). ``kernel`` None (where it applies and builds), True
+    history stays in JAX). (A collinear chain without flats or friction runs its whole step in the kernel instead:
+    :func:`_fused_chain`, decided in :func:`make_rollout`.) ``kernel`` None (where it applies and builds), True
     (required: a ValueError gives the reasons it does not apply) or False."""
     law = scene.law
     structured = static.topology != "table" or bool(static.axial)
@@ -1139,7 +1140,8 @@ def _kernel_choice(scene, static, kernel):
         (static.small_strain and not structured, "small-strain kinematics"),
         (law.rate_dependent, "the rate-dependent law"),
         (static.integrator != "rk4" and not structured, "the velocity-Verlet integrator"),
-        (structured and law.kind == "hertz", "the Hertz law on the structured (slice) path, which JAX fuses"),
+        (structured and law.kind == "hertz", "the Hertz law on the structured (slice) path, which JAX fuses (the "
+         "kernel runs only a collinear chain's whole step, without flats or friction)"),
         (not static.n_bonds, "no bonds")) if bad]
     if kernel is False:
         return False, False
