@@ -124,15 +124,22 @@ def _differentiated_through(reference, call, *, batched_reference=False):
     ``batched_reference`` the batch runs ``reference`` vectorised instead (the structured paths' sweeps of
     small chains: 16 s against 44 s for ``gcjax sweep``, 2026-12-18)."""
     if batched_reference:
-        call = jax.custom_batching.custom_vmap(call)
-
-        @call.def_vmap
-        def _rule(axis_size, in_batched, *args):
-            axes = jax.tree_util.tree_map(lambda batched: 0 if batched else None, list(in_batched))
-            out = jax.vmap(reference, in_axes=tuple(axes), axis_size=axis_size)(*args)
-            return out, jax.tree_util.tree_map(lambda _: True, out)
-
+        call = _batched_as(reference, call)
     return _with_vjp(call, lambda arguments, cotangent: jax.vjp(reference, *arguments)[1](cotangent))
+
+
+def _batched_as(reference, call):
+    """``call`` whose ``vmap`` batch runs ``reference`` (its pure-JAX equal) vectorised instead of the kernel once
+    per member (``jax.custom_batching.custom_vmap``)."""
+    call = jax.custom_batching.custom_vmap(call)
+
+    @call.def_vmap
+    def _rule(axis_size, in_batched, *args):
+        axes = jax.tree_util.tree_map(lambda batched: 0 if batched else None, list(in_batched))
+        out = jax.vmap(reference, in_axes=tuple(axes), axis_size=axis_size)(*args)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    return call
 
 
 def _with_vjp(call, backward):
@@ -292,14 +299,7 @@ def chain_rk4_step(kind: str, gap0, sign: float, reference):
                                       sign=np.float64(sign))
         return (bond_force, force), (u_new, v_new)
 
-    batched = jax.custom_batching.custom_vmap(call)
-
-    @batched.def_vmap
-    def _rule(axis_size, in_batched, *args):  # a batch runs the reference, vectorised
-        axes = jax.tree_util.tree_map(lambda b: 0 if b else None, list(in_batched))
-        out = jax.vmap(reference, in_axes=tuple(axes), axis_size=axis_size)(*args)
-        return out, jax.tree_util.tree_map(lambda _: True, out)
-
+    batched = _batched_as(reference, call)
     if kind == "hertz":
         function = jax.custom_jvp(batched)
         function.defjvp(lambda primals, tangents: jax.jvp(reference, primals, tangents))

@@ -1213,9 +1213,9 @@ def _fused_chain(static: _Static) -> bool:
     Measured (2026-12-22, one process, alternating, medians of seven): Hertz 1000 beads 19.8 -> 15.0 us a step
     (observers off), 29.2 -> 24.3 (default observers), 100 beads 4.0 -> 3.4 and 4.5 -> 4.1; the exact law against
     the slices with its compiled law 28.4 -> 28.4 (1000 beads, default observers), 7.6 -> 6.3 (100 beads)."""
-    return (static.axial == "collinear" and static.law.kind in ("hertz", "plastic") and not static.law.smoothing
-            and static.integrator == "rk4" and not static.n_flats and not static.n_walls and static.friction is None
-            and static.neighbours is None and not static.rate_dependent and static.n_bonds > 0)
+    return (static.axial == "collinear" and not static.law.smoothing and static.integrator == "rk4"
+            and not static.n_flats and static.friction is None and static.neighbours is None
+            and not static.rate_dependent and static.n_bonds > 0)
 
 
 def _fused_step(static: _Static, arrays):
