@@ -789,6 +789,16 @@ ffi::Error kinematics_vjp(ffi::ThreadPool pool, Buf<DT> u, Buf<DT> v, Buf<ffi::S
 
 }  // namespace
 
+// One build of this file defines one precision's handlers (-DGCJAX_F32: the float32 ones, else float64), so that
+// the two compile side by side and link into one library (gcjax/_kernel.py::_build)
+#ifdef GCJAX_F32
+#define GCJAX_DT ffi::F32
+#define GCJAX_SYMBOL(name) gcjax_##name##_f32
+#else
+#define GCJAX_DT ffi::F64
+#define GCJAX_SYMBOL(name) gcjax_##name##_f64
+#endif
+
 // the pool; u, bond_i, bond_j, d0, d0_norm, gap0, table, signs; the law's per-bond operands;
 // returns (force (N, 3), bond force (B,), overlap (B,))
 #define GCJAX_GEOMETRY(DT) ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<Buf<DT>>().Arg<Buf<ffi::S32>>() \
@@ -798,10 +808,8 @@ ffi::Error kinematics_vjp(ffi::ThreadPool pool, Buf<DT> u, Buf<DT> v, Buf<ffi::S
     .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
     .Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>()
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_hertz_f64, hertz_forces<ffi::F64>, GCJAX_HERTZ(ffi::F64));
-XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_hertz_f32, hertz_forces<ffi::F32>, GCJAX_HERTZ(ffi::F32));
-XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_plastic_f64, plastic_forces<ffi::F64>, GCJAX_PLASTIC(ffi::F64));
-XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_plastic_f32, plastic_forces<ffi::F32>, GCJAX_PLASTIC(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(hertz), hertz_forces<GCJAX_DT>, GCJAX_HERTZ(GCJAX_DT));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(plastic), plastic_forces<GCJAX_DT>, GCJAX_PLASTIC(GCJAX_DT));
 
 // u, v (N, 1), the load (N, 1), the masses (N,), dt (), gap0 (B,) and the law's per-bond operands; returns the
 // first stage's bond forces (B,) and force sums (N, 1) and the new (u, v)
@@ -814,20 +822,17 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_plastic_f32, plastic_forces<ffi::F32>, GCJAX
     .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
     .Arg<Buf<DT>>() GCJAX_CHAIN_RK4_RETURNS(DT)
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_chain_hertz_rk4_f64, chain_hertz_rk4<ffi::F64>, GCJAX_CHAIN_HERTZ_RK4(ffi::F64));
-XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_chain_hertz_rk4_f32, chain_hertz_rk4<ffi::F32>, GCJAX_CHAIN_HERTZ_RK4(ffi::F32));
-XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_chain_plastic_rk4_f64, chain_plastic_rk4<ffi::F64>,
-                              GCJAX_CHAIN_PLASTIC_RK4(ffi::F64));
-XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_chain_plastic_rk4_f32, chain_plastic_rk4<ffi::F32>,
-                              GCJAX_CHAIN_PLASTIC_RK4(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(chain_hertz_rk4), chain_hertz_rk4<GCJAX_DT>,
+                              GCJAX_CHAIN_HERTZ_RK4(GCJAX_DT));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(chain_plastic_rk4), chain_plastic_rk4<GCJAX_DT>,
+                              GCJAX_CHAIN_PLASTIC_RK4(GCJAX_DT));
 
 // delta (B,) and the plastic law's 11 per-bond operands; returns the bond forces (B,)
 #define GCJAX_PLASTIC_LAW(DT) ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
     .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
     .Arg<Buf<DT>>().Arg<Buf<DT>>().Ret<Buf<DT>>()
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_plastic_law_f64, plastic_law<ffi::F64>, GCJAX_PLASTIC_LAW(ffi::F64));
-XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_plastic_law_f32, plastic_law<ffi::F32>, GCJAX_PLASTIC_LAW(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(plastic_law), plastic_law<GCJAX_DT>, GCJAX_PLASTIC_LAW(GCJAX_DT));
 
 // the smoothed law alone: as the exact law's, with the attributes half_width (w / 2) and floor; its reverse pass:
 // delta, the 11 operands and the cotangent of the forces, returning 12 cotangents
@@ -838,12 +843,10 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_plastic_law_f32, plastic_law<ffi::F32>, GCJA
     .Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>() \
     .Ret<Buf<DT>>().Ret<Buf<DT>>() GCJAX_SMOOTHED_ATTRS
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_smoothed_law_f64, smoothed_law<ffi::F64>,
-                              GCJAX_PLASTIC_LAW(ffi::F64) GCJAX_SMOOTHED_ATTRS);
-XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_smoothed_law_f32, smoothed_law<ffi::F32>,
-                              GCJAX_PLASTIC_LAW(ffi::F32) GCJAX_SMOOTHED_ATTRS);
-XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_smoothed_law_vjp_f64, smoothed_law_vjp<ffi::F64>, GCJAX_SMOOTHED_LAW_VJP(ffi::F64));
-XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_smoothed_law_vjp_f32, smoothed_law_vjp<ffi::F32>, GCJAX_SMOOTHED_LAW_VJP(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(smoothed_law), smoothed_law<GCJAX_DT>,
+                              GCJAX_PLASTIC_LAW(GCJAX_DT) GCJAX_SMOOTHED_ATTRS);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(smoothed_law_vjp), smoothed_law_vjp<GCJAX_DT>,
+                              GCJAX_SMOOTHED_LAW_VJP(GCJAX_DT));
 
 // delta, rate, last delta, last rate (B,), started (s32[]), dt ([]), delta_max, force_max, k_un, delta_r, dissipated;
 // the law's 12 per-bond parameters; returns the in-step peak and the new five
@@ -854,30 +857,26 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_smoothed_law_vjp_f32, smoothed_law_vjp<ffi::
     .Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>() \
     .Attr<bool>("guard").Attr<bool>("with_dissipation")
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_history_f64, grown_history<ffi::F64>, GCJAX_HISTORY(ffi::F64));
-XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_history_f32, grown_history<ffi::F32>, GCJAX_HISTORY(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(history), grown_history<GCJAX_DT>, GCJAX_HISTORY(GCJAX_DT));
 
 // u, v, bond_i, bond_j, d0, d0_norm, gap0; returns the overlaps and (with_rate) the overlap rates, each (B,)
 #define GCJAX_KINEMATICS(DT) ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
     .Arg<Buf<ffi::S32>>().Arg<Buf<ffi::S32>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Ret<Buf<DT>>() \
     .Ret<Buf<DT>>().Attr<bool>("with_rate")
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_kinematics_f64, kinematics<ffi::F64>, GCJAX_KINEMATICS(ffi::F64));
-XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_kinematics_f32, kinematics<ffi::F32>, GCJAX_KINEMATICS(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(kinematics), kinematics<GCJAX_DT>, GCJAX_KINEMATICS(GCJAX_DT));
 
 // the geometry; the bond forces (B,); returns the force sums (N, 3)
 #define GCJAX_PUSH(DT) GCJAX_GEOMETRY(DT).Arg<Buf<DT>>().Ret<Buf<DT>>()
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_push_f64, push_forces<ffi::F64>, GCJAX_PUSH(ffi::F64));
-XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_push_f32, push_forces<ffi::F32>, GCJAX_PUSH(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(push), push_forces<GCJAX_DT>, GCJAX_PUSH(GCJAX_DT));
 
 // the geometry; F, F' (B,), the cotangents of the force sums (N, 3), of the bond forces (B,) and of the overlaps
 // (B,); returns the cotangents of u (N, 3) and of F (B,)
 #define GCJAX_PUSH_VJP(DT) GCJAX_GEOMETRY(DT).Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
     .Arg<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>()
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_push_vjp_f64, push_vjp<ffi::F64>, GCJAX_PUSH_VJP(ffi::F64));
-XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_push_vjp_f32, push_vjp<ffi::F32>, GCJAX_PUSH_VJP(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(push_vjp), push_vjp<GCJAX_DT>, GCJAX_PUSH_VJP(GCJAX_DT));
 
 // u, v, bond_i, bond_j, d0, d0_norm, gap0, table, signs, the cotangents of the overlaps and of the rates (B,);
 // returns the cotangents of u and v (N, 3)
@@ -885,5 +884,4 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_push_vjp_f32, push_vjp<ffi::F32>, GCJAX_PUSH
     .Arg<Buf<ffi::S32>>().Arg<Buf<ffi::S32>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<ffi::S32>>() \
     .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Attr<bool>("with_rate")
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_kinematics_vjp_f64, kinematics_vjp<ffi::F64>, GCJAX_KINEMATICS_VJP(ffi::F64));
-XLA_FFI_DEFINE_HANDLER_SYMBOL(gcjax_kinematics_vjp_f32, kinematics_vjp<ffi::F32>, GCJAX_KINEMATICS_VJP(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(kinematics_vjp), kinematics_vjp<GCJAX_DT>, GCJAX_KINEMATICS_VJP(GCJAX_DT));

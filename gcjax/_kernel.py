@@ -39,7 +39,8 @@ __all__ = ["available", "status", "bond_kinematics", "bond_forces", "chain_rk4_s
 SOURCE = Path(__file__).with_name("_bonds.cc")
 # IEEE arithmetic as written (no FMA contraction: the same round-off as the JAX reference), without errno or
 # trap bookkeeping, which keep the compiler from vectorising square roots and selects
-FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno", "-fno-trapping-math", "-ffp-contract=off")
+FLAGS = ("-O3", "-std=c++17", "-fPIC", "-fno-math-errno", "-fno-trapping-math", "-ffp-contract=off")
+PRECISIONS = ((), ("-DGCJAX_F32",))  # one object each (float64, float32), compiled side by side, linked into one
 TARGETS = tuple(f"gcjax_{name}_{dtype}" for name in ("hertz", "plastic", "history", "kinematics", "plastic_law",
                                                     "smoothed_law", "smoothed_law_vjp", "push", "push_vjp",
                                                     "kinematics_vjp", "chain_hertz_rk4",
@@ -78,19 +79,40 @@ def _build() -> tuple[bool, str]:
     try:
         if not library.exists():
             library.parent.mkdir(parents=True, exist_ok=True)
-            partial = library.with_name(f"{library.name}.{os.getpid()}.part")
-            built = subprocess.run([compiler, *flags, "-I", str(include), str(SOURCE), "-o", str(partial)],
-                                   capture_output=True, text=True)
-            if built.returncode != 0:
-                partial.unlink(missing_ok=True)
-                return False, f"the build failed ({compiler}): {built.stderr.strip()[-400:]}"
-            os.replace(partial, library)  # atomic: a concurrent process sees the whole library or none
+            failure = _compile(compiler, flags, include, library)
+            if failure:
+                return False, f"the build failed ({compiler}): {failure[-400:]}"
         handle = ctypes.cdll.LoadLibrary(str(library))
     except OSError as error:  # an unwritable cache (set GCJAX_KERNEL_CACHE), a library that does not load
         return False, f"{type(error).__name__}: {error}"
     for name in TARGETS:
         jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(handle, name)), platform="cpu")
     return True, f"built ({library})"
+
+
+def _compile(compiler, flags, include, library) -> str:
+    """Build ``library`` from :data:`SOURCE`: its float64 and float32 handlers as two objects compiled at once
+    (12-13 s each here, against 25 s for one object holding both), then linked; the library appears atomically
+    (a concurrent process sees the whole of it or nothing). Returns the compiler's errors, or "" on success."""
+    partial = library.with_name(f"{library.name}.{os.getpid()}.part")
+    objects = [partial.with_suffix(f".{k}.o") for k in range(len(PRECISIONS))]
+    try:
+        compiles = [subprocess.Popen([compiler, *flags, *defines, "-I", str(include), "-c", str(SOURCE), "-o", str(o)],
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                    for defines, o in zip(PRECISIONS, objects)]
+        errors = [(c.communicate()[1], c.returncode) for c in compiles]
+        failed = [text.strip() or f"exit status {code}" for text, code in errors if code != 0]
+        if failed:
+            return failed[0]
+        linked = subprocess.run([compiler, "-shared", *map(str, objects), "-o", str(partial)],
+                                capture_output=True, text=True)
+        if linked.returncode != 0:
+            return linked.stderr.strip() or f"exit status {linked.returncode} (linking)"
+        os.replace(partial, library)
+        return ""
+    finally:
+        for path in (*objects, partial):
+            path.unlink(missing_ok=True)
 
 
 def available() -> bool:

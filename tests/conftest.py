@@ -117,6 +117,9 @@ SLOW = {
     # and 5m14s for 256 (1 skipped) from a fresh clone at the end of session 23: the slowest (29 s) moves here; the
     # kernel's reverse passes against their JAX reference and the slices' gradient against the table stay
     "test_structured.py::test_the_compiled_plastic_law_gives_the_jax_gradient_and_vmaps",
+    # and 4m41s for 267 (1 skipped) in the working tree in session 29 (5m05s before the kernel was built once for
+    # both workers): the float32 2-bond-a-link cell (12 s) moves here; its float64 impact and load siblings stay
+    "test_structured.py::test_the_compiled_plastic_law_equals_the_jax_law_on_the_slices[cell2d-float32]",
 }
 # Later default runs (this VM has a normal and a slow mode, the bare plain-JAX stencil at ~9.7 against 24-26
 # us/step; the README quotes the latest): 2m35s for 229 (1 skipped) from a fresh clone late on 2026-12-17 (3m42s
@@ -134,3 +137,12 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.nodeid.removeprefix("tests/") in SLOW:
             item.add_marker(pytest.mark.slow)
+
+
+def pytest_sessionstart(session):
+    """Build the compiled kernel once, here, before pytest-xdist starts its workers (its own sessionstart runs
+    last), so that the workers load it instead of each building it at once on a fresh machine (16 s with both
+    cores, against ~25 s of both cores each)."""
+    if not hasattr(session.config, "workerinput"):
+        from gcjax import _kernel
+        _kernel.available()

@@ -296,7 +296,8 @@ def test_the_kernel_is_chosen_where_it_applies_and_refused_with_the_reason():
 
 
 @pytest.mark.parametrize("variable,value,reason", [("GCJAX_KERNEL", "0", "GCJAX_KERNEL=0"),
-                                                   ("GCJAX_KERNEL_CACHE", "/proc/gcjax-kernels", "Error")])
+                                                   ("GCJAX_KERNEL_CACHE", "/proc/gcjax-kernels", "Error"),
+                                                   ("CXX", "false", "the build failed")])
 def test_kernel_off_or_unbuildable_falls_back_to_jax(variable, value, reason, tmp_path):
     code = ("import gcjax, gcjax._kernel as k, pytest\n"
             f"assert not k.available() and {reason!r} in k.status(), k.status()\n"
@@ -308,6 +309,7 @@ def test_kernel_off_or_unbuildable_falls_back_to_jax(variable, value, reason, tm
     env[variable] = value
     done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
+    assert variable == "GCJAX_KERNEL_CACHE" or not any(tmp_path.iterdir())  # a failed build leaves nothing behind
 
 
 def _checkpoint_scene(law):
