@@ -120,6 +120,10 @@ SLOW = {
     # and 4m41s for 267 (1 skipped) in the working tree in session 29 (5m05s before the kernel was built once for
     # both workers): the float32 2-bond-a-link cell (12 s) moves here; its float64 impact and load siblings stay
     "test_structured.py::test_the_compiled_plastic_law_equals_the_jax_law_on_the_slices[cell2d-float32]",
+    # then 4m54s for 266 (1 skipped) from a fresh clone with an empty kernel cache (CI's case; 6m42s with the
+    # install): the exact sphere-flat law (11 s) moves here, the smoothed one staying (and test_kernel.py's DEFAULT
+    # loses the smoothed hex-periodic bond table, 14 s)
+    "test_kernel.py::test_the_sphere_flat_contacts_take_the_kernel_law[exact]",
 }
 # Later default runs (this VM has a normal and a slow mode, the bare plain-JAX stencil at ~9.7 against 24-26
 # us/step; the README quotes the latest): 2m35s for 229 (1 skipped) from a fresh clone late on 2026-12-17 (3m42s

@@ -127,9 +127,9 @@ CASES = [("chain", PLASTIC, jnp.float64), ("hex-periodic", HERTZ, jnp.float64), 
          ("hex-periodic", SMOOTHED, jnp.float64),
          ("hcp-free", PLASTIC, jnp.float64), ("hcp-free", HERTZ, jnp.float32), ("fcc-striker", PLASTIC, jnp.float64),
          ("hcp-large", PLASTIC, jnp.float64)]
-# the rest (11-19 s each): slow
-DEFAULT = {("hcp-free", HERTZ, jnp.float32), ("hcp-large", PLASTIC, jnp.float64),
-           ("hex-periodic", SMOOTHED, jnp.float64)}
+# the rest (11-19 s each): slow (the smoothed hex-periodic case since session 29: the default run neared five
+# minutes; the smoothed law on the kernel stays in the default run with the sphere-flat contacts' test)
+DEFAULT = {("hcp-free", HERTZ, jnp.float32), ("hcp-large", PLASTIC, jnp.float64)}
 
 
 @pytest.mark.parametrize("case,law,dtype", [
