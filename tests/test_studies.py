@@ -61,6 +61,26 @@ def test_drop_tower_reduced():
     assert abs(hertz["rebound_speed"]) < 3.0
 
 
+@pytest.mark.slow
+def test_drop_tower_numbers_are_converged_in_the_time_step():
+    """The default dt (stability limit / 20, sized for the whole impactor's force on one contact) is small enough
+    that twice it moves the drop tower's reported numbers by < 1e-6 relative (peak force, rebound speed, dissipated
+    energy; the pulse duration by at most one dt): the margin the README's "The drop tower's time step" quotes
+    (the 36-cell SS302 run at 4 m/s: 3e-8, 0 and 2e-9). On an 8-cell sample, the plastic law, SS302 at 4 m/s
+    (measured 2.2e-9, 1.3e-8 and 1.8e-8; the duration the same)."""
+    case = droptower._inputs("ss302", 4.0, law=gcjax.ContactLaw(), cells=8)
+    scene = droptower._tower_scene(**case)
+    dt = gcjax.default_time_step(scene)
+    runs = [droptower._tower_result(case, scene, gcjax.simulate(scene, duration=droptower.DURATION, dt=f * dt,
+                                                                observe=droptower.OBSERVE, progress=False))
+            for f in (1.0, 2.0)]
+    fine, coarse = runs
+    assert fine["dissipated"] > 0 and fine["separated"]
+    for key in ("peak_force", "rebound_speed", "dissipated"):
+        assert coarse[key] == pytest.approx(fine[key], rel=1e-6), key
+    assert abs(coarse["duration"] - fine["duration"]) <= 2.0 * dt + 1e-15
+
+
 def test_drop_tower_rejects_a_sample_smaller_than_its_tip():
     with pytest.raises(ValueError, match="cells: got 5; the tip covers 19 spheres"):
         droptower.drop_tower("brass260", 3.0, cells=5)
