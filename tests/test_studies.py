@@ -66,7 +66,7 @@ def test_drop_tower_numbers_are_converged_in_the_time_step():
     """The default dt (stability limit / 20, sized for the whole impactor's force on one contact) is small enough
     that twice it moves the drop tower's reported numbers by < 1e-6 relative (peak force, rebound speed, dissipated
     energy; the pulse duration by at most one dt): the margin the README's "The drop tower's time step" quotes
-    (the 36-cell SS302 run at 4 m/s: 3e-8, 0 and 2e-9). On an 8-cell sample, the plastic law, SS302 at 4 m/s
+    (the 36-cell SS302 run at 4 m/s: 2.8e-7, < 2e-6 and 1.4e-9). On an 8-cell sample, the plastic law, SS302 at 4 m/s
     (measured 2.2e-9, 1.3e-8 and 1.8e-8; the duration the same)."""
     case = droptower._inputs("ss302", 4.0, law=gcjax.ContactLaw(), cells=8)
     scene = droptower._tower_scene(**case)
