@@ -124,6 +124,12 @@ SLOW = {
     # install): the exact sphere-flat law (11 s) moves here, the smoothed one staying (and test_kernel.py's DEFAULT
     # loses the smoothed hex-periodic bond table, 14 s)
     "test_kernel.py::test_the_sphere_flat_contacts_take_the_kernel_law[exact]",
+    # then 5m06s for 264 (1 skipped) from a fresh clone with an empty kernel cache (6m57s with the install) in a
+    # slower hour: the slowest default test (48 s, four compiles; the kernel's smoothed-law reverse pass stays in
+    # the default run against its JAX reference, test_kernel_reverse_passes_equal_the_jax_reference[smoothed-f32])
+    # and the program-sharing check (22 s; simulate_many's bit-for-bit test on two devices stays) move here
+    "test_structured.py::test_the_smoothed_law_reverse_pass_in_cpp_gives_the_jax_gradient[impact-f64]",
+    "test_fast_accurate.py::test_runs_of_one_structure_share_a_program_and_equal_simulate",
 }
 # Later default runs (this VM has a normal and a slow mode, the bare plain-JAX stencil at ~9.7 against 24-26
 # us/step; the README quotes the latest): 2m35s for 229 (1 skipped) from a fresh clone late on 2026-12-17 (3m42s
