@@ -790,7 +790,7 @@ ffi::Error kinematics_vjp(ffi::ThreadPool pool, Buf<DT> u, Buf<DT> v, Buf<ffi::S
 }  // namespace
 
 // One build of this file defines one precision's handlers (-DGCJAX_F32: the float32 ones, else float64), so that
-// the two compile side by side and link into one library (gcjax/_kernel.py::_build)
+// the two compile side by side and link into one library (gcjax/_kernel.py::_compile)
 #ifdef GCJAX_F32
 #define GCJAX_DT ffi::F32
 #define GCJAX_SYMBOL(name) gcjax_##name##_f32
