@@ -104,31 +104,77 @@ inline Blend<T> blend(T x, T at, T c) {
 // k_un (delta - delta_r)^(3/2) blended into it over max(delta_max, floor delta_y) (1 -/+ w/2); 0 for delta <= 0. The
 // logarithm of the transition branch only where its blend weight is not 0. ``vjp``: the reverse derivative in
 // every operand for the cotangent g of the force (the same operands, in order, as the exact law's).
+// The smoothed virgin loading curve at bond e (gcjax._contact.loading_force with smoothing w = 2c > 0, delta > 0): its
+// branches blended over delta_y (1 -/+ c) and delta_p (1 -/+ c), the logarithm only where the first blend's weight
+// is not 0. ``P`` holds the per-bond arrays hertz, delta_y, delta_p, alpha, beta, linear_scale, two_radius, c2.
+template <typename T>
+struct Loading {  // the curve's intermediate values at one bond
+  T hz, ts, lg, tr, lin, f1, load;
+  Blend<T> b1, b2;
+};
+
+template <typename T, typename P>
+inline Loading<T> smoothed_loading(const P& p, int64_t e, T delta, T c) {
+  Loading<T> q;
+  const T dy = p.delta_y[e];
+  q.hz = p.hertz[e] * pow15(delta);
+  q.ts = delta > T(0.5) * dy ? delta : dy;
+  q.b1 = blend(delta, dy, c);
+  const bool blended = q.b1.s != T(0) || q.b1.ds_dx != T(0);
+  q.lg = blended ? std::log(q.ts) : T(0);
+  q.tr = blended ? q.ts * (p.alpha[e] + p.beta[e] * q.lg) : T(0);
+  q.lin = p.linear_scale[e] * (p.two_radius[e] * delta + p.c2[e]);
+  q.f1 = q.hz + q.b1.s * (q.tr - q.hz);
+  q.b2 = blend(delta, p.delta_p[e], c);
+  q.load = q.f1 + q.b2.s * (q.lin - q.f1);
+  return q;
+}
+
+// The cotangents of the smoothed loading curve's operands for the cotangent g of its value q.load, added to g_delta
+// and to the entries 0-7 of ``g`` (hertz, delta_y, delta_p, alpha, beta, linear_scale, two_radius, c2).
+template <typename T, typename P>
+inline void smoothed_loading_vjp(const P& p, int64_t e, T delta, const Loading<T>& q, T g_load, T& g_delta, T* g) {
+  // load = f1 + s2 (lin - f1), s2 at delta_p; lin = linear_scale (two_radius delta + c2)
+  const T g_f1 = g_load * (T(1) - q.b2.s), g_lin = g_load * q.b2.s, g2 = g_load * (q.lin - q.f1);
+  g_delta += g2 * q.b2.ds_dx + g_lin * p.linear_scale[e] * p.two_radius[e];
+  g[2] += g2 * q.b2.ds_dat;
+  g[5] += g_lin * (p.two_radius[e] * delta + p.c2[e]);
+  g[6] += g_lin * p.linear_scale[e] * delta;
+  g[7] += g_lin * p.linear_scale[e];
+  // f1 = hz + s1 (tr - hz), s1 at delta_y; hz = hertz delta^(3/2); tr = ts (alpha + beta ln ts)
+  const T g_hz = g_f1 * (T(1) - q.b1.s), g_tr = g_f1 * q.b1.s, g1 = g_f1 * (q.tr - q.hz);
+  g_delta += g1 * q.b1.ds_dx + g_hz * p.hertz[e] * T(1.5) * std::sqrt(delta);
+  g[1] += g1 * q.b1.ds_dat;
+  g[0] += g_hz * pow15(delta);
+  g[3] += g_tr * q.ts;
+  g[4] += g_tr * q.ts * q.lg;
+  const T g_ts = g_tr * (p.alpha[e] + p.beta[e] * q.lg + p.beta[e]);
+  if (delta > T(0.5) * p.delta_y[e])
+    g_delta += g_ts;
+  else
+    g[1] += g_ts;
+}
+
+// The smoothed elastic-plastic law (gcjax._contact.contact_force with smoothing w > 0, the same arithmetic): the
+// smoothed loading curve, the unloading curve k_un (delta - delta_r)^(3/2) blended into it over
+// max(delta_max, floor delta_y) (1 -/+ w/2); 0 for delta <= 0. ``vjp``: the reverse derivative in every operand for
+// the cotangent g of the force (the same operands, in order, as the exact law's).
 template <typename T>
 struct Smoothed {
   const T *hertz, *delta_y, *delta_p, *alpha, *beta, *linear_scale, *two_radius, *c2, *delta_max, *k_un, *delta_r;
   T c, floor;  // half the relative blend width, and the switch floor (gcjax._contact.SWITCH_FLOOR)
 
   struct Terms {  // the law's intermediate values at one bond
-    T hz, ts, lg, tr, lin, f1, load, xu, un, at;
-    Blend<T> b1, b2, b3;
+    Loading<T> loading;
+    T xu, un, at;
+    Blend<T> b3;
   };
   Terms terms(int64_t e, T delta) const {
     Terms q;
-    const T dy = delta_y[e];
-    q.hz = hertz[e] * pow15(delta);
-    q.ts = delta > T(0.5) * dy ? delta : dy;
-    q.b1 = blend(delta, dy, c);
-    const bool blended = q.b1.s != T(0) || q.b1.ds_dx != T(0);
-    q.lg = blended ? std::log(q.ts) : T(0);
-    q.tr = blended ? q.ts * (alpha[e] + beta[e] * q.lg) : T(0);
-    q.lin = linear_scale[e] * (two_radius[e] * delta + c2[e]);
-    q.f1 = q.hz + q.b1.s * (q.tr - q.hz);
-    q.b2 = blend(delta, delta_p[e], c);
-    q.load = q.f1 + q.b2.s * (q.lin - q.f1);
+    q.loading = smoothed_loading(*this, e, delta, c);
     q.xu = delta - delta_r[e];
     q.un = k_un[e] * pow15(q.xu);
-    const T lowest = floor * dy;
+    const T lowest = floor * delta_y[e];
     q.at = delta_max[e] > lowest ? delta_max[e] : lowest;
     q.b3 = blend(delta, q.at, c);
     return q;
@@ -136,47 +182,29 @@ struct Smoothed {
   T operator()(int64_t e, T delta) const {
     if (!(delta > T(0))) return T(0);
     const Terms q = terms(e, delta);
-    return q.un + q.b3.s * (q.load - q.un);
+    return q.un + q.b3.s * (q.loading.load - q.un);
   }
   // out: the cotangents of delta and of the 11 operands (hertz, ..., delta_r), each at bond e
   void vjp(int64_t e, T delta, T g, T* const* out) const {
     for (int k = 0; k < 12; ++k) out[k][e] = T(0);
     if (!(delta > T(0))) return;
     const Terms q = terms(e, delta);
-    T g_delta = T(0), g_dy = T(0);
+    T g_delta = T(0), g_law[8] = {};
     // F = un + s3 (load - un), s3 at max(delta_max, floor delta_y)
-    const T g_un = g * (T(1) - q.b3.s), g_load = g * q.b3.s, g3 = g * (q.load - q.un);
+    const T g_un = g * (T(1) - q.b3.s), g_load = g * q.b3.s, g3 = g * (q.loading.load - q.un);
     g_delta += g3 * q.b3.ds_dx;
     if (delta_max[e] > floor * delta_y[e])
       out[9][e] = g3 * q.b3.ds_dat;
     else
-      g_dy += g3 * q.b3.ds_dat * floor;
+      g_law[1] += g3 * q.b3.ds_dat * floor;
     // un = k_un (delta - delta_r)^(3/2)
     const T g_xu = q.xu > T(0) ? g_un * k_un[e] * T(1.5) * std::sqrt(q.xu) : T(0);
     out[10][e] = g_un * pow15(q.xu);
     out[11][e] = -g_xu;
     g_delta += g_xu;
-    // load = f1 + s2 (lin - f1), s2 at delta_p; lin = linear_scale (two_radius delta + c2)
-    const T g_f1 = g_load * (T(1) - q.b2.s), g_lin = g_load * q.b2.s, g2 = g_load * (q.lin - q.f1);
-    g_delta += g2 * q.b2.ds_dx + g_lin * linear_scale[e] * two_radius[e];
-    out[3][e] = g2 * q.b2.ds_dat;
-    out[6][e] = g_lin * (two_radius[e] * delta + c2[e]);
-    out[7][e] = g_lin * linear_scale[e] * delta;
-    out[8][e] = g_lin * linear_scale[e];
-    // f1 = hz + s1 (tr - hz), s1 at delta_y; hz = hertz delta^(3/2); tr = ts (alpha + beta ln ts)
-    const T g_hz = g_f1 * (T(1) - q.b1.s), g_tr = g_f1 * q.b1.s, g1 = g_f1 * (q.tr - q.hz);
-    g_delta += g1 * q.b1.ds_dx + g_hz * hertz[e] * T(1.5) * std::sqrt(delta);
-    g_dy += g1 * q.b1.ds_dat;
-    out[1][e] = g_hz * pow15(delta);
-    out[4][e] = g_tr * q.ts;
-    out[5][e] = g_tr * q.ts * q.lg;
-    const T g_ts = g_tr * (alpha[e] + beta[e] * q.lg + beta[e]);
-    if (delta > T(0.5) * delta_y[e])
-      g_delta += g_ts;
-    else
-      g_dy += g_ts;
+    smoothed_loading_vjp(*this, e, delta, q.loading, g_load, g_delta, g_law);
     out[0][e] = g_delta;
-    out[2][e] = g_dy;
+    for (int k = 0; k < 8; ++k) out[k + 1][e] = g_law[k];
   }
 };
 
@@ -453,16 +481,21 @@ void kinematics_vjp_pass(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t wi
     std::fill(bar_v, bar_v + 3 * n, T(0));
 }
 
-// The history kernel: per bond, the history grown to the in-step peak overlap (gcjax._contact.update_history)
-// and, where it grew beyond first yield, the unloading curve (gcjax._contact._unloading with the energy
-// guard) and the plastic work W_load(delta_max) - stored energy (gcjax._contact._curve_and_dissipation); elsewhere
-// the carried values. The logarithms are taken only for those bonds.
+// The history kernel: per bond, the history grown to the in-step peak overlap (gcjax._contact.update_history, the
+// exact or, with a half blend width c > 0, the smoothed loading curve) and, where it grew beyond first yield, the
+// unloading curve (gcjax._contact._unloading with the energy guard) and the plastic work W_load(delta_max) - stored
+// energy (gcjax._contact._curve_and_dissipation); elsewhere the carried values. The logarithms are taken only for
+// those bonds.
 template <typename T>
 struct Law {
   const T *hertz, *delta_y, *delta_p, *alpha, *beta, *linear_scale, *two_radius, *c2, *force_y, *yield_stress,
       *modulus, *stiffness;
+  T c;  // half the relative blend width of the smoothed law; 0: the exact law
 
-  T loading(int64_t e, T delta) const { return virgin_loading(*this, e, delta); }
+  T loading(int64_t e, T delta) const {
+    if (c == T(0)) return virgin_loading(*this, e, delta);
+    return delta > T(0) ? smoothed_loading(*this, e, delta, c).load : T(0);
+  }
   T primitive(int64_t e, T x) const {  // G(x) = alpha x^2/2 + beta x^2 (ln x / 2 - 1/4)
     const T safe = x > T(0) ? x : T(1);
     return alpha[e] * (safe * safe) / T(2) + beta[e] * (safe * safe) * (std::log(safe) / T(2) - T(0.25));
@@ -477,6 +510,38 @@ struct Law {
                                       + linear_scale[e] * c2[e] * (beyond - dp) : T(0);
     return hertz_part + transition + linear;
   }
+  // the cotangents of work(e, delta) for its cotangent g_work, added to g_delta and to g (the 12 parameters)
+  void work_vjp(int64_t e, T delta, T g_work, T& g_delta, T* g) const {
+    const T dy = delta_y[e], dp = delta_p[e];
+    const T m = std::min(delta, dy);
+    g[0] += g_work * T(0.4) * (m > T(0) ? m * m * std::sqrt(m) : T(0));
+    split(delta, dy, m > T(0) ? g_work * hertz[e] * m * std::sqrt(m) : T(0), g_delta, g[1], false);
+    if (delta > dy) {  // G(clip(delta, delta_y, delta_p)) - G(delta_y), G' = alpha x + beta x ln x
+      const T x = std::min(delta, dp), lx = std::log(x), ly = std::log(dy);
+      split(delta, dp, g_work * (alpha[e] * x + beta[e] * x * lx), g_delta, g[2], false);
+      g[1] -= g_work * (alpha[e] * dy + beta[e] * dy * ly);
+      g[3] += g_work * (x * x - dy * dy) / T(2);
+      g[4] += g_work * (x * x * (lx / T(2) - T(0.25)) - dy * dy * (ly / T(2) - T(0.25)));
+    }
+    if (delta > dp) {
+      g_delta += g_work * (stiffness[e] * delta + linear_scale[e] * c2[e]);
+      g[2] -= g_work * (stiffness[e] * dp + linear_scale[e] * c2[e]);
+      g[11] += g_work * T(0.5) * (delta * delta - dp * dp);
+      g[5] += g_work * c2[e] * (delta - dp);
+      g[7] += g_work * linear_scale[e] * (delta - dp);
+    }
+  }
+  // the cotangent g of min(x, y) (larger: max) sent to x or y, half each at a tie (JAX's minimum and maximum)
+  static void split(T x, T y, T g, T& g_x, T& g_y, bool larger) {
+    if (x == y) {
+      g_x += T(0.5) * g;
+      g_y += T(0.5) * g;
+    } else if ((x < y) != larger) {
+      g_x += g;
+    } else {
+      g_y += g;
+    }
+  }
 };
 
 template <typename T>
@@ -485,10 +550,16 @@ inline T pow25(T x) {
 }
 
 // The largest overlap within the step from (y0, d0) at its start to (y1, d1) at its end: the maximum of their Hermite
-// cubic (gcjax._integrate.hermite_peak, the same arithmetic: the stationary point where the slope turns from
+// cubic (gcjax._integrate.hermite_peak, the same arithmetic: the stationary point s where the slope turns from
 // rising to falling, else the larger end), branch-free.
 template <typename T>
-inline T hermite_peak(T y0, T d0, T y1, T d1, T h) {
+struct Peak {
+  T value, s;
+  bool interior;
+};
+
+template <typename T>
+inline Peak<T> hermite_max(T y0, T d0, T y1, T d1, T h) {
   const T c1 = h * d0, c2 = T(3) * (y1 - y0) - h * (T(2) * d0 + d1), c3 = T(2) * (y0 - y1) + h * (d0 + d1);
   T a = T(3) * c3, b = T(2) * c2, q = c1;
   const T largest = std::max(std::max(std::abs(a), std::abs(b)), std::abs(q));
@@ -503,7 +574,12 @@ inline T hermite_peak(T y0, T d0, T y1, T d1, T h) {
   const bool interior = resolved & (d0 > T(0)) & (d1 <= T(0)) & (denominator > T(0));
   const T s = std::min(std::max(T(2) * q / (interior ? denominator : T(1)), T(0)), T(1));
   const T end = y1 >= y0 ? y1 : y0;
-  return interior ? y0 + s * (c1 + s * (c2 + s * c3)) : end;
+  return {interior ? y0 + s * (c1 + s * (c2 + s * c3)) : end, s, interior};
+}
+
+template <typename T>
+inline T hermite_peak(T y0, T d0, T y1, T d1, T h) {
+  return hermite_max(y0, d0, y1, d1, h).value;
 }
 
 template <typename T>
@@ -553,6 +629,93 @@ void history_pass(ffi::ThreadPool& pool, int64_t b, const T* delta, const T* rat
       }
     }
   });
+}
+
+// The history kernel's reverse pass at bond e for the smoothed law (c > 0; the derivative of
+// gcjax._rollout._kernel_history's reference, the Hermite peak's at its fixed s): for the cotangents g of (peak,
+// delta_max, force_max, k_un, delta_r, dissipated) after the step, out (22 arrays) gets those of delta, rate,
+// last_delta, last_rate, dt (the bond's share), delta_max, force_max, k_un, delta_r, dissipated before it and of the
+// law's 12 parameters (the grown_history handler's argument order).
+template <typename T>
+void history_vjp(const Law<T>& law, int64_t e, T y1, T d1, T y0, T d0, bool started, T h, T delta_max, T force_max,
+                 bool guard, bool dissipation, const T* g, T* const* out) {
+  constexpr T kYieldPressure = T(1.6);  // gcjax._contact.YIELD_PRESSURE_FACTOR
+  constexpr T kPi = T(3.141592653589793238462643383279502884L);
+  T bar[22] = {};
+  T* g_law = bar + 10;
+  const Peak<T> p = started ? hermite_max(y0, d0, y1, d1, h) : Peak<T>{y1, T(0), false};
+  const T peak = p.value;
+  const bool grew = peak > delta_max;
+  const T dmax = grew ? peak : delta_max;
+  const T fmax = grew ? law.loading(e, peak) : force_max;
+  T g_peak = g[0], g_dmax = g[1], g_fmax = g[2];
+  if (grew && dmax > law.delta_y[e]) {  // the curve (and plastic work) of the grown history
+    const T f = fmax > T(0) ? fmax : T(1);
+    const T p_y = kYieldPressure * law.yield_stress[e];
+    const T area = (T(2) * f + law.force_y[e]) / (T(2) * kPi * p_y), a_p = std::sqrt(area);
+    const T shift = T(3) * f / (T(4) * law.modulus[e] * a_p);
+    const T dr1 = dmax - shift;
+    const T work = (guard || dissipation) ? law.work(e, dmax) : T(0);
+    const T dr2 = dmax - T(2.5) * work / f;
+    const T dr = guard ? std::max(dr1, dr2) : dr1;
+    const T gap = dmax - dr, width = gap > T(0) ? gap : T(1), w15 = width * std::sqrt(width), k = f / w15;
+    T g_k = g[3], g_dr = g[4], g_work = T(0), g_d = T(0), g_f = T(0);
+    if (dissipation) {  // W_p = W_load(delta_max) - 0.4 k ((delta_max - dr)^(5/2) - (-dr)^(5/2)_+)
+      g_work += g[5];
+      if (dmax > std::max(dr, T(0))) {
+        const T x = dmax - dr, x15 = x * std::sqrt(x), floor15 = -dr > T(0) ? -dr * std::sqrt(-dr) : T(0);
+        g_k -= g[5] * T(0.4) * (pow25(x) - pow25(-dr));
+        g_d -= g[5] * k * x15;
+        g_dr -= g[5] * (k * floor15 - k * x15);
+      }
+    }
+    g_f += g_k / w15;  // k = f / width^(3/2)
+    if (gap > T(0)) {
+      const T g_width = T(-1.5) * g_k * k / width;
+      g_d += g_width;
+      g_dr -= g_width;
+    }
+    T g_dr1 = T(0), g_dr2 = T(0);
+    if (guard)
+      Law<T>::split(dr1, dr2, g_dr, g_dr1, g_dr2, true);
+    else
+      g_dr1 = g_dr;
+    g_d += g_dr2 + g_dr1;  // dr2 = delta_max - 2.5 W / f; dr1 = delta_max - 3 f / (4 E* a_p)
+    g_work -= T(2.5) * g_dr2 / f;
+    g_f += T(2.5) * g_dr2 * work / (f * f) - g_dr1 * T(3) / (T(4) * law.modulus[e] * a_p);
+    g_law[10] += g_dr1 * shift / law.modulus[e];
+    const T g_area = g_dr1 * shift / a_p / (T(2) * a_p);  // a_p = sqrt((2 f + F_y) / (2 pi p_y))
+    g_f += g_area / (kPi * p_y);
+    g_law[8] += g_area / (T(2) * kPi * p_y);
+    g_law[9] -= kYieldPressure * g_area * area / p_y;
+    if (guard || dissipation) law.work_vjp(e, dmax, g_work, g_d, g_law);
+    g_dmax += g_d;
+    if (fmax > T(0)) g_fmax += g_f;
+  } else {  // the curve carried
+    bar[7] = g[3];
+    bar[8] = g[4];
+    bar[9] = g[5];
+  }
+  if (grew) {  // delta_max <- peak, F_max <- F_load(peak)
+    g_peak += g_dmax;
+    if (peak > T(0)) smoothed_loading_vjp(law, e, peak, smoothed_loading(law, e, peak, law.c), g_fmax, g_peak, g_law);
+  } else {
+    bar[5] = g_dmax;
+    bar[6] = g_fmax;
+  }
+  if (!started) {
+    bar[0] = g_peak;
+  } else if (p.interior) {  // y0 + s c1 + s^2 c2 + s^3 c3 at the fixed s
+    const T s = p.s, s2 = s * s, s3 = s2 * s;
+    bar[2] = g_peak * (T(1) - T(3) * s2 + T(2) * s3);
+    bar[3] = g_peak * h * (s - T(2) * s2 + s3);
+    bar[0] = g_peak * (T(3) * s2 - T(2) * s3);
+    bar[1] = g_peak * h * (s3 - s2);
+    bar[4] = g_peak * (d0 * s - (T(2) * d0 + d1) * s2 + (d0 + d1) * s3);
+  } else {
+    bar[y1 >= y0 ? 0 : 2] = g_peak;
+  }
+  for (int k = 0; k < 22; ++k) out[k][e] = bar[k];
 }
 
 template <ffi::DataType DT>
@@ -720,11 +883,12 @@ ffi::Error grown_history(ffi::ThreadPool pool, Buf<DT> delta, Buf<DT> rate, Buf<
                          ffi::ResultBuffer<DT> peak, ffi::ResultBuffer<DT> new_delta_max,
                          ffi::ResultBuffer<DT> new_force_max, ffi::ResultBuffer<DT> new_k_un,
                          ffi::ResultBuffer<DT> new_delta_r, ffi::ResultBuffer<DT> new_dissipated, bool guard,
-                         bool with_dissipation) {
+                         bool with_dissipation, double half_width) {
   using T = ffi::NativeType<DT>;
   const Law<T> law{hertz.typed_data(), delta_y.typed_data(), delta_p.typed_data(), alpha.typed_data(),
                    beta.typed_data(), linear_scale.typed_data(), two_radius.typed_data(), c2.typed_data(),
-                   force_y.typed_data(), yield_stress.typed_data(), modulus.typed_data(), stiffness.typed_data()};
+                   force_y.typed_data(), yield_stress.typed_data(), modulus.typed_data(), stiffness.typed_data(),
+                   T(half_width)};
   const int64_t b = delta.dimensions()[0];
   history_pass<T>(pool, b, delta.typed_data(), rate.typed_data(), last_delta.typed_data(), last_rate.typed_data(),
                   started.typed_data()[0] != 0, dt.typed_data()[0], delta_max.typed_data(), force_max.typed_data(),
@@ -732,6 +896,41 @@ ffi::Error grown_history(ffi::ThreadPool pool, Buf<DT> delta, Buf<DT> rate, Buf<
                   new_delta_max->typed_data(), new_force_max->typed_data(), new_k_un->typed_data(),
                   new_delta_r->typed_data(), with_dissipation ? new_dissipated->typed_data() : nullptr);
   if (!with_dissipation) std::fill(new_dissipated->typed_data(), new_dissipated->typed_data() + b, T(0));
+  return ffi::Error::Success();
+}
+
+// The history kernel's reverse pass (the smoothed law): the arguments of grown_history, then the cotangents of its
+// six results; returns the 22 cotangents of history_vjp, each (B,).
+template <ffi::DataType DT>
+ffi::Error grown_history_vjp(ffi::ThreadPool pool, ffi::RemainingArgs args, ffi::RemainingRets rets, bool guard,
+                             bool with_dissipation, double half_width) {
+  using T = ffi::NativeType<DT>;
+  const T* in[29] = {};
+  for (size_t k = 0; k < 29; ++k) {
+    if (k == 4) continue;
+    const auto buffer = args.get<Buf<DT>>(k);
+    if (!buffer.has_value()) return buffer.error();
+    in[k] = buffer->typed_data();
+  }
+  const auto started = args.get<ffi::Buffer<ffi::S32, 0>>(4);
+  if (!started.has_value()) return started.error();
+  T* out[22];
+  for (size_t k = 0; k < 22; ++k) {
+    auto buffer = rets.get<Buf<DT>>(k);
+    if (!buffer.has_value()) return buffer.error();
+    out[k] = (*buffer)->typed_data();
+  }
+  const Law<T> law{in[11], in[12], in[13], in[14], in[15], in[16], in[17], in[18], in[19], in[20], in[21], in[22],
+                   T(half_width)};
+  const bool first = started->typed_data()[0] != 0;
+  const T h = in[5][0];
+  in_chunks(pool, args.get<Buf<DT>>(0)->dimensions()[0], [&](int64_t begin, int64_t end) {
+    for (int64_t e = begin; e < end; ++e) {
+      const T g[6] = {in[23][e], in[24][e], in[25][e], in[26][e], in[27][e], in[28][e]};
+      history_vjp(law, e, in[0][e], in[1][e], in[2][e], in[3][e], first, h, in[6][e], in[7][e], guard,
+                  with_dissipation, g, out);
+    }
+  });
   return ffi::Error::Success();
 }
 
@@ -855,9 +1054,15 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(smoothed_law_vjp), smoothed_law_vjp<G
     .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
     .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
     .Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>() \
-    .Attr<bool>("guard").Attr<bool>("with_dissipation")
+    GCJAX_HISTORY_ATTRS
+// the history's attributes: the energy guard, the plastic work, and the smoothed law's half blend width (0: exact)
+#define GCJAX_HISTORY_ATTRS .Attr<bool>("guard").Attr<bool>("with_dissipation").Attr<double>("half_width")
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(history), grown_history<GCJAX_DT>, GCJAX_HISTORY(GCJAX_DT));
+// its reverse pass (the smoothed law): the history's arguments and the cotangents of its six results; returns 22
+XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(history_vjp), grown_history_vjp<GCJAX_DT>,
+                              ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().RemainingArgs().RemainingRets()
+                                  GCJAX_HISTORY_ATTRS);
 
 // u, v, bond_i, bond_j, d0, d0_norm, gap0; returns the overlaps and (with_rate) the overlap rates, each (B,)
 #define GCJAX_KINEMATICS(DT) ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<Buf<DT>>().Arg<Buf<DT>>() \

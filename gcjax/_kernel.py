@@ -12,8 +12,9 @@ A collinear chain without flats runs its whole RK4 step as one call (:func:`chai
 
 Reverse mode: the bond and kinematics passes have reverse passes of their own in C++ (the law's derivatives
 from its JAX reference, elementwise), and so has the smoothed law alone (also used as the reverse pass of the
-structured paths' JAX smoothed law); the history pass and the exact plastic law alone are differentiated through
-their pure-JAX reference. Values and gradients agree with the pure-JAX path
+structured paths' JAX smoothed law) and the history pass with the smoothed law; the exact law's history pass and
+the exact plastic law alone are differentiated through their pure-JAX reference. Values and gradients agree with
+the pure-JAX path
 to round-off (``tests/test_kernel.py``).
 """
 
@@ -41,7 +42,8 @@ SOURCE = Path(__file__).with_name("_bonds.cc")
 # trap bookkeeping, which keep the compiler from vectorising square roots and selects
 FLAGS = ("-O3", "-std=c++17", "-fPIC", "-fno-math-errno", "-fno-trapping-math", "-ffp-contract=off")
 PRECISIONS = ((), ("-DGCJAX_F32",))  # one object each (float64, float32), compiled side by side, linked into one
-TARGETS = tuple(f"gcjax_{name}_{dtype}" for name in ("hertz", "plastic", "history", "kinematics", "plastic_law",
+TARGETS = tuple(f"gcjax_{name}_{dtype}" for name in ("hertz", "plastic", "history", "history_vjp", "kinematics",
+                                                    "plastic_law",
                                                     "smoothed_law", "smoothed_law_vjp", "push", "push_vjp",
                                                     "kinematics_vjp", "chain_hertz_rk4",
                                                     "chain_plastic_rk4") for dtype in ("f64", "f32"))
@@ -393,29 +395,58 @@ def smoothed_law(smoothing: float, reference=None):
     return lambda delta, bond, delta_max, curve: hybrid(delta, bond, delta_max, curve)
 
 
-def grown_history(*, energy_guard: bool, dissipation: bool, reference, batched_reference: bool = False):
+def grown_history(*, energy_guard: bool, dissipation: bool, reference, batched_reference: bool = False,
+                  smoothing: float = 0.0):
     """The bonds' in-step peak overlaps and their history grown to them, ``f(now, last, started, dt, bond,
     delta_max, force_max, curve, dissipated) -> (peak, delta_max, force_max, curve, dissipated)``: ``now`` and
     ``last`` the (overlap, rate) pairs (B,) at the step's end and start, the peak the Hermite maximum between them
     (``now``'s overlap where ``started`` is 0, the first step); each bond's unloading curve (and, with
     ``dissipation``, its plastic work; else None) recomputed only where its history grew beyond first yield, by
-    the kernel; differentiated through ``reference`` (the pure-JAX function of the same arguments), which also
-    runs a ``vmap`` batch with ``batched_reference`` (:func:`_differentiated_through`)."""
+    the kernel. ``reference``: the pure-JAX function of the same arguments, which also runs a ``vmap`` batch with
+    ``batched_reference`` (:func:`_batched_as`). The exact law (``smoothing`` 0) is differentiated through
+    ``reference`` (:func:`_differentiated_through`); the smoothed law of relative blend width ``smoothing`` has the
+    kernel's own reverse pass (``history_vjp``: the reference's derivative, the Hermite peak's at its fixed s), one
+    pass where XLA ran the reference's reverse derivative as ~150 passes a step."""
     _require()
+    attributes = dict(guard=bool(energy_guard), with_dissipation=bool(dissipation),
+                      half_width=np.float64(0.5 * smoothing))
+
+    def law_of(bond, n_bonds, dtype):
+        return _per_bond((*_plastic_law_operands(bond), bond.force_y, bond.yield_stress, bond.effective_modulus,
+                          bond.stiffness), n_bonds, dtype)
+
+    def operands(now, last, started, dt, delta_max, force_max, curve, dissipated, law):
+        dtype = delta_max.dtype
+        return (*now, *last, jnp.asarray(started, jnp.int32), jnp.asarray(dt, dtype), delta_max, force_max, *curve,
+                delta_max if dissipated is None else dissipated, *law)
 
     def call(now, last, started, dt, bond, delta_max, force_max, curve, dissipated):
         n_bonds, dtype = delta_max.shape[0], delta_max.dtype
-        law = _per_bond((*_plastic_law_operands(bond), bond.force_y, bond.yield_stress, bond.effective_modulus,
-                         bond.stiffness), n_bonds, dtype)
         shape = jax.ShapeDtypeStruct((n_bonds,), dtype)
         # the history in place (the kernel reads each bond's entries before it writes them): the step's carry
         # needs no copies
         aliases = {6: 1, 7: 2, 8: 3, 9: 4, **({10: 5} if dissipated is not None else {})}
         out = jax.ffi.ffi_call(_target("history", dtype), (shape,) * 6, vmap_method="sequential",
                                input_output_aliases=aliases)(
-            *now, *last, jnp.asarray(started, jnp.int32), jnp.asarray(dt, dtype), delta_max, force_max, *curve,
-            delta_max if dissipated is None else dissipated, *law,
-            guard=bool(energy_guard), with_dissipation=bool(dissipation))
+            *operands(now, last, started, dt, delta_max, force_max, curve, dissipated,
+                      law_of(bond, n_bonds, dtype)), **attributes)
         return out[0], out[1], out[2], (out[3], out[4]), out[5] if dissipation else None
 
-    return _differentiated_through(reference, call, batched_reference=batched_reference)
+    if not smoothing:
+        return _differentiated_through(reference, call, batched_reference=batched_reference)
+
+    def backward(arguments, cotangent):
+        now, last, started, dt, bond, delta_max, force_max, curve, dissipated = arguments
+        n_bonds, dtype = delta_max.shape[0], delta_max.dtype
+        law, pull = jax.vjp(lambda b: law_of(b, n_bonds, dtype), bond)
+        bar_peak, bar_max, bar_force, bar_curve, bar_work = cotangent
+        bars = (bar_peak, bar_max, bar_force, *bar_curve, jnp.zeros_like(delta_max) if bar_work is None else bar_work)
+        shape = jax.ShapeDtypeStruct((n_bonds,), dtype)
+        out = jax.ffi.ffi_call(_target("history_vjp", dtype), (shape,) * 22, vmap_method="sequential")(
+            *operands(now, last, started, dt, delta_max, force_max, curve, dissipated, law),
+            *(x.astype(dtype) for x in bars), **attributes)
+        bar_dt = jnp.sum(out[4]).astype(jnp.result_type(dt)).reshape(jnp.shape(dt))
+        return ((out[0], out[1]), (out[2], out[3]), None, bar_dt, pull(tuple(out[10:]))[0], out[5], out[6],
+                (out[7], out[8]), None if dissipated is None else out[9])
+
+    return _with_vjp(_batched_as(reference, call) if batched_reference else call, backward)

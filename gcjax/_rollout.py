@@ -958,8 +958,9 @@ def _grew_past_yield(new_max, old_max, params):
 
 
 def _kernel_history(static):
-    """The compiled kernel's bond in-step peaks and history (gcjax._kernel.grown_history), differentiated
-    through :func:`_hermite_step_peak` and :func:`_grown_bond_history`."""
+    """The compiled kernel's bond in-step peaks and history (gcjax._kernel.grown_history), the reference
+    :func:`_hermite_step_peak` and :func:`_grown_bond_history` (the exact law's reverse pass; the smoothed law's is
+    the kernel's own)."""
     law = static.law
     dissipation = static.observe.energy
 
@@ -968,7 +969,7 @@ def _kernel_history(static):
         return peak, *_grown_bond_history(static, bond, peak, delta_max, force_max, curve, dissipated, dissipation)
 
     return _kernel.grown_history(energy_guard=law.energy_guard, dissipation=dissipation, reference=reference,
-                                 batched_reference=static.law_kernel)
+                                 batched_reference=static.law_kernel, smoothing=law.smoothing)
 
 
 def _grown_bond_history(static, bond, peak, delta_max, force_max, curve, dissipated, dissipation):
@@ -1024,10 +1025,11 @@ def _wall_law_in_kernel(static) -> bool:
 
 
 def _walls_in_kernel(static) -> bool:
-    """Whether the sphere-flat contacts' exact plastic law and history run on the kernel's law and history passes
-    (on the bond table's kernel path; their overlaps and force sums stay in JAX, W elements): a drop tower's 1315
-    contacts cost a ``lax.cond`` and a dozen (W,) passes a stage on the JAX path."""
-    return _wall_law_in_kernel(static) and not static.law.smoothing
+    """Whether the sphere-flat contacts' plastic law and history run on the kernel's law and history passes
+    (:func:`_wall_law_in_kernel`; their overlaps and force sums stay in JAX, W elements): a drop tower's 1315
+    contacts cost a ``lax.cond`` and a dozen (W,) passes a stage on the JAX path (exact law), and the smoothed
+    law's history ~50 passes a step in its reverse pass however few the contacts."""
+    return _wall_law_in_kernel(static)
 
 
 def _contact_history(static, arrays, params, state, history, curves, previous, n, grow=None, measure=None):
@@ -1128,8 +1130,8 @@ def _kernel_choice(scene, static, kernel):
     """(bond kernel, law kernel): whether the step takes its bond forces and bond history from the compiled
     kernel. On the bond table the kernel runs the whole bond pass; on the structured (slice) paths, whose slices
     stay in JAX, it runs the exact plastic law and the bond history (no whole-array ``lax.cond``: the logarithm
-    only for the bonds loading beyond first yield), or the smoothed law's reverse pass (:func:`_kernel_law`; its
-    history stays in JAX). (A collinear chain without flats or friction runs its whole step in the kernel instead:
+    only for the bonds loading beyond first yield), or the smoothed law's reverse pass (:func:`_kernel_law`) and its
+    bond history with its reverse pass. (A collinear chain without flats or friction runs its whole step in the kernel instead:
     :func:`_fused_chain`, decided in :func:`make_rollout`.) ``kernel`` None (where it applies and builds), True
     (required: a ValueError gives the reasons it does not apply) or False."""
     law = scene.law
@@ -1263,9 +1265,8 @@ def _pass(static: _Static, arrays, mat: Material, thresholds, end=None):
     previous0 = history0 if tracked else None
 
     kernel_forces = _kernel_forces(static, arrays) if static.kernel else None
-    # the history kernel grows the exact law's history; the smoothed law's grows in JAX (its loading curve)
-    grow = _kernel_history(static) if ((static.kernel or static.law_kernel) and static.law.has_history
-                                       and not static.law.smoothing) else None
+    # the history kernel grows the history of either plastic law (the smoothed law's with its own reverse pass)
+    grow = _kernel_history(static) if ((static.kernel or static.law_kernel) and static.law.has_history) else None
     # the kernel's kinematics pass (the arithmetic of _bond_kinematics and _bond_rates); without a history or
     # in-step peaks (Hertz, lean observers) the first stage's bond pass gives the step's overlaps: no such pass
     measure = _kernel.bond_kinematics(arrays, with_rate=tracked) if static.kernel and tracked else None
@@ -1493,10 +1494,10 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
     the stopping step). ``chunked`` (default: as ``progress``) runs that loop without the reports.
 
     ``kernel``: on the bond-table path the RK4 stages take their bond forces, and each step its bond history
-    (the sphere-flat contacts' plastic law too, and with the exact law their history), from the compiled C++ kernel
+    (the sphere-flat contacts' plastic law and history too), from the compiled C++ kernel
     (:mod:`gcjax._kernel`: one pass over the bonds, with its own reverse pass; equal to the pure-JAX table to
     round-off, gradients too; no forward mode) where it applies — the Hertz, exact
-    plastic or smoothed law (the bonds' smoothed law in JAX between the kernel's passes, its history in JAX) without
+    plastic or smoothed law (the bonds' smoothed law in JAX between the kernel's passes) without
     friction, rate dependence or a neighbour list — and builds (None, the default); True requires it, False
     keeps pure JAX.
     On the structured paths the kernel evaluates the exact plastic law and the bond history only (the slices

@@ -16,9 +16,9 @@ import pytest
 import gcjax
 from _records import assert_records_close
 from gcjax import _kernel
-from gcjax._contact import loading_force, unloading_curve
-from gcjax._rollout import (_bond_forces, _bond_kinematics, _bond_rates, _kernel_choice, _kernel_forces, _parameters,
-                            _prepare)
+from gcjax._contact import _curve_and_dissipation, loading_force, unloading_curve
+from gcjax._rollout import (_bond_forces, _bond_kinematics, _bond_rates, _grown_bond_history, _hermite_step_peak,
+                            _kernel_choice, _kernel_forces, _kernel_history, _parameters, _prepare)
 
 R = 3.175e-3
 STEEL = gcjax.material("ss440c")
@@ -199,12 +199,12 @@ def test_without_history_or_peaks_the_first_bond_pass_gives_the_overlaps():
 
 
 @pytest.mark.parametrize("law,expected", [(PLASTIC, {"gcjax_plastic_law": 5, "gcjax_history": 2}),
-                                           (SMOOTHED, {"gcjax_smoothed_law": 5, "gcjax_history": 0})],
+                                           (SMOOTHED, {"gcjax_smoothed_law": 5, "gcjax_history": 2})],
                          ids=["exact", "smoothed"])
 def test_the_sphere_flat_contacts_take_the_kernel_law(law, expected):
     """On the kernel the sphere-flat contacts' law runs on the kernel's law pass (a call a stage and one for the
-    frames' forces): the exact law's, their history on a second history call a step; the smoothed law's with its
-    reverse pass in C++, the history in JAX (the bonds' smoothed law stays in JAX, vectorised). The records equal
+    frames' forces), their history on a second history call a step (the smoothed law's, like its law, with its
+    reverse pass in C++; the bonds' smoothed law stays in JAX, vectorised). The records equal
     the bond table's (the JAX law throughout): an impactor on a free-sided HCP sample whose tip and base contacts
     load beyond first yield (checked)."""
     scene = _scene("hcp-free", law)
@@ -260,6 +260,63 @@ def test_the_smoothed_law_kernel_equals_the_jax_law(dtype, tolerance):
         forces, pull = jax.vjp(jax.jit(kernel), *arguments)
         _assert_trees_close(forces, general, tolerance, f"{name} forces")
         _assert_trees_close(pull(cotangent), expected, tolerance, f"{name} reverse")
+
+
+@pytest.mark.parametrize("energy,guard,dtype,tolerance", [  # 8-10 s each: the default run keeps one
+    (True, True, jnp.float64, 1e-12), pytest.param(False, False, jnp.float64, 1e-12, marks=pytest.mark.slow),
+    pytest.param(True, True, jnp.float32, 1e-4, marks=pytest.mark.slow)],
+                         ids=["dissipation-guard", "plain", "dissipation-guard-f32"])
+def test_the_smoothed_history_kernel_and_its_reverse_pass_equal_the_jax_reference(energy, guard, dtype, tolerance):
+    """gcjax._kernel.grown_history with the smoothed law (the in-step Hermite peaks, the history grown to them with
+    the smoothed loading curve, each yielded bond's unloading curve and plastic work; and its C++ reverse pass)
+    against jax.vjp of its pure-JAX reference, at random histories and (overlap, rate) pairs at both ends of the
+    step (interior and end peaks; bonds that grow below and beyond first yield, and bonds that do not grow), at the
+    first step and later ones: every output, and the cotangents of every input, the step dt and every contact
+    parameter. A parameter's cotangent is compared as its relative sensitivity, bar_p * p, against the largest
+    one (the switch points': their true derivative is ~0, the loading curve being continuous there, so they are
+    round-off of the other terms' size); tolerance 1e-12 (float64; measured 1e-15), 1e-4 (float32)."""
+    law = dataclasses.replace(SMOOTHED, energy_guard=guard)
+    scene = _scene("hcp-free", law)
+    static, arrays = _prepare(scene, 10, 1e-8, gcjax.Observe(energy=energy), dtype, "none", structured=False)
+    bond = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), _parameters(static, arrays,
+                                                                                  scene.particle_material())[0])
+    b, rng, dt = static.n_bonds, np.random.default_rng(5), 2e-8
+    delta_p, delta_y = np.asarray(bond.delta_p, float), np.asarray(bond.delta_y, float)
+    cast = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+    delta_max = cast(rng.uniform(0, 2.0, b) * delta_p * (rng.uniform(size=b) < 0.7))
+    force_max = loading_force(delta_max, bond, smoothing=law.smoothing)
+    k_un, delta_r, work = _curve_and_dissipation(delta_max, force_max, bond, energy_guard=guard)
+    last = rng.uniform(-0.2, 2.5, b) * delta_p
+    samples = (cast(last + rng.normal(0, 0.3, b) * delta_p), cast(rng.normal(0, 1, b) * delta_p / dt),
+               cast(last), cast(rng.normal(0, 1, b) * delta_p / dt))  # (overlap, rate) now, then at the start
+    kernel = _kernel_history(static)
+
+    def reference(now, last, started, dt, bond, delta_max, force_max, curve, dissipated):
+        peak = _hermite_step_peak(*last, *now, started, dt)[0]
+        return peak, *_grown_bond_history(static, bond, peak, delta_max, force_max, curve, dissipated, energy)
+
+    for started in (0, 1):
+        def bound(f):
+            return lambda now, last, dt, *rest: f(now, last, jnp.int32(started), dt, *rest)
+
+        inputs = (samples[:2], samples[2:], cast(dt), bond, delta_max, force_max, (k_un, delta_r),
+                  work if energy else None)
+        (out, pull), (expected, pull_expected) = (jax.vjp(jax.jit(bound(f)), *inputs) for f in (kernel, reference))
+        grew = (np.asarray(expected[1]) > np.asarray(delta_max)) & (np.asarray(expected[1]) > delta_y)
+        assert np.sum(grew) > b // 4 and np.sum(~grew & (np.asarray(delta_max) > delta_y)) > b // 4
+        _assert_trees_close(out, expected, tolerance, f"forward, started {started}")
+        cotangent = jax.tree_util.tree_map(lambda x: cast(rng.normal(size=x.shape)), expected)
+        bars, bars_expected = pull(cotangent), pull_expected(cotangent)
+        _assert_trees_close((*bars[:3], *bars[4:]), (*bars_expected[:3], *bars_expected[4:]), tolerance,
+                            f"reverse, started {started}")
+        sensitivity = [np.asarray(g, float) * np.asarray(p, float) for g, p in ((bars[3], bond),
+                                                                                 (bars_expected[3], bond))
+                       for g, p in zip(jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(p))]
+        n = len(sensitivity) // 2
+        largest = max(np.max(np.abs(x)) for x in sensitivity[n:])
+        assert largest > 0
+        for name, x, y in zip(bond._fields, sensitivity[:n], sensitivity[n:]):
+            np.testing.assert_allclose(x, y, rtol=0, atol=tolerance * largest, err_msg=f"{name}, started {started}")
 
 
 @pytest.mark.slow  # 19 s

@@ -160,10 +160,13 @@ def test_the_compiled_plastic_law_gives_the_jax_gradient_and_vmaps():
     ids=["impact-f64", "load-f32", "load-f64-vmap", "cell2d-f64"])
 def test_the_smoothed_law_reverse_pass_in_cpp_gives_the_jax_gradient(case, dtype, batched):
     """The structured paths run the smoothed law (the design studies' law) in JAX and its reverse pass, bonds and
-    sphere-flat contacts, in C++ (gcjax._kernel.smoothed_law with a reference): the records equal the pure-JAX
-    slices' (kernel=False) bit for bit, and the gradient of a loss that reads the base force, the final state and
+    sphere-flat contacts, in C++ (gcjax._kernel.smoothed_law with a reference), and the history with its reverse
+    pass in C++ (gcjax._kernel.grown_history): the records equal the pure-JAX slices' (kernel=False) to 1e-12 in
+    float64 and 2e-5 in float32 relative to each record's largest value (the history's arithmetic is the JAX
+    path's, its logarithms glibc's), and the gradient of a loss that reads the base force, the final state and
     the plastic work equals theirs, alone and under vmap, to 1e-10 in float64 and 1e-4 in float32 relative to each
-    gradient's largest entry (measured 5e-16 and 1.6e-15 in float64, 3.3e-6 in float32)."""
+    gradient's largest entry (measured on "impact" in float64: records 6.5e-16, gradient 2.9e-15; on "load" in
+    float32: 8.3e-8 and 2.4e-6)."""
     law = gcjax.ContactLaw(smoothing=0.02)
     scene = _chain_scene(case, law)
     dt = gcjax.default_time_step(scene)
@@ -176,9 +179,7 @@ def test_the_smoothed_law_reverse_pass_in_cpp_gives_the_jax_gradient(case, dtype
     assert int(fast.error[1]) == int(general.error[1]) == 0
     assert float(jnp.max(general.history[0])) > float(jnp.min(gcjax.contact_parameters(  # the plastic branches
         STEEL, gcjax.material("al2017"), R, R).delta_y))
-    for name, a, b in zip(fast._fields, fast, general):
-        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
-            np.testing.assert_array_equal(x, y, err_msg=name)
+    assert_records_close(fast, general, 1e-12 if dtype == jnp.float64 else 2e-5)
 
     def loss(kernel):
         def value(e, y):
