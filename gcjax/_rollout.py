@@ -1503,8 +1503,9 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
     On the structured paths the kernel evaluates the exact plastic law and the bond history only (the slices
     stay in JAX): 29.5 against 56.4 us per step for the 1000-bead plastic chain with default observers
     (2026-12-18, medians of three in one process); under ``vmap`` there the batch runs the pure-JAX law. With the
-    smoothed law it runs the law's reverse pass only, bonds and sphere-flat contacts (the forward and the history
-    stay in JAX): the chain gradient 0.74-0.82 of the pure-JAX one's time (2026-12-22, :func:`_kernel_law`). A
+    smoothed law it runs the law's reverse pass (its forward stays in JAX) and the history with its reverse pass,
+    bonds and sphere-flat contacts: the chain gradient 0.74-0.82 of the pure-JAX one's time with the law's reverse
+    pass (2026-12-22, :func:`_kernel_law`), and 0.6-0.75 of that with the history too (2026-12-23). A
     collinear chain without flats or friction (Hertz or the exact law) runs each whole RK4 step as one kernel call
     (:func:`_fused_chain`; derivatives and ``vmap`` through the slices).
 
