@@ -631,7 +631,28 @@ void history_pass(ffi::ThreadPool& pool, int64_t b, const T* delta, const T* rat
   });
 }
 
-// The history kernel's reverse pass at bond e for the smoothed law (c > 0; the derivative of
+// The cotangents of the exact virgin loading curve's operands (virgin_loading; delta > 0) for the cotangent g of its
+// value, added to g_delta and to g (hertz, delta_y, delta_p, alpha, beta, linear_scale, two_radius, c2): none to
+// the switch points, where the branches are selected, not blended.
+template <typename T, typename P>
+inline void virgin_loading_vjp(const P& p, int64_t e, T delta, T g, T& g_delta, T* g_law) {
+  if (delta < p.delta_y[e]) {
+    g_delta += g * p.hertz[e] * T(1.5) * std::sqrt(delta);
+    g_law[0] += g * pow15(delta);
+  } else if (delta < p.delta_p[e]) {
+    const T lg = std::log(delta);
+    g_delta += g * (p.alpha[e] + p.beta[e] * lg + p.beta[e]);
+    g_law[3] += g * delta;
+    g_law[4] += g * delta * lg;
+  } else {
+    g_delta += g * p.linear_scale[e] * p.two_radius[e];
+    g_law[5] += g * (p.two_radius[e] * delta + p.c2[e]);
+    g_law[6] += g * p.linear_scale[e] * delta;
+    g_law[7] += g * p.linear_scale[e];
+  }
+}
+
+// The history kernel's reverse pass at bond e (the smoothed law's for c > 0, else the exact law's; the derivative of
 // gcjax._rollout._kernel_history's reference, the Hermite peak's at its fixed s): for the cotangents g of (peak,
 // delta_max, force_max, k_un, delta_r, dissipated) after the step, out (22 arrays) gets those of delta, rate,
 // last_delta, last_rate, dt (the bond's share), delta_max, force_max, k_un, delta_r, dissipated before it and of the
@@ -698,7 +719,12 @@ void history_vjp(const Law<T>& law, int64_t e, T y1, T d1, T y0, T d0, bool star
   }
   if (grew) {  // delta_max <- peak, F_max <- F_load(peak)
     g_peak += g_dmax;
-    if (peak > T(0)) smoothed_loading_vjp(law, e, peak, smoothed_loading(law, e, peak, law.c), g_fmax, g_peak, g_law);
+    if (!(peak > T(0))) {
+    } else if (law.c != T(0)) {
+      smoothed_loading_vjp(law, e, peak, smoothed_loading(law, e, peak, law.c), g_fmax, g_peak, g_law);
+    } else {
+      virgin_loading_vjp(law, e, peak, g_fmax, g_peak, g_law);
+    }
   } else {
     bar[5] = g_dmax;
     bar[6] = g_fmax;
@@ -899,7 +925,7 @@ ffi::Error grown_history(ffi::ThreadPool pool, Buf<DT> delta, Buf<DT> rate, Buf<
   return ffi::Error::Success();
 }
 
-// The history kernel's reverse pass (the smoothed law): the arguments of grown_history, then the cotangents of its
+// The history kernel's reverse pass: the arguments of grown_history, then the cotangents of its
 // six results; returns the 22 cotangents of history_vjp, each (B,).
 template <ffi::DataType DT>
 ffi::Error grown_history_vjp(ffi::ThreadPool pool, ffi::RemainingArgs args, ffi::RemainingRets rets, bool guard,
@@ -1059,7 +1085,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(smoothed_law_vjp), smoothed_law_vjp<G
 #define GCJAX_HISTORY_ATTRS .Attr<bool>("guard").Attr<bool>("with_dissipation").Attr<double>("half_width")
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(history), grown_history<GCJAX_DT>, GCJAX_HISTORY(GCJAX_DT));
-// its reverse pass (the smoothed law): the history's arguments and the cotangents of its six results; returns 22
+// its reverse pass: the history's arguments and the cotangents of its six results; returns 22
 XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(history_vjp), grown_history_vjp<GCJAX_DT>,
                               ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().RemainingArgs().RemainingRets()
                                   GCJAX_HISTORY_ATTRS);

@@ -12,9 +12,8 @@ A collinear chain without flats runs its whole RK4 step as one call (:func:`chai
 
 Reverse mode: the bond and kinematics passes have reverse passes of their own in C++ (the law's derivatives
 from its JAX reference, elementwise), and so has the smoothed law alone (also used as the reverse pass of the
-structured paths' JAX smoothed law) and the history pass with the smoothed law; the exact law's history pass and
-the exact plastic law alone are differentiated through their pure-JAX reference. Values and gradients agree with
-the pure-JAX path
+structured paths' JAX smoothed law) and the history pass; the exact plastic law alone is differentiated through
+its pure-JAX reference. Values and gradients agree with the pure-JAX path
 to round-off (``tests/test_kernel.py``).
 """
 
@@ -403,10 +402,10 @@ def grown_history(*, energy_guard: bool, dissipation: bool, reference, batched_r
     (``now``'s overlap where ``started`` is 0, the first step); each bond's unloading curve (and, with
     ``dissipation``, its plastic work; else None) recomputed only where its history grew beyond first yield, by
     the kernel. ``reference``: the pure-JAX function of the same arguments, which also runs a ``vmap`` batch with
-    ``batched_reference`` (:func:`_batched_as`). The exact law (``smoothing`` 0) is differentiated through
-    ``reference`` (:func:`_differentiated_through`); the smoothed law of relative blend width ``smoothing`` has the
-    kernel's own reverse pass (``history_vjp``: the reference's derivative, the Hermite peak's at its fixed s), one
-    pass where XLA ran the reference's reverse derivative as ~150 passes a step."""
+    ``batched_reference`` (:func:`_batched_as`). The loading curve: the exact law's (``smoothing`` 0) or the smoothed
+    law's of relative blend width ``smoothing``. Its reverse pass is the kernel's own (``history_vjp``: the
+    reference's derivative, the Hermite peak's at its fixed s), one pass where XLA ran the reference's reverse
+    derivative as ~150 passes a step (the smoothed law's) and its ``lax.cond``s."""
     _require()
     attributes = dict(guard=bool(energy_guard), with_dissipation=bool(dissipation),
                       half_width=np.float64(0.5 * smoothing))
@@ -431,9 +430,6 @@ def grown_history(*, energy_guard: bool, dissipation: bool, reference, batched_r
             *operands(now, last, started, dt, delta_max, force_max, curve, dissipated,
                       law_of(bond, n_bonds, dtype)), **attributes)
         return out[0], out[1], out[2], (out[3], out[4]), out[5] if dissipation else None
-
-    if not smoothing:
-        return _differentiated_through(reference, call, batched_reference=batched_reference)
 
     def backward(arguments, cotangent):
         now, last, started, dt, bond, delta_max, force_max, curve, dissipated = arguments

@@ -958,9 +958,8 @@ def _grew_past_yield(new_max, old_max, params):
 
 
 def _kernel_history(static):
-    """The compiled kernel's bond in-step peaks and history (gcjax._kernel.grown_history), the reference
-    :func:`_hermite_step_peak` and :func:`_grown_bond_history` (the exact law's reverse pass; the smoothed law's is
-    the kernel's own)."""
+    """The compiled kernel's bond in-step peaks and history (gcjax._kernel.grown_history; its reverse pass the
+    kernel's own), its reference :func:`_hermite_step_peak` and :func:`_grown_bond_history`."""
     law = static.law
     dissipation = static.observe.energy
 

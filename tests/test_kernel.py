@@ -262,20 +262,21 @@ def test_the_smoothed_law_kernel_equals_the_jax_law(dtype, tolerance):
         _assert_trees_close(pull(cotangent), expected, tolerance, f"{name} reverse")
 
 
-@pytest.mark.parametrize("energy,guard,dtype,tolerance", [  # 8-10 s each: the default run keeps one
-    (True, True, jnp.float64, 1e-12), pytest.param(False, False, jnp.float64, 1e-12, marks=pytest.mark.slow),
-    pytest.param(True, True, jnp.float32, 1e-4, marks=pytest.mark.slow)],
-                         ids=["dissipation-guard", "plain", "dissipation-guard-f32"])
-def test_the_smoothed_history_kernel_and_its_reverse_pass_equal_the_jax_reference(energy, guard, dtype, tolerance):
-    """gcjax._kernel.grown_history with the smoothed law (the in-step Hermite peaks, the history grown to them with
-    the smoothed loading curve, each yielded bond's unloading curve and plastic work; and its C++ reverse pass)
+@pytest.mark.parametrize("law,energy,guard,dtype,tolerance", [  # 8-10 s each: the default run keeps two
+    (SMOOTHED, True, True, jnp.float64, 1e-12), (PLASTIC, True, True, jnp.float64, 1e-12),
+    pytest.param(SMOOTHED, False, False, jnp.float64, 1e-12, marks=pytest.mark.slow),
+    pytest.param(SMOOTHED, True, True, jnp.float32, 1e-4, marks=pytest.mark.slow)],
+                         ids=["smoothed", "exact", "smoothed-plain", "smoothed-f32"])
+def test_the_history_kernel_and_its_reverse_pass_equal_the_jax_reference(law, energy, guard, dtype, tolerance):
+    """gcjax._kernel.grown_history, the smoothed and the exact law (the in-step Hermite peaks, the history grown to
+    them on the loading curve, each yielded bond's unloading curve and plastic work; and its C++ reverse pass)
     against jax.vjp of its pure-JAX reference, at random histories and (overlap, rate) pairs at both ends of the
     step (interior and end peaks; bonds that grow below and beyond first yield, and bonds that do not grow), at the
     first step and later ones: every output, and the cotangents of every input, the step dt and every contact
     parameter. A parameter's cotangent is compared as its relative sensitivity, bar_p * p, against the largest
     one (the switch points': their true derivative is ~0, the loading curve being continuous there, so they are
     round-off of the other terms' size); tolerance 1e-12 (float64; measured 1e-15), 1e-4 (float32)."""
-    law = dataclasses.replace(SMOOTHED, energy_guard=guard)
+    law = dataclasses.replace(law, energy_guard=guard)
     scene = _scene("hcp-free", law)
     static, arrays = _prepare(scene, 10, 1e-8, gcjax.Observe(energy=energy), dtype, "none", structured=False)
     bond = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), _parameters(static, arrays,
