@@ -1129,8 +1129,8 @@ def _kernel_choice(scene, static, kernel):
     """(bond kernel, law kernel): whether the step takes its bond forces and bond history from the compiled
     kernel. On the bond table the kernel runs the whole bond pass; on the structured (slice) paths, whose slices
     stay in JAX, it runs the exact plastic law and the bond history (no whole-array ``lax.cond``: the logarithm
-    only for the bonds loading beyond first yield), or the smoothed law's reverse pass (:func:`_kernel_law`) and its
-    bond history with its reverse pass. (A collinear chain without flats or friction runs its whole step in the kernel instead:
+    only for the bonds loading beyond first yield), or the smoothed law's reverse pass (:func:`_kernel_law`) and
+    its bond history. (A collinear chain without flats or friction runs its whole step in the kernel instead:
     :func:`_fused_chain`, decided in :func:`make_rollout`.) ``kernel`` None (where it applies and builds), True
     (required: a ValueError gives the reasons it does not apply) or False."""
     law = scene.law
@@ -1264,7 +1264,7 @@ def _pass(static: _Static, arrays, mat: Material, thresholds, end=None):
     previous0 = history0 if tracked else None
 
     kernel_forces = _kernel_forces(static, arrays) if static.kernel else None
-    # the history kernel grows the history of either plastic law (the smoothed law's with its own reverse pass)
+    # the history kernel grows the history of either plastic law, with a reverse pass of its own
     grow = _kernel_history(static) if ((static.kernel or static.law_kernel) and static.law.has_history) else None
     # the kernel's kinematics pass (the arithmetic of _bond_kinematics and _bond_rates); without a history or
     # in-step peaks (Hertz, lean observers) the first stage's bond pass gives the step's overlaps: no such pass
