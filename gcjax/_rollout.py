@@ -991,13 +991,13 @@ def _grown_bond_history(static, bond, peak, delta_max, force_max, curve, dissipa
 
 def _kernel_grown(static, grow, params, history, curves, kin, rates, previous, n, dt):
     """The in-step peaks, history and curves of a step from the kernel ``grow``: the bonds', and the sphere-flat
-    contacts' where :func:`_walls_in_kernel` (else from the JAX path, their curves recomputed when one yields):
+    contacts' where :func:`_wall_law_in_kernel` (else from the JAX path, their curves recomputed when one yields):
     (peaks, previous, history, curves)."""
     bond, wall, _ = params
     works = curves[2] if curves[2] is not None else (None, None)
     started = (n > 0).astype(jnp.int32)
     dissipation = curves[2] is not None
-    if _walls_in_kernel(static):
+    if _wall_law_in_kernel(static):
         now = _step_samples(kin, rates)
         wall_peak, wall_max, wall_force, wall_curve, wall_work = grow(
             now[2:], previous[2:], started, dt, wall, history[2], history[3], curves[1], works[1])
@@ -1015,20 +1015,14 @@ def _kernel_grown(static, grow, params, history, curves, kin, rates, previous, n
 
 
 def _wall_law_in_kernel(static) -> bool:
-    """Whether the sphere-flat contacts' plastic law runs on the kernel's law pass (in pair units, W elements): the
-    exact or smoothed law on the bond table's kernel path, the smoothed law's reverse pass on the structured paths
-    (:func:`_kernel_law`). The smoothed law's reverse derivative in JAX is ~225 separate passes a step however few
-    the contacts (2026-12-18, a 240-sphere crystal on a base; 215 for a chain's base contact, 2026-12-22)."""
+    """Whether the sphere-flat contacts' plastic law and history run on the kernel's law and history passes (in pair
+    units, W elements; their overlaps and force sums stay in JAX): the exact or smoothed law on the bond table's
+    kernel path, the smoothed law's reverse pass on the structured paths (:func:`_kernel_law`). On the JAX path the
+    smoothed law's reverse derivative is ~225 separate passes a step however few the contacts (2026-12-18, a
+    240-sphere crystal on a base; 215 for a chain's base contact, 2026-12-22) and its history ~50 more; a drop
+    tower's 1315 contacts cost the exact law a ``lax.cond`` and a dozen (W,) passes a stage."""
     return bool(static.n_walls and static.law.has_history and (static.kernel or (static.law_kernel
                                                                                   and static.law.smoothing)))
-
-
-def _walls_in_kernel(static) -> bool:
-    """Whether the sphere-flat contacts' plastic law and history run on the kernel's law and history passes
-    (:func:`_wall_law_in_kernel`; their overlaps and force sums stay in JAX, W elements): a drop tower's 1315
-    contacts cost a ``lax.cond`` and a dozen (W,) passes a stage on the JAX path (exact law), and the smoothed
-    law's history ~50 passes a step in its reverse pass however few the contacts."""
-    return _wall_law_in_kernel(static)
 
 
 def _contact_history(static, arrays, params, state, history, curves, previous, n, grow=None, measure=None):
