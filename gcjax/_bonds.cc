@@ -491,6 +491,32 @@ struct Law {
   const T *hertz, *delta_y, *delta_p, *alpha, *beta, *linear_scale, *two_radius, *c2, *force_y, *yield_stress,
       *modulus, *stiffness;
   T c;  // half the relative blend width of the smoothed law; 0: the exact law
+  static constexpr T kYieldPressure = T(1.6);  // gcjax._contact.YIELD_PRESSURE_FACTOR
+  static constexpr T kPi = T(3.141592653589793238462643383279502884L);
+
+  // The unloading curve after loading bond e beyond first yield to (dmax, fmax) (gcjax._contact._unloading, with
+  // the energy guard if ``guard``): its intermediate values, for the history pass and its reverse pass. The
+  // loading work W_load(dmax) is taken with the guard or ``with_work`` (else 0).
+  struct Curve {
+    T f, p_y, area, a_p, shift, dr1, work, dr2, dr, gap, width, w15, k;
+  };
+  Curve curve(int64_t e, T dmax, T fmax, bool guard, bool with_work) const {
+    Curve q;
+    q.f = fmax > T(0) ? fmax : T(1);
+    q.p_y = kYieldPressure * yield_stress[e];
+    q.area = (T(2) * q.f + force_y[e]) / (T(2) * kPi * q.p_y);  // a_p^2
+    q.a_p = std::sqrt(q.area);
+    q.shift = T(3) * q.f / (T(4) * modulus[e] * q.a_p);  // a_p^2 / R_p
+    q.dr1 = dmax - q.shift;
+    q.work = (guard || with_work) ? work(e, dmax) : T(0);
+    q.dr2 = dmax - T(2.5) * q.work / q.f;
+    q.dr = guard ? std::max(q.dr1, q.dr2) : q.dr1;
+    q.gap = dmax - q.dr;
+    q.width = q.gap > T(0) ? q.gap : T(1);
+    q.w15 = q.width * std::sqrt(q.width);
+    q.k = q.f / q.w15;  // F_un(delta_max) = F_max
+    return q;
+  }
 
   T loading(int64_t e, T delta) const {
     if (c == T(0)) return virgin_loading(*this, e, delta);
@@ -587,8 +613,6 @@ void history_pass(ffi::ThreadPool& pool, int64_t b, const T* delta, const T* rat
                   const T* last_rate, bool started, T dt, const T* delta_max, const T* force_max,
                   const T* k_un, const T* delta_r, const T* dissipated, const Law<T>& law, bool guard, T* out_peak,
                   T* new_delta_max, T* new_force_max, T* new_k_un, T* new_delta_r, T* new_dissipated) {
-  constexpr T kYieldPressure = T(1.6);  // gcjax._contact.YIELD_PRESSURE_FACTOR
-  constexpr T kPi = T(3.141592653589793238462643383279502884L);
   in_chunks(pool, b, [&](int64_t begin, int64_t end) {
     const T* __restrict y0 = last_delta;
     const T* __restrict d0 = last_rate;
@@ -611,21 +635,13 @@ void history_pass(ffi::ThreadPool& pool, int64_t b, const T* delta, const T* rat
         if (new_dissipated) new_dissipated[e] = dissipated[e];
         continue;
       }
-      const T f = fmax > T(0) ? fmax : T(1);
-      const T p_y = kYieldPressure * law.yield_stress[e];
-      const T a_p = std::sqrt((T(2) * f + law.force_y[e]) / (T(2) * kPi * p_y));
-      T dr = dmax - T(3) * f / (T(4) * law.modulus[e] * a_p);
-      const T work = (guard || new_dissipated) ? law.work(e, dmax) : T(0);
-      if (guard) dr = std::max(dr, dmax - T(2.5) * work / f);
-      const T gap = dmax - dr;
-      const T width = gap > T(0) ? gap : T(1);
-      const T k = f / (width * std::sqrt(width));
-      new_k_un[e] = k;
-      new_delta_r[e] = dr;
+      const auto q = law.curve(e, dmax, fmax, guard, new_dissipated != nullptr);
+      new_k_un[e] = q.k;
+      new_delta_r[e] = q.dr;
       if (new_dissipated) {
-        const T floor = T(0.4) * k * pow25(-dr);
-        const T stored = dmax > std::max(dr, T(0)) ? T(0.4) * k * pow25(dmax - dr) - floor : T(0);
-        new_dissipated[e] = work - stored;
+        const T floor = T(0.4) * q.k * pow25(-q.dr);
+        const T stored = dmax > std::max(q.dr, T(0)) ? T(0.4) * q.k * pow25(dmax - q.dr) - floor : T(0);
+        new_dissipated[e] = q.work - stored;
       }
     }
   });
@@ -660,26 +676,22 @@ inline void virgin_loading_vjp(const P& p, int64_t e, T delta, T g, T& g_delta, 
 template <typename T>
 void history_vjp(const Law<T>& law, int64_t e, T y1, T d1, T y0, T d0, bool started, T h, T delta_max, T force_max,
                  bool guard, bool dissipation, const T* g, T* const* out) {
-  constexpr T kYieldPressure = T(1.6);  // gcjax._contact.YIELD_PRESSURE_FACTOR
-  constexpr T kPi = T(3.141592653589793238462643383279502884L);
+  constexpr T kYieldPressure = Law<T>::kYieldPressure, kPi = Law<T>::kPi;
   T bar[22] = {};
   T* g_law = bar + 10;
   const Peak<T> p = started ? hermite_max(y0, d0, y1, d1, h) : Peak<T>{y1, T(0), false};
   const T peak = p.value;
   const bool grew = peak > delta_max;
   const T dmax = grew ? peak : delta_max;
-  const T fmax = grew ? law.loading(e, peak) : force_max;
+  // the smoothed loading curve's terms at the peak, evaluated once for F_max and its reverse pass
+  const bool blended = grew && peak > T(0) && law.c != T(0);
+  const Loading<T> loading = blended ? smoothed_loading(law, e, peak, law.c) : Loading<T>{};
+  const T fmax = !grew ? force_max : blended ? loading.load : law.loading(e, peak);
   T g_peak = g[0], g_dmax = g[1], g_fmax = g[2];
   if (grew && dmax > law.delta_y[e]) {  // the curve (and plastic work) of the grown history
-    const T f = fmax > T(0) ? fmax : T(1);
-    const T p_y = kYieldPressure * law.yield_stress[e];
-    const T area = (T(2) * f + law.force_y[e]) / (T(2) * kPi * p_y), a_p = std::sqrt(area);
-    const T shift = T(3) * f / (T(4) * law.modulus[e] * a_p);
-    const T dr1 = dmax - shift;
-    const T work = (guard || dissipation) ? law.work(e, dmax) : T(0);
-    const T dr2 = dmax - T(2.5) * work / f;
-    const T dr = guard ? std::max(dr1, dr2) : dr1;
-    const T gap = dmax - dr, width = gap > T(0) ? gap : T(1), w15 = width * std::sqrt(width), k = f / w15;
+    const auto q = law.curve(e, dmax, fmax, guard, dissipation);
+    const T f = q.f, p_y = q.p_y, area = q.area, a_p = q.a_p, shift = q.shift, dr1 = q.dr1, work = q.work;
+    const T dr2 = q.dr2, dr = q.dr, gap = q.gap, width = q.width, w15 = q.w15, k = q.k;
     T g_k = g[3], g_dr = g[4], g_work = T(0), g_d = T(0), g_f = T(0);
     if (dissipation) {  // W_p = W_load(delta_max) - 0.4 k ((delta_max - dr)^(5/2) - (-dr)^(5/2)_+)
       g_work += g[5];
@@ -719,12 +731,10 @@ void history_vjp(const Law<T>& law, int64_t e, T y1, T d1, T y0, T d0, bool star
   }
   if (grew) {  // delta_max <- peak, F_max <- F_load(peak)
     g_peak += g_dmax;
-    if (!(peak > T(0))) {
-    } else if (law.c != T(0)) {
-      smoothed_loading_vjp(law, e, peak, smoothed_loading(law, e, peak, law.c), g_fmax, g_peak, g_law);
-    } else {
+    if (blended)
+      smoothed_loading_vjp(law, e, peak, loading, g_fmax, g_peak, g_law);
+    else if (peak > T(0))
       virgin_loading_vjp(law, e, peak, g_fmax, g_peak, g_law);
-    }
   } else {
     bar[5] = g_dmax;
     bar[6] = g_fmax;
