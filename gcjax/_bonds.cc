@@ -26,6 +26,10 @@ namespace ffi = xla::ffi;
 namespace {
 
 constexpr int64_t kSplitAbove = 2048;  // passes shorter than this run on the caller's thread alone
+// The history's reverse pass, ~100 ns a bond, splits from 512 bonds: the bench's 3D gradient (1320 bonds) 188-200 ->
+// 79-102 us a call (with the shared logarithms; 141-162 with those alone). Its forward pass, ~10-20 ns a bond, does
+// not gain from the split at 280-540 bonds (the 100-sphere crystals: 5-11 -> 10-23 us, waiting on a late thread).
+constexpr int64_t kSplitHistoryVjpAbove = 512;
 constexpr int64_t kChunk = 256;
 
 template <typename T>
@@ -46,12 +50,17 @@ struct Hertz {
 
 // The virgin loading curve of bond e (gcjax._contact.loading_force, exact): 0 for delta <= 0, Hertz below delta_y,
 // the transition delta (alpha + beta ln delta) below delta_p, else the linear branch pi c1 sigma_y (2 r* delta + c2).
-// ``Law`` holds the per-bond parameter arrays (the first eight fields of Plastic and of Law, below).
+// ``Law`` holds the per-bond parameter arrays (the first eight fields of Plastic and of Law, below). ``log_delta``
+// (where given) gets ln delta where the transition branch took it, else is left as it is.
 template <typename T, typename Law>
-inline T virgin_loading(const Law& law, int64_t e, T delta) {
+inline T virgin_loading(const Law& law, int64_t e, T delta, T* log_delta = nullptr) {
   if (!(delta > T(0))) return T(0);
   if (delta < law.delta_y[e]) return law.hertz[e] * pow15(delta);
-  if (delta < law.delta_p[e]) return delta * (law.alpha[e] + law.beta[e] * std::log(delta));
+  if (delta < law.delta_p[e]) {
+    const T lg = std::log(delta);
+    if (log_delta) *log_delta = lg;
+    return delta * (law.alpha[e] + law.beta[e] * lg);
+  }
   return law.linear_scale[e] * (law.two_radius[e] * delta + law.c2[e]);
 }
 
@@ -210,10 +219,10 @@ struct Smoothed {
 
 // body(begin, end) over [0, n) in chunks, taken by this thread and by one task on XLA's intra-op pool from a
 // shared counter: a pool thread that wakes late takes what is left (or nothing), and the call never waits
-// on a busy pool, only for a chunk already begun.
+// on a busy pool, only for a chunk already begun. Passes shorter than ``split_above`` run on this thread alone.
 template <typename Body>
-void in_chunks(ffi::ThreadPool& pool, int64_t n, const Body& body) {
-  if (n < kSplitAbove || pool.num_threads() < 2) {
+void in_chunks(ffi::ThreadPool& pool, int64_t n, const Body& body, int64_t split_above = kSplitAbove) {
+  if (n < split_above || pool.num_threads() < 2) {
     body(0, n);
     return;
   }
@@ -481,6 +490,21 @@ void kinematics_vjp_pass(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t wi
     std::fill(bar_v, bar_v + 3 * n, T(0));
 }
 
+// The logarithms one bond's history pass takes, each once: ln delta (of the grown overlap; the loading curve's, where
+// it took it), ln delta_y and ln delta_p (the plastic work's); NaN until taken. The same values as taking each
+// where it is used.
+template <typename T>
+struct HistoryLogs {
+  T delta = std::numeric_limits<T>::quiet_NaN(), delta_y = delta, delta_p = delta;
+  static T of(T& known, T x) {  // ln x, taken into ``known`` the first time
+    if (known != known) known = std::log(x);
+    return known;
+  }
+  void took(const Loading<T>& q, T x) {  // the logarithm smoothed_loading(x) took, if it took one
+    if (q.b1.s != T(0) || q.b1.ds_dx != T(0)) (q.ts == x ? delta : delta_y) = q.lg;
+  }
+};
+
 // The history kernel: per bond, the history grown to the in-step peak overlap (gcjax._contact.update_history, the
 // exact or, with a half blend width c > 0, the smoothed loading curve) and, where it grew beyond first yield, the
 // unloading curve (gcjax._contact._unloading with the energy guard) and the plastic work W_load(delta_max) - stored
@@ -491,16 +515,18 @@ struct Law {
   const T *hertz, *delta_y, *delta_p, *alpha, *beta, *linear_scale, *two_radius, *c2, *force_y, *yield_stress,
       *modulus, *stiffness;
   T c;  // half the relative blend width of the smoothed law; 0: the exact law
+  using Logs = HistoryLogs<T>;
   static constexpr T kYieldPressure = T(1.6);  // gcjax._contact.YIELD_PRESSURE_FACTOR
   static constexpr T kPi = T(3.141592653589793238462643383279502884L);
 
   // The unloading curve after loading bond e beyond first yield to (dmax, fmax) (gcjax._contact._unloading, with
   // the energy guard if ``guard``): its intermediate values, for the history pass and its reverse pass. The
-  // loading work W_load(dmax) is taken with the guard or ``with_work`` (else 0).
+  // loading work W_load(dmax) is taken with the guard or ``with_work`` (else 0), with the logarithms of ``logs``
+  // (those the loading curve took, the others taken here and kept there for the reverse pass).
   struct Curve {
     T f, p_y, area, a_p, shift, dr1, work, dr2, dr, gap, width, w15, k;
   };
-  Curve curve(int64_t e, T dmax, T fmax, bool guard, bool with_work) const {
+  Curve curve(int64_t e, T dmax, T fmax, bool guard, bool with_work, Logs& logs) const {
     Curve q;
     q.f = fmax > T(0) ? fmax : T(1);
     q.p_y = kYieldPressure * yield_stress[e];
@@ -508,7 +534,7 @@ struct Law {
     q.a_p = std::sqrt(q.area);
     q.shift = T(3) * q.f / (T(4) * modulus[e] * q.a_p);  // a_p^2 / R_p
     q.dr1 = dmax - q.shift;
-    q.work = (guard || with_work) ? work(e, dmax) : T(0);
+    q.work = (guard || with_work) ? work(e, dmax, logs) : T(0);
     q.dr2 = dmax - T(2.5) * q.work / q.f;
     q.dr = guard ? std::max(q.dr1, q.dr2) : q.dr1;
     q.gap = dmax - q.dr;
@@ -518,32 +544,43 @@ struct Law {
     return q;
   }
 
-  T loading(int64_t e, T delta) const {
-    if (c == T(0)) return virgin_loading(*this, e, delta);
-    return delta > T(0) ? smoothed_loading(*this, e, delta, c).load : T(0);
+  T loading(int64_t e, T delta, Logs& logs) const {
+    if (c == T(0)) return virgin_loading(*this, e, delta, &logs.delta);
+    if (!(delta > T(0))) return T(0);
+    const Loading<T> q = smoothed_loading(*this, e, delta, c);
+    logs.took(q, delta);
+    return q.load;
   }
-  T primitive(int64_t e, T x) const {  // G(x) = alpha x^2/2 + beta x^2 (ln x / 2 - 1/4)
+  T primitive(int64_t e, T x, T& log_x) const {  // G(x) = alpha x^2/2 + beta x^2 (ln x / 2 - 1/4)
     const T safe = x > T(0) ? x : T(1);
-    return alpha[e] * (safe * safe) / T(2) + beta[e] * (safe * safe) * (std::log(safe) / T(2) - T(0.25));
+    const T lx = x > T(0) ? Logs::of(log_x, x) : T(0);
+    return alpha[e] * (safe * safe) / T(2) + beta[e] * (safe * safe) * (lx / T(2) - T(0.25));
   }
-  T work(int64_t e, T delta) const {  // gcjax._contact.loading_work
+  T work(int64_t e, T delta, Logs& logs) const {  // gcjax._contact.loading_work
     const T dy = delta_y[e], dp = delta_p[e];
     const T m = std::min(delta, dy);
     const T hertz_part = T(0.4) * hertz[e] * (m > T(0) ? m * m * std::sqrt(m) : T(0));
-    const T transition = delta > dy ? primitive(e, std::min(std::max(delta, dy), dp)) - primitive(e, dy) : T(0);
+    T transition = T(0);
+    if (delta > dy) {
+      const T x = std::min(std::max(delta, dy), dp);
+      T& log_x = x == delta ? logs.delta : logs.delta_p;
+      transition = primitive(e, x, log_x) - primitive(e, dy, logs.delta_y);
+    }
     const T beyond = std::max(delta, dp);
     const T linear = delta > dp ? T(0.5) * stiffness[e] * (beyond * beyond - dp * dp)
                                       + linear_scale[e] * c2[e] * (beyond - dp) : T(0);
     return hertz_part + transition + linear;
   }
-  // the cotangents of work(e, delta) for its cotangent g_work, added to g_delta and to g (the 12 parameters)
-  void work_vjp(int64_t e, T delta, T g_work, T& g_delta, T* g) const {
+  // the cotangents of work(e, delta) for its cotangent g_work, added to g_delta and to g (the 12 parameters), with
+  // the logarithms of ``logs`` (those work took)
+  void work_vjp(int64_t e, T delta, T g_work, T& g_delta, T* g, Logs& logs) const {
     const T dy = delta_y[e], dp = delta_p[e];
     const T m = std::min(delta, dy);
     g[0] += g_work * T(0.4) * (m > T(0) ? m * m * std::sqrt(m) : T(0));
     split(delta, dy, m > T(0) ? g_work * hertz[e] * m * std::sqrt(m) : T(0), g_delta, g[1], false);
     if (delta > dy) {  // G(clip(delta, delta_y, delta_p)) - G(delta_y), G' = alpha x + beta x ln x
-      const T x = std::min(delta, dp), lx = std::log(x), ly = std::log(dy);
+      const T x = std::min(delta, dp), lx = Logs::of(x == delta ? logs.delta : logs.delta_p, x);
+      const T ly = Logs::of(logs.delta_y, dy);
       split(delta, dp, g_work * (alpha[e] * x + beta[e] * x * lx), g_delta, g[2], false);
       g[1] -= g_work * (alpha[e] * dy + beta[e] * dy * ly);
       g[3] += g_work * (x * x - dy * dy) / T(2);
@@ -626,7 +663,8 @@ void history_pass(ffi::ThreadPool& pool, int64_t b, const T* delta, const T* rat
     for (int64_t e = begin; e < end; ++e) {
       const bool grew = peak[e] > delta_max[e];
       const T dmax = grew ? peak[e] : delta_max[e];
-      const T fmax = grew ? law.loading(e, peak[e]) : force_max[e];
+      typename Law<T>::Logs logs;
+      const T fmax = grew ? law.loading(e, peak[e], logs) : force_max[e];
       new_delta_max[e] = dmax;
       new_force_max[e] = fmax;
       if (!(grew && dmax > law.delta_y[e])) {
@@ -635,7 +673,7 @@ void history_pass(ffi::ThreadPool& pool, int64_t b, const T* delta, const T* rat
         if (new_dissipated) new_dissipated[e] = dissipated[e];
         continue;
       }
-      const auto q = law.curve(e, dmax, fmax, guard, new_dissipated != nullptr);
+      const auto q = law.curve(e, dmax, fmax, guard, new_dissipated != nullptr, logs);
       new_k_un[e] = q.k;
       new_delta_r[e] = q.dr;
       if (new_dissipated) {
@@ -651,12 +689,12 @@ void history_pass(ffi::ThreadPool& pool, int64_t b, const T* delta, const T* rat
 // value, added to g_delta and to g (hertz, delta_y, delta_p, alpha, beta, linear_scale, two_radius, c2): none to
 // the switch points, where the branches are selected, not blended.
 template <typename T, typename P>
-inline void virgin_loading_vjp(const P& p, int64_t e, T delta, T g, T& g_delta, T* g_law) {
+inline void virgin_loading_vjp(const P& p, int64_t e, T delta, T g, T& g_delta, T* g_law, T& log_delta) {
   if (delta < p.delta_y[e]) {
     g_delta += g * p.hertz[e] * T(1.5) * std::sqrt(delta);
     g_law[0] += g * pow15(delta);
   } else if (delta < p.delta_p[e]) {
-    const T lg = std::log(delta);
+    const T lg = HistoryLogs<T>::of(log_delta, delta);
     g_delta += g * (p.alpha[e] + p.beta[e] * lg + p.beta[e]);
     g_law[3] += g * delta;
     g_law[4] += g * delta * lg;
@@ -686,10 +724,12 @@ void history_vjp(const Law<T>& law, int64_t e, T y1, T d1, T y0, T d0, bool star
   // the smoothed loading curve's terms at the peak, evaluated once for F_max and its reverse pass
   const bool blended = grew && peak > T(0) && law.c != T(0);
   const Loading<T> loading = blended ? smoothed_loading(law, e, peak, law.c) : Loading<T>{};
-  const T fmax = !grew ? force_max : blended ? loading.load : law.loading(e, peak);
+  typename Law<T>::Logs logs;
+  if (blended) logs.took(loading, peak);
+  const T fmax = !grew ? force_max : blended ? loading.load : law.loading(e, peak, logs);
   T g_peak = g[0], g_dmax = g[1], g_fmax = g[2];
   if (grew && dmax > law.delta_y[e]) {  // the curve (and plastic work) of the grown history
-    const auto q = law.curve(e, dmax, fmax, guard, dissipation);
+    const auto q = law.curve(e, dmax, fmax, guard, dissipation, logs);
     const T f = q.f, p_y = q.p_y, area = q.area, a_p = q.a_p, shift = q.shift, dr1 = q.dr1, work = q.work;
     const T dr2 = q.dr2, dr = q.dr, gap = q.gap, width = q.width, w15 = q.w15, k = q.k;
     T g_k = g[3], g_dr = g[4], g_work = T(0), g_d = T(0), g_f = T(0);
@@ -721,7 +761,7 @@ void history_vjp(const Law<T>& law, int64_t e, T y1, T d1, T y0, T d0, bool star
     g_f += g_area / (kPi * p_y);
     g_law[8] += g_area / (T(2) * kPi * p_y);
     g_law[9] -= kYieldPressure * g_area * area / p_y;
-    if (guard || dissipation) law.work_vjp(e, dmax, g_work, g_d, g_law);
+    if (guard || dissipation) law.work_vjp(e, dmax, g_work, g_d, g_law, logs);
     g_dmax += g_d;
     if (fmax > T(0)) g_fmax += g_f;
   } else {  // the curve carried
@@ -734,7 +774,7 @@ void history_vjp(const Law<T>& law, int64_t e, T y1, T d1, T y0, T d0, bool star
     if (blended)
       smoothed_loading_vjp(law, e, peak, loading, g_fmax, g_peak, g_law);
     else if (peak > T(0))
-      virgin_loading_vjp(law, e, peak, g_fmax, g_peak, g_law);
+      virgin_loading_vjp(law, e, peak, g_fmax, g_peak, g_law, logs.delta);
   } else {
     bar[5] = g_dmax;
     bar[6] = g_fmax;
@@ -966,7 +1006,7 @@ ffi::Error grown_history_vjp(ffi::ThreadPool pool, ffi::RemainingArgs args, ffi:
       history_vjp(law, e, in[0][e], in[1][e], in[2][e], in[3][e], first, h, in[6][e], in[7][e], guard,
                   with_dissipation, g, out);
     }
-  });
+  }, kSplitHistoryVjpAbove);
   return ffi::Error::Success();
 }
 
