@@ -151,7 +151,8 @@ def test_kernel_equals_the_bond_table(case, law, dtype):
     assert_records_close(kernel, general, 1e-12 if dtype == jnp.float64 else 2e-5)
 
 
-@pytest.mark.parametrize("case,law", [("hex-periodic", HERTZ),
+@pytest.mark.parametrize("case,law", [  # the default run keeps the lean Hertz gradient of the next test
+                                      pytest.param("hex-periodic", HERTZ, marks=pytest.mark.slow),  # 16 s
                                       pytest.param("hex-periodic", SMOOTHED, marks=pytest.mark.slow),  # 52 s
                                       pytest.param("hcp-free", PLASTIC, marks=pytest.mark.slow)])  # 75 s
 def test_kernel_gives_the_bond_table_gradient(case, law):
