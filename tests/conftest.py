@@ -130,6 +130,12 @@ SLOW = {
     # and the program-sharing check (22 s; simulate_many's bit-for-bit test on two devices stays) move here
     "test_structured.py::test_the_smoothed_law_reverse_pass_in_cpp_gives_the_jax_gradient[impact-f64]",
     "test_fast_accurate.py::test_runs_of_one_structure_share_a_program_and_equal_simulate",
+    # then 4m37s for 264 (1 skipped) in the working tree in session 31 (the VM in its slow mode): the kernel's Hertz
+    # bond-table gradient (16 s; the lean Hertz kernel gradient of
+    # test_without_history_or_peaks_the_first_bond_pass_gives_the_overlaps stays) and the exact law's history kernel
+    # against its reference (13 s; the smoothed law's, which shares its reverse pass but the loading curve's, stays)
+    "test_kernel.py::test_kernel_gives_the_bond_table_gradient[hex-periodic-law0]",
+    "test_kernel.py::test_the_history_kernel_and_its_reverse_pass_equal_the_jax_reference[exact]",
 }
 # Later default runs (this VM has a normal and a slow mode, the bare plain-JAX stencil at ~9.7 against 24-26
 # us/step; the README quotes the latest): 2m35s for 229 (1 skipped) from a fresh clone late on 2026-12-17 (3m42s

@@ -151,8 +151,7 @@ def test_kernel_equals_the_bond_table(case, law, dtype):
     assert_records_close(kernel, general, 1e-12 if dtype == jnp.float64 else 2e-5)
 
 
-@pytest.mark.parametrize("case,law", [  # the default run keeps the lean Hertz gradient of the next test
-                                      pytest.param("hex-periodic", HERTZ, marks=pytest.mark.slow),  # 16 s
+@pytest.mark.parametrize("case,law", [("hex-periodic", HERTZ),
                                       pytest.param("hex-periodic", SMOOTHED, marks=pytest.mark.slow),  # 52 s
                                       pytest.param("hcp-free", PLASTIC, marks=pytest.mark.slow)])  # 75 s
 def test_kernel_gives_the_bond_table_gradient(case, law):
@@ -263,7 +262,7 @@ def test_the_smoothed_law_kernel_equals_the_jax_law(dtype, tolerance):
         _assert_trees_close(pull(cotangent), expected, tolerance, f"{name} reverse")
 
 
-@pytest.mark.parametrize("law,energy,guard,dtype,tolerance", [  # 8-10 s each: the default run keeps two
+@pytest.mark.parametrize("law,energy,guard,dtype,tolerance", [  # 8-13 s each: the default run keeps the first
     (SMOOTHED, True, True, jnp.float64, 1e-12), (PLASTIC, True, True, jnp.float64, 1e-12),
     pytest.param(SMOOTHED, False, False, jnp.float64, 1e-12, marks=pytest.mark.slow),
     pytest.param(SMOOTHED, True, True, jnp.float32, 1e-4, marks=pytest.mark.slow)],
