@@ -120,6 +120,7 @@ template <typename T>
 struct Loading {  // the curve's intermediate values at one bond
   T hz, ts, lg, tr, lin, f1, load;
   Blend<T> b1, b2;
+  bool blended;  // whether the transition branch's blend weight is not 0 (lg = ln ts taken), else lg = 0
 };
 
 template <typename T, typename P>
@@ -129,9 +130,9 @@ inline Loading<T> smoothed_loading(const P& p, int64_t e, T delta, T c) {
   q.hz = p.hertz[e] * pow15(delta);
   q.ts = delta > T(0.5) * dy ? delta : dy;
   q.b1 = blend(delta, dy, c);
-  const bool blended = q.b1.s != T(0) || q.b1.ds_dx != T(0);
-  q.lg = blended ? std::log(q.ts) : T(0);
-  q.tr = blended ? q.ts * (p.alpha[e] + p.beta[e] * q.lg) : T(0);
+  q.blended = q.b1.s != T(0) || q.b1.ds_dx != T(0);
+  q.lg = q.blended ? std::log(q.ts) : T(0);
+  q.tr = q.blended ? q.ts * (p.alpha[e] + p.beta[e] * q.lg) : T(0);
   q.lin = p.linear_scale[e] * (p.two_radius[e] * delta + p.c2[e]);
   q.f1 = q.hz + q.b1.s * (q.tr - q.hz);
   q.b2 = blend(delta, p.delta_p[e], c);
@@ -501,7 +502,10 @@ struct HistoryLogs {
     return known;
   }
   void took(const Loading<T>& q, T x) {  // the logarithm smoothed_loading(x) took, if it took one
-    if (q.b1.s != T(0) || q.b1.ds_dx != T(0)) (q.ts == x ? delta : delta_y) = q.lg;
+    if (q.blended) (q.ts == x ? delta : delta_y) = q.lg;
+  }
+  T& clipped(T x, T overlap) {  // ln x's slot for the plastic work's x = clip(overlap, delta_y, delta_p), x > delta_y
+    return x == overlap ? delta : delta_p;
   }
 };
 
@@ -563,8 +567,7 @@ struct Law {
     T transition = T(0);
     if (delta > dy) {
       const T x = std::min(std::max(delta, dy), dp);
-      T& log_x = x == delta ? logs.delta : logs.delta_p;
-      transition = primitive(e, x, log_x) - primitive(e, dy, logs.delta_y);
+      transition = primitive(e, x, logs.clipped(x, delta)) - primitive(e, dy, logs.delta_y);
     }
     const T beyond = std::max(delta, dp);
     const T linear = delta > dp ? T(0.5) * stiffness[e] * (beyond * beyond - dp * dp)
@@ -579,7 +582,7 @@ struct Law {
     g[0] += g_work * T(0.4) * (m > T(0) ? m * m * std::sqrt(m) : T(0));
     split(delta, dy, m > T(0) ? g_work * hertz[e] * m * std::sqrt(m) : T(0), g_delta, g[1], false);
     if (delta > dy) {  // G(clip(delta, delta_y, delta_p)) - G(delta_y), G' = alpha x + beta x ln x
-      const T x = std::min(delta, dp), lx = Logs::of(x == delta ? logs.delta : logs.delta_p, x);
+      const T x = std::min(delta, dp), lx = Logs::of(logs.clipped(x, delta), x);
       const T ly = Logs::of(logs.delta_y, dy);
       split(delta, dp, g_work * (alpha[e] * x + beta[e] * x * lx), g_delta, g[2], false);
       g[1] -= g_work * (alpha[e] * dy + beta[e] * dy * ly);
