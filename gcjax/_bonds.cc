@@ -652,17 +652,25 @@ template <typename T>
 void history_pass(ffi::ThreadPool& pool, int64_t b, const T* delta, const T* rate, const T* last_delta,
                   const T* last_rate, bool started, T dt, const T* delta_max, const T* force_max,
                   const T* k_un, const T* delta_r, const T* dissipated, const Law<T>& law, bool guard, T* out_peak,
-                  T* new_delta_max, T* new_force_max, T* new_k_un, T* new_delta_r, T* new_dissipated) {
+                  T* new_delta_max, T* new_force_max, T* new_k_un, T* new_delta_r, T* new_dissipated,
+                  T* new_last_delta, T* new_last_rate) {
   in_chunks(pool, b, [&](int64_t begin, int64_t end) {
-    const T* __restrict y0 = last_delta;
-    const T* __restrict d0 = last_rate;
-    const T* __restrict y1 = delta;
-    const T* __restrict d1 = rate;
-    T* __restrict peak = out_peak;
-    if (started)  // the in-step peak of the step that ended now (vectorised); the sample itself at the first step
-      for (int64_t e = begin; e < end; ++e) peak[e] = hermite_peak(y0[e], d0[e], y1[e], d1[e], dt);
-    else
-      for (int64_t e = begin; e < end; ++e) peak[e] = y1[e];
+    {
+      const T* __restrict y0 = last_delta;
+      const T* __restrict d0 = last_rate;
+      const T* __restrict y1 = delta;
+      const T* __restrict d1 = rate;
+      T* __restrict peak = out_peak;
+      if (started)  // the in-step peak of the step that ended now (vectorised); the sample itself at the first step
+        for (int64_t e = begin; e < end; ++e) peak[e] = hermite_peak(y0[e], d0[e], y1[e], d1[e], dt);
+      else
+        for (int64_t e = begin; e < end; ++e) peak[e] = y1[e];
+    }
+    // the next step's start samples: these samples, written over the last ones once read (in place, so that the
+    // step's carry holds them without a copy)
+    std::copy(delta + begin, delta + end, new_last_delta + begin);
+    std::copy(rate + begin, rate + end, new_last_rate + begin);
+    const T* peak = out_peak;
     for (int64_t e = begin; e < end; ++e) {
       const bool grew = peak[e] > delta_max[e];
       const T dmax = grew ? peak[e] : delta_max[e];
@@ -961,7 +969,8 @@ ffi::Error grown_history(ffi::ThreadPool pool, Buf<DT> delta, Buf<DT> rate, Buf<
                          Buf<DT> c2, Buf<DT> force_y, Buf<DT> yield_stress, Buf<DT> modulus, Buf<DT> stiffness,
                          ffi::ResultBuffer<DT> peak, ffi::ResultBuffer<DT> new_delta_max,
                          ffi::ResultBuffer<DT> new_force_max, ffi::ResultBuffer<DT> new_k_un,
-                         ffi::ResultBuffer<DT> new_delta_r, ffi::ResultBuffer<DT> new_dissipated, bool guard,
+                         ffi::ResultBuffer<DT> new_delta_r, ffi::ResultBuffer<DT> new_dissipated,
+                         ffi::ResultBuffer<DT> new_last_delta, ffi::ResultBuffer<DT> new_last_rate, bool guard,
                          bool with_dissipation, double half_width) {
   using T = ffi::NativeType<DT>;
   const Law<T> law{hertz.typed_data(), delta_y.typed_data(), delta_p.typed_data(), alpha.typed_data(),
@@ -973,7 +982,8 @@ ffi::Error grown_history(ffi::ThreadPool pool, Buf<DT> delta, Buf<DT> rate, Buf<
                   started.typed_data()[0] != 0, dt.typed_data()[0], delta_max.typed_data(), force_max.typed_data(),
                   k_un.typed_data(), delta_r.typed_data(), dissipated.typed_data(), law, guard, peak->typed_data(),
                   new_delta_max->typed_data(), new_force_max->typed_data(), new_k_un->typed_data(),
-                  new_delta_r->typed_data(), with_dissipation ? new_dissipated->typed_data() : nullptr);
+                  new_delta_r->typed_data(), with_dissipation ? new_dissipated->typed_data() : nullptr,
+                  new_last_delta->typed_data(), new_last_rate->typed_data());
   if (!with_dissipation) std::fill(new_dissipated->typed_data(), new_dissipated->typed_data() + b, T(0));
   return ffi::Error::Success();
 }
@@ -1127,13 +1137,14 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(smoothed_law_vjp), smoothed_law_vjp<G
                               GCJAX_SMOOTHED_LAW_VJP(GCJAX_DT));
 
 // delta, rate, last delta, last rate (B,), started (s32[]), dt ([]), delta_max, force_max, k_un, delta_r, dissipated;
-// the law's 12 per-bond parameters; returns the in-step peak and the new five
+// the law's 12 per-bond parameters; returns the in-step peak, the new five and the next step's last delta and rate
+// (this step's delta and rate)
 #define GCJAX_HISTORY(DT) ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
     .Arg<Buf<DT>>().Arg<ffi::Buffer<ffi::S32, 0>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
     .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
     .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
-    .Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>() \
-    GCJAX_HISTORY_ATTRS
+    .Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>() \
+    .Ret<Buf<DT>>() GCJAX_HISTORY_ATTRS
 // the history's attributes: the energy guard, the plastic work, and the smoothed law's half blend width (0: exact)
 #define GCJAX_HISTORY_ATTRS .Attr<bool>("guard").Attr<bool>("with_dissipation").Attr<double>("half_width")
 

@@ -397,9 +397,11 @@ def smoothed_law(smoothing: float, reference=None):
 def grown_history(*, energy_guard: bool, dissipation: bool, reference, batched_reference: bool = False,
                   smoothing: float = 0.0):
     """The bonds' in-step peak overlaps and their history grown to them, ``f(now, last, started, dt, bond,
-    delta_max, force_max, curve, dissipated) -> (peak, delta_max, force_max, curve, dissipated)``: ``now`` and
+    delta_max, force_max, curve, dissipated) -> (peak, delta_max, force_max, curve, dissipated, now)``: ``now`` and
     ``last`` the (overlap, rate) pairs (B,) at the step's end and start, the peak the Hermite maximum between them
-    (``now``'s overlap where ``started`` is 0, the first step); each bond's unloading curve (and, with
+    (``now``'s overlap where ``started`` is 0, the first step); ``now`` returned is the next step's ``last``, written
+    by the kernel over ``last`` (in place: a step's carry then holds it without a copy, two (B,) copies a step
+    fewer, 2026-12-24); each bond's unloading curve (and, with
     ``dissipation``, its plastic work; else None) recomputed only where its history grew beyond first yield, by
     the kernel. ``reference``: the pure-JAX function of the same arguments, which also runs a ``vmap`` batch with
     ``batched_reference`` (:func:`_batched_as`). The loading curve: the exact law's (``smoothing`` 0) or the smoothed
@@ -416,33 +418,35 @@ def grown_history(*, energy_guard: bool, dissipation: bool, reference, batched_r
 
     def operands(now, last, started, dt, delta_max, force_max, curve, dissipated, law):
         dtype = delta_max.dtype
+        # without the plastic work its operand is not read: any (B,) array that is not written in place (the history's
+        # own delta_max would be copied before the call, that the call may overwrite it)
         return (*now, *last, jnp.asarray(started, jnp.int32), jnp.asarray(dt, dtype), delta_max, force_max, *curve,
-                delta_max if dissipated is None else dissipated, *law)
+                now[0] if dissipated is None else dissipated, *law)
 
     def call(now, last, started, dt, bond, delta_max, force_max, curve, dissipated):
         n_bonds, dtype = delta_max.shape[0], delta_max.dtype
         shape = jax.ShapeDtypeStruct((n_bonds,), dtype)
         # the history in place (the kernel reads each bond's entries before it writes them): the step's carry
         # needs no copies
-        aliases = {6: 1, 7: 2, 8: 3, 9: 4, **({10: 5} if dissipated is not None else {})}
-        out = jax.ffi.ffi_call(_target("history", dtype), (shape,) * 6, vmap_method="sequential",
+        aliases = {2: 6, 3: 7, 6: 1, 7: 2, 8: 3, 9: 4, **({10: 5} if dissipated is not None else {})}
+        out = jax.ffi.ffi_call(_target("history", dtype), (shape,) * 8, vmap_method="sequential",
                                input_output_aliases=aliases)(
             *operands(now, last, started, dt, delta_max, force_max, curve, dissipated,
                       law_of(bond, n_bonds, dtype)), **attributes)
-        return out[0], out[1], out[2], (out[3], out[4]), out[5] if dissipation else None
+        return out[0], out[1], out[2], (out[3], out[4]), out[5] if dissipation else None, (out[6], out[7])
 
     def backward(arguments, cotangent):
         now, last, started, dt, bond, delta_max, force_max, curve, dissipated = arguments
         n_bonds, dtype = delta_max.shape[0], delta_max.dtype
         law, pull = jax.vjp(lambda b: law_of(b, n_bonds, dtype), bond)
-        bar_peak, bar_max, bar_force, bar_curve, bar_work = cotangent
+        bar_peak, bar_max, bar_force, bar_curve, bar_work, bar_now = cotangent
         bars = (bar_peak, bar_max, bar_force, *bar_curve, jnp.zeros_like(delta_max) if bar_work is None else bar_work)
         shape = jax.ShapeDtypeStruct((n_bonds,), dtype)
         out = jax.ffi.ffi_call(_target("history_vjp", dtype), (shape,) * 22, vmap_method="sequential")(
             *operands(now, last, started, dt, delta_max, force_max, curve, dissipated, law),
             *(x.astype(dtype) for x in bars), **attributes)
         bar_dt = jnp.sum(out[4]).astype(jnp.result_type(dt)).reshape(jnp.shape(dt))
-        return ((out[0], out[1]), (out[2], out[3]), None, bar_dt, pull(tuple(out[10:]))[0], out[5], out[6],
+        return ((out[0] + bar_now[0], out[1] + bar_now[1]), (out[2], out[3]), None, bar_dt, pull(tuple(out[10:]))[0], out[5], out[6],
                 (out[7], out[8]), None if dissipated is None else out[9])
 
     return _with_vjp(_batched_as(reference, call) if batched_reference else call, backward)

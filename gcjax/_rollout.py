@@ -965,7 +965,8 @@ def _kernel_history(static):
 
     def reference(now, last, started, dt, bond, delta_max, force_max, curve, dissipated):
         peak = _hermite_step_peak(*last, *now, started, dt)[0]
-        return peak, *_grown_bond_history(static, bond, peak, delta_max, force_max, curve, dissipated, dissipation)
+        return (peak, *_grown_bond_history(static, bond, peak, delta_max, force_max, curve, dissipated, dissipation),
+                tuple(now))
 
     return _kernel.grown_history(energy_guard=law.energy_guard, dissipation=dissipation, reference=reference,
                                  batched_reference=static.law_kernel, smoothing=law.smoothing)
@@ -999,18 +1000,18 @@ def _kernel_grown(static, grow, params, history, curves, kin, rates, previous, n
     dissipation = curves[2] is not None
     if _wall_law_in_kernel(static):
         now = _step_samples(kin, rates)
-        wall_peak, wall_max, wall_force, wall_curve, wall_work = grow(
+        wall_peak, wall_max, wall_force, wall_curve, wall_work, wall_now = grow(
             now[2:], previous[2:], started, dt, wall, history[2], history[3], curves[1], works[1])
-        peaks = (None, None, wall_peak, None)
+        peaks, now = (None, None, wall_peak, None), (*now[:2], *wall_now)
     else:
         peaks, now = _step_peaks(kin, rates, previous, n, dt, kinds=(2,))
         wall_max, wall_force = update_history(peaks[2], history[2], history[3], wall, static.law)
         wall_curve, wall_work = _unless_all(~_grew_past_yield(wall_max, history[2], wall),
                                             lambda: (curves[1], works[1]),
                                             lambda: _contact_curves(static, wall, wall_max, wall_force, dissipation))
-    bond_peak, delta_max, force_max, bond_curve, bond_work = grow(
+    bond_peak, delta_max, force_max, bond_curve, bond_work, bond_now = grow(
         now[:2], previous[:2], started, dt, bond, history[0], history[1], curves[0], works[0])
-    return ((bond_peak, None, *peaks[2:]), now, (delta_max, force_max, wall_max, wall_force),
+    return ((bond_peak, None, *peaks[2:]), (*bond_now, *now[2:]), (delta_max, force_max, wall_max, wall_force),
             (bond_curve, wall_curve, (bond_work, wall_work) if dissipation else None))
 
 

@@ -294,7 +294,8 @@ def test_the_history_kernel_and_its_reverse_pass_equal_the_jax_reference(law, en
 
     def reference(now, last, started, dt, bond, delta_max, force_max, curve, dissipated):
         peak = _hermite_step_peak(*last, *now, started, dt)[0]
-        return peak, *_grown_bond_history(static, bond, peak, delta_max, force_max, curve, dissipated, energy)
+        return (peak, *_grown_bond_history(static, bond, peak, delta_max, force_max, curve, dissipated, energy),
+                tuple(now))  # the next step's start samples, which the kernel writes over ``last``
 
     for started in (0, 1):
         def bound(f):
