@@ -285,16 +285,37 @@ def _timed_rollout(scene, steps, observe, *, dt=None, **options):
     return _median_time(compiled, material_, repeats=5) / steps, _step_passes(compiled), compile_seconds, path
 
 
+def _interleaved_times(calls, *, rounds: int = 5, repeats: int = 3) -> list[float]:
+    """Seconds per call of each of ``calls`` (``(function, args)``, each run once before) timed in turn, ``rounds``
+    times over, each round's median of ``repeats``; each call's least round. Ratios between them then compare
+    times of the same minutes: this VM's speed swings up to 2x between processes and within one (README,
+    the thread split's two speeds), so cases timed one after the other gave the 3D plastic / Hertz step ratio
+    1.33-1.97 over runs of the same code (2026-12-19)."""
+    for function, args in calls:
+        jax.block_until_ready(function(*args))
+    best = [math.inf] * len(calls)
+    for _ in range(rounds):
+        for k, (function, args) in enumerate(calls):
+            times = []
+            for _ in range(repeats):
+                start = time.perf_counter()
+                jax.block_until_ready(function(*args))
+                times.append(time.perf_counter() - start)
+            best[k] = min(best[k], float(np.median(times)))
+    return best
+
+
 def step_cost(quick: bool) -> list[dict]:
     """Per-step time, passes over memory (fusions) per step and compile time of the 1000-bead chain on
     its structured path (z component only, shifted slices, no square root) and on the general bond table,
-    beside the bare plain-JAX stencil of issue 11, all in one run; of the 960-sphere periodic HCP
-    crystal (bond table and compiled kernel); and of 100-sphere scenes (:func:`_small_scene_rows`)."""
+    beside the bare plain-JAX stencil of issue 11; of the 960-sphere periodic HCP crystal (bond table and
+    compiled kernel); and of 100-sphere scenes (:func:`_small_scenes`). Every case is compiled first and
+    then all are timed in turn (:func:`_interleaved_times`), so that each ratio compares the same minutes."""
     off = Observe(peak_speed=False, peak_force=False, flat_force=False)
     n, steps = 1000, 1000 if quick else 4000
     velocity = np.zeros((n, 3))
     velocity[0, 2] = -1.0
-    rows = []
+    rows, calls = [], []
     hertz_chain = make_scene(chain(n), "ss440c", law=ContactLaw(kind="hertz"), velocity=velocity)
     steel = material("ss440c")
     k_hertz = float(contact_parameters(steel, steel, RADIUS, RADIUS).hertz_coefficient)
@@ -303,10 +324,16 @@ def step_cost(quick: bool) -> list[dict]:
     u0, v0 = jnp.zeros(n), jnp.zeros(n).at[0].set(1.0)
     start = time.perf_counter()
     compiled = bare.lower(u0, v0).compile()
-    bare_compile = time.perf_counter() - start
-    stencil = _median_time(compiled, u0, v0, repeats=5) / steps
-    rows.append(dict(scene="1000-bead chain", case="bare plain-JAX Hertz stencil (the peer)",
-                     seconds_per_step=stencil, fusions_per_step=_step_passes(compiled), compile_s=bare_compile))
+    rows.append(dict(scene="1000-bead chain", case="bare plain-JAX Hertz stencil (the peer)", steps=steps,
+                     fusions_per_step=_step_passes(compiled), compile_s=time.perf_counter() - start))
+    calls.append((compiled, (u0, v0)))
+
+    def add(scene_label, label, scene, case_steps, observe, **options):
+        compiled, material_, compile_s, path = _compiled_rollout(scene, case_steps, observe, **options)
+        rows.append(dict(scene=scene_label, case=f"gcjax {label}, {path}", steps=case_steps,
+                         fusions_per_step=_step_passes(compiled), compile_s=compile_s))
+        calls.append((compiled, (material_,)))
+
     plastic_chain = make_scene(chain(n), "ss440c", velocity=velocity)
     # the path gcjax chooses (structured, kernel None), the general bond table (pure JAX) and, for the plastic
     # law, the pure-JAX slices whose whole-array lax.conds the compiled plastic law replaced; at 0.1 m/s no
@@ -319,36 +346,33 @@ def step_cost(quick: bool) -> list[dict]:
               stability_limit(plastic_chain) / DEFAULT_SAFETY, (chosen, jax_slices))]
     for label, scene, observe, step_dt, paths in cases:
         for structured, kernel in paths:
-            seconds, fusions, compile_s, path = _timed_rollout(scene, steps, observe, dt=step_dt,
-                                                               structured=structured, kernel=kernel)
-            rows.append(dict(scene="1000-bead chain", case=f"gcjax {label}, {path}", seconds_per_step=seconds,
-                             fusions_per_step=fusions, compile_s=compile_s))
+            add("1000-bead chain", label, scene, steps, observe, dt=step_dt, structured=structured, kernel=kernel)
     crystal = hcp(12, 10, 8)
     for label, law in (("hertz", ContactLaw(kind="hertz")), ("plastic", ContactLaw())):
         for kernel in (False, True):
-            seconds, fusions, compile_s, path = _timed_rollout(_drive_scene(crystal, law=law, name="ss302"),
-                                                               100 if quick else 400, off, kernel=kernel)
-            rows.append(dict(scene="960-sphere HCP", case=f"gcjax {label}, observers off, {path}",
-                             seconds_per_step=seconds, fusions_per_step=fusions, compile_s=compile_s))
-    rows += _small_scene_rows(off)
+            add("960-sphere HCP", f"{label}, observers off", _drive_scene(crystal, law=law, name="ss302"),
+                100 if quick else 400, off, kernel=kernel)
+    for scene_label, label, scene, observe in _small_scenes(off):
+        add(scene_label, label, scene, 2000, observe)  # the path gcjax chooses
+    for row, seconds in zip(rows, _interleaved_times(calls)):
+        row["seconds_per_step"] = seconds / row.pop("steps")
+    stencil = rows[0]["seconds_per_step"]
     for row in rows:
         row["ratio_to_stencil"] = row["seconds_per_step"] / stencil
     return rows
 
 
-def _small_scene_rows(off):
+def _small_scenes(off):
     """Issue 11's 100-sphere scenes (per-step floor): a 100-bead chain (axial path) and 100-sphere 2D
-    hexagonal and 3D HCP crystals under the wave drive, each on the path gcjax chooses."""
-    rows = []
+    hexagonal and 3D HCP crystals under the wave drive, Hertz with observers off and the plastic law with the
+    default observers: (scene label, case label, scene, observers)."""
+    out = []
     for scene_label, lattice in (("100-bead chain", chain(100)), ("100-sphere hexagonal 10 x 10", hexagonal(10, 10)),
                                  ("100-sphere HCP 5 x 5 x 4", hcp(5, 5, 4))):
         for label, law, observe in (("hertz, observers off", ContactLaw(kind="hertz"), off),
                                     ("plastic, default observers", ContactLaw(), Observe())):
-            scene = _drive_scene(lattice, law=law)
-            seconds, fusions, compile_s, path = _timed_rollout(scene, 2000, observe)  # the path gcjax chooses
-            rows.append(dict(scene=scene_label, case=f"gcjax {label}, {path}", seconds_per_step=seconds,
-                             fusions_per_step=fusions, compile_s=compile_s))
-    return rows
+            out.append((scene_label, label, _drive_scene(lattice, law=law), observe))
+    return out
 
 
 def progress_cost(quick: bool) -> list[dict]:
