@@ -1557,8 +1557,10 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
     return run
 
 
-def _force_scale(scene: Scene, params: ContactParameters, masses) -> float:
-    """A characteristic contact force (N) of the scene: loads, impactors and initial velocities."""
+def _force_scale(scene: Scene, params: ContactParameters, masses, struck) -> float:
+    """A characteristic contact force (N) of the scene: loads, impactors and initial velocities. An impactor's
+    mass is shared by the ``struck`` spheres that touch it at the start (per flat; at least one): n contacts in
+    parallel each take the impact of m / n (the linear estimate F_1 / sqrt(n), Hertz's F_1 / n^0.6)."""
     stiffness = float(np.max(params.stiffness))
     hertz = float(np.max(params.hertz_coefficient))
     estimates = [float(np.max(params.force_p)) if scene.law.kind == "plastic" else 0.0]
@@ -1570,9 +1572,9 @@ def _force_scale(scene: Scene, params: ContactParameters, masses) -> float:
         linear = speed * math.sqrt(stiffness * mass) if scene.law.kind == "plastic" else 0.0
         return max(linear, hertz * hertz_delta ** 1.5)
 
-    for flat in scene.flats:
+    for flat, n in zip(scene.flats, struck):
         if flat.moving and flat.velocity:
-            estimates.append(2.0 * impact(flat.mass, abs(flat.velocity)))
+            estimates.append(2.0 * impact(flat.mass / max(int(n), 1), abs(flat.velocity)))
     if scene.velocity is not None and np.any(scene.velocity):
         estimates.append(impact(float(np.max(masses)), 2.0 * float(np.max(np.abs(scene.velocity)))))
     return max(max(estimates), 1e-3)
@@ -1616,7 +1618,10 @@ def stability_limit(scene: Scene, *, force_scale: float | None = None) -> float:
     stiffest tangent of bond b at the scene's force scale F_c: the elastic unloading stiffness 2 E* a,
     a^2 = (2 F_c + F_y) / (2 pi 1.6 sigma_y) (plastic; at least the linear K) or the Hertz contact radius
     a = (3 F_c r* / (4 E*))^(1/3); a sphere-flat contact counts twice (F_wall(d) = F_pair(2 d)).
-    F_c is the largest of F_p, the loads, and impact estimates of the flats and initial velocities.
+    F_c is the largest of F_p, the loads, and impact estimates of the flats (a moving flat's mass shared by the n
+    spheres touching it at the start: each of n contacts in parallel takes the impact of m / n; until 2026-12-24
+    the whole mass on one contact, a 1.56x (plastic) and 1.34x (Hertz) shorter dt for the drop tower's tip on 19
+    spheres, whose reported numbers moved by at most 7e-6 relative at 4x and 8x that dt) and initial velocities.
     With friction each k_b gains the tangential stiffness 8 G* a = (4 G*/E*) 2 E* a acting on the contact
     point, whose mobility with the rotation is 1/m + R^2/I = 3.5/m: k_b (1 + 3.5 x 4 G*/E*).
     """
@@ -1625,13 +1630,14 @@ def stability_limit(scene: Scene, *, force_scale: float | None = None) -> float:
     i, j, _ = scene.bonds
     radius = lat.radius
     masses = np.asarray(sphere_mass(np.asarray(mat.density), radius))
-    wall_particle, _, _ = flat_contacts(scene, margin=TOUCHING)  # those a neighbour list adds start apart
+    wall_particle, wall_flat, _ = flat_contacts(scene, margin=TOUCHING)  # those a neighbour list adds start apart
     owners = np.concatenate([i, wall_particle])
     partners = np.concatenate([j, wall_particle])
     if owners.size == 0:
         return math.inf  # no contact can ever act: any dt is stable
     params = _pair_parameters(mat, owners, partners, radius, scene.law.constants)
-    scale = _force_scale(scene, params, masses) if force_scale is None else force_scale
+    struck = np.bincount(wall_flat, minlength=len(scene.flats))
+    scale = _force_scale(scene, params, masses, struck) if force_scale is None else force_scale
     e_star, r_star = np.asarray(params.effective_modulus), np.asarray(params.effective_radius)
     if scene.law.kind == "plastic":
         p_y = 1.6 * np.asarray(params.yield_stress)

@@ -61,24 +61,52 @@ def test_drop_tower_reduced():
     assert abs(hertz["rebound_speed"]) < 3.0
 
 
+@pytest.mark.parametrize("kind", ["plastic", "hertz"])
+def test_an_impactor_is_sized_with_its_mass_shared_by_the_spheres_it_strikes(kind):
+    """The stability limit's force scale for the drop tower's tip (19 struck spheres): twice the larger of the
+    linear (v sqrt(K m / n)) and Hertz (k_h delta^1.5, delta = (5 (m / n) v^2 / (4 k_h))^0.4) impact forces of the
+    impactor's mass m shared by its n = 19 contacts in parallel, or F_p if larger (the plastic law); computed
+    here in closed form. That limit is 1.56x (plastic) and 1.34x (Hertz) the one sized for the whole mass on one
+    contact (before 2026-12-24)."""
+    case = droptower._inputs("ss302", 4.0, law=gcjax.ContactLaw(kind=kind), cells=8)
+    scene = droptower._tower_scene(**case)
+    n = int(np.sum(gcjax.flat_contacts(scene)[1] == 1))
+    assert n == 19
+    steel = gcjax.material("ss302")
+    p = gcjax.contact_parameters(steel, steel, 3.175e-3, 3.175e-3)
+    k_h, stiffness, speed = float(p.hertz_coefficient), float(p.stiffness), 4.0
+
+    def scale(mass):
+        hertz = k_h * ((5.0 * mass * speed ** 2 / (4.0 * k_h)) ** 0.4) ** 1.5
+        linear = speed * np.sqrt(stiffness * mass) if kind == "plastic" else 0.0
+        return max(2.0 * max(hertz, linear), float(p.force_p) if kind == "plastic" else 0.0)
+
+    limit = gcjax.stability_limit(scene)
+    assert limit == pytest.approx(gcjax.stability_limit(scene, force_scale=scale(droptower.IMPACTOR_MASS / n)),
+                                  rel=1e-12)
+    whole = gcjax.stability_limit(scene, force_scale=scale(droptower.IMPACTOR_MASS))
+    assert limit / whole == pytest.approx(1.56 if kind == "plastic" else 1.34, abs=0.01)
+
+
 @pytest.mark.slow
 def test_drop_tower_numbers_are_converged_in_the_time_step():
-    """The default dt (stability limit / 20, sized for the whole impactor's force on one contact) is small enough
-    that twice it moves the drop tower's reported numbers by < 1e-6 relative (peak force, rebound speed, dissipated
-    energy; the pulse duration by at most one dt): the margin the README's "The drop tower's time step" quotes
-    (the 36-cell SS302 run at 4 m/s: 2.8e-7, < 2e-6 and 1.4e-9). On an 8-cell sample, the plastic law, SS302 at 4 m/s
-    (measured 2.2e-9, 1.3e-8 and 1.8e-8; the duration the same)."""
+    """The default dt (stability limit / 20, the impactor's mass shared by the spheres it strikes) is converged:
+    half of it moves the drop tower's reported numbers by < 1e-6 relative (peak force, rebound speed, dissipated
+    energy; the pulse duration by at most one dt), as the README's "The drop tower's time step" quotes for the
+    36-cell SS302 run at 4 m/s (1.2e-7, 2.7e-8 and 2.2e-9; twice the default moves its dissipated energy by 5e-6).
+    On an 8-cell sample, the plastic law, SS302 at 4 m/s (measured 1.3e-7, 6.3e-9 and 5.2e-9; the duration the
+    same). Until 2026-12-24 the default was 1.56x shorter and this test held twice it to the same bound."""
     case = droptower._inputs("ss302", 4.0, law=gcjax.ContactLaw(), cells=8)
     scene = droptower._tower_scene(**case)
     dt = gcjax.default_time_step(scene)
     runs = [droptower._tower_result(case, scene, gcjax.simulate(scene, duration=droptower.DURATION, dt=f * dt,
                                                                 observe=droptower.OBSERVE, progress=False))
-            for f in (1.0, 2.0)]
-    fine, coarse = runs
+            for f in (0.5, 1.0)]
+    fine, default = runs
     assert fine["dissipated"] > 0 and fine["separated"]
     for key in ("peak_force", "rebound_speed", "dissipated"):
-        assert coarse[key] == pytest.approx(fine[key], rel=1e-6), key
-    assert abs(coarse["duration"] - fine["duration"]) <= 2.0 * dt + 1e-15
+        assert default[key] == pytest.approx(fine[key], rel=1e-6), key
+    assert abs(default["duration"] - fine["duration"]) <= dt + 1e-15
 
 
 def test_drop_tower_rejects_a_sample_smaller_than_its_tip():
