@@ -90,7 +90,10 @@ def drop_towers(cases) -> list[dict]:
     return [results[unique.index(case)] for case in inputs]
 
 
-OBSERVE = Observe(peak_force=True, energy=True, frames_every=200)  # what a drop-tower run records
+# what a drop-tower run records: the force on the flats, the energies and frames (the per-particle peak force and
+# speed maps, which no result used, off since 2026-12-24: the 2592-sphere step 466 -> 347 us with Hertz, 522 -> 493
+# plastic, one process, the cases timed in turn; every other record bit for bit the same)
+OBSERVE = Observe(peak_speed=False, peak_force=False, energy=True, frames_every=200)
 
 
 def _tower_scene(*, material, velocity, law, cells, periodic, duration, footprint_tolerance, orientation,
@@ -125,8 +128,7 @@ def _tower_result(inputs, scene, result) -> dict:
                 particles=lattice.n_particles, cells=inputs["cells"], periodic=inputs["periodic"],
                 struck=int(np.sum(flat_contacts(scene)[1] == 1)), dt=result.dt,
                 steps=result.steps, wall_time=result.wall_time,
-                max_displacement=float(displacement / lattice.radius.max()),
-                peak_force_map=np.asarray(result.observables.peak_force), lattice=lattice)
+                max_displacement=float(displacement / lattice.radius.max()), lattice=lattice)
 
 
 def _inputs(mat, velocity, *, law, cells, periodic=False, duration=DURATION, footprint_tolerance=FOOTPRINT_TOLERANCE,
