@@ -400,8 +400,8 @@ def grown_history(*, energy_guard: bool, dissipation: bool, reference, batched_r
     delta_max, force_max, curve, dissipated) -> (peak, delta_max, force_max, curve, dissipated, now)``: ``now`` and
     ``last`` the (overlap, rate) pairs (B,) at the step's end and start, the peak the Hermite maximum between them
     (``now``'s overlap where ``started`` is 0, the first step); ``now`` returned is the next step's ``last``, written
-    by the kernel over ``last`` (in place: a step's carry then holds it without a copy, two (B,) copies a step
-    fewer, 2026-12-24); each bond's unloading curve (and, with
+    by the kernel over ``last`` (in place: the step's carry then holds it without XLA's copies of both pairs,
+    2026-12-24); each bond's unloading curve (and, with
     ``dissipation``, its plastic work; else None) recomputed only where its history grew beyond first yield, by
     the kernel. ``reference``: the pure-JAX function of the same arguments, which also runs a ``vmap`` batch with
     ``batched_reference`` (:func:`_batched_as`). The loading curve: the exact law's (``smoothing`` 0) or the smoothed
@@ -446,7 +446,8 @@ def grown_history(*, energy_guard: bool, dissipation: bool, reference, batched_r
             *operands(now, last, started, dt, delta_max, force_max, curve, dissipated, law),
             *(x.astype(dtype) for x in bars), **attributes)
         bar_dt = jnp.sum(out[4]).astype(jnp.result_type(dt)).reshape(jnp.shape(dt))
-        return ((out[0] + bar_now[0], out[1] + bar_now[1]), (out[2], out[3]), None, bar_dt, pull(tuple(out[10:]))[0], out[5], out[6],
+        bar_samples = (out[0] + bar_now[0], out[1] + bar_now[1])  # the samples also go on as the next step's last
+        return (bar_samples, (out[2], out[3]), None, bar_dt, pull(tuple(out[10:]))[0], out[5], out[6],
                 (out[7], out[8]), None if dissipated is None else out[9])
 
     return _with_vjp(_batched_as(reference, call) if batched_reference else call, backward)
