@@ -29,8 +29,10 @@ RADIUS = 3.175e-3
 GRADIENT_MEMORY_LIMIT = 8 * 2 ** 30  # bytes of XLA temporaries above which a gradient is not run
 
 
-def _median_time(function, *args, repeats: int = 3) -> float:
-    jax.block_until_ready(function(*args))
+def _median_time(function, *args, repeats: int = 3, warm_up: bool = True) -> float:
+    """Median seconds of ``repeats`` calls ``function(*args)``, after one untimed call (``warm_up``)."""
+    if warm_up:
+        jax.block_until_ready(function(*args))
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
@@ -296,12 +298,7 @@ def _interleaved_times(calls, *, rounds: int = 5, repeats: int = 3) -> list[floa
     best = [math.inf] * len(calls)
     for _ in range(rounds):
         for k, (function, args) in enumerate(calls):
-            times = []
-            for _ in range(repeats):
-                start = time.perf_counter()
-                jax.block_until_ready(function(*args))
-                times.append(time.perf_counter() - start)
-            best[k] = min(best[k], float(np.median(times)))
+            best[k] = min(best[k], _median_time(function, *args, repeats=repeats, warm_up=False))
     return best
 
 

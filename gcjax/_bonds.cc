@@ -732,12 +732,12 @@ void history_vjp(const Law<T>& law, int64_t e, T y1, T d1, T y0, T d0, bool star
   const T peak = p.value;
   const bool grew = peak > delta_max;
   const T dmax = grew ? peak : delta_max;
-  // the smoothed loading curve's terms at the peak, evaluated once for F_max and its reverse pass
-  const bool blended = grew && peak > T(0) && law.c != T(0);
-  const Loading<T> loading = blended ? smoothed_loading(law, e, peak, law.c) : Loading<T>{};
+  // the smoothed loading curve's terms at a grown peak, evaluated once for F_max and its reverse pass
+  const bool smoothed_peak = grew && peak > T(0) && law.c != T(0);
+  const Loading<T> loading = smoothed_peak ? smoothed_loading(law, e, peak, law.c) : Loading<T>{};
   typename Law<T>::Logs logs;
-  if (blended) logs.took(loading, peak);
-  const T fmax = !grew ? force_max : blended ? loading.load : law.loading(e, peak, logs);
+  if (smoothed_peak) logs.took(loading, peak);
+  const T fmax = !grew ? force_max : smoothed_peak ? loading.load : law.loading(e, peak, logs);
   T g_peak = g[0], g_dmax = g[1], g_fmax = g[2];
   if (grew && dmax > law.delta_y[e]) {  // the curve (and plastic work) of the grown history
     const auto q = law.curve(e, dmax, fmax, guard, dissipation, logs);
@@ -782,7 +782,7 @@ void history_vjp(const Law<T>& law, int64_t e, T y1, T d1, T y0, T d0, bool star
   }
   if (grew) {  // delta_max <- peak, F_max <- F_load(peak)
     g_peak += g_dmax;
-    if (blended)
+    if (smoothed_peak)
       smoothed_loading_vjp(law, e, peak, loading, g_fmax, g_peak, g_law);
     else if (peak > T(0))
       virgin_loading_vjp(law, e, peak, g_fmax, g_peak, g_law, logs.delta);
