@@ -4,6 +4,7 @@ quotes ratios measured in the same run (this machine's timings are noisy)."""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import math
@@ -52,43 +53,62 @@ def _drive_scene(lattice, *, law=ContactLaw(), name="ss440c", **options):
 
 def work_precision(quick: bool) -> list[dict]:
     """Error of arrival times, peak forces and the final state against a converged reference (RK4 at
-    the stability limit / 320) against wall time, for RK4 and velocity Verlet over a range of dt (every
-    program compiled first, two at a time: :func:`_compiled_ahead`; then each timed alone)."""
+    the stability limit / 320) against wall time, for RK4 and velocity Verlet over a range of dt. Every run of a
+    scene ends at the same time, so its steps are multiples of the coarsest run's (``base``): each scene and
+    integrator runs all its dt on one program, compiled for the finest (dt and steps its arguments, a frame every
+    ``base`` steps and the blocks after a run's own steps skipped: :func:`gcjax.make_rollout`'s ``run``), 9
+    compiles instead of 33 (quick; 72 of the section's 66 s were compiles, 2026-12-24). Records equal to those of a
+    program of the run's own to round-off (tested; bit for bit in the quick scenes' coarsest runs); a run's time includes its program's
+    skipped blocks, at most 15 of 16 (quick): the coarsest chain run 1.047x its own program's time, 2D 1.019x,
+    3D 1.004x (medians of nine, one process, 2026-12-24). Programs compiled first, two at a time
+    (:func:`_compiled_ahead`), then each run timed alone."""
     from ._analysis import series_arrival_times
 
     layers = 16 if quick else 30
     scenes = {"1D plastic chain": chain(layers), "2D hexagonal": hexagonal(layers, 5), "3D HCP": hcp(layers, 3, 4)}
     fractions = (5, 10, 20, 40, 80) if quick else (5, 10, 20, 40, 80, 160)
     observe = Observe(peak_force=True, layer_speed=True)
-    runs = []  # (scene label, scene, dt, integrator, steps, safety): per scene the reference first (safety None)
+    plans, builders = [], []  # per scene: the reference, then per integrator its dt and steps on one program
     for label, lattice in scenes.items():
         scene = _drive_scene(lattice)
         limit = stability_limit(scene)
         # every run ends at the same time: steps = base * (fraction / 5), the reference 64x the coarsest
         base = int(round((layers * lattice.layer_spacing / 900.0 + 20e-6) / (limit / 5)))
-        for safety, integrator in [(None, "rk4")] + [(f, i) for i in ("rk4", "verlet") for f in fractions]:
-            dt = limit / (320 if safety is None else safety)
-            runs.append((label, scene, dt, integrator, int(round(base * (limit / 5) / dt)), safety))
-    programs = _compiled_ahead([functools.partial(_compiled_rollout, scene, steps, observe, dt=dt,
-                                                  integrator=integrator)
-                                for _, scene, dt, integrator, steps, _ in runs])
-    rows = []
-    for (label, _, dt, integrator, _, safety), (compiled, mat, _, _) in zip(runs, programs):
-        if safety is None:  # this scene's reference (not timed)
+        builders.append(functools.partial(_compiled_rollout, scene, 64 * base, observe, dt=limit / 320))
+        for integrator in ("rk4", "verlet"):
+            runs = [(limit / fraction, base * fraction // 5, fraction) for fraction in fractions]
+            plans.append((label, limit / 320, integrator, runs))
+            builders.append(functools.partial(_shared_rollout, scene, runs[-1][1], base, observe, dt=runs[-1][0],
+                                              integrator=integrator))
+    programs = iter(_compiled_ahead(builders))
+    rows, reference = [], {}
+    for label, reference_dt, integrator, runs in plans:
+        if label not in reference:  # this scene's reference (not timed)
+            compiled, mat, _, _ = next(programs)
             ref = compiled(mat)
-            ref_arrival = series_arrival_times(np.asarray(ref.layer_speed), dt)
-            ref_peak, ref_u = np.asarray(ref.peak_force), np.asarray(ref.displacement)
-            continue
-        seconds = _median_time(compiled, mat, repeats=1 if quick else 3)
-        obs = compiled(mat)
-        arrival = series_arrival_times(np.asarray(obs.layer_speed), dt)
-        ok = np.isfinite(arrival) & np.isfinite(ref_arrival) & (ref_arrival > 0)
-        rows.append(dict(
-            scene=label, integrator=integrator, safety=safety, dt=dt, seconds=seconds,
-            arrival_error=float(np.max(np.abs(arrival[ok] - ref_arrival[ok])) / np.max(ref_arrival[ok])),
-            peak_force_error=float(np.max(np.abs(np.asarray(obs.peak_force) - ref_peak)) / ref_peak.max()),
-            state_error=float(np.max(np.abs(np.asarray(obs.displacement) - ref_u)) / np.max(np.abs(ref_u)))))
+            reference[label] = (series_arrival_times(np.asarray(ref.layer_speed), reference_dt),
+                                np.asarray(ref.peak_force), np.asarray(ref.displacement))
+        ref_arrival, ref_peak, ref_u = reference[label]
+        compiled, mat = next(programs)
+        for dt, steps, safety in runs:
+            seconds = _median_time(compiled, mat, dt, None, None, steps, repeats=1 if quick else 3)
+            obs = compiled(mat, dt, None, None, steps)
+            arrival = series_arrival_times(np.asarray(obs.layer_speed)[:steps], dt)
+            ok = np.isfinite(arrival) & np.isfinite(ref_arrival) & (ref_arrival > 0)
+            rows.append(dict(
+                scene=label, integrator=integrator, safety=safety, dt=dt, seconds=seconds,
+                arrival_error=float(np.max(np.abs(arrival[ok] - ref_arrival[ok])) / np.max(ref_arrival[ok])),
+                peak_force_error=float(np.max(np.abs(np.asarray(obs.peak_force) - ref_peak)) / ref_peak.max()),
+                state_error=float(np.max(np.abs(np.asarray(obs.displacement) - ref_u)) / np.max(np.abs(ref_u)))))
     return rows
+
+
+def _shared_rollout(scene, steps, block, observe, *, dt, **options):
+    """(compiled rollout of ``steps`` steps, its material argument) taking ``(material, dt, None, None, steps)``:
+    one program for runs of several dt and step counts (multiples of ``block``, a frame each)."""
+    rollout = make_rollout(scene, steps=steps, dt=dt, observe=dataclasses.replace(observe, frames_every=block), **options)
+    material_ = scene.particle_material()
+    return _compiled(rollout, material_, dt, None, None, steps), material_
 
 
 def _compiled_ahead(builders, *, workers: int = 2) -> list:

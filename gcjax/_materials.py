@@ -95,17 +95,33 @@ def mix_materials(materials: list[Material], weights) -> Material:
     """
     import jax.numpy as jnp
 
-    weights = jnp.asarray(weights)
-    if weights.shape[-1] != len(materials):
-        raise ValueError(f"weights: last axis has {weights.shape[-1]} entries but there are "
+    if np.shape(weights)[-1] != len(materials):
+        raise ValueError(f"weights: last axis has {np.shape(weights)[-1]} entries but there are "
                          f"{len(materials)} materials")
+    chosen = _one_hot_choice(weights)
 
     def mix(field):
-        return weights @ jnp.asarray([float(getattr(m, field)) for m in materials])
+        values = np.array([float(getattr(m, field)) for m in materials])
+        if chosen is not None:  # the weighted mean is exactly the chosen entry; no per-shape compile
+            return jax.device_put(values[chosen])
+        return jnp.asarray(weights) @ jnp.asarray(values)
 
     return Material(youngs_modulus=mix("youngs_modulus"), poisson_ratio=mix("poisson_ratio"),
                     density=mix("density"), yield_stress=mix("yield_stress"),
                     rate_constant=mix("rate_constant"), name="mixed")
+
+
+def _one_hot_choice(weights):
+    """The material index of each row where ``weights`` is a concrete (host) array whose rows are one-hot (a
+    layout by index, as scenes build it), else None. Each one-hot row's weighted mean, 1 x p + 0 x q + ..., is its
+    entry exactly (finite properties), so it is taken as such: the matmul compiled one program per particle
+    count (13 in ``gcjax paper``: 2.2 s, 2026-12-24)."""
+    if isinstance(weights, jax.core.Tracer) or not isinstance(weights, (np.ndarray, jax.Array)):
+        return None
+    weights = np.asarray(weights)
+    if weights.ndim < 1 or not np.all((weights == 0.0) | (weights == 1.0)) or not np.all(weights.sum(-1) == 1.0):
+        return None
+    return np.argmax(weights, axis=-1)
 
 
 def gather_material(mat: Material, index) -> Material:

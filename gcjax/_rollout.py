@@ -269,11 +269,10 @@ def _axial_arrays(arrays, copies, f):
     """The arrays of the axial path: one bond per link (the first of its copies), z components only."""
     pick = slice(None, None, copies)
     d0 = np.asarray(arrays["d0"])[pick]
-    z = lambda x: x[..., 2:3]  # noqa: E731
-    return dict(arrays, bond_i=arrays["bond_i"][pick], bond_j=arrays["bond_j"][pick], d0=f(d0[:, 2:3]),
-                d0_norm=arrays["d0_norm"][pick], gap0=arrays["gap0"][pick], d0_lateral2=f(np.sum(d0[:, :2] ** 2, 1)),
-                velocity=z(arrays["velocity"]), displacement=z(arrays["displacement"]),
-                load_force=z(arrays["load_force"]), axis=z(arrays["axis"]))
+    picked = {name: _on_device(np.asarray(arrays[name])[pick]) for name in ("bond_i", "bond_j", "d0_norm", "gap0")}
+    z = {name: _on_device(np.asarray(arrays[name])[..., 2:3]) for name in ("velocity", "displacement", "load_force",
+                                                                          "axis")}
+    return dict(arrays, **picked, **z, d0=f(d0[:, 2:3]), d0_lateral2=f(np.sum(d0[:, :2] ** 2, 1)))
 
 
 def _z(static):
@@ -335,6 +334,14 @@ def _snap_touching(gap, scale):
     return np.where(np.abs(gap) <= 1e-9 * scale, 0.0, gap)
 
 
+def _on_device(values, dtype=None) -> jax.Array:
+    """Host ``values`` (an array or list; ``dtype``: converted on the host, exactly for integers) as a JAX array
+    on the default device: ``jax.device_put`` compiles nothing, while ``jnp.asarray`` of an integer or boolean
+    NumPy array (jax 0.10) compiles a program per shape, and of a list or to another dtype a conversion (~10 ms
+    each, 0.1-0.2 s under load: ~50 of them in ``gcjax paper``, 2026-12-24)."""
+    return jax.device_put(np.asarray(values, dtype))
+
+
 def _prepare(scene: Scene, steps, dt, observe, dtype, checkpoint, structured=True):
     lat = scene.lattice
     i, j, d0 = scene.bonds
@@ -347,12 +354,12 @@ def _prepare(scene: Scene, steps, dt, observe, dtype, checkpoint, structured=Tru
     for k, load in enumerate(loads):
         load_force[k, np.asarray(load.particles)] = np.asarray(load.force, float)
     arrays = dict(
-        radius=f(lat.radius), bond_i=jnp.asarray(i), bond_j=jnp.asarray(j), d0=f(d0),
+        radius=f(lat.radius), bond_i=_on_device(i), bond_j=_on_device(j), d0=f(d0),
         d0_norm=f(np.linalg.norm(d0, axis=1)),
         gap0=f(_snap_touching(np.linalg.norm(d0, axis=1) - lat.radius[i] - lat.radius[j],
                               lat.radius[i] + lat.radius[j])),
-        table=jnp.asarray(table), signs=f(signs),
-        wall_particle=jnp.asarray(wall_particle), wall_flat=jnp.asarray(wall_flat),
+        table=_on_device(table), signs=f(signs),
+        wall_particle=_on_device(wall_particle), wall_flat=_on_device(wall_flat),
         wall_gap=f(_snap_touching(wall_gap, lat.radius[wall_particle])),
         wall_normal=f(np.array([scene.flats[k].normal for k in wall_flat], float)),
         flat_inverse_mass=f(np.array([0.0 if not fl.moving else 1.0 / fl.mass for fl in scene.flats])),
@@ -361,10 +368,10 @@ def _prepare(scene: Scene, steps, dt, observe, dtype, checkpoint, structured=Tru
         velocity=f(np.zeros((lat.n_particles, 3)) if scene.velocity is None else scene.velocity),
         displacement=f(np.zeros((lat.n_particles, 3)) if scene.displacement is None else scene.displacement),
         load_force=f(load_force),
-        load_start=jnp.asarray([ld.start for ld in loads], dtype=jnp.float64),
-        load_stop=jnp.asarray([ld.start + ld.duration for ld in loads], dtype=jnp.float64),
-        layer=jnp.asarray(lat.layer, dtype=jnp.int32),
-        layer_count=f(np.bincount(lat.layer, minlength=lat.n_layers)),
+        load_start=_on_device([ld.start for ld in loads], np.float64),
+        load_stop=_on_device([ld.start + ld.duration for ld in loads], np.float64),
+        layer=_on_device(lat.layer, np.int32),
+        layer_count=_on_device(np.bincount(lat.layer, minlength=lat.n_layers), dtype),  # counts: exact
         axis=f(np.asarray(scene.drive_axis, float) / np.linalg.norm(scene.drive_axis)),
         dt=f(dt),
     )
@@ -1727,6 +1734,8 @@ def simulate_many(scenes, *, devices=None, cancel=None, **options) -> list[Simul
     stop = threading.Event() if cancel is None else cancel
     programs = _shared_programs(plans)
 
+    jitted = {}  # the jitted function of each group of runs that share a program, for every device
+
     def worker(device, queue):
         compiled = {}  # this device's programs of the groups of runs that share one
         for k in queue:
@@ -1735,7 +1744,7 @@ def simulate_many(scenes, *, devices=None, cancel=None, **options) -> list[Simul
                     return
             try:
                 job = _compiled_job(plans[k], device=device) if programs[k] is None else \
-                    _shared_job(plans[k], programs[k], device, compiled)
+                    _shared_job(plans[k], programs[k], device, compiled, jitted)
                 observables = jax.block_until_ready(job.compiled(job.materials, *job.arguments))
                 results[k] = _finished(job, _trimmed(observables, job) if job.arguments else observables)
             except Exception as error:  # a stop, or an argument make_rollout refuses: no run starts after it
@@ -1861,20 +1870,26 @@ def _identical(a, b) -> bool:
     return type(a) is type(b) and bool(a == b)
 
 
-def _shared_job(plan: _Plan, program: _Program, device, compiled: dict) -> "_Job":
+def _shared_job(plan: _Plan, program: _Program, device, compiled: dict, jitted: dict) -> "_Job":
     """A run of a shared ``program`` on ``device``, compiled there once (``compiled``: this device's, by group):
-    the run's own materials, dt, velocity factor and step count are the program's arguments."""
+    the run's own materials, dt, velocity factor and step count are the program's arguments. ``jitted`` (every
+    device's, by group) holds the group's jitted function, so that a second device's compile finds its trace and
+    lowering in JAX's cache (0.0 s instead of ~1-2 s under Python's lock; the executable runs on that device)."""
     started = time.perf_counter()
     if program.group not in compiled:
-        run = make_rollout(program.base.target, steps=program.steps, dt=program.base.dt,
-                           **program.base.rollout_options)
-        own = jax.jit(lambda materials, dt, speed_scale, steps: run(materials, dt=dt, speed_scale=speed_scale,
-                                                                     steps=steps))
+        own = jitted.get(program.group) or jitted.setdefault(program.group, _shared_function(program))
         compiled[program.group] = own.lower(*_placed(program.base.target.particle_material(), program.base.dt,
                                                      1.0, program.steps, device=device)).compile()
     materials, *arguments = _placed(plan.target.particle_material(), plan.dt, program.speed_scale,
                                     program.run_steps, device=device)
     return _Job(plan, compiled[program.group], materials, program.run_steps, started, tuple(arguments))
+
+
+def _shared_function(program: _Program):
+    """The jitted rollout of a shared ``program``: ``(materials, dt, speed_scale, steps) -> Observables``."""
+    run = make_rollout(program.base.target, steps=program.steps, dt=program.base.dt, **program.base.rollout_options)
+    return jax.jit(lambda materials, dt, speed_scale, steps: run(materials, dt=dt, speed_scale=speed_scale,
+                                                                 steps=steps))
 
 
 def _placed(materials, dt, speed_scale, steps, *, device):
@@ -1885,11 +1900,14 @@ def _placed(materials, dt, speed_scale, steps, *, device):
 
 def _trimmed(observables: Observables, job: "_Job") -> Observables:
     """A shared program's records cut to the job's own steps (the later blocks were skipped: zeros)."""
-    cut = lambda series: None if series is None else series[:job.steps]  # noqa: E731
+    def first(x, n):  # on the host (a slice of a device array compiled a program per shape: 30 in gcjax paper)
+        return jax.device_put(np.asarray(x)[:n], x.sharding)
+
+    cut = lambda series: None if series is None else first(series, job.steps)  # noqa: E731
     frames = observables.frames
     if frames is not None:
-        frames = jax.tree_util.tree_map(lambda x: x[:job.steps // int(job.plan.rollout_options["observe"]
-                                                                     .frames_every)], frames)
+        every = int(job.plan.rollout_options["observe"].frames_every)
+        frames = jax.tree_util.tree_map(lambda x: first(x, job.steps // every), frames)
     return observables._replace(flat_force=cut(observables.flat_force), energy=cut(observables.energy),
                                 layer_speed=cut(observables.layer_speed), frames=frames)
 

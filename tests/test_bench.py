@@ -6,7 +6,7 @@ import jax
 import numpy as np
 
 import gcjax
-from gcjax._bench import _compiled_ahead, _compiled_rollout, _drive_scene
+from gcjax._bench import _compiled_ahead, _compiled_rollout, _drive_scene, _shared_rollout
 
 
 def test_programs_compiled_ahead_in_threads_equal_those_compiled_one_at_a_time_in_order():
@@ -20,3 +20,24 @@ def test_programs_compiled_ahead_in_threads_equal_those_compiled_one_at_a_time_i
         assert compiled(mat).displacement.shape == (scene.n_particles, 3)
         for x, y in zip(jax.tree_util.tree_leaves(compiled(mat)), jax.tree_util.tree_leaves(alone(mat_alone))):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_a_work_precision_run_on_its_shared_program_equals_its_own_program():
+    """The work-precision section runs every dt of a scene and integrator on one program compiled for the finest
+    (dt and steps its arguments, a frame every ``block`` steps, the later blocks skipped): each run's records,
+    the per-step series cut to its steps, equal those of a program of its own to round-off, 1e-12 of each record's
+    largest value (a chain with velocity Verlet, 2D and 3D crystals with RK4; differently fused: the 2D crystal's
+    lateral round-off, ~1e-22 m against 8e-5 m, moves)."""
+    observe = gcjax.Observe(peak_force=True, layer_speed=True)
+    block = 12
+    for lattice, integrator in ((gcjax.chain(8), "verlet"), (gcjax.hexagonal(6, 3), "rk4"), (gcjax.hcp(4, 3, 4), "rk4")):
+        scene = _drive_scene(lattice)
+        dt = gcjax.stability_limit(scene) / 10  # run for 2 blocks; the program is compiled for 4 at dt / 2
+        shared, mat = _shared_rollout(scene, 4 * block, block, observe, dt=dt / 2, integrator=integrator)
+        own, own_mat, _, _ = _compiled_rollout(scene, 2 * block, observe, dt=dt, integrator=integrator)
+        a, b = own(own_mat), shared(mat, dt, None, None, 2 * block)
+        assert float(np.max(np.abs(np.asarray(a.layer_speed)))) > 0  # the drive has moved the crystal
+        for x, y in [(getattr(a, name), getattr(b, name)) for name in ("displacement", "velocity", "peak_force")] \
+                + [(a.layer_speed, np.asarray(b.layer_speed)[:2 * block])]:
+            x, y = np.asarray(x), np.asarray(y)
+            np.testing.assert_allclose(y, x, rtol=0, atol=1e-12 * np.max(np.abs(x)))

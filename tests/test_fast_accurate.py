@@ -272,7 +272,8 @@ print("ok")
 def test_runs_of_one_structure_share_a_program_and_equal_simulate():
     """simulate_many compiles one program a device for runs that differ only in materials, impact speed (an
     exact factor), dt and duration (each run's dt, speed factor and step count are arguments; the blocks after
-    a run's own steps are skipped): 4 runs make 3 programs on two devices here; every record equals
+    a run's own steps are skipped; one trace for every device): 4 runs make 3 programs on two devices here, from
+    2 traces; every record equals
     simulate's to round-off (1e-12 of its largest value: the program is fused differently; measured 2e-14)
     with simulate's shapes, steps and dt; the run of another law compiles as simulate's, bit for bit."""
     code = """
@@ -293,7 +294,11 @@ original = _rollout.make_rollout
 _rollout.make_rollout = lambda *a, **k: made.append(1) or original(*a, **k)
 many = gcjax.simulate_many(runs, observe=observe)
 _rollout.make_rollout = original
-assert len(made) == 3, len(made)  # the three plastic runs: one program on each device; the Hertz run its own
+assert len(made) == 2, len(made)  # the three plastic runs: one jitted function (traced once), compiled on each
+# device; the Hertz run its own
+plastic_on = {d for r in many[:3] for x in jax.tree_util.tree_leaves(r.observables) if isinstance(x, jax.Array)
+              for d in x.devices()}
+assert plastic_on == set(jax.devices()), plastic_on  # the group ran on both devices
 # (a uniform layout would run on its smallest periodic cell: another structure, a program of its own)
 for (scene, options), result in zip(runs, many):
     alone = gcjax.simulate(scene, observe=observe, progress=False, **options)
