@@ -493,11 +493,10 @@ def neighbour_list(quick: bool) -> list[dict]:
                                   ("neighbour list, skin 0.2 R", NeighbourList(), None),
                                   ("neighbour list rebuilt every step (skin 1e-9 R)", NeighbourList(skin=1e-9), None)):
         scene = _drive_scene(crystal, name="ss302", neighbour_list=option)
-        seconds, fusions, compile_s, _ = _timed_rollout(scene, steps, off, kernel=kernel)
-        rebuilds = None
-        if option is not None:
-            run = jax.jit(make_rollout(scene, steps=steps, dt=stability_limit(scene) / DEFAULT_SAFETY, observe=off))
-            rebuilds = int(run(scene.particle_material()).rebuilds)
+        compiled, material_, compile_s, _ = _compiled_rollout(scene, steps, off, kernel=kernel)
+        seconds, fusions = _step_time(compiled, material_, steps)
+        rebuilds = None if option is None else int(compiled(material_).rebuilds)  # the timed program's (until
+        # session 34 a second one, compiled again: ~2 x 5 s)
         rows.append(dict(scene="960-sphere HCP, plastic", case=label, seconds_per_step=seconds,
                          fusions_per_step=fusions, compile_s=compile_s, rebuilds=rebuilds, steps=steps))
     for row in rows:
@@ -614,9 +613,10 @@ def cores(quick: bool) -> list[dict]:
 def side_by_side(quick: bool) -> list[dict]:
     """Two independent runs at once (what :func:`gcjax.simulate_many` does): the drop tower (plastic, its
     observers) at 3 and 4 m/s, compiled beforehand, one after the other on the first device (each on both cores:
-    XLA's intra-op threads and the kernel's) against side by side, one per host device. Seconds per step of one
-    run (medians of three alternations), the speed-up, CPU time over wall time, and whether the two ways give the
-    same records (bit for bit). Needs two host devices, which the CLI makes (one per core)."""
+    XLA's intra-op threads and the kernel's) against side by side, one per host device, and against one program
+    called by two threads at once (as :func:`gcjax.simulate_many` runs a shared program: on the device of the
+    worker that compiled it; the 3 m/s run twice). Seconds per step of one run (medians of three alternations),
+    the speed-up, CPU time over wall time, and whether the ways give the same records (bit for bit). Needs two host devices, which the CLI makes (one per core)."""
     from .studies import droptower
 
     devices = jax.local_devices()
@@ -640,7 +640,14 @@ def side_by_side(quick: bool) -> list[dict]:
         def side_by_side_():  # each call returns at once (asynchronous dispatch): the two runs overlap
             return jax.block_until_ready([compiled[k, k][0](compiled[k, k][1]) for k in (0, 1)])
 
-        ways = {"one_after_the_other": one_after_the_other, "side_by_side": side_by_side_}
+        def one_program_two_threads():  # simulate_many's shared programs: one compile, both workers call it
+            import concurrent.futures
+
+            with concurrent.futures.ThreadPoolExecutor(2) as pool:
+                return list(pool.map(lambda _: jax.block_until_ready(compiled[0, 0][0](compiled[0, 0][1])), (0, 1)))
+
+        ways = {"one_after_the_other": one_after_the_other, "side_by_side": side_by_side_,
+                "one_program_two_threads": one_program_two_threads}
         times, cpu, records = {name: [] for name in ways}, {name: [] for name in ways}, {}
         for _ in range(3):
             for name, way in ways.items():
@@ -648,13 +655,20 @@ def side_by_side(quick: bool) -> list[dict]:
                 records[name] = way()
                 times[name].append(time.perf_counter() - wall)
                 cpu[name].append((time.process_time() - process) / times[name][-1])
-        leaves = [jax.tree_util.tree_leaves(records[name]) for name in ways]
-        same = all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(*leaves))
-        row = dict(cells=cells, particles=int(scene.n_particles), steps=steps, same_records=bool(same))
+        def equal(x, y):
+            return all(np.array_equal(np.asarray(a), np.asarray(b))
+                       for a, b in zip(jax.tree_util.tree_leaves(x), jax.tree_util.tree_leaves(y)))
+
+        first = records["one_after_the_other"][0]
+        row = dict(cells=cells, particles=int(scene.n_particles), steps=steps,
+                   same_records=equal(records["one_after_the_other"], records["side_by_side"]),
+                   same_records_two_threads=all(equal(first, r) for r in records["one_program_two_threads"]))
         for name in ways:
             row[f"{name}_seconds_per_run_step"] = float(np.median(times[name])) / (2 * steps)
             row[f"{name}_cpu_per_wall"] = float(np.median(cpu[name]))
         row["speedup"] = row["one_after_the_other_seconds_per_run_step"] / row["side_by_side_seconds_per_run_step"]
+        row["two_threads_over_side_by_side"] = (row["one_program_two_threads_seconds_per_run_step"]
+                                                / row["side_by_side_seconds_per_run_step"])
         rows.append(row)
     return rows
 

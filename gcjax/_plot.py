@@ -535,9 +535,14 @@ def plot_bench(report, out):
         rows = report["side_by_side"]
         fig, ax = plt.subplots(figsize=(6, 4))
         x = np.arange(len(rows))
-        for shift, (way, label) in zip((-0.2, 0.2), (("one_after_the_other", "one after the other, each on both cores"),
-                                                     ("side_by_side", "side by side, one per host device"))):
-            ax.bar(x + shift, [1e6 * r[f"{way}_seconds_per_run_step"] for r in rows], 0.4, label=label)
+        ways = [("one_after_the_other", "one after the other, each on both cores"),
+                ("side_by_side", "side by side, one per host device")]
+        if "one_program_two_threads_seconds_per_run_step" in rows[0]:  # since session 34
+            ways.append(("one_program_two_threads", "side by side, one program called by two threads"))
+        width = 0.8 / len(ways)
+        for k, (way, label) in enumerate(ways):
+            ax.bar(x + (k - (len(ways) - 1) / 2) * width, [1e6 * r[f"{way}_seconds_per_run_step"] for r in rows],
+                   width, label=label)
         for k, r in enumerate(rows):
             ax.annotate(f"{r['speedup']:.2f}x", (k, 1e6 * r["one_after_the_other_seconds_per_run_step"]),
                         ha="center", va="bottom", fontsize=8)

@@ -23,6 +23,7 @@ carried out as (step, code, index), raised at the boundary as :class:`Simulation
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
 import math
@@ -1704,10 +1705,11 @@ def simulate_many(scenes, *, devices=None, cancel=None, **options) -> list[Simul
     compiles. On this 2-core machine two drop-tower runs (2592 spheres) side by side, one per host device, take
     1.5x less time than one after the other on both cores (``gcjax bench --only side_by_side``). Runs with frames
     that differ only in their materials, dt, duration and an exact factor on every initial velocity (the drop
-    tower's materials and impact speeds) share one program a device, compiled for the longest of them
-    (:func:`_shared_programs`: their own dt, factor and step count are its arguments, the blocks after a run's
-    steps skipped): the paper's 13 drop-tower runs compile 9 programs instead of 13. Results in the order of
-    ``scenes``, each the same as :func:`simulate`'s: bit for bit where a run has a program of its own (the
+    tower's materials and impact speeds) share one program, compiled once for the longest of them on the device
+    whose queue is planned to reach it first, where the other workers run it too (:func:`_shared_programs`,
+    :func:`_shared_homes`, :func:`_shared_job`: their own dt, factor and step count are its arguments, the blocks
+    after a run's steps skipped): the paper's 13 drop-tower runs compile 7 programs instead of 13 (9, one a
+    device, until session 34). Results in the order of ``scenes``, each the same as :func:`simulate`'s: bit for bit where a run has a program of its own (the
     same program), to round-off where it shares one (differently fused; 2e-14 of the largest value, tested to
     1e-12), without progress bars. Every run is checked before any compiles (a bad argument raises its
     ``ValueError`` at once) and shared out among the devices beforehand (:func:`_shared_out`), so that the same
@@ -1718,7 +1720,6 @@ def simulate_many(scenes, *, devices=None, cancel=None, **options) -> list[Simul
     set no further run starts (those running finish) and, if a run was left out, the call raises a
     ``RuntimeError``; an exception in the calling thread while it waits (a ``KeyboardInterrupt``) sets it too, so
     that the call ends with the runs already started instead of running the rest."""
-    import concurrent.futures
     import threading
 
     devices = jax.local_devices() if devices is None else list(devices)
@@ -1734,25 +1735,33 @@ def simulate_many(scenes, *, devices=None, cancel=None, **options) -> list[Simul
     stop = threading.Event() if cancel is None else cancel
     programs = _shared_programs(plans)
 
-    jitted = {}  # the jitted function of each group of runs that share a program, for every device
-
-    def worker(device, queue):
-        compiled = {}  # this device's programs of the groups of runs that share one
-        for k in queue:
-            with lock:
-                if errors or stop.is_set():
-                    return
-            try:
-                job = _compiled_job(plans[k], device=device) if programs[k] is None else \
-                    _shared_job(plans[k], programs[k], device, compiled, jitted)
-                observables = jax.block_until_ready(job.compiled(job.materials, *job.arguments))
-                results[k] = _finished(job, _trimmed(observables, job) if job.arguments else observables)
-            except Exception as error:  # a stop, or an argument make_rollout refuses: no run starts after it
-                with lock:
-                    errors[k] = error
-
     groups = [k if program is None else program.group for k, program in enumerate(programs)]
     queues = _shared_out([plan.work for plan in plans], len(devices), groups=groups, compile_cost=COMPILE_WORK)
+    # each shared program compiled once, on the device whose queue reaches it first in the schedule (the same
+    # device every time, for the persistent compilation cache); the other queues wait for it and run it there
+    shared = {group: (devices[home], concurrent.futures.Future()) for group, home in
+              _shared_homes(queues, [plan.work for plan in plans], groups, programs).items()}
+
+    def worker(device, queue):
+        try:
+            for k in queue:
+                with lock:
+                    if errors or stop.is_set():
+                        return
+                try:
+                    job = _compiled_job(plans[k], device=device) if programs[k] is None else \
+                        _shared_job(plans[k], programs[k], device, shared[programs[k].group])
+                    observables = jax.block_until_ready(job.compiled(job.materials, *job.arguments))
+                    results[k] = _finished(job, _trimmed(observables, job) if job.arguments else observables)
+                except _NotCompiled:  # its compiling worker stopped (an error or cancel): this one stops too
+                    return
+                except Exception as error:  # a stop, or an argument make_rollout refuses: no run starts after it
+                    with lock:
+                        errors[k] = error
+        finally:  # the programs this worker was to compile and did not: those waiting for them stop
+            for home, future in shared.values():
+                if home == device and not future.done():
+                    future.set_exception(_NotCompiled())
     with concurrent.futures.ThreadPoolExecutor(len(devices)) as pool:
         try:
             for done in [pool.submit(worker, device, queue) for device, queue in zip(devices, queues) if queue]:
@@ -1771,8 +1780,8 @@ def simulate_many(scenes, *, devices=None, cancel=None, **options) -> list[Simul
 def _shared_out(costs, n_devices: int, *, groups=None, compile_cost=0) -> list[list[int]]:
     """Indices of ``costs`` shared out among ``n_devices`` queues: the largest first, each to the queue where
     it would end first (the first of equals): its cost so far plus this one's, plus ``compile_cost`` unless
-    the queue already holds a run of the same ``groups`` entry (runs that share a program compile once a
-    device; default: every run its own), so that the last runs to finish are short ones (longest processing
+    the queue already holds a run of the same ``groups`` entry (default: every run its own; runs that share a
+    program compile it once, and a queue that did not compile it waits for it), so that the last runs to finish are short ones (longest processing
     time first, within 4/3 of the best split). Deterministic: the same costs give the same queues."""
     groups = range(len(costs)) if groups is None else groups
     queues, loads, held = [[] for _ in range(n_devices)], [0] * n_devices, [set() for _ in range(n_devices)]
@@ -1870,19 +1879,45 @@ def _identical(a, b) -> bool:
     return type(a) is type(b) and bool(a == b)
 
 
-def _shared_job(plan: _Plan, program: _Program, device, compiled: dict, jitted: dict) -> "_Job":
-    """A run of a shared ``program`` on ``device``, compiled there once (``compiled``: this device's, by group):
-    the run's own materials, dt, velocity factor and step count are the program's arguments. ``jitted`` (every
-    device's, by group) holds the group's jitted function, so that a second device's compile finds its trace and
-    lowering in JAX's cache (0.0 s instead of ~1-2 s under Python's lock; the executable runs on that device)."""
+def _shared_job(plan: _Plan, program: _Program, device, home_and_future) -> "_Job":
+    """A run of a shared ``program``: the run's own materials, dt, velocity factor and step count are the program's
+    arguments. The program is compiled once, by the worker of its home device (``home_and_future``: that device
+    and the program's ``Future``), which the other workers wait for and run it on too: XLA:CPU runs two calls of
+    one program at once as fast as two programs on two host devices (the drop tower's 2592-sphere plastic run,
+    both threads at once: 0.21 s either way, 0.15 s alone; 800 spheres 0.16-0.17 s, 0.12-0.13 s alone;
+    2026-12-24), and the paper's drop tower then compiles 7 programs instead of 9 (each 3-5 s of a core)."""
     started = time.perf_counter()
-    if program.group not in compiled:
-        own = jitted.get(program.group) or jitted.setdefault(program.group, _shared_function(program))
-        compiled[program.group] = own.lower(*_placed(program.base.target.particle_material(), program.base.dt,
-                                                     1.0, program.steps, device=device)).compile()
+    home, future = home_and_future
+    if device == home and not future.done():  # only the home worker sets it: compiled at its first run of it
+        try:
+            future.set_result(_shared_function(program).lower(*_placed(
+                program.base.target.particle_material(), program.base.dt, 1.0, program.steps, device=home)).compile())
+        except BaseException as error:  # the workers waiting for it take the same error
+            future.set_exception(error)
+            raise
+    compiled = future.result()
     materials, *arguments = _placed(plan.target.particle_material(), plan.dt, program.speed_scale,
-                                    program.run_steps, device=device)
-    return _Job(plan, compiled[program.group], materials, program.run_steps, started, tuple(arguments))
+                                    program.run_steps, device=home)
+    return _Job(plan, compiled, materials, program.run_steps, started, tuple(arguments))
+
+
+class _NotCompiled(Exception):
+    """A shared program's compiling worker stopped before compiling it (an error elsewhere, or ``cancel``)."""
+
+
+def _shared_homes(queues, costs, groups, programs) -> dict:
+    """``group -> queue index`` for the groups of runs that share a program: the queue whose first run of the
+    group starts first in the schedule (its earlier runs' ``costs`` summed; the first queue of equals).
+    Deterministic, and free of waits in a circle: a queue waits for a program only where its home queue was
+    planned to reach it no later."""
+    homes, starts = {}, {}
+    for q, queue in enumerate(queues):
+        planned = 0
+        for k in queue:
+            if programs[k] is not None and (groups[k] not in starts or planned < starts[groups[k]]):
+                homes[groups[k]], starts[groups[k]] = q, planned
+            planned += costs[k]
+    return homes
 
 
 def _shared_function(program: _Program):

@@ -26,11 +26,11 @@ def test_a_work_precision_run_on_its_shared_program_equals_its_own_program():
     """The work-precision section runs every dt of a scene and integrator on one program compiled for the finest
     (dt and steps its arguments, a frame every ``block`` steps, the later blocks skipped): each run's records,
     the per-step series cut to its steps, equal those of a program of its own to round-off, 1e-12 of each record's
-    largest value (a chain with velocity Verlet, 2D and 3D crystals with RK4; differently fused: the 2D crystal's
-    lateral round-off, ~1e-22 m against 8e-5 m, moves)."""
+    largest value (a chain with velocity Verlet on the structured path, a 2D crystal with RK4 on the bond kernel,
+    as the 3D one; differently fused: the 2D crystal's lateral round-off, ~1e-22 m against 8e-5 m, moves)."""
     observe = gcjax.Observe(peak_force=True, layer_speed=True)
     block = 12
-    for lattice, integrator in ((gcjax.chain(8), "verlet"), (gcjax.hexagonal(6, 3), "rk4"), (gcjax.hcp(4, 3, 4), "rk4")):
+    for lattice, integrator in ((gcjax.chain(8), "verlet"), (gcjax.hexagonal(6, 3), "rk4")):
         scene = _drive_scene(lattice)
         dt = gcjax.stability_limit(scene) / 10  # run for 2 blocks; the program is compiled for 4 at dt / 2
         shared, mat = _shared_rollout(scene, 4 * block, block, observe, dt=dt / 2, integrator=integrator)

@@ -270,10 +270,10 @@ print("ok")
 
 
 def test_runs_of_one_structure_share_a_program_and_equal_simulate():
-    """simulate_many compiles one program a device for runs that differ only in materials, impact speed (an
+    """simulate_many compiles one program for runs that differ only in materials, impact speed (an
     exact factor), dt and duration (each run's dt, speed factor and step count are arguments; the blocks after
-    a run's own steps are skipped; one trace for every device): 4 runs make 3 programs on two devices here, from
-    2 traces; every record equals
+    a run's own steps are skipped; compiled once, for the device of the first worker that needs it, and run by
+    both): 4 runs make 2 programs on two workers here; every record equals
     simulate's to round-off (1e-12 of its largest value: the program is fused differently; measured 2e-14)
     with simulate's shapes, steps and dt; the run of another law compiles as simulate's, bit for bit."""
     code = """
@@ -289,16 +289,19 @@ half = np.arange(lattice.n_particles) % 2
 runs = [(struck(half, 2.0), dict(duration=3e-5)), (struck(1 - half, 3.0), dict(duration=4e-5)),
         (struck(half, 3.0), dict(duration=2e-5)), (struck(half, 2.0, "hertz"), dict(duration=3e-5))]
 observe = gcjax.Observe(energy=True, frames_every=50)
-made = []
+made, compiles = [], []
 original = _rollout.make_rollout
 _rollout.make_rollout = lambda *a, **k: made.append(1) or original(*a, **k)
+jax.monitoring.register_event_duration_secs_listener(
+    lambda event, seconds, **kw: compiles.append(kw.get("fun_name")) if event.endswith("backend_compile_duration")
+    and kw.get("fun_name") in ("jit(run)", "jit(<lambda>)") else None)
 many = gcjax.simulate_many(runs, observe=observe)
 _rollout.make_rollout = original
-assert len(made) == 2, len(made)  # the three plastic runs: one jitted function (traced once), compiled on each
-# device; the Hertz run its own
-plastic_on = {d for r in many[:3] for x in jax.tree_util.tree_leaves(r.observables) if isinstance(x, jax.Array)
-              for d in x.devices()}
-assert plastic_on == set(jax.devices()), plastic_on  # the group ran on both devices
+assert len(made) == 2 and sorted(compiles) == ["jit(<lambda>)", "jit(run)"], (made, compiles)
+# the three plastic runs: one program, compiled once and run by both workers; the Hertz run its own
+queues = _rollout._shared_out([p.work for p in [_rollout._planned_job(scene, observe=observe, **o) for scene, o in runs]],
+                              2, groups=[0, 0, 0, 3], compile_cost=_rollout.COMPILE_WORK)
+assert all(any(k in q for k in (0, 1, 2)) for q in queues), queues  # both workers ran plastic runs
 # (a uniform layout would run on its smallest periodic cell: another structure, a program of its own)
 for (scene, options), result in zip(runs, many):
     alone = gcjax.simulate(scene, observe=observe, progress=False, **options)
@@ -360,6 +363,57 @@ def test_runs_are_shared_out_among_devices_largest_first_to_the_least_loaded():
     # runs of one program (groups) compile once a device: a queue that holds the program is cheaper
     assert _shared_out([10, 9, 2], 2, groups=[0, 1, 0], compile_cost=5) == [[0, 2], [1]]  # ends 17 and 14
     assert _shared_out([10, 9, 2], 2, groups=[0, 1, 2], compile_cost=5) == [[0], [1, 2]]  # 15 and 21, as without
+
+
+def test_a_shared_program_compiles_on_the_queue_planned_to_reach_it_first():
+    """_shared_homes: each shared program's home is the queue whose first run of it starts first in the
+    schedule (earlier runs' costs summed; the first queue of equals), so the same call compiles it for the same
+    device every time and no queue waits for a program its home queue was planned to reach later."""
+    from gcjax._rollout import _shared_homes
+
+    shared = object()  # a run's program (only None or not matters)
+    programs = [None, None, shared, shared]
+    assert _shared_homes([[0, 2], [1, 3]], [5, 10, 3, 3], [0, 1, 2, 2], programs) == {2: 0}  # planned at 5 and 10
+    assert _shared_homes([[0, 2], [1, 3]], [10, 5, 3, 3], [0, 1, 2, 2], programs) == {2: 1}
+    assert _shared_homes([[0, 2], [1, 3]], [5, 5, 3, 3], [0, 1, 2, 2], programs) == {2: 0}  # equals: the first
+    assert _shared_homes([[2, 0], [1, 3]], [5, 5, 3, 3], [0, 1, 2, 2], programs) == {2: 0}  # at 0 against 5
+    assert _shared_homes([[0], [1]], [5, 5], [0, 1], [None, None]) == {}  # no shared program
+
+
+def test_workers_waiting_for_a_shared_program_stop_when_its_compiling_worker_stops():
+    """A worker that waits for a shared program whose home worker stops before compiling it (an error in an
+    earlier run there) stops too: the call raises that error instead of waiting for ever."""
+    code = """
+import os, time
+os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+import jax, numpy as np, gcjax
+from gcjax import _rollout
+lattice = gcjax.hexagonal(6, 4, periodic=(False, False, False))
+def struck(speed, kind="plastic", target=lattice):
+    flats = [gcjax.base_flat(target), gcjax.impactor(target, mass=0.05, speed=speed)]
+    return gcjax.make_scene(target, "ss440c", flats=flats, law=gcjax.ContactLaw(kind=kind))
+runs = [struck(2.0, "hertz", gcjax.hexagonal(4, 3, periodic=(False, False, False))),  # fails, slowly, on queue 0
+        struck(2.0), struck(3.0)]  # two that share a program, compiled on queue 0 (its home), run on 0 and 1
+_rollout._shared_out = lambda *args, **kwargs: [[0, 1], [2]]
+_rollout._shared_homes = lambda *args: {1: 0}  # queue 1 waits for queue 0's compile from the start
+original = _rollout._compiled_job
+def failing(plan, **kwargs):
+    if plan.scene is runs[0]:
+        time.sleep(1.0)  # queue 1 is waiting by then (it waits from its start)
+        raise RuntimeError("boom")
+    return original(plan, **kwargs)
+_rollout._compiled_job = failing
+try:
+    gcjax.simulate_many(runs, duration=2e-5, observe=gcjax.Observe(frames_every=50))
+except RuntimeError as error:
+    assert str(error) == "boom", error
+else:
+    raise AssertionError("no error")
+print("ok")
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)  # or it waits
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "ok" in out.stdout
 
 
 def test_plastic_chain_converges_with_a_drive_ending_inside_a_step():
