@@ -1739,10 +1739,10 @@ def simulate_many(scenes, *, devices=None, cancel=None, **options) -> list[Simul
     queues = _shared_out([plan.work for plan in plans], len(devices), groups=groups, compile_cost=COMPILE_WORK)
     # each shared program compiled once, on the device whose queue reaches it first in the schedule (the same
     # device every time, for the persistent compilation cache); the other queues wait for it and run it there
-    shared = {group: (devices[home], concurrent.futures.Future()) for group, home in
+    shared = {group: (home, concurrent.futures.Future()) for group, home in
               _shared_homes(queues, [plan.work for plan in plans], groups, programs).items()}
 
-    def worker(device, queue):
+    def worker(index, device, queue):
         try:
             for k in queue:
                 with lock:
@@ -1750,7 +1750,7 @@ def simulate_many(scenes, *, devices=None, cancel=None, **options) -> list[Simul
                         return
                 try:
                     job = _compiled_job(plans[k], device=device) if programs[k] is None else \
-                        _shared_job(plans[k], programs[k], device, shared[programs[k].group])
+                        _shared_job(plans[k], programs[k], devices, index, *shared[programs[k].group])
                     observables = jax.block_until_ready(job.compiled(job.materials, *job.arguments))
                     results[k] = _finished(job, _trimmed(observables, job) if job.arguments else observables)
                 except _NotCompiled:  # its compiling worker stopped (an error or cancel): this one stops too
@@ -1760,11 +1760,12 @@ def simulate_many(scenes, *, devices=None, cancel=None, **options) -> list[Simul
                         errors[k] = error
         finally:  # the programs this worker was to compile and did not: those waiting for them stop
             for home, future in shared.values():
-                if home == device and not future.done():
+                if home == index and not future.done():
                     future.set_exception(_NotCompiled())
     with concurrent.futures.ThreadPoolExecutor(len(devices)) as pool:
         try:
-            for done in [pool.submit(worker, device, queue) for device, queue in zip(devices, queues) if queue]:
+            for done in [pool.submit(worker, index, device, queue)
+                         for index, (device, queue) in enumerate(zip(devices, queues)) if queue]:
                 done.result()
         except BaseException:
             stop.set()  # the workers end after their current runs
@@ -1879,25 +1880,26 @@ def _identical(a, b) -> bool:
     return type(a) is type(b) and bool(a == b)
 
 
-def _shared_job(plan: _Plan, program: _Program, device, home_and_future) -> "_Job":
-    """A run of a shared ``program``: the run's own materials, dt, velocity factor and step count are the program's
-    arguments. The program is compiled once, by the worker of its home device (``home_and_future``: that device
-    and the program's ``Future``), which the other workers wait for and run it on too: XLA:CPU runs two calls of
+def _shared_job(plan: _Plan, program: _Program, devices, index: int, home: int, future) -> "_Job":
+    """A run of a shared ``program`` by the worker of ``devices[index]``: the run's own materials, dt, velocity
+    factor and step count are the program's arguments. The program is compiled once, by the worker of its
+    ``home`` queue, for that queue's device (``future``: the program, once compiled), which the other workers wait
+    for and run it on too: XLA:CPU runs two calls of
     one program at once as fast as two programs on two host devices (the drop tower's 2592-sphere plastic run,
     both threads at once: 0.21 s either way, 0.15 s alone; 800 spheres 0.16-0.17 s, 0.12-0.13 s alone;
     2026-12-24), and the paper's drop tower then compiles 7 programs instead of 9 (each 3-5 s of a core)."""
     started = time.perf_counter()
-    home, future = home_and_future
-    if device == home and not future.done():  # only the home worker sets it: compiled at its first run of it
+    if index == home and not future.done():  # only the home worker sets it: compiled at its first run of it
         try:
             future.set_result(_shared_function(program).lower(*_placed(
-                program.base.target.particle_material(), program.base.dt, 1.0, program.steps, device=home)).compile())
+                program.base.target.particle_material(), program.base.dt, 1.0, program.steps,
+                device=devices[home])).compile())
         except BaseException as error:  # the workers waiting for it take the same error
             future.set_exception(error)
             raise
     compiled = future.result()
     materials, *arguments = _placed(plan.target.particle_material(), plan.dt, program.speed_scale,
-                                    program.run_steps, device=home)
+                                    program.run_steps, device=devices[home])
     return _Job(plan, compiled, materials, program.run_steps, started, tuple(arguments))
 
 

@@ -380,6 +380,32 @@ def test_a_shared_program_compiles_on_the_queue_planned_to_reach_it_first():
     assert _shared_homes([[0], [1]], [5, 5], [0, 1], [None, None]) == {}  # no shared program
 
 
+def test_a_shared_program_compiles_once_when_a_device_is_given_twice():
+    """``devices`` naming one device twice: two workers on it, and the runs that share a program compile it once
+    (its home queue's worker, not every worker on that device), each run with its own impact speed."""
+    lattice = gcjax.hexagonal(5, 3, periodic=(False, False, False))
+    runs = [make_scene(lattice, "ss302", flats=[gcjax.base_flat(lattice), gcjax.impactor(lattice, mass=0.05,
+                                                                                           speed=speed)])
+            for speed in (2.0, 3.0)]
+    import jax
+
+    compiles = []
+
+    def count(event, seconds, **kw):
+        if event.endswith("backend_compile_duration") and kw.get("fun_name") == "jit(<lambda>)":
+            compiles.append(1)
+
+    jax.monitoring.register_event_duration_secs_listener(count)
+    device = jax.devices()[0]
+    try:
+        many = gcjax.simulate_many(runs, devices=[device, device], duration=1e-5, observe=Observe(frames_every=50))
+    finally:
+        jax.monitoring.unregister_event_duration_listener(count)
+    assert len(compiles) == 1, compiles
+    assert many[0].steps == many[1].steps > 0
+    assert float(many[1].observables.flat_velocity[1]) != float(many[0].observables.flat_velocity[1])
+
+
 def test_workers_waiting_for_a_shared_program_stop_when_its_compiling_worker_stops():
     """A worker that waits for a shared program whose home worker stops before compiling it (an error in an
     earlier run there) stops too: the call raises that error instead of waiting for ever."""

@@ -177,8 +177,8 @@ def test_kernel_gives_the_bond_table_gradient(case, law):
 
 def test_without_history_or_peaks_the_first_bond_pass_gives_the_overlaps():
     """Hertz with lean observers (no history, no in-step peaks): the step takes its overlaps from the first RK4
-    stage's bond pass, with no kinematics pass; the records (energies, frames, the guard's largest overlap ratio) and
-    a gradient equal the bond table's."""
+    stage's bond pass, with no kinematics pass; the records (energies, frames, the guard's largest overlap ratio)
+    equal the bond table's (its gradient: the slow test below)."""
     scene = _scene("hex-periodic", HERTZ)
     dt = gcjax.default_time_step(scene)
     lean = gcjax.Observe(peak_force=False, peak_speed=False, energy=True, frames_every=40)
@@ -189,6 +189,17 @@ def test_without_history_or_peaks_the_first_bond_pass_gives_the_overlaps():
     kernel, general = (jax.jit(run)(m0) for run in runs.values())
     assert float(general.peak_overlap_ratio) > 0.01
     assert_records_close(kernel, general, 1e-12)
+
+
+@pytest.mark.slow  # 10-15 s; the default set has the records above (session 34 split it off for the 5 minutes)
+def test_without_history_or_peaks_the_first_bond_pass_gives_the_bond_table_gradient():
+    """The gradient through the step of the test above (Hertz, lean observers: the overlaps from the first RK4
+    stage's bond pass) equals the bond table's."""
+    scene = _scene("hex-periodic", HERTZ)
+    dt = gcjax.default_time_step(scene)
+    lean = gcjax.Observe(peak_force=False, peak_speed=False, energy=True, frames_every=40)
+    m0 = scene.particle_material()
+    runs = {k: gcjax.make_rollout(scene, steps=200, dt=dt, observe=lean, kernel=k) for k in (True, False)}
 
     def loss(run):
         return lambda e: jnp.sum(run(dataclasses.replace(m0, youngs_modulus=e)).velocity ** 2)
