@@ -57,11 +57,11 @@ def work_precision(quick: bool) -> list[dict]:
     scene ends at the same time, so its steps are multiples of the coarsest run's (``base``): each scene and
     integrator runs all its dt on one program, compiled for the finest (dt and steps its arguments, a frame every
     ``base`` steps and the blocks after a run's own steps skipped: :func:`gcjax.make_rollout`'s ``run``), 9
-    compiles instead of 33 (quick; 72 of the section's 66 s were compiles, 2026-12-24). Records equal to those of a
-    program of the run's own to round-off (tested; bit for bit in the quick scenes' coarsest runs); a run's time includes its program's
-    skipped blocks, at most 15 of 16 (quick): the coarsest chain run 1.047x its own program's time, 2D 1.019x,
-    3D 1.004x (medians of nine, one process, 2026-12-24). Programs compiled first, two at a time
-    (:func:`_compiled_ahead`), then each run timed alone."""
+    compiles instead of 33 (quick; 72 CPU-seconds of the section's 66 s were compiles, 2026-12-24). Records equal
+    to those of a program of the run's own to round-off (tested; bit for bit in the quick scenes' coarsest runs);
+    a run's time includes its program's skipped blocks, at most 15 of 16 (quick): the coarsest chain run 1.047x
+    its own program's time, 2D 1.019x, 3D 1.004x (medians of nine, one process, 2026-12-24). Programs compiled
+    first, two at a time (:func:`_compiled_ahead`), then each run timed alone."""
     from ._analysis import series_arrival_times
 
     layers = 16 if quick else 30
@@ -106,7 +106,8 @@ def work_precision(quick: bool) -> list[dict]:
 def _shared_rollout(scene, steps, block, observe, *, dt, **options):
     """(compiled rollout of ``steps`` steps, its material argument) taking ``(material, dt, None, None, steps)``:
     one program for runs of several dt and step counts (multiples of ``block``, a frame each)."""
-    rollout = make_rollout(scene, steps=steps, dt=dt, observe=dataclasses.replace(observe, frames_every=block), **options)
+    rollout = make_rollout(scene, steps=steps, dt=dt, observe=dataclasses.replace(observe, frames_every=block),
+                           **options)
     material_ = scene.particle_material()
     return _compiled(rollout, material_, dt, None, None, steps), material_
 
@@ -616,7 +617,8 @@ def side_by_side(quick: bool) -> list[dict]:
     XLA's intra-op threads and the kernel's) against side by side, one per host device, and against one program
     called by two threads at once (as :func:`gcjax.simulate_many` runs a shared program: on the device of the
     worker that compiled it; the 3 m/s run twice). Seconds per step of one run (medians of three alternations),
-    the speed-up, CPU time over wall time, and whether the ways give the same records (bit for bit). Needs two host devices, which the CLI makes (one per core)."""
+    the speed-up, CPU time over wall time, and whether the ways give the same records (bit for bit). Needs two
+    host devices, which the CLI makes (one per core)."""
     from .studies import droptower
 
     devices = jax.local_devices()

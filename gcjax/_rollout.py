@@ -1709,17 +1709,17 @@ def simulate_many(scenes, *, devices=None, cancel=None, **options) -> list[Simul
     whose queue is planned to reach it first, where the other workers run it too (:func:`_shared_programs`,
     :func:`_shared_homes`, :func:`_shared_job`: their own dt, factor and step count are its arguments, the blocks
     after a run's steps skipped): the paper's 13 drop-tower runs compile 7 programs instead of 13 (9, one a
-    device, until session 34). Results in the order of ``scenes``, each the same as :func:`simulate`'s: bit for bit where a run has a program of its own (the
-    same program), to round-off where it shares one (differently fused; 2e-14 of the largest value, tested to
-    1e-12), without progress bars. Every run is checked before any compiles (a bad argument raises its
-    ``ValueError`` at once) and shared out among the devices beforehand (:func:`_shared_out`), so that the same
-    call compiles each run for the same device again and finds it in JAX's persistent compilation cache
-    (whose key holds the device). A run that
-    stops (:class:`SimulationError`) is raised once the runs already started have finished, and none starts after
-    it (where several, the first in the order of ``scenes``). ``cancel`` (a :class:`threading.Event`): once it is
-    set no further run starts (those running finish) and, if a run was left out, the call raises a
-    ``RuntimeError``; an exception in the calling thread while it waits (a ``KeyboardInterrupt``) sets it too, so
-    that the call ends with the runs already started instead of running the rest."""
+    device, until session 34). Results in the order of ``scenes``, each the same as :func:`simulate`'s: bit for
+    bit where a run has a program of its own (the same program), to round-off where it shares one (differently
+    fused; 2e-14 of the largest value, tested to 1e-12), without progress bars. Every run is checked before any
+    compiles (a bad argument raises its ``ValueError`` at once) and shared out among the devices beforehand
+    (:func:`_shared_out`), so that the same call compiles each run for the same device again and finds it in
+    JAX's persistent compilation cache (whose key holds the device). A run that stops (:class:`SimulationError`) is
+    raised once the runs already started have finished, and none starts after it (where several, the first in the
+    order of ``scenes``). ``cancel`` (a :class:`threading.Event`): once it is set no further run starts (those
+    running finish) and, if a run was left out, the call raises a ``RuntimeError``; an exception in the calling
+    thread while it waits (a ``KeyboardInterrupt``) sets it too, so that the call ends with the runs already
+    started instead of running the rest."""
     import threading
 
     devices = jax.local_devices() if devices is None else list(devices)
@@ -1736,11 +1736,12 @@ def simulate_many(scenes, *, devices=None, cancel=None, **options) -> list[Simul
     programs = _shared_programs(plans)
 
     groups = [k if program is None else program.group for k, program in enumerate(programs)]
-    queues = _shared_out([plan.work for plan in plans], len(devices), groups=groups, compile_cost=COMPILE_WORK)
+    costs = [plan.work for plan in plans]
+    queues = _shared_out(costs, len(devices), groups=groups, compile_cost=COMPILE_WORK)
     # each shared program compiled once, on the device whose queue reaches it first in the schedule (the same
     # device every time, for the persistent compilation cache); the other queues wait for it and run it there
-    shared = {group: (home, concurrent.futures.Future()) for group, home in
-              _shared_homes(queues, [plan.work for plan in plans], groups, programs).items()}
+    shared = {group: (home, concurrent.futures.Future())
+              for group, home in _shared_homes(queues, costs, groups, programs).items()}
 
     def worker(index, device, queue):
         try:
@@ -1782,8 +1783,9 @@ def _shared_out(costs, n_devices: int, *, groups=None, compile_cost=0) -> list[l
     """Indices of ``costs`` shared out among ``n_devices`` queues: the largest first, each to the queue where
     it would end first (the first of equals): its cost so far plus this one's, plus ``compile_cost`` unless
     the queue already holds a run of the same ``groups`` entry (default: every run its own; runs that share a
-    program compile it once, and a queue that did not compile it waits for it), so that the last runs to finish are short ones (longest processing
-    time first, within 4/3 of the best split). Deterministic: the same costs give the same queues."""
+    program compile it once, and a queue that did not compile it waits for it), so that the last runs to finish
+    are short ones (longest processing time first, within 4/3 of the best split). Deterministic: the same costs
+    give the same queues."""
     groups = range(len(costs)) if groups is None else groups
     queues, loads, held = [[] for _ in range(n_devices)], [0] * n_devices, [set() for _ in range(n_devices)]
     for k in sorted(range(len(costs)), key=lambda k: -costs[k]):  # a stable sort: equal costs keep their order

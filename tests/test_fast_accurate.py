@@ -299,8 +299,8 @@ many = gcjax.simulate_many(runs, observe=observe)
 _rollout.make_rollout = original
 assert len(made) == 2 and sorted(compiles) == ["jit(<lambda>)", "jit(run)"], (made, compiles)
 # the three plastic runs: one program, compiled once and run by both workers; the Hertz run its own
-queues = _rollout._shared_out([p.work for p in [_rollout._planned_job(scene, observe=observe, **o) for scene, o in runs]],
-                              2, groups=[0, 0, 0, 3], compile_cost=_rollout.COMPILE_WORK)
+plans = [_rollout._planned_job(scene, observe=observe, **options) for scene, options in runs]
+queues = _rollout._shared_out([p.work for p in plans], 2, groups=[0, 0, 0, 3], compile_cost=_rollout.COMPILE_WORK)
 assert all(any(k in q for k in (0, 1, 2)) for q in queues), queues  # both workers ran plastic runs
 # (a uniform layout would run on its smallest periodic cell: another structure, a program of its own)
 for (scene, options), result in zip(runs, many):
