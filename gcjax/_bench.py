@@ -144,26 +144,26 @@ def _order_and_targets(rows):
 # ---------------------------------------------------------------------------------------- throughput
 
 def throughput(quick: bool) -> list[dict]:
-    """Particle-steps and bond-force evaluations per second against N, float64 and float32."""
+    """Particle-steps and bond-force evaluations per second against N, float64 and float32. Every program is
+    compiled first, two at a time (:func:`_compiled_ahead`), then each timed alone."""
     sizes = {
         "1D": [chain(n) for n in ((100, 1000, 10000) if quick else (100, 1000, 10000, 100000))],
         "2D": [hexagonal(r, 10) for r in ((10, 100, 1000) if quick else (10, 100, 1000, 10000))],
         "3D": [hcp(l, 5, 4) for l in ((5, 50, 500) if quick else (5, 50, 500, 5000))],
     }
+    steps, observe = 200, Observe(peak_force=False, peak_speed=False)
+    cases = [(dim, lattice, scene, dtype) for dim, lattices in sizes.items() for lattice in lattices
+             for scene in (_drive_scene(lattice),) for dtype in (jnp.float64, jnp.float32)]
+    builders = [functools.partial(_compiled_rollout, scene, steps, observe, dtype=dtype)
+                for _, _, scene, dtype in cases]
     rows = []
-    for dim, lattices in sizes.items():
-        for lattice in lattices:
-            scene = _drive_scene(lattice)
-            n_bonds = len(scene.bonds[0])
-            steps = 200
-            for dtype in (jnp.float64, jnp.float32):
-                run = jax.jit(make_rollout(scene, steps=steps, dt=stability_limit(scene) / 20,
-                                           observe=Observe(peak_force=False, peak_speed=False), dtype=dtype))
-                seconds = _median_time(run, scene.particle_material())
-                rows.append(dict(dim=dim, particles=lattice.n_particles, bonds=n_bonds, dtype=jnp.dtype(dtype).name,
-                                 seconds_per_step=seconds / steps,
-                                 particle_steps_per_second=lattice.n_particles * steps / seconds,
-                                 bond_evaluations_per_second=4 * n_bonds * steps / seconds))
+    for (dim, lattice, scene, dtype), (compiled, material_, _, _) in zip(cases, _compiled_ahead(builders)):
+        seconds = _median_time(compiled, material_)
+        n_bonds = len(scene.bonds[0])
+        rows.append(dict(dim=dim, particles=lattice.n_particles, bonds=n_bonds, dtype=jnp.dtype(dtype).name,
+                         seconds_per_step=seconds / steps,
+                         particle_steps_per_second=lattice.n_particles * steps / seconds,
+                         bond_evaluations_per_second=4 * n_bonds * steps / seconds))
     return rows
 
 
@@ -558,9 +558,9 @@ if mode == "two devices, sharded":  # GSPMD: the state and every particle- or bo
         new = integrate(static, derivative, state, k1, dt)
         return new._replace(displacement=split(new.displacement, static), velocity=split(new.velocity, static))
 
-    def split_pass(static, arrays, mat, thresholds):
+    def split_pass(static, arrays, mat, *rest):
         here = jax.tree_util.tree_map(lambda x: split(x, static), arrays)
-        return rollout_pass(static, here, jax.tree_util.tree_map(lambda x: split(x, static), mat), thresholds)
+        return rollout_pass(static, here, jax.tree_util.tree_map(lambda x: split(x, static), mat), *rest)
 
     _rollout._integrate, _rollout._pass = split_integrate, split_pass
 run = jax.jit(_rollout.make_rollout(scene, steps=steps, dt=gcjax.default_time_step(scene),

@@ -41,3 +41,26 @@ def test_a_work_precision_run_on_its_shared_program_equals_its_own_program():
                 + [(a.layer_speed, np.asarray(b.layer_speed)[:2 * block])]:
             x, y = np.asarray(x), np.asarray(y)
             np.testing.assert_allclose(y, x, rtol=0, atol=1e-12 * np.max(np.abs(x)))
+
+
+def test_the_cores_sections_sharded_rollout_equals_the_one_device_rollout():
+    """The cores section's child process, as the bench runs it: on two host devices with the state and the
+    particle- and bond-indexed arrays split by GSPMD, its displacements equal the one-device run's to round-off
+    (1e-12 of the largest; the README quotes 3e-22 m at 5000 spheres), with the two devices really used."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from gcjax._bench import _CORES_CHILD
+
+    rows = {}
+    for mode in ("both cores, one device", "two devices, sharded"):
+        done = subprocess.run([sys.executable, "-c", _CORES_CHILD, mode, "8", "4", "30"], capture_output=True,
+                              text=True, env=dict(os.environ, GCJAX_PROGRESS="0"), timeout=600)
+        assert done.returncode == 0, done.stderr[-2000:]
+        rows[mode] = json.loads(done.stdout.strip().splitlines()[-1])
+    one, two = (np.array(rows[mode]["displacement"]) for mode in rows)
+    assert [rows[mode]["devices"] for mode in rows] == [1, 2]
+    assert np.max(np.abs(one)) > 0  # the drive has moved the sampled spheres
+    np.testing.assert_allclose(two, one, rtol=0, atol=1e-12 * np.max(np.abs(one)))
