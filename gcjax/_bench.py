@@ -190,14 +190,15 @@ def gradients(quick: bool) -> list[dict]:
     3D crystal (6 layers of 5 x 8) on a base under the F_p wave drive (smoothed plastic law, two candidate
     materials): the wave reaches the base within 500 steps and every run stays in the law's range (a 20-layer
     crystal under 2 F_p, used until 2026-12-17, had a base force of 0 at 500 steps and left the range at 1449).
-    Every program is compiled first, two at a time (:func:`_compiled_ahead`), then each timed alone."""
+    Every program is compiled first, two at a time (:func:`_compiled_ahead`); a case's forward and gradients
+    are then timed in turn (:func:`_interleaved_times`)."""
     chain_lattice, crystal = chain(100), hcp(6, 5, 8)
     steel = material("ss440c")
     drive = float(contact_parameters(steel, steel, RADIUS, RADIUS).force_p)
     scenes = [("1D chain", chain_lattice, Load(np.array([0]), np.array([0.0, 0.0, -500.0]), 1.0),
                (5000,) if quick else (5000, 10000, 100000)),  # the load's wave reaches the base after ~3000 steps
               ("3D HCP", crystal, wave_drive(crystal, drive), (500,) if quick else (1000, 10000))]
-    repeats = 3 if quick else 2  # medians: one repeat of a 0.05 s run is one sample of the VM's two speeds
+    rounds = 3 if quick else 2  # of one call each, after one untimed call: as many calls as a median of three
     cases, builders = [], []  # per scene and step count: the forward, then a gradient per scheme
     for label, lattice, load, step_counts in scenes:
         scene = make_scene(lattice, ["ss440c", "al2017"], np.zeros(lattice.n_particles, int),
@@ -214,14 +215,20 @@ def gradients(quick: bool) -> list[dict]:
     rows = []
     for label, particles, steps, weight in cases:
         forward = next(programs)
-        t_forward = _median_time(forward, weight, repeats=repeats)
         objective = float(forward(weight))  # a zero objective would time nothing real
-        for scheme in CHECKPOINTS:
-            gradient = next(programs)
-            # a gradient whose temporaries would not fit (no checkpointing at 1e5 steps: ~24 GB) is
-            # compiled for its memory figure but not run
-            fits = gradient.memory_analysis().temp_size_in_bytes < GRADIENT_MEMORY_LIMIT
-            t_gradient = _median_time(gradient, weight, repeats=repeats) if fits else math.nan
+        gradient_programs = [next(programs) for _ in CHECKPOINTS]
+        # a gradient whose temporaries would not fit (no checkpointing at 1e5 steps: ~24 GB) is compiled for its
+        # memory figure but not run
+        fits = [g.memory_analysis().temp_size_in_bytes < GRADIENT_MEMORY_LIMIT for g in gradient_programs]
+        # the forward and the gradients timed in turn, each its least round: ratios of the same minutes (a median
+        # of three of each, one case after the other, gave the 3D ratios 3.3-5.1 and 4.3-5.6 in two runs of one
+        # hour, 2026-12-24)
+        t_forward, *t_gradients = _interleaved_times([(forward, (weight,))] + [(g, (weight,)) for g, ok in
+                                                                               zip(gradient_programs, fits) if ok],
+                                                     rounds=rounds, repeats=1)
+        t_gradients = iter(t_gradients)
+        for scheme, gradient, ok in zip(CHECKPOINTS, gradient_programs, fits):
+            t_gradient = next(t_gradients) if ok else math.nan
             rows.append(dict(scene=label, particles=particles, steps=steps, scheme=scheme,
                              objective_N=objective, forward_seconds=t_forward, gradient_seconds=t_gradient,
                              time_ratio=t_gradient / t_forward,
@@ -600,7 +607,10 @@ def cores(quick: bool) -> list[dict]:
         measured = {}
         for mode in CORE_MODES:
             done = subprocess.run([sys.executable, "-c", _CORES_CHILD, mode, str(layers), str(nx), str(steps)],
-                                  capture_output=True, text=True, env=environment, timeout=1200, check=True)
+                                  capture_output=True, text=True, env=environment, timeout=1200)
+            if done.returncode:
+                raise RuntimeError(f"cores: the child process for {mode!r} ({layers} x {nx} x {nx} HCP, {steps} "
+                                   f"steps) exited with {done.returncode}:\n{done.stderr[-3000:]}")
             measured[mode] = json.loads(done.stdout.strip().splitlines()[-1])
         one = measured["one core"]["seconds_per_step"]
         reference = np.array(measured["both cores, one device"]["displacement"])
@@ -984,13 +994,14 @@ def peers(quick: bool) -> dict:
     scene = _hertz_impact_scene(chain(n))
     dt = stability_limit(scene) / 20
     run = jax.jit(make_rollout(scene, steps=steps, dt=dt, observe=Observe(peak_force=False, peak_speed=False)))
-    gcjax_seconds = _median_time(run, scene.particle_material())
     mat = material("ss302")
     p = contact_parameters(mat, mat, RADIUS, RADIUS)
     mass = float(sphere_mass(float(mat.density), RADIUS))
-    start = time.perf_counter()
-    _, v = _numpy_hertz_chain(n, steps, dt, float(p.hertz_coefficient), mass, 1.0)
-    numpy_seconds = time.perf_counter() - start
+    numpy_run = functools.partial(_numpy_hertz_chain, n, steps, dt, float(p.hertz_coefficient), mass, 1.0)
+    # timed in turn, alike (until 2026-12-24 NumPy's was one call, its first: 175 against 87-91 us a step for the
+    # calls after it in one process, and gcjax's a median of three after one untimed call)
+    gcjax_seconds, numpy_seconds = _interleaved_times([(run, (scene.particle_material(),)), (numpy_run, ())])
+    _, v = numpy_run()
     ours = np.asarray(run(scene.particle_material()).velocity)[:, 2]
     out = dict(hertz_chain_particles=n, steps=steps, gcjax_seconds=gcjax_seconds, numpy_seconds=numpy_seconds,
                speedup_over_numpy=numpy_seconds / gcjax_seconds,
@@ -1034,14 +1045,24 @@ def run_bench(out_dir="results/bench", *, quick: bool = False, sections=None, pr
     for name in sections:
         progress(f"[{time.perf_counter() - start:6.1f} s] {name}")
         began = time.perf_counter()
-        report[name] = SECTIONS[name](quick)
+        try:
+            report[name] = SECTIONS[name](quick)
+        except Exception as error:
+            raise RuntimeError(f"bench section {name!r} failed after {time.perf_counter() - began:.0f} s "
+                               f"({type(error).__name__}); the sections before it are saved in {path}") from error
         seconds[name] = time.perf_counter() - began
+        _save_report(report, path)  # after each section: one that fails later loses nothing measured
+    if len(sections) == len(SECTIONS):
+        report["wall_time_s"] = time.perf_counter() - start
+        _save_report(report, path)
+    _plot.plot_bench(report, out)
+    return report
+
+
+def _save_report(report, path):
+    """Write ``report`` to ``path`` with its summaries of the work-precision and throughput rows."""
     if "work_precision" in report:
         report["work_precision_summary"] = _order_and_targets(report["work_precision"])
     if "throughput" in report:
         report["cost_exponents"] = _cost_exponents(report["throughput"])
-    if len(sections) == len(SECTIONS):
-        report["wall_time_s"] = time.perf_counter() - start
     path.write_text(json.dumps(report, indent=1, default=float))
-    _plot.plot_bench(report, out)
-    return report

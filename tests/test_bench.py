@@ -64,3 +64,25 @@ def test_the_cores_sections_sharded_rollout_equals_the_one_device_rollout():
     assert [rows[mode]["devices"] for mode in rows] == [1, 2]
     assert np.max(np.abs(one)) > 0  # the drive has moved the sampled spheres
     np.testing.assert_allclose(two, one, rtol=0, atol=1e-12 * np.max(np.abs(one)))
+
+
+def test_a_failing_section_keeps_the_sections_measured_before_it(tmp_path, monkeypatch):
+    """``run_bench`` saves ``bench.json`` after every section: when one fails, the error names it and where the
+    sections before it are, and those are in the file (a cores-section failure, 2026-12-24, lost 263 s of
+    measurements before this)."""
+    import json
+
+    import pytest
+
+    from gcjax import _bench
+
+    def fails(quick):
+        raise ZeroDivisionError("a section's own error")
+
+    monkeypatch.setattr(_bench, "SECTIONS", {"first": lambda quick: {"value": 1.5}, "second": fails})
+    with pytest.raises(RuntimeError, match="bench section 'second' failed") as raised:
+        _bench.run_bench(tmp_path, quick=True, progress=lambda line: None)
+    assert isinstance(raised.value.__cause__, ZeroDivisionError)
+    saved = json.loads((tmp_path / "bench.json").read_text())
+    assert saved["first"] == {"value": 1.5} and "second" not in saved
+    assert set(saved["section_wall_time_s"]) == {"first"}
