@@ -230,6 +230,32 @@ def test_the_compiled_chain_step_equals_the_slices(law, dtype):
     assert_records_close(fast, general, 1e-12 if dtype == jnp.float64 else 2e-5)
 
 
+@pytest.mark.parametrize("law", [HERTZ, pytest.param(PLASTIC, marks=pytest.mark.slow)], ids=["hertz", "plastic"])
+def test_the_compiled_chain_step_stops_where_the_slices_stop(law):
+    """The compiled chain step gives the run's guards their largest overlap ratio and the kinetic energy (NaN where
+    the state is not finite) from its own pass: a run stops at the same step, with the same code and particle or
+    bond, as on the pure-JAX slices, and holds the same state and peak overlap ratio (to 1e-12), for each of the
+    guards a chain reaches: an overlap beyond the law's range (400 m/s), a kinetic energy above the bound (dt 1e4 x
+    the stability limit) and a non-finite state (a NaN Young's modulus)."""
+    for speed, factor, code in ((400.0, 1 / 20, 2), (1.0, 1e4, 4), (1.0, 1 / 20, 1)):
+        velocity = np.zeros((12, 3))
+        velocity[0, 2] = -speed
+        scene = gcjax.make_scene(gcjax.chain(12), ["ss440c", "al2017"], np.arange(12) % 2, law=law,
+                                 velocity=velocity)
+        mat = scene.particle_material()
+        if code == 1:
+            mat = dataclasses.replace(mat, youngs_modulus=jnp.asarray(mat.youngs_modulus).at[5].set(jnp.nan))
+        runs = [gcjax.make_rollout(scene, steps=300, dt=gcjax.stability_limit(scene) * factor, kernel=kernel)
+                for kernel in (None, False)]
+        assert runs[0].path == "axial slices, compiled step"
+        fast, general = (jax.jit(run)(mat) for run in runs)
+        assert np.asarray(fast.error).tolist() == np.asarray(general.error).tolist()
+        assert int(general.error[1]) == code and int(general.error[0]) > 0
+        np.testing.assert_allclose(float(fast.peak_overlap_ratio), float(general.peak_overlap_ratio), rtol=1e-12)
+        np.testing.assert_allclose(fast.displacement, general.displacement, rtol=0,
+                                   atol=1e-12 * float(jnp.max(jnp.abs(general.displacement))))
+
+
 def test_the_compiled_hertz_chain_step_gives_the_jax_gradient_and_vmaps():
     """The compiled step's derivatives are its JAX reference's (custom_jvp): the gradient and a forward-mode
     derivative equal the pure-JAX slices' to 1e-10; a vmap batch runs the reference vectorised and equals the
