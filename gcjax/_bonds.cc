@@ -852,72 +852,43 @@ ffi::Error plastic_forces(ffi::ThreadPool pool, Buf<DT> u, Buf<ffi::S32> bond_i,
   return ffi::Error::Success();
 }
 
-// The run's guard scalars of a chain's RK4 step (gcjax._rollout._guard_update): the largest bond overlap over its
-// limit at the step's start (max(0, delta_k / limit_k), NaN where any is: jnp.max), and the kinetic energy after it,
-// sum of (1/2 m_k) v_k^2 + 0 u_k (NaN or inf where any u or v is non-finite), summed in order.
-template <typename T>
-T largest_ratio(int64_t b, const T* __restrict delta, const T* __restrict limit) {
-  T largest = T(0);
-  bool nan = false;
-  for (int64_t k = 0; k < b; ++k) {
-    const T ratio = delta[k] / limit[k];
-    largest = ratio > largest ? ratio : largest;
-    nan |= ratio != ratio;
-  }
-  return nan ? std::numeric_limits<T>::quiet_NaN() : largest;
-}
-
-template <typename T>
-T poisoned_kinetic(int64_t n, const T* __restrict u, const T* __restrict v, const T* __restrict mass) {
-  T total = T(0);
-  for (int64_t k = 0; k < n; ++k) total += T(0.5) * mass[k] * (v[k] * v[k]) + T(0) * u[k];
-  return total;
-}
-
 // A collinear chain's RK4 step under ``law``: u, v (N, 1), the load (N, 1; unread without with_load), the masses
-// (N,), dt (), gap0 (B,), the overlap limits (B,); returns the bond forces (B,) and force sums (N, 1) at the step's
-// start, the new (u, v) and the guard scalars (2,): the largest overlap ratio at the start, the kinetic energy after.
+// (N,), dt (), gap0 (B,); returns the bond forces (B,) and force sums (N, 1) at the step's start and the new (u, v).
 template <ffi::DataType DT, typename Law>
-void chain_rk4(Buf<DT>& u, Buf<DT>& v, Buf<DT>& load, Buf<DT>& mass, Buf<DT>& dt, Buf<DT>& gap0, Buf<DT>& limit,
-               const Law& law, ffi::ResultBuffer<DT>& first_bond_force, ffi::ResultBuffer<DT>& first_force,
-               ffi::ResultBuffer<DT>& u_new, ffi::ResultBuffer<DT>& v_new, ffi::ResultBuffer<DT>& guard,
-               bool with_load, double sign) {
+void chain_rk4(Buf<DT>& u, Buf<DT>& v, Buf<DT>& load, Buf<DT>& mass, Buf<DT>& dt, Buf<DT>& gap0, const Law& law,
+               ffi::ResultBuffer<DT>& first_bond_force, ffi::ResultBuffer<DT>& first_force,
+               ffi::ResultBuffer<DT>& u_new, ffi::ResultBuffer<DT>& v_new, bool with_load, double sign) {
   using T = ffi::NativeType<DT>;
   const int64_t n = u.dimensions()[0];
   static thread_local std::vector<T> scratch;
   scratch.resize(2 * n);
-  T *delta = scratch.data(), *bond_force = scratch.data() + n, *scalars = guard->typed_data();
+  T *delta = scratch.data(), *bond_force = scratch.data() + n;
   const T* g = gap0.typed_data();
   const auto forces = [&](const T* x, T* sums, int stage) {
     chain_forces(n, x, g, T(sign), law, delta, stage ? bond_force : first_bond_force->typed_data(), sums);
-    if (stage == 0) scalars[0] = largest_ratio(n - 1, delta, limit.typed_data());
   };
   rk4_steps<1>(n, u.typed_data(), v.typed_data(), with_load ? load.typed_data() : nullptr, mass.typed_data(),
                dt.typed_data()[0], forces, first_force->typed_data(), u_new->typed_data(), v_new->typed_data());
-  scalars[1] = poisoned_kinetic(n, u_new->typed_data(), v_new->typed_data(), mass.typed_data());
 }
 
 template <ffi::DataType DT>
-ffi::Error chain_hertz_rk4(Buf<DT> u, Buf<DT> v, Buf<DT> load, Buf<DT> mass, Buf<DT> dt, Buf<DT> gap0, Buf<DT> limit,
-                           Buf<DT> hertz, ffi::ResultBuffer<DT> first_bond_force, ffi::ResultBuffer<DT> first_force,
-                           ffi::ResultBuffer<DT> u_new, ffi::ResultBuffer<DT> v_new, ffi::ResultBuffer<DT> guard,
-                           bool with_load, double sign) {
-  chain_rk4<DT>(u, v, load, mass, dt, gap0, limit, Hertz<ffi::NativeType<DT>>{hertz.typed_data()}, first_bond_force,
-                first_force, u_new, v_new, guard, with_load, sign);
+ffi::Error chain_hertz_rk4(Buf<DT> u, Buf<DT> v, Buf<DT> load, Buf<DT> mass, Buf<DT> dt, Buf<DT> gap0, Buf<DT> hertz,
+                           ffi::ResultBuffer<DT> first_bond_force, ffi::ResultBuffer<DT> first_force,
+                           ffi::ResultBuffer<DT> u_new, ffi::ResultBuffer<DT> v_new, bool with_load, double sign) {
+  chain_rk4<DT>(u, v, load, mass, dt, gap0, Hertz<ffi::NativeType<DT>>{hertz.typed_data()}, first_bond_force,
+                first_force, u_new, v_new, with_load, sign);
   return ffi::Error::Success();
 }
 
 template <ffi::DataType DT>
 ffi::Error chain_plastic_rk4(Buf<DT> u, Buf<DT> v, Buf<DT> load, Buf<DT> mass, Buf<DT> dt, Buf<DT> gap0,
-                             Buf<DT> limit, Buf<DT> hertz, Buf<DT> delta_y, Buf<DT> delta_p, Buf<DT> alpha,
-                             Buf<DT> beta, Buf<DT> linear_scale, Buf<DT> two_radius, Buf<DT> c2, Buf<DT> delta_max,
-                             Buf<DT> k_un, Buf<DT> delta_r, ffi::ResultBuffer<DT> first_bond_force,
-                             ffi::ResultBuffer<DT> first_force, ffi::ResultBuffer<DT> u_new,
-                             ffi::ResultBuffer<DT> v_new, ffi::ResultBuffer<DT> guard, bool with_load, double sign) {
+                             Buf<DT> hertz, Buf<DT> delta_y, Buf<DT> delta_p, Buf<DT> alpha, Buf<DT> beta,
+                             Buf<DT> linear_scale, Buf<DT> two_radius, Buf<DT> c2, Buf<DT> delta_max, Buf<DT> k_un,
+                             Buf<DT> delta_r, ffi::ResultBuffer<DT> first_bond_force, ffi::ResultBuffer<DT> first_force,
+                             ffi::ResultBuffer<DT> u_new, ffi::ResultBuffer<DT> v_new, bool with_load, double sign) {
   const auto law = plastic<DT>(hertz, delta_y, delta_p, alpha, beta, linear_scale, two_radius, c2, delta_max, k_un,
                                delta_r);
-  chain_rk4<DT>(u, v, load, mass, dt, gap0, limit, law, first_bond_force, first_force, u_new, v_new, guard, with_load,
-                sign);
+  chain_rk4<DT>(u, v, load, mass, dt, gap0, law, first_bond_force, first_force, u_new, v_new, with_load, sign);
   return ffi::Error::Success();
 }
 
@@ -1128,11 +1099,11 @@ ffi::Error kinematics_vjp(ffi::ThreadPool pool, Buf<DT> u, Buf<DT> v, Buf<ffi::S
 XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(hertz), hertz_forces<GCJAX_DT>, GCJAX_HERTZ(GCJAX_DT));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(plastic), plastic_forces<GCJAX_DT>, GCJAX_PLASTIC(GCJAX_DT));
 
-// u, v (N, 1), the load (N, 1), the masses (N,), dt (), gap0 (B,), the overlap limits (B,) and the law's per-bond
-// operands; returns the first stage's bond forces (B,) and force sums (N, 1), the new (u, v) and the guard scalars (2,)
+// u, v (N, 1), the load (N, 1), the masses (N,), dt (), gap0 (B,) and the law's per-bond operands; returns the
+// first stage's bond forces (B,) and force sums (N, 1) and the new (u, v)
 #define GCJAX_CHAIN_RK4(DT) ffi::Ffi::Bind().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
-    .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>()
-#define GCJAX_CHAIN_RK4_RETURNS(DT) .Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>() \
+    .Arg<Buf<DT>>().Arg<Buf<DT>>()
+#define GCJAX_CHAIN_RK4_RETURNS(DT) .Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>() \
     .Attr<bool>("with_load").Attr<double>("sign")
 #define GCJAX_CHAIN_HERTZ_RK4(DT) GCJAX_CHAIN_RK4(DT).Arg<Buf<DT>>() GCJAX_CHAIN_RK4_RETURNS(DT)
 #define GCJAX_CHAIN_PLASTIC_RK4(DT) GCJAX_CHAIN_RK4(DT).Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \

@@ -887,19 +887,12 @@ def _initial_energy(static, arrays, params, state0):
 def _offender(static, arrays, mass, limits, kin, new_state, code):
     """The particle (codes 1, 3, 4) or the scene's bond (code 2) that set error ``code``: evaluated only on
     the step that stops a run (a ``lax.cond`` in the guard), so the search costs the other steps nothing."""
-    kin = kin() if callable(kin) else kin
     finite = jnp.all(jnp.isfinite(new_state.displacement) & jnp.isfinite(new_state.velocity), axis=-1)
     bond = jnp.argmax(kin[0] / limits[0]) * static.bond_copies if static.n_bonds else 0
     wall = arrays["wall_particle"][jnp.argmax(2.0 * kin[3] / limits[1])] if static.n_walls else 0
     hottest = jnp.argmax(_kinetic_energy(arrays, mass, new_state)[0])
     return jnp.select([code == 1, code == 2, code == 3, code == 5], [jnp.argmax(~finite), bond, wall, static.n_bonds],
                       hottest).astype(jnp.int32)
-
-
-def _guard_scalars(arrays, mass, delta, limit, new_state):
-    """What the guards reduce a step's bonds and particles to: max(0, largest bond overlap / its ``limit``) and the
-    kinetic energy of ``new_state`` (NaN or inf where any of its velocities or displacements is: one pass)."""
-    return jnp.max(delta / limit, initial=0.0), _kinetic_energy(arrays, mass, new_state, poisoned=True)[1]
 
 
 def _guard_update(static, energy0):
@@ -909,7 +902,7 @@ def _guard_update(static, energy0):
     costs a few reductions to scalars (the largest overlap ratios, the kinetic energy, made non-finite where
     any displacement is); the offending particle or bond is searched for only on the step that stops the run."""
 
-    def update(guard: _Guard, view: _StepView, external, new_state: _State, measured=None):
+    def update(guard: _Guard, view: _StepView, external, new_state: _State):
         state, kin, n, arrays = view.state, view.kin, view.n, view.arrays
         bond, wall, mass = view.params
         limits = (MAX_OVERLAP_RATIO * bond.effective_radius, MAX_OVERLAP_RATIO * wall.effective_radius)
@@ -918,21 +911,18 @@ def _guard_update(static, energy0):
         if external is not None:
             work = work + jnp.sum(external * (new_state.displacement - state.displacement))
         error = guard.error
-        # the step's largest overlap ratio at its start and the kinetic energy after it (NaN or inf where any velocity
-        # or displacement is), from the step's kernel where it gives them
-        bond_ratio, kinetic = _guard_scalars(arrays, mass, kin[0], limits[0], new_state) if measured is None \
-            else (measured[0], measured[1])
+        bond_ratio = jnp.max(kin[0] / limits[0], initial=0.0)
         wall_ratio = jnp.max(2.0 * kin[3] / limits[1], initial=0.0)
         overlap = jnp.where(error[1] == 0, jnp.maximum(guard.overlap, jnp.maximum(bond_ratio, wall_ratio)),
                             guard.overlap)
+        # NaN or inf where any velocity or displacement is (one pass over the particles)
+        kinetic = _kinetic_energy(arrays, mass, new_state, poisoned=True)[1]
         bad_state = ~jnp.isfinite(kinetic + jnp.sum(new_state.flat_displacement))
         code = jnp.where(overflow, 5, jnp.where(bad_state, 1, jnp.where(bond_ratio > 1.0, 2,
                                                                          jnp.where(wall_ratio > 1.0, 3, 4))))
         fresh = (error[1] == 0) & (overflow | bad_state | (bond_ratio > 1.0) | (wall_ratio > 1.0)
                                    | (kinetic > KINETIC_BOUND * (energy0 + work)))
-        # with the kernel's scalars the step's overlaps are not otherwise needed: they are found again in the branch
-        found = kin if measured is None else (lambda: _kinematics(static, arrays, state))
-        index = jax.lax.cond(fresh, lambda: _offender(static, arrays, mass, limits, found, new_state, code),
+        index = jax.lax.cond(fresh, lambda: _offender(static, arrays, mass, limits, kin, new_state, code),
                              lambda: jnp.zeros((), jnp.int32))
         error = jnp.where(fresh, jnp.stack([n + 1, code, index]).astype(jnp.int32), error)
         stopped = error[1] != 0
@@ -1233,12 +1223,11 @@ def _fused_chain(static: _Static) -> bool:
 
 
 def _fused_step(static: _Static, arrays):
-    """The step's RK4 as one kernel call, ``f(u, v, bond, delta_max, curve, load, mass, dt, limit) -> ((bond forces,
-    force sums) at the step's start, (u, v) after it, the guard scalars)``, those the run's guards reduce a step to
-    (:func:`_guard_scalars`); its reference (and derivatives) what the step runs without it: :func:`_bond_kinematics`
-    and :func:`_bond_forces` on the shifted slices (the history fixed over the step), :func:`_forces`'s
-    a = (F + load) / m, :func:`gcjax._integrate.rk4_step` and :func:`_guard_scalars`."""
-    def reference(u, v, bond, delta_max, curve, load, mass, dt, limit):
+    """The step's RK4 as one kernel call, ``f(u, v, bond, delta_max, curve, load, mass, dt) -> ((bond forces, force
+    sums) at the step's start, (u, v) after it)``; its reference (and derivatives) what the step runs without it:
+    :func:`_bond_kinematics` and :func:`_bond_forces` on the shifted slices (the history fixed over the step),
+    :func:`_forces`'s a = (F + load) / m and :func:`gcjax._integrate.rk4_step`."""
+    def reference(u, v, bond, delta_max, curve, load, mass, dt):
         def forces(x):
             return _bond_forces(static, arrays, bond, (delta_max, None), (*_bond_kinematics(static, arrays, x), None),
                                 (curve,))
@@ -1247,11 +1236,8 @@ def _fused_step(static: _Static, arrays):
             return (force if load is None else force + load) / mass[:, None]
 
         first = forces(u)
-        moved = rk4_step(lambda s: (s[1], acceleration(forces(s[0])[1])), (u, v), dt,
-                         k1=(v, acceleration(first[1])))[0]
-        empty = jnp.zeros(0, u.dtype)
-        return first, moved, jnp.stack(_guard_scalars(arrays, mass, _bond_kinematics(static, arrays, u)[0], limit,
-                                                      _State(*moved, empty, empty)))
+        return first, rk4_step(lambda s: (s[1], acceleration(forces(s[0])[1])), (u, v), dt,
+                               k1=(v, acceleration(first[1])))[0]
 
     return _kernel.chain_rk4_step(static.law.kind, arrays["gap0"], static.axial_sign, reference)
 
@@ -1305,10 +1291,8 @@ def _pass(static: _Static, arrays, mat: Material, thresholds, end=None):
         if kernel_forces is not None and bonds is None:
             bonds = _kept_in_reverse(kernel_forces(state.displacement, params[0], *bond_law)[:2])
         external = _external_force(static, here, n, dtype)
-        measured = None
         if fused is not None:  # the whole step in one kernel call: its first stage's forces feed the observers
-            bonds, moved, measured = fused(state.displacement, state.velocity, params[0], *bond_law, external,
-                                           params[2], dt, MAX_OVERLAP_RATIO * params[0].effective_radius)
+            bonds, moved = fused(state.displacement, state.velocity, params[0], *bond_law, external, params[2], dt)
         k1, forces = _forces(static, here, params, state, history, external, kin, curves, bonds=bonds)
         if static.friction is not None:  # the slips returned to the tangent planes and Coulomb limits (k1 is theirs)
             state = state._replace(bond_slip=forces[4][0], wall_slip=forces[4][1])
@@ -1327,7 +1311,7 @@ def _pass(static: _Static, arrays, mat: Material, thresholds, end=None):
 
         stepped = _integrate(static, derivative, state, k1, dt) if fused is None else \
             state._replace(displacement=moved[0], velocity=moved[1])
-        checks, new_state = guard(checks, view, external, stepped, measured)
+        checks, new_state = guard(checks, view, external, stepped)
         return (new_state, contacts, history, curves, previous, records, checks), outputs
 
     def block(carry, first):

@@ -232,11 +232,10 @@ def test_the_compiled_chain_step_equals_the_slices(law, dtype):
 
 @pytest.mark.parametrize("law", [HERTZ, pytest.param(PLASTIC, marks=pytest.mark.slow)], ids=["hertz", "plastic"])
 def test_the_compiled_chain_step_stops_where_the_slices_stop(law):
-    """The compiled chain step gives the run's guards their largest overlap ratio and the kinetic energy (NaN where
-    the state is not finite) from its own pass: a run stops at the same step, with the same code and particle or
-    bond, as on the pure-JAX slices, and holds the same state and peak overlap ratio (to 1e-12), for each of the
-    guards a chain reaches: an overlap beyond the law's range (400 m/s), a kinetic energy above the bound (dt 1e4 x
-    the stability limit) and a non-finite state (a NaN Young's modulus)."""
+    """The guards of a run on the compiled chain step (fed its first stage and its new state) stop it at the same
+    step, with the same code and particle or bond, as on the pure-JAX slices, holding the same state and peak
+    overlap ratio (to 1e-12), for each guard a chain reaches: an overlap beyond the law's range (400 m/s), a kinetic
+    energy above the bound (dt 1e4 x the stability limit) and a non-finite state (a NaN Young's modulus)."""
     for speed, factor, code in ((400.0, 1 / 20, 2), (1.0, 1e4, 4), (1.0, 1 / 20, 1)):
         velocity = np.zeros((12, 3))
         velocity[0, 2] = -speed
