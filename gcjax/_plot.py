@@ -687,7 +687,8 @@ def _plot_step_cost(rows, path):
     notes = [f"  {t:.0f} us, {r['ratio_to_stencil']:.1f}x, {r['fusions_per_step']} fusions, "
              f"compile {r['compile_s']:.1f} s" for t, r in zip(times, rows)]
     _step_bars(ax, labels, times, colours, notes,
-               "time per RK4 step (us, least of five rounds timed in turn; ratio to the bare stencil)")
+               "time per RK4 step (us; least of five rounds timed in turn)\nratio to the bare stencil, fusions a step,"
+               " compile time")
     _save(fig, path)
 
 

@@ -674,7 +674,7 @@ def _parser():
     from ._bench import SECTIONS
 
     p = sub.add_parser("bench", help="benchmarks: speed against error, step cost, gradients, scaling, peers")
-    p.add_argument("--quick", action="store_true", help="smaller sizes (all sections in about 8 minutes here)")
+    p.add_argument("--quick", action="store_true", help="smaller sizes (all sections in about 6 minutes here)")
     p.add_argument("--out", default="results/bench")
     p.add_argument("--only", default=None, metavar="SECTION[,SECTION]",
                    help=f"run only these sections ({', '.join(SECTIONS)}), merged into an existing bench.json")
