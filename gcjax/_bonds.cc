@@ -327,62 +327,107 @@ void bond_pass(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, const
   table_sum(pool, n, width, table, signs, push, force);
 }
 
-// One classic RK4 step (gcjax._integrate.rk4_step, the same arithmetic) of m = n c state components (c per
-// particle) under forces(x, sums, stage) (the force sums at displacements x in stage 0-3; those of stage 0, the
-// step's start, are returned): the stage states u + h k, a = (F + F_load) / m_p and the weighted increment
-// (k1 + 2 k2 + 2 k3 + k4) / 6, in one call.
-template <int64_t c, typename T, typename Forces>
-void rk4_steps(int64_t n, const T* u, const T* v, const T* load, const T* mass, T dt, const Forces& forces,
-               T* first_force, T* u_new, T* v_new) {
-  const int64_t m = c * n;
-  static thread_local std::vector<T> scratch;
-  scratch.resize(9 * m);
-  T* __restrict a[4] = {scratch.data(), scratch.data() + m, scratch.data() + 2 * m, scratch.data() + 3 * m};
-  T* __restrict stage_v[3] = {scratch.data() + 4 * m, scratch.data() + 5 * m, scratch.data() + 6 * m};
-  T* __restrict stage_u = scratch.data() + 7 * m;
-  T* __restrict sums = scratch.data() + 8 * m;
-  const auto acceleration = [&](const T* __restrict force, T* __restrict out) {  // straight-line (vectorised)
-    for (int64_t k = 0; k < m; ++k) out[k] = (load ? force[k] + load[k] : force[k]) / mass[k / c];
-  };
-  forces(u, first_force, 0);
-  acceleration(first_force, a[0]);
-  const T half = T(0.5) * dt, coefficient[3] = {half, half, dt};
-  const T* previous_v = v;  // the displacement part of the previous stage's derivative
-  for (int s = 0; s < 3; ++s) {
-    const T h = coefficient[s];
-    for (int64_t k = 0; k < m; ++k) {
-      stage_u[k] = u[k] + h * previous_v[k];
-      stage_v[s][k] = v[k] + h * a[s][k];
-    }
-    forces(stage_u, sums, s + 1);
-    acceleration(sums, a[s + 1]);
-    previous_v = stage_v[s];
-  }
+// A collinear chain's RK4 step, in the arithmetic of gcjax._integrate.rk4_step and the axial path's shifted
+// slices (gcjax._rollout._bond_kinematics, _bond_sum) element by element: per stage, the positions
+// x = u + h v' (v' the previous stage's velocity; x = u at the step's start), the overlaps
+// delta_k = -gap0_k - s (x_{k+1} - x_k) of the n - 1 bonds (s the sign of every d0_z), the law, the sums
+// s F_{k-1} - s F_k (z only), a = (F + F_load) / m and the stage velocity v + h a of the stage before; the last
+// stage ends in the increment (k1 + 2 k2 + 2 k3 + k4) / 6. Each stage is one pass over the beads in chunks of
+// kChunk whose straight-line loops g++ vectorises (with the arrays' __restrict): until 2026-12-24 a pass over the
+// whole chain for each of those seven (the increment's loop and its divisions scalar), 1000 beads 12.1 us a step
+// alone (this machine); the records are bit for bit the same (tests/test_structured.py).
+namespace chain {
+
+inline constexpr int64_t kBlock = kChunk;
+
+template <typename T>
+void positions(int64_t begin, int64_t end, const T* __restrict u, const T* __restrict previous_v, T h,
+               T* __restrict x) {
+  if (previous_v)
+    for (int64_t k = begin; k < end; ++k) x[k - begin] = u[k] + h * previous_v[k];
+  else
+    std::copy(u + begin, u + end, x);
+}
+
+template <typename T>
+void overlaps(int64_t bonds, const T* __restrict gap0, T sign, const T* __restrict x, T* __restrict delta) {
+  for (int64_t k = 0; k < bonds; ++k) delta[k] = -gap0[k] - sign * (x[k + 1] - x[k]);
+}
+
+// push[0] the push s F of the bond before the block (0 before bead 0), push[k + 1] that of the block's bond k:
+// bead k's sum push[k] - push[k + 1], the chain's last bead push[bonds] alone.
+template <typename T>
+void sums(int64_t bonds, bool last, const T* __restrict bond_force, T sign, T* __restrict push, T* __restrict force) {
+  for (int64_t k = 0; k < bonds; ++k) push[k + 1] = bond_force[k] * sign;
+  for (int64_t k = 0; k < bonds; ++k) force[k] = push[k] - push[k + 1];
+  if (last) force[bonds] = push[bonds];
+}
+
+template <bool kLoad, typename T>
+void accelerations(int64_t m, const T* __restrict force, const T* __restrict load, const T* __restrict mass,
+                   T* __restrict a) {
+  for (int64_t k = 0; k < m; ++k) a[k] = (kLoad ? force[k] + load[k] : force[k]) / mass[k];
+}
+
+template <typename T>
+void stage_velocities(int64_t m, const T* __restrict v, T h, const T* __restrict a, T* __restrict out) {
+  for (int64_t k = 0; k < m; ++k) out[k] = v[k] + h * a[k];
+}
+
+// The last stage's accelerations a3 and stage velocity v + dt a2, then the step's increment and new state.
+template <bool kLoad, typename T>
+void increment(int64_t m, const T* __restrict u, const T* __restrict v, const T* __restrict force,
+               const T* __restrict load, const T* __restrict mass, T dt, const T* __restrict a0,
+               const T* __restrict a1, const T* __restrict a2, const T* __restrict v0, const T* __restrict v1,
+               T* __restrict u_new, T* __restrict v_new) {
   for (int64_t k = 0; k < m; ++k) {
-    const T du = (v[k] + T(2) * stage_v[0][k] + T(2) * stage_v[1][k] + stage_v[2][k]) / T(6);
-    const T dv = (a[0][k] + T(2) * a[1][k] + T(2) * a[2][k] + a[3][k]) / T(6);
+    const T a3 = (kLoad ? force[k] + load[k] : force[k]) / mass[k];
+    const T v2 = v[k] + dt * a2[k];
+    const T du = (v[k] + T(2) * v0[k] + T(2) * v1[k] + v2) / T(6);
+    const T dv = (a0[k] + T(2) * a1[k] + T(2) * a2[k] + a3) / T(6);
     u_new[k] = u[k] + dt * du;
     v_new[k] = v[k] + dt * dv;
   }
 }
 
-// The collinear chain's forces (gcjax._rollout._bond_kinematics and _bond_sum on the axial path): overlaps
-// delta_k = -gap0_k - s (u_{k+1} - u_k) of the n - 1 bonds (s the sign of every d0_z), the law, and the sums
-// s F_{p-1} - s F_p, z only.
-template <typename T, typename Law>
-void chain_forces(int64_t n, const T* u, const T* gap0, T sign, const Law& law, T* delta, T* bond_force, T* force) {
+// The step of n beads (u, v, load, mass: n each; load read with kLoad): the bond forces and force sums at the
+// step's start (first_bond_force (n - 1), first_force (n)) and the new state.
+template <bool kLoad, typename T, typename Law>
+void rk4(int64_t n, const T* u, const T* v, const T* load, const T* mass, T dt, const T* gap0, T sign,
+         const Law& law, T* first_bond_force, T* first_force, T* u_new, T* v_new) {
   const int64_t b = n - 1;
-  for (int64_t k = 0; k < b; ++k) delta[k] = -gap0[k] - sign * (u[k + 1] - u[k]);
-  for (int64_t begin = 0; begin < b; begin += kChunk)  // the plastic law's logarithms only in chunks that yield
-    law.forces(begin, std::min(b - begin, kChunk), delta + begin, bond_force + begin);
-  T previous = T(0);
-  for (int64_t p = 0; p < b; ++p) {
-    const T push = bond_force[p] * sign;
-    force[p] = previous - push;
-    previous = push;
+  static thread_local std::vector<T> scratch;
+  scratch.resize(5 * n);
+  T* const a[3] = {scratch.data(), scratch.data() + n, scratch.data() + 2 * n};  // k1-k3's accelerations
+  T* const stage_v[2] = {scratch.data() + 3 * n, scratch.data() + 4 * n};        // k2, k3's velocities
+  const T half = T(0.5) * dt, h[4] = {T(0), half, half, dt};  // stage s: x = u + h[s] v', v' of stage s - 1
+  const T* previous_v[4] = {nullptr, v, stage_v[0], stage_v[1]};
+  for (int s = 0; s < 4; ++s) {
+    T before = T(0);  // the push of the bond before the block
+    for (int64_t begin = 0; begin < n; begin += kBlock) {
+      const int64_t end = std::min(n, begin + kBlock), m = end - begin, bonds = std::min(end, b) - begin;
+      alignas(32) T x[kBlock + 1], delta[kBlock], stage_bond_force[kBlock], push[kBlock + 1], force[kBlock];
+      positions(begin, std::min(n, end + 1), u, previous_v[s], h[s], x);
+      overlaps(bonds, gap0 + begin, sign, x, delta);
+      T* bond_force = s ? stage_bond_force : first_bond_force + begin;
+      law.forces(begin, bonds, delta, bond_force);
+      push[0] = before;
+      sums(bonds, end == n, bond_force, sign, push, s ? force : first_force + begin);
+      before = push[bonds];
+      const T* sum = s ? force : first_force + begin;
+      const T* block_load = kLoad ? load + begin : nullptr;
+      if (s < 3) {
+        accelerations<kLoad>(m, sum, block_load, mass + begin, a[s] + begin);
+        if (s) stage_velocities(m, v + begin, h[s], a[s - 1] + begin, stage_v[s - 1] + begin);
+      } else {
+        increment<kLoad>(m, u + begin, v + begin, sum, block_load, mass + begin, dt, a[0] + begin, a[1] + begin,
+                         a[2] + begin, stage_v[0] + begin, stage_v[1] + begin, u_new + begin, v_new + begin);
+      }
+    }
   }
-  force[b] = previous;
 }
+
+}  // namespace chain
 
 // The kinematics kernel: each bond's overlap and, with ``rate``, its overlap rate
 // d delta/dt = -(v_j - v_i).n (gcjax._rollout._bond_kinematics and _overlap_rates), for the step's start.
@@ -852,23 +897,18 @@ ffi::Error plastic_forces(ffi::ThreadPool pool, Buf<DT> u, Buf<ffi::S32> bond_i,
   return ffi::Error::Success();
 }
 
-// A collinear chain's RK4 step under ``law``: u, v (N, 1), the load (N, 1; unread without with_load), the masses
-// (N,), dt (), gap0 (B,); returns the bond forces (B,) and force sums (N, 1) at the step's start and the new (u, v).
+// A collinear chain's RK4 step under ``law`` (chain::rk4): u, v (N, 1), the load (N, 1; unread without
+// with_load), the masses (N,), dt (), gap0 (B,); returns the bond forces (B,) and force sums (N, 1) at the step's
+// start and the new (u, v).
 template <ffi::DataType DT, typename Law>
 void chain_rk4(Buf<DT>& u, Buf<DT>& v, Buf<DT>& load, Buf<DT>& mass, Buf<DT>& dt, Buf<DT>& gap0, const Law& law,
                ffi::ResultBuffer<DT>& first_bond_force, ffi::ResultBuffer<DT>& first_force,
                ffi::ResultBuffer<DT>& u_new, ffi::ResultBuffer<DT>& v_new, bool with_load, double sign) {
   using T = ffi::NativeType<DT>;
-  const int64_t n = u.dimensions()[0];
-  static thread_local std::vector<T> scratch;
-  scratch.resize(2 * n);
-  T *delta = scratch.data(), *bond_force = scratch.data() + n;
-  const T* g = gap0.typed_data();
-  const auto forces = [&](const T* x, T* sums, int stage) {
-    chain_forces(n, x, g, T(sign), law, delta, stage ? bond_force : first_bond_force->typed_data(), sums);
-  };
-  rk4_steps<1>(n, u.typed_data(), v.typed_data(), with_load ? load.typed_data() : nullptr, mass.typed_data(),
-               dt.typed_data()[0], forces, first_force->typed_data(), u_new->typed_data(), v_new->typed_data());
+  const auto step = with_load ? chain::rk4<true, T, Law> : chain::rk4<false, T, Law>;
+  step(u.dimensions()[0], u.typed_data(), v.typed_data(), load.typed_data(), mass.typed_data(), dt.typed_data()[0],
+       gap0.typed_data(), T(sign), law, first_bond_force->typed_data(), first_force->typed_data(),
+       u_new->typed_data(), v_new->typed_data());
 }
 
 template <ffi::DataType DT>
