@@ -230,6 +230,26 @@ def test_the_compiled_chain_step_equals_the_slices(law, dtype):
     assert_records_close(fast, general, 1e-12 if dtype == jnp.float64 else 2e-5)
 
 
+@pytest.mark.parametrize("n", [257, 600])
+def test_the_compiled_chain_step_equals_the_slices_across_its_blocks(n):
+    """The compiled step runs each stage in blocks of 256 beads, each handing the push of its last bond to the next:
+    a chain whose every bead moves from the start (random speeds along z, a load on bead 0), 257 beads (the last
+    block holds the last bead alone) and 600 (a part block), equals the pure-JAX slices to 1e-12 in every record."""
+    velocity = np.zeros((n, 3))
+    velocity[:, 2] = np.random.default_rng(n).uniform(-0.5, 0.5, n)
+    lattice = gcjax.chain(n)
+    scene = gcjax.make_scene(lattice, "ss440c", law=HERTZ, velocity=velocity,
+                             loads=[gcjax.wave_drive(lattice, FP, duration=20e-6)])
+    runs = [gcjax.make_rollout(scene, steps=200, dt=gcjax.default_time_step(scene), observe=OBSERVE, kernel=k)
+            for k in (None, False)]
+    assert runs[0].path == "axial slices, compiled step" and runs[1].path == "axial slices"
+    fast, general = (jax.jit(run)(scene.particle_material()) for run in runs)
+    assert int(fast.error[1]) == int(general.error[1]) == 0
+    changed = np.asarray(general.velocity[:, 2]) != velocity[:, 2]
+    assert changed.mean() > 0.5 and changed[250:262].any()  # contacts acted, across the first blocks' edge
+    assert_records_close(fast, general, 1e-12)
+
+
 @pytest.mark.parametrize("law", [HERTZ, pytest.param(PLASTIC, marks=pytest.mark.slow)], ids=["hertz", "plastic"])
 def test_the_compiled_chain_step_stops_where_the_slices_stop(law):
     """The guards of a run on the compiled chain step (fed its first stage and its new state) stop it at the same
