@@ -191,7 +191,9 @@ def gradients(quick: bool) -> list[dict]:
     materials): the wave reaches the base within 500 steps and every run stays in the law's range (a 20-layer
     crystal under 2 F_p, used until 2026-12-17, had a base force of 0 at 500 steps and left the range at 1449).
     Every program is compiled first, two at a time (:func:`_compiled_ahead`); a case's forward and gradients
-    are then timed in turn (:func:`_interleaved_times`)."""
+    are then timed in turn (:func:`_interleaved_times`). ``quick`` times the default scheme (``"auto"``: here
+    ``"step"``, the smoothed law) and ``"sqrt"``; ``"none"`` too without it (its two programs were ~15 s of the
+    quick section's 59 s, 2026-12-24)."""
     chain_lattice, crystal = chain(100), hcp(6, 5, 8)
     steel = material("ss440c")
     drive = float(contact_parameters(steel, steel, RADIUS, RADIUS).force_p)
@@ -199,6 +201,7 @@ def gradients(quick: bool) -> list[dict]:
                (5000,) if quick else (5000, 10000, 100000)),  # the load's wave reaches the base after ~3000 steps
               ("3D HCP", crystal, wave_drive(crystal, drive), (500,) if quick else (1000, 10000))]
     rounds = 3 if quick else 2  # of one call each, after one untimed call: as many calls as a median of three
+    schemes = ("step", "sqrt") if quick else CHECKPOINTS
     cases, builders = [], []  # per scene and step count: the forward, then a gradient per scheme
     for label, lattice, load, step_counts in scenes:
         scene = make_scene(lattice, ["ss440c", "al2017"], np.zeros(lattice.n_particles, int),
@@ -210,13 +213,13 @@ def gradients(quick: bool) -> list[dict]:
             cases.append((label, lattice.n_particles, steps, weight))
             # one forward for every scheme: checkpointing changes only what the reverse pass keeps
             builders.append(functools.partial(_compiled, loss_of("auto"), weight))
-            builders += [functools.partial(_compiled, jax.grad(loss_of(scheme)), weight) for scheme in CHECKPOINTS]
+            builders += [functools.partial(_compiled, jax.grad(loss_of(scheme)), weight) for scheme in schemes]
     programs = iter(_compiled_ahead(builders))
     rows = []
     for label, particles, steps, weight in cases:
         forward = next(programs)
         objective = float(forward(weight))  # a zero objective would time nothing real
-        gradient_programs = [next(programs) for _ in CHECKPOINTS]
+        gradient_programs = [next(programs) for _ in schemes]
         # a gradient whose temporaries would not fit (no checkpointing at 1e5 steps: ~24 GB) is compiled for its
         # memory figure but not run
         fits = [g.memory_analysis().temp_size_in_bytes < GRADIENT_MEMORY_LIMIT for g in gradient_programs]
@@ -227,7 +230,7 @@ def gradients(quick: bool) -> list[dict]:
                                                                                zip(gradient_programs, fits) if ok],
                                                      rounds=rounds, repeats=1)
         t_gradients = iter(t_gradients)
-        for scheme, gradient, ok in zip(CHECKPOINTS, gradient_programs, fits):
+        for scheme, gradient, ok in zip(schemes, gradient_programs, fits):
             t_gradient = next(t_gradients) if ok else math.nan
             rows.append(dict(scene=label, particles=particles, steps=steps, scheme=scheme,
                              objective_N=objective, forward_seconds=t_forward, gradient_seconds=t_gradient,
@@ -449,10 +452,12 @@ def progress_cost(quick: bool) -> list[dict]:
     rows = []
     for label, scene, observe, steps in cases:
         runs = {progress: _compiled_rollout(scene, steps, observe, progress=progress)[:2] for progress in (False, True)}
+        for compiled, material_ in runs.values():
+            jax.block_until_ready(compiled(material_))  # once before: each round then times its calls alone
         times = {True: [], False: []}
         for _ in range(3 if quick else 5):  # compiled once each, timed alternately
             for progress, (compiled, material_) in runs.items():
-                times[progress].append(_median_time(compiled, material_, repeats=3) / steps)
+                times[progress].append(_median_time(compiled, material_, repeats=3, warm_up=False) / steps)
         on, off_ = float(np.median(times[True])), float(np.median(times[False]))
         rows.append(dict(scene=label, steps=steps, seconds_per_step_off=off_, seconds_per_step_on=on,
                          ratio_on_to_off=on / off_, seconds_per_report=(on - off_) * steps / REPORTS))
@@ -491,22 +496,25 @@ def neighbour_list(quick: bool) -> list[dict]:
     wave drive, observers off) on its static bonds and on a neighbour list, with the default skin (rebuilt
     as rarely as the motion allows) and with a skin so small that it is rebuilt at every step (the cost of
     one rebuild: jax-md's search, the pair matching, the contact parameters). Ratios are to the static bonds
-    on the same (pure-JAX) bond table; the static bonds on the compiled kernel are a row of their own."""
+    on the same (pure-JAX) bond table; the static bonds on the compiled kernel are a row of their own. The run
+    rebuilt at every step takes 20 steps with ``quick`` (~30 ms a step: at 100 steps, until 2026-12-24, its seven
+    calls were 22 of the section's 35 s)."""
     crystal = hcp(12, 10, 8)
     off = Observe(peak_speed=False, peak_force=False, flat_force=False)
     steps = 100 if quick else 400
     rows = []
-    for label, option, kernel in (("static bonds (bond table)", None, False),
-                                  ("static bonds (compiled bond kernel)", None, True),
-                                  ("neighbour list, skin 0.2 R", NeighbourList(), None),
-                                  ("neighbour list rebuilt every step (skin 1e-9 R)", NeighbourList(skin=1e-9), None)):
+    for label, option, kernel, case_steps in (
+            ("static bonds (bond table)", None, False, steps),
+            ("static bonds (compiled bond kernel)", None, True, steps),
+            ("neighbour list, skin 0.2 R", NeighbourList(), None, steps),
+            ("neighbour list rebuilt every step (skin 1e-9 R)", NeighbourList(skin=1e-9), None, 20 if quick else steps)):
         scene = _drive_scene(crystal, name="ss302", neighbour_list=option)
-        compiled, material_, compile_s, _ = _compiled_rollout(scene, steps, off, kernel=kernel)
-        seconds, fusions = _step_time(compiled, material_, steps)
+        compiled, material_, compile_s, _ = _compiled_rollout(scene, case_steps, off, kernel=kernel)
+        seconds, fusions = _step_time(compiled, material_, case_steps)
         rebuilds = None if option is None else int(compiled(material_).rebuilds)  # the timed program's (until
         # session 34 a second one, compiled again: ~2 x 5 s)
         rows.append(dict(scene="960-sphere HCP, plastic", case=label, seconds_per_step=seconds,
-                         fusions_per_step=fusions, compile_s=compile_s, rebuilds=rebuilds, steps=steps))
+                         fusions_per_step=fusions, compile_s=compile_s, rebuilds=rebuilds, steps=case_steps))
     for row in rows:
         row["ratio_to_static"] = row["seconds_per_step"] / rows[0]["seconds_per_step"]
     return rows
@@ -536,7 +544,7 @@ def friction(quick: bool) -> list[dict]:
 
 _CORES_CHILD = r"""
 import json, os, sys, time
-mode, layers, nx, steps = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
+mode, sizes = sys.argv[1], json.loads(sys.argv[2])  # sizes: [[layers, nx, steps], ...], one process for all
 if mode == "one core":
     os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
 if mode == "two devices, sharded":
@@ -548,9 +556,6 @@ from gcjax import _rollout
 from gcjax.cli import _enable_compilation_cache
 
 _enable_compilation_cache(measuring=True)  # as the parent: only where GCJAX_CACHE=1 or GCJAX_CACHE_DIR asks
-lattice = gcjax.hcp(layers, nx, nx)
-scene = gcjax.make_scene(lattice, "ss302", law=gcjax.ContactLaw(kind="hertz"),
-                         loads=[gcjax.wave_drive(lattice, 2.0, duration=1e-4)])
 if mode == "two devices, sharded":  # GSPMD: the state and every particle- or bond-indexed array split in two
     mesh = Mesh(np.array(jax.devices()), ("p",))
 
@@ -570,28 +575,34 @@ if mode == "two devices, sharded":  # GSPMD: the state and every particle- or bo
         return rollout_pass(static, here, jax.tree_util.tree_map(lambda x: split(x, static), mat), *rest)
 
     _rollout._integrate, _rollout._pass = split_integrate, split_pass
-run = jax.jit(_rollout.make_rollout(scene, steps=steps, dt=gcjax.default_time_step(scene),
-                                    observe=gcjax.Observe(peak_speed=False, peak_force=False, flat_force=False)))
-materials = scene.particle_material()
-jax.block_until_ready(run(materials).displacement)
-walls, cpus = [], []
-for _ in range(3):
-    wall, cpu = time.perf_counter(), time.process_time()
-    out = run(materials)
-    jax.block_until_ready(out.displacement)
-    walls.append(time.perf_counter() - wall)
-    cpus.append(time.process_time() - cpu)
-k = int(np.argsort(walls)[1])
-print(json.dumps(dict(seconds_per_step=walls[k] / steps, cpu_per_wall=cpus[k] / walls[k],
-                      particles=lattice.n_particles, devices=jax.local_device_count(),
-                      displacement=np.asarray(out.displacement)[::97].ravel().tolist())))
+rows = []
+for layers, nx, steps in sizes:
+    lattice = gcjax.hcp(layers, nx, nx)
+    scene = gcjax.make_scene(lattice, "ss302", law=gcjax.ContactLaw(kind="hertz"),
+                             loads=[gcjax.wave_drive(lattice, 2.0, duration=1e-4)])
+    run = jax.jit(_rollout.make_rollout(scene, steps=steps, dt=gcjax.default_time_step(scene),
+                                        observe=gcjax.Observe(peak_speed=False, peak_force=False, flat_force=False)))
+    materials = scene.particle_material()
+    jax.block_until_ready(run(materials).displacement)
+    walls, cpus = [], []
+    for _ in range(3):
+        wall, cpu = time.perf_counter(), time.process_time()
+        out = run(materials)
+        jax.block_until_ready(out.displacement)
+        walls.append(time.perf_counter() - wall)
+        cpus.append(time.process_time() - cpu)
+    k = int(np.argsort(walls)[1])
+    rows.append(dict(seconds_per_step=walls[k] / steps, cpu_per_wall=cpus[k] / walls[k],
+                     particles=lattice.n_particles, devices=jax.local_device_count(),
+                     displacement=np.asarray(out.displacement)[::97].ravel().tolist()))
+print(json.dumps(rows))
 """
 CORE_MODES = ("one core", "both cores, one device", "two devices, sharded")
 
 
 def cores(quick: bool) -> list[dict]:
     """Both cores for one rollout (issue 11 item 3): the 3D HCP Hertz step (SS302, the wave drive, observers off)
-    against N, each case in a fresh process: pinned to one core; free on both with one XLA device (XLA:CPU runs a
+    against N, each mode in a fresh process (its sizes one after the other): pinned to one core; free on both with one XLA device (XLA:CPU runs a
     large fusion on its intra-op threads); and on two host devices with the state and every particle- or
     bond-indexed array split between them by GSPMD (``with_sharding_constraint``; the gathers then all-gather
     their operands). Seconds per step (median of 3), CPU time over wall time, speed-up over one core, and the
@@ -602,19 +613,21 @@ def cores(quick: bool) -> list[dict]:
     sizes = ((50, 10, 100), (50, 20, 20)) if quick else ((12, 10, 200), (50, 10, 100), (50, 20, 20), (50, 40, 10))
     flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if "host_platform_device_count" not in f)
     environment = dict(os.environ, GCJAX_PROGRESS="0", XLA_FLAGS=flags)  # one device unless the child asks two
+    measured = {}  # per mode, one child process for every size (one a size and mode until 2026-12-24: six
+    # Python and JAX start-ups of ~3 s in the quick section's 35-49 s)
+    for mode in CORE_MODES:
+        done = subprocess.run([sys.executable, "-c", _CORES_CHILD, mode, json.dumps(sizes)],
+                              capture_output=True, text=True, env=environment, timeout=1200)
+        if done.returncode:
+            raise RuntimeError(f"cores: the child process for {mode!r} (HCP layers x nx x nx, steps: {sizes}) "
+                               f"exited with {done.returncode}:\n{done.stderr[-3000:]}")
+        measured[mode] = json.loads(done.stdout.strip().splitlines()[-1])
     rows = []
-    for layers, nx, steps in sizes:
-        measured = {}
+    for size, (_, _, steps) in enumerate(sizes):
+        one = measured["one core"][size]["seconds_per_step"]
+        reference = np.array(measured["both cores, one device"][size]["displacement"])
         for mode in CORE_MODES:
-            done = subprocess.run([sys.executable, "-c", _CORES_CHILD, mode, str(layers), str(nx), str(steps)],
-                                  capture_output=True, text=True, env=environment, timeout=1200)
-            if done.returncode:
-                raise RuntimeError(f"cores: the child process for {mode!r} ({layers} x {nx} x {nx} HCP, {steps} "
-                                   f"steps) exited with {done.returncode}:\n{done.stderr[-3000:]}")
-            measured[mode] = json.loads(done.stdout.strip().splitlines()[-1])
-        one = measured["one core"]["seconds_per_step"]
-        reference = np.array(measured["both cores, one device"]["displacement"])
-        for mode, row in measured.items():
+            row = measured[mode][size]
             difference = float(np.max(np.abs(np.array(row.pop("displacement")) - reference)))
             rows.append(dict(row, mode=mode, steps=steps, speedup_over_one_core=one / row["seconds_per_step"],
                              difference_from_one_device=difference))
@@ -636,7 +649,7 @@ def side_by_side(quick: bool) -> list[dict]:
         return [dict(skipped="one host device: run it through the CLI (gcjax bench), which makes one per core")]
     rows = []
     for cells in (36,) if quick else (20, 36, 44):
-        steps = 1000 if quick else 3000
+        steps = 500 if quick else 3000  # quick: 1000 until 2026-12-24 (each way's call ~1 s of the section's 16 s)
         compiled = {}
         for k, speed in enumerate((3.0, 4.0)):
             scene = droptower._tower_scene(**droptower._inputs("brass260", speed, law=ContactLaw(), cells=cells))
@@ -787,8 +800,10 @@ def _striker_chain(n, speed, *, law=ContactLaw(), walls=False):
 
 def stability(quick: bool) -> dict:
     """Empirical RK4 stability limit against the estimate, impact speeds 0.01-200 m/s, and the energy
-    drift of runs of 1e6 steps (1e5 with ``quick``; ``seconds``: the run, compiled before). Every program is
-    compiled first, two at a time (:func:`_compiled_ahead`)."""
+    drift of runs of 1e6 steps (1e5 with ``quick``; ``seconds``: the run, compiled before). The impact speeds
+    share one program, the 1 m/s chain's with its initial speed and dt as arguments (``run(mat, dt, None, speed)``,
+    as :func:`gcjax.simulate_many` shares programs; seven compiles until 2026-12-24). Every program is compiled
+    first, two at a time (:func:`_compiled_ahead`)."""
     ledger = Observe(energy=True, peak_force=False, peak_speed=False, flat_force=False)
     # dt = estimate x 2^(k/4), 1/32 to 32, 4000 steps each in one vmapped program: the largest dt whose
     # run neither stops nor changes its energy by half (stable) or by 1e-3 (accurate), and the runs past
@@ -797,8 +812,9 @@ def stability(quick: bool) -> dict:
     limit_scenes = [(label, scene, stability_limit(scene))
                     for label, scene in (("1D plastic chain, 5 m/s", _striker_chain(20, 5.0)),
                                          ("3D Hertz HCP, 1 m/s", _hertz_impact_scene(hcp(6, 3, 4))))]
-    speed_scenes = [(speed, _striker_chain(40 if quick else 200, speed))
-                    for speed in (0.01, 0.1, 1.0, 10.0, 30.0, 100.0, 200.0)]
+    speed_chain = functools.partial(_striker_chain, 40 if quick else 200)
+    speed_runs = [(speed, stability_limit(speed_chain(speed)) / DEFAULT_SAFETY)  # each speed's default dt
+                  for speed in (0.01, 0.1, 1.0, 10.0, 30.0, 100.0, 200.0)]
     steps = 100_000 if quick else 1_000_000
     drift_cases = [(label, law, integrator, dtype, _striker_chain(100, 1.0, law=law, walls=True))
                    for label, law, integrator, dtype in (("Hertz", ContactLaw(kind="hertz"), "rk4", jnp.float64),
@@ -809,7 +825,9 @@ def stability(quick: bool) -> dict:
                                                       in_axes=(None, 0)),
                                   scene.particle_material(), jnp.asarray(factors * estimate))
                 for _, scene, estimate in limit_scenes]
-    builders += [functools.partial(_compiled_rollout, scene, 4000, ledger) for _, scene in speed_scenes]
+    struck = speed_chain(1.0)
+    builders.append(functools.partial(_compiled, make_rollout(struck, steps=4000, dt=speed_runs[0][1], observe=ledger),
+                                      struck.particle_material(), speed_runs[0][1], None, 1.0))
     builders += [functools.partial(_compiled_rollout, scene, steps, ledger, dtype=dtype, integrator=integrator)
                  for _, _, integrator, dtype, scene in drift_cases]
     programs = iter(_compiled_ahead(builders))
@@ -830,10 +848,9 @@ def stability(quick: bool) -> dict:
                              unstable_without_stop=[float(f) for f, st, e in zip(factors, stopped, errors)
                                                     if stable and f > stable and not st],
                              factors=factors.tolist(), stopped=stopped.tolist(), ledger_errors=errors.tolist())
-    speeds = []
-    for speed, _ in speed_scenes:
-        compiled, mat, _, _ = next(programs)
-        obs = compiled(mat)
+    speeds, struck_run = [], next(programs)
+    for speed, dt in speed_runs:
+        obs = struck_run(struck.particle_material(), dt, None, speed)
         step, code, index = (int(x) for x in np.asarray(obs.error))
         speeds.append(dict(speed=speed, stopped=bool(code), step=step, reason=ERROR_CODES.get(code),
                            ledger_error=_ledger_error(np.asarray(obs.energy)[: step if code else None]),
