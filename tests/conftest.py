@@ -136,6 +136,10 @@ SLOW = {
     # against its reference (13 s; the smoothed law's, which shares its reverse pass but the loading curve's, stays)
     "test_kernel.py::test_kernel_gives_the_bond_table_gradient[hex-periodic-law0]",
     "test_kernel.py::test_the_history_kernel_and_its_reverse_pass_equal_the_jax_reference[exact]",
+    # then 5m09s and 4m40s for 276 (1 skipped) in the working tree in session 36 (the VM in its slow mode), with two
+    # 6 s tests of the chain kernel's blocks added: the bench's cores child sharded on two devices (12 s, three
+    # processes; `gcjax bench` runs it too) moves here
+    "test_bench.py::test_the_cores_sections_sharded_rollout_equals_the_one_device_rollout",
 }
 # Later default runs (this VM has a normal and a slow mode, the bare plain-JAX stencil at ~9.7 against 24-26
 # us/step; the README quotes the latest): 2m35s for 229 (1 skipped) from a fresh clone late on 2026-12-17 (3m42s
