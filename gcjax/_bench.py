@@ -544,7 +544,7 @@ def friction(quick: bool) -> list[dict]:
 
 _CORES_CHILD = r"""
 import json, os, sys, time
-mode, sizes = sys.argv[1], json.loads(sys.argv[2])  # sizes: [[layers, nx, steps], ...], one process for all
+mode, layers, nx, steps = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
 if mode == "one core":
     os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
 if mode == "two devices, sharded":
@@ -556,6 +556,9 @@ from gcjax import _rollout
 from gcjax.cli import _enable_compilation_cache
 
 _enable_compilation_cache(measuring=True)  # as the parent: only where GCJAX_CACHE=1 or GCJAX_CACHE_DIR asks
+lattice = gcjax.hcp(layers, nx, nx)
+scene = gcjax.make_scene(lattice, "ss302", law=gcjax.ContactLaw(kind="hertz"),
+                         loads=[gcjax.wave_drive(lattice, 2.0, duration=1e-4)])
 if mode == "two devices, sharded":  # GSPMD: the state and every particle- or bond-indexed array split in two
     mesh = Mesh(np.array(jax.devices()), ("p",))
 
@@ -575,34 +578,28 @@ if mode == "two devices, sharded":  # GSPMD: the state and every particle- or bo
         return rollout_pass(static, here, jax.tree_util.tree_map(lambda x: split(x, static), mat), *rest)
 
     _rollout._integrate, _rollout._pass = split_integrate, split_pass
-rows = []
-for layers, nx, steps in sizes:
-    lattice = gcjax.hcp(layers, nx, nx)
-    scene = gcjax.make_scene(lattice, "ss302", law=gcjax.ContactLaw(kind="hertz"),
-                             loads=[gcjax.wave_drive(lattice, 2.0, duration=1e-4)])
-    run = jax.jit(_rollout.make_rollout(scene, steps=steps, dt=gcjax.default_time_step(scene),
-                                        observe=gcjax.Observe(peak_speed=False, peak_force=False, flat_force=False)))
-    materials = scene.particle_material()
-    jax.block_until_ready(run(materials).displacement)
-    walls, cpus = [], []
-    for _ in range(3):
-        wall, cpu = time.perf_counter(), time.process_time()
-        out = run(materials)
-        jax.block_until_ready(out.displacement)
-        walls.append(time.perf_counter() - wall)
-        cpus.append(time.process_time() - cpu)
-    k = int(np.argsort(walls)[1])
-    rows.append(dict(seconds_per_step=walls[k] / steps, cpu_per_wall=cpus[k] / walls[k],
-                     particles=lattice.n_particles, devices=jax.local_device_count(),
-                     displacement=np.asarray(out.displacement)[::97].ravel().tolist()))
-print(json.dumps(rows))
+run = jax.jit(_rollout.make_rollout(scene, steps=steps, dt=gcjax.default_time_step(scene),
+                                    observe=gcjax.Observe(peak_speed=False, peak_force=False, flat_force=False)))
+materials = scene.particle_material()
+jax.block_until_ready(run(materials).displacement)
+walls, cpus = [], []
+for _ in range(3):
+    wall, cpu = time.perf_counter(), time.process_time()
+    out = run(materials)
+    jax.block_until_ready(out.displacement)
+    walls.append(time.perf_counter() - wall)
+    cpus.append(time.process_time() - cpu)
+k = int(np.argsort(walls)[1])
+print(json.dumps(dict(seconds_per_step=walls[k] / steps, cpu_per_wall=cpus[k] / walls[k],
+                      particles=lattice.n_particles, devices=jax.local_device_count(),
+                      displacement=np.asarray(out.displacement)[::97].ravel().tolist())))
 """
 CORE_MODES = ("one core", "both cores, one device", "two devices, sharded")
 
 
 def cores(quick: bool) -> list[dict]:
     """Both cores for one rollout (issue 11 item 3): the 3D HCP Hertz step (SS302, the wave drive, observers off)
-    against N, each mode in a fresh process (its sizes one after the other): pinned to one core; free on both with one XLA device (XLA:CPU runs a
+    against N, each case in a fresh process: pinned to one core; free on both with one XLA device (XLA:CPU runs a
     large fusion on its intra-op threads); and on two host devices with the state and every particle- or
     bond-indexed array split between them by GSPMD (``with_sharding_constraint``; the gathers then all-gather
     their operands). Seconds per step (median of 3), CPU time over wall time, speed-up over one core, and the
@@ -613,21 +610,19 @@ def cores(quick: bool) -> list[dict]:
     sizes = ((50, 10, 100), (50, 20, 20)) if quick else ((12, 10, 200), (50, 10, 100), (50, 20, 20), (50, 40, 10))
     flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if "host_platform_device_count" not in f)
     environment = dict(os.environ, GCJAX_PROGRESS="0", XLA_FLAGS=flags)  # one device unless the child asks two
-    measured = {}  # per mode, one child process for every size (one a size and mode until 2026-12-24: six
-    # Python and JAX start-ups of ~3 s in the quick section's 35-49 s)
-    for mode in CORE_MODES:
-        done = subprocess.run([sys.executable, "-c", _CORES_CHILD, mode, json.dumps(sizes)],
-                              capture_output=True, text=True, env=environment, timeout=1200)
-        if done.returncode:
-            raise RuntimeError(f"cores: the child process for {mode!r} (HCP layers x nx x nx, steps: {sizes}) "
-                               f"exited with {done.returncode}:\n{done.stderr[-3000:]}")
-        measured[mode] = json.loads(done.stdout.strip().splitlines()[-1])
     rows = []
-    for size, (_, _, steps) in enumerate(sizes):
-        one = measured["one core"][size]["seconds_per_step"]
-        reference = np.array(measured["both cores, one device"][size]["displacement"])
+    for layers, nx, steps in sizes:
+        measured = {}
         for mode in CORE_MODES:
-            row = measured[mode][size]
+            done = subprocess.run([sys.executable, "-c", _CORES_CHILD, mode, str(layers), str(nx), str(steps)],
+                                  capture_output=True, text=True, env=environment, timeout=1200)
+            if done.returncode:
+                raise RuntimeError(f"cores: the child process for {mode!r} ({layers} x {nx} x {nx} HCP, {steps} "
+                                   f"steps) exited with {done.returncode}:\n{done.stderr[-3000:]}")
+            measured[mode] = json.loads(done.stdout.strip().splitlines()[-1])
+        one = measured["one core"]["seconds_per_step"]
+        reference = np.array(measured["both cores, one device"]["displacement"])
+        for mode, row in measured.items():
             difference = float(np.max(np.abs(np.array(row.pop("displacement")) - reference)))
             rows.append(dict(row, mode=mode, steps=steps, speedup_over_one_core=one / row["seconds_per_step"],
                              difference_from_one_device=difference))
@@ -649,7 +644,7 @@ def side_by_side(quick: bool) -> list[dict]:
         return [dict(skipped="one host device: run it through the CLI (gcjax bench), which makes one per core")]
     rows = []
     for cells in (36,) if quick else (20, 36, 44):
-        steps = 500 if quick else 3000  # quick: 1000 until 2026-12-24 (each way's call ~1 s of the section's 16 s)
+        steps = 1000 if quick else 3000
         compiled = {}
         for k, speed in enumerate((3.0, 4.0)):
             scene = droptower._tower_scene(**droptower._inputs("brass260", speed, law=ContactLaw(), cells=cells))

@@ -56,10 +56,10 @@ def test_the_cores_sections_sharded_rollout_equals_the_one_device_rollout():
 
     rows = {}
     for mode in ("both cores, one device", "two devices, sharded"):
-        done = subprocess.run([sys.executable, "-c", _CORES_CHILD, mode, "[[8, 4, 30]]"], capture_output=True,
+        done = subprocess.run([sys.executable, "-c", _CORES_CHILD, mode, "8", "4", "30"], capture_output=True,
                               text=True, env=dict(os.environ, GCJAX_PROGRESS="0"), timeout=600)
         assert done.returncode == 0, done.stderr[-2000:]
-        (rows[mode],) = json.loads(done.stdout.strip().splitlines()[-1])
+        rows[mode] = json.loads(done.stdout.strip().splitlines()[-1])
     one, two = (np.array(rows[mode]["displacement"]) for mode in rows)
     assert [rows[mode]["devices"] for mode in rows] == [1, 2]
     assert np.max(np.abs(one)) > 0  # the drive has moved the sampled spheres
