@@ -334,8 +334,8 @@ void bond_pass(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, const
 // s F_{k-1} - s F_k (z only), a = (F + F_load) / m and the stage velocity v + h a of the stage before; the last
 // stage ends in the increment (k1 + 2 k2 + 2 k3 + k4) / 6. Each stage is one pass over the beads in chunks of
 // kChunk whose straight-line loops g++ vectorises (with the arrays' __restrict): until 2026-12-24 a pass over the
-// whole chain for each of those seven (the increment's loop and its divisions scalar), 1000 beads 12.1 us a step
-// alone (this machine); the records are bit for bit the same (tests/test_structured.py).
+// whole chain for each of those seven, 1000 beads 12.1-15.9 against 8.6-10.5 us a step alone (this machine); the
+// records bit for bit the old step's (checked once; tests/test_structured.py compares with the slices).
 namespace chain {
 
 inline constexpr int64_t kBlock = kChunk;
