@@ -192,8 +192,8 @@ def gradients(quick: bool) -> list[dict]:
     crystal under 2 F_p, used until 2026-12-17, had a base force of 0 at 500 steps and left the range at 1449).
     Every program is compiled first, two at a time (:func:`_compiled_ahead`); a case's forward and gradients
     are then timed in turn (:func:`_interleaved_times`). ``quick`` times the default scheme (``"auto"``: here
-    ``"step"``, the smoothed law) and ``"sqrt"``; ``"none"`` too without it (its two programs were ~15 s of the
-    quick section's 59 s, 2026-12-24)."""
+    ``"step"``, the smoothed law) and ``"sqrt"``; ``"none"`` too without it (two programs fewer: the quick
+    section 72.8 -> 62.5 s in one hour, 2026-12-24)."""
     chain_lattice, crystal = chain(100), hcp(6, 5, 8)
     steel = material("ss440c")
     drive = float(contact_parameters(steel, steel, RADIUS, RADIUS).force_p)
