@@ -507,7 +507,8 @@ def neighbour_list(quick: bool) -> list[dict]:
             ("static bonds (bond table)", None, False, steps),
             ("static bonds (compiled bond kernel)", None, True, steps),
             ("neighbour list, skin 0.2 R", NeighbourList(), None, steps),
-            ("neighbour list rebuilt every step (skin 1e-9 R)", NeighbourList(skin=1e-9), None, 20 if quick else steps)):
+            ("neighbour list rebuilt every step (skin 1e-9 R)", NeighbourList(skin=1e-9), None,
+             20 if quick else steps)):
         scene = _drive_scene(crystal, name="ss302", neighbour_list=option)
         compiled, material_, compile_s, _ = _compiled_rollout(scene, case_steps, off, kernel=kernel)
         seconds, fusions = _step_time(compiled, material_, case_steps)
