@@ -411,10 +411,10 @@ void rk4(int64_t n, const T* u, const T* v, const T* load, const T* mass, T dt, 
       overlaps(bonds, gap0 + begin, sign, x, delta);
       T* bond_force = s ? stage_bond_force : first_bond_force + begin;
       law.forces(begin, bonds, delta, bond_force);
+      T* sum = s ? force : first_force + begin;  // the stage's force sums (the step's start: returned)
       push[0] = before;
-      sums(bonds, end == n, bond_force, sign, push, s ? force : first_force + begin);
+      sums(bonds, end == n, bond_force, sign, push, sum);
       before = push[bonds];
-      const T* sum = s ? force : first_force + begin;
       const T* block_load = kLoad ? load + begin : nullptr;
       if (s < 3) {
         accelerations<kLoad>(m, sum, block_load, mass + begin, a[s] + begin);
