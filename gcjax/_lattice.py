@@ -21,9 +21,10 @@ in the seed (Fig. 1c) and in the Manjunath scaling (PHYSICS.md section 4):
   layer after it (``Lattice.farther_contacts``), so a plane wave through them is not the 1D chain of
   PHYSICS.md section 4 (see :attr:`Lattice.geometry_factor`).
 
-Periodic sides use jax-md ``space.periodic`` (an orthorhombic cell), and the bond list comes from
-jax-md's neighbour search on the initial configuration. Each bond stores its reference vector d0
-from particle i to j *including the periodic image shift*, so the rollout never wraps positions.
+Periodic sides use jax-md ``space.periodic`` (an orthorhombic cell), and the bond list comes from a neighbour
+search on the initial configuration (scipy's periodic k-d tree; the same bonds as jax-md's neighbour list). Each
+bond stores its reference vector d0 from particle i to j *including the periodic image shift*, so the rollout never
+wraps positions.
 """
 
 from __future__ import annotations
@@ -35,7 +36,6 @@ import importlib.util
 import math
 import sys
 import types
-import warnings
 
 import numpy as np
 
@@ -281,12 +281,11 @@ def _jax_md_geometry():
 
 
 def find_bonds(positions, radius, periodic, box, *, margin: float = 1e-3):
-    """Contact candidates with jax-md neighbour search: pairs (i < j) whose reference gap
+    """Contact candidates: pairs (i < j) whose reference gap
     |d0| - (R_i + R_j) is at most ``margin`` (R_i + R_j). Returns (i, j, d0) with d0 = X_j - X_i
     under the minimum-image convention of the periodic axes (image shift included), as read-only arrays.
 
-    The search is remembered for the last few geometries (a sweep builds one crystal many times, and
-    each search compiles jax-md's neighbour function: about 1 s)."""
+    The search is remembered for the last few geometries (a sweep builds one crystal many times)."""
     positions = np.ascontiguousarray(positions, dtype=np.float64)
     radius = np.ascontiguousarray(radius, dtype=np.float64)
     box = np.ascontiguousarray(box, dtype=np.float64)
@@ -322,28 +321,38 @@ def _compiled_bond_vectors():
 
 
 def _search_bonds(positions, radius, periodic, box, margin):
-    import jax.numpy as jnp
+    """The bonds of :func:`find_bonds`: candidate pairs within the cutoff 2 max(R) (1 + margin) from scipy's
+    periodic k-d tree (``cKDTree`` with ``boxsize``: milliseconds, where jax-md's eager neighbour allocation
+    compiled some 67 small programs for each new particle count, 0.4-2 s), their vectors d0 from jax-md's
+    periodic displacement, kept where the gap is at most ``margin`` (R_i + R_j), ordered by (i, j).
 
-    space, partition = _jax_md_geometry()
-    n = len(radius)
+    Free axes get a cell too wide to wrap across, so one periodic search serves every case; the candidate set
+    is a superset of the kept one, so the bonds (and their order) equal jax-md's neighbour-list search
+    (tests/test_lattice.py compares the two)."""
+    from scipy.spatial import cKDTree
+
+    cutoff, side, shifted = _search_cell(positions, radius, periodic, box, margin)
+    tree = cKDTree(shifted, boxsize=side)  # shifted >= 0, so np.mod (exact there) keeps it below side
+    pairs = tree.query_pairs(cutoff, output_type="ndarray")
+    return _close_bonds(pairs[:, 0], pairs[:, 1], radius, side, shifted, margin)
+
+
+def _search_cell(positions, radius, periodic, box, margin):
+    """(cutoff, cell sides, positions moved into the cell) of a bond search; free axes get a cell 4 cutoffs
+    wider than the crystal, the positions 2 cutoffs in from its sides, so no pair is found across them."""
     cutoff = 2.0 * radius.max() * (1.0 + margin) * (1.0 + 1e-9)
     lo, hi = positions.min(axis=0), positions.max(axis=0)
-    side = np.where(periodic, box, hi - lo + 4.0 * cutoff)  # free axes: a cell too wide to wrap across
+    side = np.where(periodic, box, hi - lo + 4.0 * cutoff)
     for axis in range(3):
         if periodic[axis] and box[axis] <= 2.0 * cutoff:
             raise ValueError(f"periodic cell: side {axis} is {box[axis]:.4g} m, at most twice the contact "
                              f"cutoff {cutoff:.4g} m; use more particles across the periodic width")
     shifted = np.where(periodic, np.mod(positions - lo, side), positions - lo + 2.0 * cutoff)
-    displacement, _ = space.periodic(jnp.asarray(side))
-    neighbor_fn = partition.neighbor_list(displacement, jnp.asarray(side), cutoff,
-                                          format=partition.NeighborListFormat.OrderedSparse,
-                                          disable_cell_list=n < 4096 or np.any(side < 3.0 * cutoff))
-    with warnings.catch_warnings():  # jax-md's own int64 -> int32 scatter inside the allocation
-        warnings.simplefilter("ignore", FutureWarning)
-        idx = np.asarray(neighbor_fn.allocate(jnp.asarray(shifted)).idx)
-    i, j = idx[0], idx[1]
-    keep = (i < n) & (j < n)
-    i, j = i[keep], j[keep]
+    return cutoff, side, shifted
+
+
+def _close_bonds(i, j, radius, side, shifted, margin):
+    """Candidate pairs (i < j) kept where the gap |d0| - (R_i + R_j) <= margin (R_i + R_j), ordered by (i, j)."""
     d0 = _bond_vectors(side, shifted[j], shifted[i])
     gap = np.linalg.norm(d0, axis=1) - (radius[i] + radius[j])
     close = gap <= margin * (radius[i] + radius[j])

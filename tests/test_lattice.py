@@ -1,6 +1,8 @@
-"""Crystal builders, jax-md bond lists with image shifts, and scene validation."""
+"""Crystal builders, bond lists with image shifts (equal to jax-md's neighbour list), and scene validation."""
 
+import dataclasses
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -21,6 +23,51 @@ def test_bond_counts_and_lengths(lattice, contacts):
         assert len(i) == contacts
     coordination = np.bincount(i, minlength=lattice.n_particles) + np.bincount(j, minlength=lattice.n_particles)
     assert coordination.max() <= lattice.expected_coordination().max()
+
+
+def _jax_md_bonds(lattice, margin=1e-3):
+    """The bond search as jax-md's OrderedSparse neighbour list finds it (the k-d tree's reference)."""
+    import jax.numpy as jnp
+
+    from gcjax import _lattice
+
+    space, partition = _lattice._jax_md_geometry()
+    cutoff, side, shifted = _lattice._search_cell(lattice.positions, lattice.radius, lattice.periodic, lattice.box,
+                                                  margin)
+    neighbor_fn = partition.neighbor_list(space.periodic(jnp.asarray(side))[0], jnp.asarray(side), cutoff,
+                                          format=partition.NeighborListFormat.OrderedSparse, disable_cell_list=True)
+    with warnings.catch_warnings():  # jax-md's own int64 -> int32 scatter inside the allocation
+        warnings.simplefilter("ignore", FutureWarning)
+        i, j = np.asarray(neighbor_fn.allocate(jnp.asarray(shifted)).idx)
+    keep = (i < lattice.n_particles) & (j < lattice.n_particles)
+    return _lattice._close_bonds(i[keep], j[keep], lattice.radius, side, shifted, margin)
+
+
+def _jostled(lattice, seed):
+    """The lattice stretched by 0.09 % (box too), centres moved by up to 1e-4 R and radii shrunk by up to 0.02 % at
+    random: every gap near the bond margin (0.1 % of R_i + R_j) and the search's cutoff, some pairs kept, some not."""
+    rng = np.random.default_rng(seed)
+    positions = lattice.positions * (1.0 + 9e-4) + rng.uniform(-1e-4, 1e-4, lattice.positions.shape) * R
+    radius = lattice.radius * (1.0 - rng.uniform(0.0, 2e-4, lattice.n_particles))
+    return dataclasses.replace(lattice, positions=positions, radius=radius, box=lattice.box * (1.0 + 9e-4))
+
+
+@pytest.mark.parametrize("lattice", [
+    chain(40), hexagonal(6, 8), hexagonal(5, 7, periodic=False), hexagonal(6, 5, rows="normal"),
+    hcp(4, 4, 4), hcp(3, 5, 3, periodic=False), hcp(4, 4, 4, basal="normal"), gcjax.fcc(4, 4, 4, face="100"),
+    _jostled(hexagonal(8, 6), 1), _jostled(hcp(5, 4, 4), 2)],
+    ids=["chain", "hexagonal", "hexagonal-free", "hexagonal-rows-normal", "hcp", "hcp-free", "hcp-basal-normal",
+         "fcc-100", "hexagonal-jostled", "hcp-jostled"])
+def test_bond_search_equals_jax_md_neighbour_list(lattice):
+    """scipy's periodic k-d tree finds the bonds jax-md's neighbour list finds: the same pairs in the same order,
+    the same vectors d0 bit for bit."""
+    from gcjax._lattice import _search_bonds
+
+    found = _search_bonds(lattice.positions, lattice.radius, lattice.periodic, lattice.box, 1e-3)
+    reference = _jax_md_bonds(lattice)
+    assert len(found[0]) > 0
+    for mine, theirs in zip(found, reference):
+        np.testing.assert_array_equal(mine, theirs)
 
 
 def test_periodic_image_shift_in_bond_vectors():
