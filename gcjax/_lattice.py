@@ -329,12 +329,18 @@ def _search_bonds(positions, radius, periodic, box, margin):
     Free axes get a cell too wide to wrap across, so one periodic search serves every case; the candidate set
     is a superset of the kept one, so the bonds (and their order) equal jax-md's neighbour-list search
     (tests/test_lattice.py compares the two)."""
+    cutoff, side, shifted = _search_cell(positions, radius, periodic, box, margin)
+    i, j = periodic_pairs(shifted, side, cutoff)
+    return _close_bonds(i, j, radius, side, shifted, margin)
+
+
+def periodic_pairs(points, side, cutoff):
+    """(i, j), i < j: every pair of ``points`` (N, 3) in [0, side) at most ``cutoff`` apart under the minimum-image
+    convention of a periodic box of sides ``side`` (scipy's ``cKDTree`` with ``boxsize``), in no set order."""
     from scipy.spatial import cKDTree
 
-    cutoff, side, shifted = _search_cell(positions, radius, periodic, box, margin)
-    tree = cKDTree(shifted, boxsize=side)  # shifted >= 0, so np.mod (exact there) keeps it below side
-    pairs = tree.query_pairs(cutoff, output_type="ndarray")
-    return _close_bonds(pairs[:, 0], pairs[:, 1], radius, side, shifted, margin)
+    pairs = cKDTree(points, boxsize=side).query_pairs(cutoff, output_type="ndarray")
+    return pairs[:, 0], pairs[:, 1]
 
 
 def _search_cell(positions, radius, periodic, box, margin):
@@ -347,6 +353,7 @@ def _search_cell(positions, radius, periodic, box, margin):
         if periodic[axis] and box[axis] <= 2.0 * cutoff:
             raise ValueError(f"periodic cell: side {axis} is {box[axis]:.4g} m, at most twice the contact "
                              f"cutoff {cutoff:.4g} m; use more particles across the periodic width")
+    # positions - lo >= 0, where np.mod is exact: every coordinate lies in [0, side), as the k-d tree needs
     shifted = np.where(periodic, np.mod(positions - lo, side), positions - lo + 2.0 * cutoff)
     return cutoff, side, shifted
 

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._contact import ContactParameters, contact_parameters
-from ._lattice import _jax_md_geometry
+from ._lattice import _jax_md_geometry, periodic_pairs
 from ._materials import gather_material
 
 __all__ = ["NeighbourList"]
@@ -236,8 +236,11 @@ def make_search(scene, option: NeighbourList, *, constants: str) -> NeighbourSea
                                        capacity_multiplier=multiplier, disable_cell_list=disable,
                                        format=partition.NeighborListFormat.OrderedSparse)
 
-    probe = _allocate(functions(1.0), wrapped)
-    occupancy = int(np.sum(np.asarray(probe.idx[0]) < n))
+    # the pairs within reach at the start, found by the crystal builder's k-d tree (jax-md's allocation of a probe
+    # list compiled its ~67 small programs again: 0.4 s a scene); clipped below `side`, where np.mod of a coordinate
+    # just below a periodic side's start rounds to it (the count is what matters here)
+    listed = np.stack(periodic_pairs(np.minimum(wrapped, np.nextafter(side, 0.0)), side, cutoff))
+    occupancy = listed.shape[1]
     capacity = option.capacity or int(math.ceil(CAPACITY_MARGIN * occupancy)) + CAPACITY_EXTRA
     capacity = min(capacity, n * (n - 1) // 2)
     if occupancy > capacity:
@@ -250,8 +253,6 @@ def make_search(scene, option: NeighbourList, *, constants: str) -> NeighbourSea
         fns = functions(1.0)
         template = _allocate(fns, wrapped, extra_capacity=-(-capacity // n))
     box = np.where(periodic, lat.box, 1.0)
-    idx = np.asarray(probe.idx)
-    listed = idx[:, idx[0] < n]
     width = int(np.bincount(listed.ravel(), minlength=n).max(initial=0)) + TABLE_EXTRA
     return NeighbourSearch(fns, template, positions, radius, periodic, box, origin, side, 0.5 * skin,
                            int(template.idx.shape[1]), width, constants)

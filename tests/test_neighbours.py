@@ -6,6 +6,7 @@ physics and must agree to round-off, however often the list is rebuilt and howev
 """
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -55,6 +56,30 @@ def _striker_scene(neighbour_list, *, wide=False, lattice=None, capture=0.5):
                       capture=1.9 if wide else capture)
     return make_scene(lat, "brass260", flats=[base_flat(lat)], bond_margin=0.8 if wide else 1e-3, striker=striker,
                       neighbour_list=neighbour_list)
+
+
+@pytest.mark.parametrize("scene,option", [
+    (_striker_scene(NeighbourList(skin=0.1)), NeighbourList(skin=0.1)),
+    (make_scene(hexagonal(6, 8), "ss302", neighbour_list=NeighbourList()), NeighbourList()),
+    (make_scene(hcp(4, 4, 4), "ss302", neighbour_list=NeighbourList(skin=0.5)), NeighbourList(skin=0.5))],
+    ids=["striker", "hexagonal", "hcp"])
+def test_the_pairs_counted_at_the_start_are_those_jax_md_lists(scene, option):
+    """The capacity and the table width come from the k-d tree's pairs within reach at the start; the list's
+    template, jax-md's allocation at those positions, holds exactly those pairs (so the sizes are what jax-md's
+    own count gave)."""
+    from gcjax._lattice import periodic_pairs
+    from gcjax._neighbours import CAPACITY_EXTRA, CAPACITY_MARGIN, REACH_MARGIN, TABLE_EXTRA
+
+    search = make_search(scene, option, constants=scene.law.constants)
+    n = search.n_particles
+    idx = np.asarray(search.template.idx)
+    listed = {tuple(sorted(pair)) for pair in idx[:, idx[0] < n].T.tolist()}
+    start = search.positions + (0.0 if scene.displacement is None else np.asarray(scene.displacement))
+    cutoff = 2.0 * search.radius.max() * (1.0 + REACH_MARGIN) + option.skin * search.radius.max()
+    i, j = periodic_pairs(np.mod(start - search.origin, search.side), search.side, cutoff)
+    assert listed == set(zip(i.tolist(), j.tolist())) and len(listed) > 0
+    assert search.table_width == np.bincount(np.concatenate([i, j]), minlength=n).max() + TABLE_EXTRA
+    assert search.capacity == min(math.ceil(CAPACITY_MARGIN * len(listed)) + CAPACITY_EXTRA, n * (n - 1) // 2)
 
 
 def test_contacts_form_during_the_run_and_keep_their_history():
