@@ -5,10 +5,10 @@ A scene with a :class:`NeighbourList` instead takes its contact candidates from 
 (``partition.neighbor_list``, ``OrderedSparse`` pairs i < j, in ``space.periodic`` geometry) over all pairs
 within ``2 R_max (1 + 1e-3) + skin`` (Verlet list): the list is rebuilt at the start of a step whenever a
 particle has moved more than half the skin since the last build, or could before the step ends (its travel
-plus twice its speed times dt), so that no pair can come into contact between builds. Each contact keeps its plastic history (delta_max, F_max) and its in-step peak record
-across rebuilds by the identity of its pair (i, j); a pair that leaves the list (its gap grew beyond the
-skin) starts afresh if it returns. Pairs are written in the displacement form of the bond list: the
-reference vector d0 = X0_j - X0_i minus the periodic image shift chosen at the build, so the overlap is
+plus twice its speed times dt), so that no pair can come into contact between builds. Each contact keeps its
+plastic history (delta_max, F_max) and its in-step peak record across rebuilds by the identity of its pair
+(i, j); a pair that leaves the list (its gap grew beyond the skin) starts afresh if it returns. Pairs are
+written in the displacement form of the bond list: the reference vector d0 = X0_j - X0_i minus the periodic image shift chosen at the build, so the overlap is
 evaluated without cancellation exactly as for static bonds (equal to them to round-off, tested).
 
 Per-particle sums over the contacts are gathers through an (N, Z) table of slots built with the list (as
@@ -133,7 +133,8 @@ class NeighbourSearch:
         gap = d0_norm - reach
         gap0 = jnp.where(valid, jnp.where(jnp.abs(gap) <= 1e-9 * reach, 0.0, gap), PAD_DISTANCE)
         key = jnp.where(valid, i.astype(jnp.int64) * n + j, n * n)
-        params = contact_parameters(gather_material(mat, i), gather_material(mat, j), radius[i], radius[j], constants=self.constants)
+        params = contact_parameters(gather_material(mat, i), gather_material(mat, j), radius[i], radius[j],
+                                    constants=self.constants)
         table, signs, crowded = slot_table(i, j, valid, n, self.table_width, dtype)
         overflow = ((neighbours.error.code & _overflow_bits()) != 0) | crowded
         return Contacts(i, j, d0, d0_norm, gap0, key, table, signs, params, reference, neighbours, rebuilds, overflow)
