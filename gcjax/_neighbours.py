@@ -8,8 +8,9 @@ particle has moved more than half the skin since the last build, or could before
 plus twice its speed times dt), so that no pair can come into contact between builds. Each contact keeps its
 plastic history (delta_max, F_max) and its in-step peak record across rebuilds by the identity of its pair
 (i, j); a pair that leaves the list (its gap grew beyond the skin) starts afresh if it returns. Pairs are
-written in the displacement form of the bond list: the reference vector d0 = X0_j - X0_i minus the periodic image shift chosen at the build, so the overlap is
-evaluated without cancellation exactly as for static bonds (equal to them to round-off, tested).
+written in the displacement form of the bond list: the reference vector d0 = X0_j - X0_i minus the periodic
+image shift chosen at the build, so the overlap is evaluated without cancellation exactly as for static bonds
+(equal to them to round-off, tested).
 
 Per-particle sums over the contacts are gathers through an (N, Z) table of slots built with the list (as
 the static bonds' table; scatters over the pairs measured 1.37x slower per step on a 960-sphere crystal). More
