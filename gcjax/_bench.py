@@ -91,8 +91,8 @@ def work_precision(quick: bool) -> list[dict]:
         ref_arrival, ref_peak, ref_u = reference[label]
         compiled, mat = next(programs)
         for dt, steps, safety in runs:
-            seconds = _median_time(compiled, mat, dt, None, None, steps, repeats=1 if quick else 3)
-            obs = compiled(mat, dt, None, None, steps)
+            obs = jax.block_until_ready(compiled(mat, dt, None, None, steps))  # also the untimed first call
+            seconds = _median_time(compiled, mat, dt, None, None, steps, repeats=1 if quick else 3, warm_up=False)
             arrival = series_arrival_times(np.asarray(obs.layer_speed)[:steps], dt)
             ok = np.isfinite(arrival) & np.isfinite(ref_arrival) & (ref_arrival > 0)
             rows.append(dict(
