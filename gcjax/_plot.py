@@ -50,21 +50,35 @@ def plot_contact_curve(params, path, *, title: str = ""):
 
 
 def plot_crystal(lattice, values, path, *, title: str = "", label: str = "peak contact force (N)"):
-    """Crystal coloured by a per-particle value: side view (x-z); for 3D also the top layer from above."""
+    """Crystal coloured by a per-particle value: side view (x-z); for 3D the top layer seen from above beneath it,
+    on the same x axis."""
     from matplotlib.collections import PatchCollection
     from matplotlib.patches import Circle
 
     values = np.asarray(values, float)
     pos, radius = lattice.positions * 1e3, lattice.radius * 1e3
     three_d = lattice.dimension == 3
-    fig, axes = plt.subplots(1, 2 if three_d else 1, figsize=(10 if three_d else 6, 5.5), squeeze=False)
+    if three_d:  # the side view above the top view, sharing x, each as tall as its extent, so that neither
+        # squeezes the other or its labels (side by side, a two-layer drop tower's side view was a strip under its
+        # title, its axis label over the top view's)
+        extent = np.ptp(pos, axis=0) + 3.0 * radius.max()
+        heights = [extent[2], extent[1]]
+        # the axes 5.6 inches wide (the colour bar and labels 1.9 more) and as tall as that makes them, at most
+        # 8.4 (a tall crystal's then narrower)
+        axes_width = min(5.6, 8.4 * extent[0] / sum(heights))
+        size = (max(4.5, axes_width + 1.9), axes_width * sum(heights) / extent[0] + 1.6)
+        fig, axes = plt.subplots(2, 1, figsize=size, sharex=True, squeeze=False, layout="constrained",
+                                 gridspec_kw=dict(height_ratios=heights))
+        axes = axes.T
+    else:
+        fig, axes = plt.subplots(1, 1, figsize=(6, 5.5), squeeze=False)
     vmax = max(float(np.nanmax(values)), 1e-30) if values.size else 1.0
     order = np.argsort(values)  # the largest values drawn last (on top) in projections
-    views = [("x (mm)", "z (mm)", 0, 2, order)]
+    views = [("z (mm)", 0, 2, order)]
     if three_d:
         top = np.flatnonzero(lattice.layer == 0)
-        views.append(("x (mm)", "y (mm)", 0, 1, top[np.argsort(values[top])]))
-    for ax, (xl, yl, a, b, idx) in zip(axes[0], views):
+        views.append(("y (mm)", 0, 1, top[np.argsort(values[top])]))
+    for ax, (yl, a, b, idx) in zip(axes[0], views):
         patches = [Circle((pos[k, a], pos[k, b]), radius[k]) for k in idx]
         collection = PatchCollection(patches, cmap="inferno", edgecolor="0.3", linewidth=0.3)
         collection.set_array(values[idx])
@@ -73,13 +87,15 @@ def plot_crystal(lattice, values, path, *, title: str = "", label: str = "peak c
         ax.set_xlim(pos[:, a].min() - 1.5 * radius.max(), pos[:, a].max() + 1.5 * radius.max())
         ax.set_ylim(pos[:, b].min() - 1.5 * radius.max(), pos[:, b].max() + 1.5 * radius.max())
         ax.set_aspect("equal")
-        ax.set_xlabel(xl)
         ax.set_ylabel(yl)
+    axes[0][-1].set_xlabel("x (mm)")
+    if lattice.dimension == 1:  # one sphere wide: one tick, not three overlapping ones
+        axes[0][0].set_xticks([float(np.round(pos[:, 0].mean(), 1))])
     axes[0][0].set_title(title or "peak contact force")
     if three_d:
         axes[0][1].set_title("top layer (impacted face)")
-    fig.colorbar(collection, ax=axes[0].tolist(), label=label, shrink=0.8)
-    fig.savefig(path, dpi=130)
+    fig.colorbar(collection, ax=axes[0].tolist(), label=label, shrink=0.8 if not three_d else 1.0)
+    fig.savefig(path, dpi=130, bbox_inches="tight")  # no label clipped whatever the crystal's proportions
     plt.close(fig)
     return path
 
