@@ -390,11 +390,54 @@ void increment(int64_t m, const T* __restrict u, const T* __restrict v, const T*
   }
 }
 
+// The guard's two measures, each over the chain in kLanes lanes (a vectorised max and sum; the max is exact in
+// any order, the sum's order is not XLA's): the largest overlap ratio delta / limit of the step's start, initial
+// 0 and NaN where any ratio is (jnp.max's), and the kinetic energy sum 0.5 m v^2 + 0 u of the new state (NaN or
+// inf where any velocity or displacement is: gcjax._rollout._kinetic_energy's poisoned total).
+inline constexpr int kLanes = 8;
+
+template <typename T>
+struct Measures {
+  alignas(32) T largest[kLanes] = {}, kinetic[kLanes] = {};
+
+  void ratios(int64_t bonds, const T* __restrict delta, const T* __restrict limit) {
+    alignas(32) T r[kBlock];
+    for (int64_t k = 0; k < bonds; ++k) r[k] = delta[k] / limit[k];
+    int64_t k = 0;
+    for (; k + kLanes <= bonds; k += kLanes)
+      for (int l = 0; l < kLanes; ++l) largest[l] = (r[k + l] > largest[l] || r[k + l] != r[k + l]) ? r[k + l]
+                                                                                                   : largest[l];
+    for (; k < bonds; ++k) largest[0] = (r[k] > largest[0] || r[k] != r[k]) ? r[k] : largest[0];
+  }
+
+  void energies(int64_t m, const T* __restrict mass, const T* __restrict u, const T* __restrict v) {
+    alignas(32) T e[kBlock];
+    for (int64_t k = 0; k < m; ++k) e[k] = T(0.5) * mass[k] * (v[k] * v[k]) + T(0) * u[k];
+    int64_t k = 0;
+    for (; k + kLanes <= m; k += kLanes)
+      for (int l = 0; l < kLanes; ++l) kinetic[l] += e[k + l];
+    for (; k < m; ++k) kinetic[0] += e[k];
+  }
+
+  void write(T* ratio, T* energy) const {
+    T r = largest[0], e = kinetic[0];
+    for (int l = 1; l < kLanes; ++l) {
+      r = (largest[l] > r || largest[l] != largest[l]) ? largest[l] : r;
+      e += kinetic[l];
+    }
+    *ratio = r;
+    *energy = e;
+  }
+};
+
 // The step of n beads (u, v, load, mass: n each; load read with kLoad): the bond forces and force sums at the
-// step's start (first_bond_force (n - 1), first_force (n)) and the new state.
+// step's start (first_bond_force (n - 1), first_force (n)), the new state and the guard's Measures (ratio: each
+// bond's overlap over its ``limit``, at the step's start; kinetic: of the new state).
 template <bool kLoad, typename T, typename Law>
 void rk4(int64_t n, const T* u, const T* v, const T* load, const T* mass, T dt, const T* gap0, T sign,
-         const Law& law, T* first_bond_force, T* first_force, T* u_new, T* v_new) {
+         const T* limit, const Law& law, T* first_bond_force, T* first_force, T* u_new, T* v_new, T* ratio,
+         T* kinetic) {
+  Measures<T> measures;
   const int64_t b = n - 1;
   static thread_local std::vector<T> scratch;
   scratch.resize(5 * n);
@@ -409,6 +452,7 @@ void rk4(int64_t n, const T* u, const T* v, const T* load, const T* mass, T dt, 
       alignas(32) T x[kBlock + 1], delta[kBlock], stage_bond_force[kBlock], push[kBlock + 1], force[kBlock];
       positions(begin, std::min(n, end + 1), u, previous_v[s], h[s], x);
       overlaps(bonds, gap0 + begin, sign, x, delta);
+      if (s == 0) measures.ratios(bonds, delta, limit + begin);
       T* bond_force = s ? stage_bond_force : first_bond_force + begin;
       law.forces(begin, bonds, delta, bond_force);
       T* sum = s ? force : first_force + begin;  // the stage's force sums (the step's start: returned)
@@ -422,9 +466,11 @@ void rk4(int64_t n, const T* u, const T* v, const T* load, const T* mass, T dt, 
       } else {
         increment<kLoad>(m, u + begin, v + begin, sum, block_load, mass + begin, dt, a[0] + begin, a[1] + begin,
                          a[2] + begin, stage_v[0] + begin, stage_v[1] + begin, u_new + begin, v_new + begin);
+        measures.energies(m, mass + begin, u_new + begin, v_new + begin);
       }
     }
   }
+  measures.write(ratio, kinetic);
 }
 
 }  // namespace chain
@@ -898,37 +944,46 @@ ffi::Error plastic_forces(ffi::ThreadPool pool, Buf<DT> u, Buf<ffi::S32> bond_i,
 }
 
 // A collinear chain's RK4 step under ``law`` (chain::rk4): u, v (N, 1), the load (N, 1; unread without
-// with_load), the masses (N,), dt (), gap0 (B,); returns the bond forces (B,) and force sums (N, 1) at the step's
-// start and the new (u, v).
-template <ffi::DataType DT, typename Law>
-void chain_rk4(Buf<DT>& u, Buf<DT>& v, Buf<DT>& load, Buf<DT>& mass, Buf<DT>& dt, Buf<DT>& gap0, const Law& law,
-               ffi::ResultBuffer<DT>& first_bond_force, ffi::ResultBuffer<DT>& first_force,
-               ffi::ResultBuffer<DT>& u_new, ffi::ResultBuffer<DT>& v_new, bool with_load, double sign) {
-  using T = ffi::NativeType<DT>;
-  const auto step = with_load ? chain::rk4<true, T, Law> : chain::rk4<false, T, Law>;
-  step(u.dimensions()[0], u.typed_data(), v.typed_data(), load.typed_data(), mass.typed_data(), dt.typed_data()[0],
-       gap0.typed_data(), T(sign), law, first_bond_force->typed_data(), first_force->typed_data(),
-       u_new->typed_data(), v_new->typed_data());
-}
+// with_load), the masses (N,), dt (), gap0 (B,), each bond's overlap limit (B,); returns the bond forces (B,) and
+// force sums (N, 1) at the step's start, the new (u, v) and the guard's measures (the largest overlap ratio, the
+// kinetic energy: ()).
+template <ffi::DataType DT>
+struct ChainStep {
+  Buf<DT> &u, &v, &load, &mass, &dt, &gap0, &limit;
+  ffi::ResultBuffer<DT> &first_bond_force, &first_force, &u_new, &v_new, &ratio, &kinetic;
+
+  template <typename Law>
+  void run(const Law& law, bool with_load, double sign) {
+    using T = ffi::NativeType<DT>;
+    const auto step = with_load ? chain::rk4<true, T, Law> : chain::rk4<false, T, Law>;
+    step(u.dimensions()[0], u.typed_data(), v.typed_data(), load.typed_data(), mass.typed_data(),
+         dt.typed_data()[0], gap0.typed_data(), T(sign), limit.typed_data(), law, first_bond_force->typed_data(),
+         first_force->typed_data(), u_new->typed_data(), v_new->typed_data(), ratio->typed_data(),
+         kinetic->typed_data());
+  }
+};
 
 template <ffi::DataType DT>
-ffi::Error chain_hertz_rk4(Buf<DT> u, Buf<DT> v, Buf<DT> load, Buf<DT> mass, Buf<DT> dt, Buf<DT> gap0, Buf<DT> hertz,
-                           ffi::ResultBuffer<DT> first_bond_force, ffi::ResultBuffer<DT> first_force,
-                           ffi::ResultBuffer<DT> u_new, ffi::ResultBuffer<DT> v_new, bool with_load, double sign) {
-  chain_rk4<DT>(u, v, load, mass, dt, gap0, Hertz<ffi::NativeType<DT>>{hertz.typed_data()}, first_bond_force,
-                first_force, u_new, v_new, with_load, sign);
+ffi::Error chain_hertz_rk4(Buf<DT> u, Buf<DT> v, Buf<DT> load, Buf<DT> mass, Buf<DT> dt, Buf<DT> gap0, Buf<DT> limit,
+                           Buf<DT> hertz, ffi::ResultBuffer<DT> first_bond_force, ffi::ResultBuffer<DT> first_force,
+                           ffi::ResultBuffer<DT> u_new, ffi::ResultBuffer<DT> v_new, ffi::ResultBuffer<DT> ratio,
+                           ffi::ResultBuffer<DT> kinetic, bool with_load, double sign) {
+  ChainStep<DT>{u, v, load, mass, dt, gap0, limit, first_bond_force, first_force, u_new, v_new, ratio, kinetic}.run(
+      Hertz<ffi::NativeType<DT>>{hertz.typed_data()}, with_load, sign);
   return ffi::Error::Success();
 }
 
 template <ffi::DataType DT>
 ffi::Error chain_plastic_rk4(Buf<DT> u, Buf<DT> v, Buf<DT> load, Buf<DT> mass, Buf<DT> dt, Buf<DT> gap0,
-                             Buf<DT> hertz, Buf<DT> delta_y, Buf<DT> delta_p, Buf<DT> alpha, Buf<DT> beta,
-                             Buf<DT> linear_scale, Buf<DT> two_radius, Buf<DT> c2, Buf<DT> delta_max, Buf<DT> k_un,
-                             Buf<DT> delta_r, ffi::ResultBuffer<DT> first_bond_force, ffi::ResultBuffer<DT> first_force,
-                             ffi::ResultBuffer<DT> u_new, ffi::ResultBuffer<DT> v_new, bool with_load, double sign) {
-  const auto law = plastic<DT>(hertz, delta_y, delta_p, alpha, beta, linear_scale, two_radius, c2, delta_max, k_un,
-                               delta_r);
-  chain_rk4<DT>(u, v, load, mass, dt, gap0, law, first_bond_force, first_force, u_new, v_new, with_load, sign);
+                             Buf<DT> limit, Buf<DT> hertz, Buf<DT> delta_y, Buf<DT> delta_p, Buf<DT> alpha,
+                             Buf<DT> beta, Buf<DT> linear_scale, Buf<DT> two_radius, Buf<DT> c2, Buf<DT> delta_max,
+                             Buf<DT> k_un, Buf<DT> delta_r, ffi::ResultBuffer<DT> first_bond_force,
+                             ffi::ResultBuffer<DT> first_force, ffi::ResultBuffer<DT> u_new,
+                             ffi::ResultBuffer<DT> v_new, ffi::ResultBuffer<DT> ratio, ffi::ResultBuffer<DT> kinetic,
+                             bool with_load, double sign) {
+  ChainStep<DT>{u, v, load, mass, dt, gap0, limit, first_bond_force, first_force, u_new, v_new, ratio, kinetic}.run(
+      plastic<DT>(hertz, delta_y, delta_p, alpha, beta, linear_scale, two_radius, c2, delta_max, k_un, delta_r),
+      with_load, sign);
   return ffi::Error::Success();
 }
 
@@ -1139,12 +1194,13 @@ ffi::Error kinematics_vjp(ffi::ThreadPool pool, Buf<DT> u, Buf<DT> v, Buf<ffi::S
 XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(hertz), hertz_forces<GCJAX_DT>, GCJAX_HERTZ(GCJAX_DT));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(plastic), plastic_forces<GCJAX_DT>, GCJAX_PLASTIC(GCJAX_DT));
 
-// u, v (N, 1), the load (N, 1), the masses (N,), dt (), gap0 (B,) and the law's per-bond operands; returns the
-// first stage's bond forces (B,) and force sums (N, 1) and the new (u, v)
+// u, v (N, 1), the load (N, 1), the masses (N,), dt (), gap0 (B,), the overlap limits (B,) and the law's per-bond
+// operands; returns the first stage's bond forces (B,) and force sums (N, 1), the new (u, v), the largest overlap
+// ratio and the kinetic energy ()
 #define GCJAX_CHAIN_RK4(DT) ffi::Ffi::Bind().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
-    .Arg<Buf<DT>>().Arg<Buf<DT>>()
+    .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>()
 #define GCJAX_CHAIN_RK4_RETURNS(DT) .Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>() \
-    .Attr<bool>("with_load").Attr<double>("sign")
+    .Ret<Buf<DT>>().Ret<Buf<DT>>().Attr<bool>("with_load").Attr<double>("sign")
 #define GCJAX_CHAIN_HERTZ_RK4(DT) GCJAX_CHAIN_RK4(DT).Arg<Buf<DT>>() GCJAX_CHAIN_RK4_RETURNS(DT)
 #define GCJAX_CHAIN_PLASTIC_RK4(DT) GCJAX_CHAIN_RK4(DT).Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
     .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \

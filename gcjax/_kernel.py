@@ -301,26 +301,32 @@ def bond_forces(kind: str, geometry: dict, law):
 def chain_rk4_step(kind: str, gap0, sign: float, reference):
     """One RK4 step of a collinear chain along z (the axial path: one component a particle, bond k joining k and
     k + 1 with d0_z of sign ``sign``; no flats, no friction) in one kernel call, ``f(u, v, bond, delta_max, curve,
-    load, mass, dt) -> ((bond forces (B,), force sums (N, 1)) at the step's start, (u, v) after the step)`` (``u``,
-    ``v``, ``load`` (N, 1); ``load`` or None): per stage the overlaps -gap0 - sign (u_k+1 - u_k), the C++ law
-    ``kind`` ("hertz" or "plastic", the exact law, its history fixed over the step), the sums and
-    a = (F + load) / m, with the stage states and increment of :func:`gcjax._integrate.rk4_step`, in its
-    arithmetic. ``reference``: the same function in JAX (the path's shifted slices and ``rk4_step``). Its
+    load, mass, dt, limit) -> ((bond forces (B,), force sums (N, 1)) at the step's start, (u, v) after the step,
+    (largest overlap ratio, kinetic energy))`` (``u``, ``v``, ``load`` (N, 1); ``load`` or None; ``limit`` (B,)
+    each bond's overlap limit): per stage the overlaps -gap0 - sign (u_k+1 - u_k), the C++ law ``kind`` ("hertz"
+    or "plastic", the exact law, its history fixed over the step), the sums and a = (F + load) / m, with the stage
+    states and increment of :func:`gcjax._integrate.rk4_step`, in its arithmetic; and in the same passes the
+    guard's two measures: max(0, delta / limit) over the bonds at the step's start (exact: a max in any order;
+    NaN where any ratio is) and the new state's kinetic energy sum(0.5 m v^2 + 0 u) (NaN or inf where any
+    displacement or velocity is; summed in eight lanes, an order other than XLA's: equal to round-off).
+    ``reference``: the same function in JAX (the path's shifted slices and ``rk4_step``). Its
     derivatives are the reference's, whose primal then runs in place of the call (nothing recomputed): for Hertz a
     ``custom_jvp`` (forward and reverse mode), for the plastic law a ``custom_vjp`` (its compiled law has reverse
     mode only); so is a ``vmap`` batch's, vectorised (the kernel once per member was 1.4-2.4x slower: 8 chains of
     1000 beads, 64 of 50, 2026-12-22)."""
     _require()
 
-    def call(u, v, bond, delta_max, curve, load, mass, dt):
+    def call(u, v, bond, delta_max, curve, load, mass, dt, limit):
         shape, n_bonds = jax.ShapeDtypeStruct(u.shape, u.dtype), u.shape[0] - 1
+        scalar = jax.ShapeDtypeStruct((), u.dtype)
         law = _law_arrays(kind, n_bonds, bond, delta_max, curve, u.dtype)
-        bond_force, force, u_new, v_new = jax.ffi.ffi_call(
-            _target(f"chain_{kind}_rk4", u.dtype), (jax.ShapeDtypeStruct((n_bonds,), u.dtype), shape, shape, shape),
+        bond_force, force, u_new, v_new, ratio, kinetic = jax.ffi.ffi_call(
+            _target(f"chain_{kind}_rk4", u.dtype),
+            (jax.ShapeDtypeStruct((n_bonds,), u.dtype), shape, shape, shape, scalar, scalar),
             vmap_method="sequential")(u, v, u if load is None else load, mass.astype(u.dtype), jnp.asarray(dt, u.dtype),
-                                      jnp.asarray(gap0, u.dtype), *law, with_load=load is not None,
-                                      sign=np.float64(sign))
-        return (bond_force, force), (u_new, v_new)
+                                      jnp.asarray(gap0, u.dtype), *_per_bond((limit,), n_bonds, u.dtype), *law,
+                                      with_load=load is not None, sign=np.float64(sign))
+        return (bond_force, force), (u_new, v_new), (ratio, kinetic)
 
     batched = _batched_as(reference, call)
     if kind == "hertz":

@@ -895,35 +895,51 @@ def _offender(static, arrays, mass, limits, kin, new_state, code):
                       hottest).astype(jnp.int32)
 
 
+def _overlap_limits(params):
+    """The largest overlaps in the law's range, m: :data:`MAX_OVERLAP_RATIO` r* of the bonds and the sphere-flat
+    contacts (pair units)."""
+    bond, wall, _ = params
+    return MAX_OVERLAP_RATIO * bond.effective_radius, MAX_OVERLAP_RATIO * wall.effective_radius
+
+
 def _guard_update(static, energy0):
     """The run's guards: the first non-finite state, overlap beyond the law's range, kinetic energy
     above 1.1 x (energy given + work of the loads) or a neighbour list that overflowed sets (step, code,
     index) and freezes the state. Each step
     costs a few reductions to scalars (the largest overlap ratios, the kinetic energy, made non-finite where
-    any displacement is); the offending particle or bond is searched for only on the step that stops the run."""
+    any displacement is), or none where the compiled chain step ``measured`` (bond ratio, kinetic energy) in its
+    own passes; the offending particle or bond is searched for only on the step that stops the run (from the
+    step's state: its overlaps recomputed there where they were measured)."""
 
-    def update(guard: _Guard, view: _StepView, external, new_state: _State):
+    def update(guard: _Guard, view: _StepView, external, new_state: _State, measured=None):
         state, kin, n, arrays = view.state, view.kin, view.n, view.arrays
-        bond, wall, mass = view.params
-        limits = (MAX_OVERLAP_RATIO * bond.effective_radius, MAX_OVERLAP_RATIO * wall.effective_radius)
+        mass = view.params[2]
+        limits = _overlap_limits(view.params)
         overflow = False if view.contacts is None else view.contacts.overflow
         work = guard.work
         if external is not None:
             work = work + jnp.sum(external * (new_state.displacement - state.displacement))
         error = guard.error
-        bond_ratio = jnp.max(kin[0] / limits[0], initial=0.0)
+        if measured is None:
+            bond_ratio = jnp.max(kin[0] / limits[0], initial=0.0)
+            # NaN or inf where any velocity or displacement is (one pass over the particles)
+            kinetic = _kinetic_energy(arrays, mass, new_state, poisoned=True)[1]
+        else:
+            bond_ratio, kinetic = measured
         wall_ratio = jnp.max(2.0 * kin[3] / limits[1], initial=0.0)
         overlap = jnp.where(error[1] == 0, jnp.maximum(guard.overlap, jnp.maximum(bond_ratio, wall_ratio)),
                             guard.overlap)
-        # NaN or inf where any velocity or displacement is (one pass over the particles)
-        kinetic = _kinetic_energy(arrays, mass, new_state, poisoned=True)[1]
         bad_state = ~jnp.isfinite(kinetic + jnp.sum(new_state.flat_displacement))
         code = jnp.where(overflow, 5, jnp.where(bad_state, 1, jnp.where(bond_ratio > 1.0, 2,
                                                                          jnp.where(wall_ratio > 1.0, 3, 4))))
         fresh = (error[1] == 0) & (overflow | bad_state | (bond_ratio > 1.0) | (wall_ratio > 1.0)
                                    | (kinetic > KINETIC_BOUND * (energy0 + work)))
-        index = jax.lax.cond(fresh, lambda: _offender(static, arrays, mass, limits, kin, new_state, code),
-                             lambda: jnp.zeros((), jnp.int32))
+
+        def offender():
+            overlaps = kin if measured is None else _kinematics(static, arrays, state)
+            return _offender(static, arrays, mass, limits, overlaps, new_state, code)
+
+        index = jax.lax.cond(fresh, offender, lambda: jnp.zeros((), jnp.int32))
         error = jnp.where(fresh, jnp.stack([n + 1, code, index]).astype(jnp.int32), error)
         stopped = error[1] != 0
         new_state = jax.tree_util.tree_map(lambda a, b: jnp.where(stopped, a, b), state, new_state)
@@ -1223,11 +1239,13 @@ def _fused_chain(static: _Static) -> bool:
 
 
 def _fused_step(static: _Static, arrays):
-    """The step's RK4 as one kernel call, ``f(u, v, bond, delta_max, curve, load, mass, dt) -> ((bond forces, force
-    sums) at the step's start, (u, v) after it)``; its reference (and derivatives) what the step runs without it:
-    :func:`_bond_kinematics` and :func:`_bond_forces` on the shifted slices (the history fixed over the step),
-    :func:`_forces`'s a = (F + load) / m and :func:`gcjax._integrate.rk4_step`."""
-    def reference(u, v, bond, delta_max, curve, load, mass, dt):
+    """The step's RK4 as one kernel call, ``f(u, v, bond, delta_max, curve, load, mass, dt, limit) -> ((bond forces,
+    force sums) at the step's start, (u, v) after it, the guard's measures)``; its reference (and derivatives) what
+    the step runs without it: :func:`_bond_kinematics` and :func:`_bond_forces` on the shifted slices (the history
+    fixed over the step), :func:`_forces`'s a = (F + load) / m and :func:`gcjax._integrate.rk4_step`, and the
+    measures of :func:`_guard_update`: the largest bond overlap ratio at the step's start (bonds' ``limit``), the
+    new state's kinetic energy (made non-finite where any displacement is)."""
+    def reference(u, v, bond, delta_max, curve, load, mass, dt, limit):
         def forces(x):
             return _bond_forces(static, arrays, bond, (delta_max, None), (*_bond_kinematics(static, arrays, x), None),
                                 (curve,))
@@ -1236,8 +1254,10 @@ def _fused_step(static: _Static, arrays):
             return (force if load is None else force + load) / mass[:, None]
 
         first = forces(u)
-        return first, rk4_step(lambda s: (s[1], acceleration(forces(s[0])[1])), (u, v), dt,
-                               k1=(v, acceleration(first[1])))[0]
+        new = rk4_step(lambda s: (s[1], acceleration(forces(s[0])[1])), (u, v), dt, k1=(v, acceleration(first[1])))[0]
+        ratio = jnp.max(_bond_kinematics(static, arrays, u)[0] / limit, initial=0.0)
+        no_flats = jnp.zeros(0, u.dtype)
+        return first, new, (ratio, _kinetic_energy(arrays, mass, _State(*new, no_flats, no_flats), poisoned=True)[1])
 
     return _kernel.chain_rk4_step(static.law.kind, arrays["gap0"], static.axial_sign, reference)
 
@@ -1292,7 +1312,8 @@ def _pass(static: _Static, arrays, mat: Material, thresholds, end=None):
             bonds = _kept_in_reverse(kernel_forces(state.displacement, params[0], *bond_law)[:2])
         external = _external_force(static, here, n, dtype)
         if fused is not None:  # the whole step in one kernel call: its first stage's forces feed the observers
-            bonds, moved = fused(state.displacement, state.velocity, params[0], *bond_law, external, params[2], dt)
+            bonds, moved, measured = fused(state.displacement, state.velocity, params[0], *bond_law, external,
+                                           params[2], dt, _overlap_limits(params)[0])
         k1, forces = _forces(static, here, params, state, history, external, kin, curves, bonds=bonds)
         if static.friction is not None:  # the slips returned to the tangent planes and Coulomb limits (k1 is theirs)
             state = state._replace(bond_slip=forces[4][0], wall_slip=forces[4][1])
@@ -1311,7 +1332,7 @@ def _pass(static: _Static, arrays, mat: Material, thresholds, end=None):
 
         stepped = _integrate(static, derivative, state, k1, dt) if fused is None else \
             state._replace(displacement=moved[0], velocity=moved[1])
-        checks, new_state = guard(checks, view, external, stepped)
+        checks, new_state = guard(checks, view, external, stepped, None if fused is None else measured)
         return (new_state, contacts, history, curves, previous, records, checks), outputs
 
     def block(carry, first):

@@ -275,6 +275,39 @@ def test_the_compiled_chain_step_stops_where_the_slices_stop(law):
                                    atol=1e-12 * float(jnp.max(jnp.abs(general.displacement))))
 
 
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32], ids=["f64", "f32"])
+def test_the_compiled_chain_steps_guard_measures_equal_their_definitions(dtype):
+    """The kernel's two guard measures (gcjax._kernel.chain_rk4_step), against NumPy on its own inputs and outputs:
+    the largest max(0, delta / limit) over the bonds at the step's start, exactly in float64 (the same operations, a
+    max in any order; 1e-6 relative in float32 against NumPy's float64), and the new
+    state's kinetic energy sum(0.5 m v^2) to 1e-12 (float64) or 1e-5 (float32) relative (its eight-lane sum is
+    another order); NaN where any overlap ratio or displacement is, inf or NaN where a velocity is inf."""
+    n, rng = 40, np.random.default_rng(0)
+    gap0, sign = np.zeros(n - 1), -1.0
+    bond = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), gcjax.contact_parameters(STEEL, STEEL, R, R))
+    step = gcjax._kernel.chain_rk4_step("hertz", jnp.asarray(gap0, dtype), sign, None)
+    mass = jnp.asarray(rng.uniform(1e-3, 2e-3, n), dtype)
+    limit = jnp.asarray(rng.uniform(0.5e-6, 1.5e-6, n - 1), dtype)
+    dt = jnp.asarray(1e-8, dtype)
+
+    def measures(u, v):
+        _, (_, v_new), (ratio, kinetic) = jax.jit(step)(u, v, bond, None, (), None, mass, dt, limit)
+        delta = -gap0 - sign * np.diff(np.asarray(u[:, 0], np.float64))
+        return (float(ratio), float(kinetic), max(0.0, float(np.max(delta / np.asarray(limit, np.float64)))),
+                float(np.sum(0.5 * np.asarray(mass, np.float64) * np.asarray(v_new[:, 0], np.float64) ** 2)))
+
+    u = jnp.asarray(rng.uniform(-1e-6, 1e-6, (n, 1)), dtype)
+    v = jnp.asarray(rng.uniform(-1.0, 1.0, (n, 1)), dtype)
+    ratio, kinetic, expected_ratio, expected_kinetic = measures(u, v)
+    assert expected_ratio > 1.0  # some bonds overlap past their limit: the ratio is not the floor 0
+    np.testing.assert_allclose(ratio, expected_ratio, rtol=0 if dtype == jnp.float64 else 1e-6)
+    np.testing.assert_allclose(kinetic, expected_kinetic, rtol=1e-12 if dtype == jnp.float64 else 1e-5)
+    apart = measures(u.at[:, 0].set(jnp.arange(n, dtype=dtype) * -1e-6), v)  # every bond opens: ratio 0
+    assert apart[0] == 0.0 == apart[2]
+    assert np.isnan(measures(u.at[17, 0].set(jnp.nan), v)[:2]).all()  # a NaN bead: both measures NaN
+    assert not np.isfinite(measures(u, v.at[33, 0].set(jnp.inf))[1])
+
+
 def test_the_compiled_hertz_chain_step_gives_the_jax_gradient_and_vmaps():
     """The compiled step's derivatives are its JAX reference's (custom_jvp): the gradient and a forward-mode
     derivative equal the pure-JAX slices' to 1e-10; a vmap batch runs the reference vectorised and equals the
