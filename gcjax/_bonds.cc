@@ -16,6 +16,7 @@
 #include <cstdint>
 #include <limits>
 #include <memory>
+#include <numeric>
 #include <thread>
 #include <vector>
 
@@ -295,12 +296,62 @@ void table_sum(ffi::ThreadPool& pool, int64_t n, int64_t width, const int32_t* t
   });
 }
 
+// The guard's two measures, each in kLanes lanes (a vectorised max and sum; the max is exact in any order, the
+// sum's order is not XLA's): the largest overlap ratio delta / limit of the step's start, initial 0 and NaN where
+// any ratio is (jnp.max's, gcjax._kernel.overlap_ratio), and the kinetic energy sum 0.5 m v^2 + 0 u of the new
+// state (NaN or inf where any velocity or displacement is: gcjax._rollout._kinetic_energy's poisoned total).
+inline constexpr int kLanes = 8;
+
+template <typename T>
+inline T larger(T candidate, T so_far) {  // max propagating NaN
+  return (candidate > so_far || candidate != candidate) ? candidate : so_far;
+}
+
+template <typename T>
+struct Measures {
+  alignas(32) T largest[kLanes] = {}, kinetic[kLanes] = {};
+
+  void ratios(int64_t bonds, const T* __restrict delta, const T* __restrict limit) {
+    alignas(32) T r[kChunk];
+    for (int64_t k = 0; k < bonds; ++k) r[k] = delta[k] / limit[k];
+    int64_t k = 0;
+    for (; k + kLanes <= bonds; k += kLanes)
+      for (int l = 0; l < kLanes; ++l) largest[l] = larger(r[k + l], largest[l]);
+    for (; k < bonds; ++k) largest[0] = larger(r[k], largest[0]);
+  }
+
+  void energies(int64_t m, const T* __restrict mass, const T* __restrict u, const T* __restrict v) {
+    alignas(32) T e[kChunk];
+    for (int64_t k = 0; k < m; ++k) e[k] = T(0.5) * mass[k] * (v[k] * v[k]) + T(0) * u[k];
+    int64_t k = 0;
+    for (; k + kLanes <= m; k += kLanes)
+      for (int l = 0; l < kLanes; ++l) kinetic[l] += e[k + l];
+    for (; k < m; ++k) kinetic[0] += e[k];
+  }
+
+  T largest_ratio() const {
+    T r = largest[0];
+    for (int l = 1; l < kLanes; ++l) r = larger(largest[l], r);
+    return r;
+  }
+
+  void write(T* ratio, T* energy) const {
+    T e = kinetic[0];
+    for (int l = 1; l < kLanes; ++l) e += kinetic[l];
+    *ratio = largest_ratio();
+    *energy = e;
+  }
+};
+
 template <typename T, typename Law>
 void bond_pass(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, const T* u, const int32_t* bond_i,
                const int32_t* bond_j, const T* d0, const T* d0_norm, const T* gap0, const int32_t* table,
-               const T* signs, const Law& law, T* force, T* bond_force, T* overlap = nullptr) {
-  static thread_local std::vector<T> scratch;
+               const T* signs, const Law& law, T* force, T* bond_force, T* overlap = nullptr,
+               const T* limit = nullptr, T* ratio = nullptr) {
+  static thread_local std::vector<T> scratch, chunk_ratios;
   T* __restrict push = padded_rows(scratch, b);  // the pushes F n
+  if (limit) chunk_ratios.assign((b + kChunk - 1) / kChunk, T(0));
+  T* __restrict chunk_ratio = chunk_ratios.data();  // each chunk's largest delta / limit (this thread's vector)
   in_chunks(pool, b, [&](int64_t first, int64_t last) {
     for (int64_t begin = first; begin < last; begin += kChunk) {
       T delta[kChunk], dist[kChunk], dx[kChunk], dy[kChunk], dz[kChunk];
@@ -315,6 +366,11 @@ void bond_pass(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, const
       }
       law.forces(begin, m, delta, bond_force + begin);
       if (overlap) std::copy(delta, delta + m, overlap + begin);
+      if (limit) {
+        Measures<T> measures;
+        measures.ratios(m, delta, limit + begin);
+        chunk_ratio[begin / kChunk] = measures.largest_ratio();
+      }
       for (int64_t k = 0; k < m; ++k) {
         const T f = bond_force[begin + k], r = dist[k];
         T* p = push + 3 * (begin + k);
@@ -325,6 +381,8 @@ void bond_pass(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, const
     }
   });
   table_sum(pool, n, width, table, signs, push, force);
+  if (limit) *ratio = std::accumulate(chunk_ratios.begin(), chunk_ratios.end(), T(0),
+                                      [](T so_far, T chunk) { return larger(chunk, so_far); });
 }
 
 // A collinear chain's RK4 step, in the arithmetic of gcjax._integrate.rk4_step and the axial path's shifted
@@ -389,46 +447,6 @@ void increment(int64_t m, const T* __restrict u, const T* __restrict v, const T*
     v_new[k] = v[k] + dt * dv;
   }
 }
-
-// The guard's two measures, each over the chain in kLanes lanes (a vectorised max and sum; the max is exact in
-// any order, the sum's order is not XLA's): the largest overlap ratio delta / limit of the step's start, initial
-// 0 and NaN where any ratio is (jnp.max's), and the kinetic energy sum 0.5 m v^2 + 0 u of the new state (NaN or
-// inf where any velocity or displacement is: gcjax._rollout._kinetic_energy's poisoned total).
-inline constexpr int kLanes = 8;
-
-template <typename T>
-struct Measures {
-  alignas(32) T largest[kLanes] = {}, kinetic[kLanes] = {};
-
-  void ratios(int64_t bonds, const T* __restrict delta, const T* __restrict limit) {
-    alignas(32) T r[kBlock];
-    for (int64_t k = 0; k < bonds; ++k) r[k] = delta[k] / limit[k];
-    int64_t k = 0;
-    for (; k + kLanes <= bonds; k += kLanes)
-      for (int l = 0; l < kLanes; ++l) largest[l] = (r[k + l] > largest[l] || r[k + l] != r[k + l]) ? r[k + l]
-                                                                                                   : largest[l];
-    for (; k < bonds; ++k) largest[0] = (r[k] > largest[0] || r[k] != r[k]) ? r[k] : largest[0];
-  }
-
-  void energies(int64_t m, const T* __restrict mass, const T* __restrict u, const T* __restrict v) {
-    alignas(32) T e[kBlock];
-    for (int64_t k = 0; k < m; ++k) e[k] = T(0.5) * mass[k] * (v[k] * v[k]) + T(0) * u[k];
-    int64_t k = 0;
-    for (; k + kLanes <= m; k += kLanes)
-      for (int l = 0; l < kLanes; ++l) kinetic[l] += e[k + l];
-    for (; k < m; ++k) kinetic[0] += e[k];
-  }
-
-  void write(T* ratio, T* energy) const {
-    T r = largest[0], e = kinetic[0];
-    for (int l = 1; l < kLanes; ++l) {
-      r = (largest[l] > r || largest[l] != largest[l]) ? largest[l] : r;
-      e += kinetic[l];
-    }
-    *ratio = r;
-    *energy = e;
-  }
-};
 
 // The step of n beads (u, v, load, mass: n each; load read with kLoad): the bond forces and force sums at the
 // step's start (first_bond_force (n - 1), first_force (n)), the new state and the guard's Measures (ratio: each
@@ -899,15 +917,24 @@ void history_vjp(const Law<T>& law, int64_t e, T y1, T d1, T y0, T d0, bool star
 template <ffi::DataType DT>
 using Buf = ffi::Buffer<DT>;
 
-template <ffi::DataType DT, typename Law>
-void run(ffi::ThreadPool& pool, Buf<DT>& u, Buf<ffi::S32>& bond_i, Buf<ffi::S32>& bond_j, Buf<DT>& d0,
-         Buf<DT>& d0_norm, Buf<DT>& gap0, Buf<ffi::S32>& table, Buf<DT>& signs, const Law& law,
-         ffi::ResultBuffer<DT>& force, ffi::ResultBuffer<DT>& bond_force, ffi::ResultBuffer<DT>& overlap) {
-  bond_pass(pool, u.dimensions()[0], bond_i.dimensions()[0], table.dimensions()[1], u.typed_data(),
-            bond_i.typed_data(), bond_j.typed_data(), d0.typed_data(), d0_norm.typed_data(), gap0.typed_data(),
-            table.typed_data(), signs.typed_data(), law, force->typed_data(), bond_force->typed_data(),
-            overlap->typed_data());
-}
+// The bond pass's handlers' operands and results: the geometry, each bond's overlap limit (read with
+// ``with_ratio``), the force sums, bond forces, overlaps and the largest overlap ratio (0 without ``with_ratio``).
+template <ffi::DataType DT>
+struct BondPass {
+  ffi::ThreadPool& pool;
+  Buf<DT>&u, &d0, &d0_norm, &gap0, &signs, &limit;
+  Buf<ffi::S32>&bond_i, &bond_j, &table;
+  ffi::ResultBuffer<DT>&force, &bond_force, &overlap, &ratio;
+
+  template <typename Law>
+  void run(const Law& law, bool with_ratio) {
+    ratio->typed_data()[0] = 0;
+    bond_pass(pool, u.dimensions()[0], bond_i.dimensions()[0], table.dimensions()[1], u.typed_data(),
+              bond_i.typed_data(), bond_j.typed_data(), d0.typed_data(), d0_norm.typed_data(), gap0.typed_data(),
+              table.typed_data(), signs.typed_data(), law, force->typed_data(), bond_force->typed_data(),
+              overlap->typed_data(), with_ratio ? limit.typed_data() : nullptr, ratio->typed_data());
+  }
+};
 
 // The exact plastic law over the bonds' operands (the bond pass, and the law alone on the structured paths).
 template <ffi::DataType DT>
@@ -922,11 +949,10 @@ Plastic<ffi::NativeType<DT>> plastic(Buf<DT>& hertz, Buf<DT>& delta_y, Buf<DT>& 
 template <ffi::DataType DT>
 ffi::Error hertz_forces(ffi::ThreadPool pool, Buf<DT> u, Buf<ffi::S32> bond_i, Buf<ffi::S32> bond_j, Buf<DT> d0,
                         Buf<DT> d0_norm, Buf<DT> gap0, Buf<ffi::S32> table, Buf<DT> signs, Buf<DT> hertz,
-                        ffi::ResultBuffer<DT> force, ffi::ResultBuffer<DT> bond_force,
-                        ffi::ResultBuffer<DT> overlap) {
-  using T = ffi::NativeType<DT>;
-  run<DT>(pool, u, bond_i, bond_j, d0, d0_norm, gap0, table, signs, Hertz<T>{hertz.typed_data()}, force, bond_force,
-          overlap);
+                        Buf<DT> limit, ffi::ResultBuffer<DT> force, ffi::ResultBuffer<DT> bond_force,
+                        ffi::ResultBuffer<DT> overlap, ffi::ResultBuffer<DT> ratio, bool with_ratio) {
+  BondPass<DT>{pool, u, d0, d0_norm, gap0, signs, limit, bond_i, bond_j, table, force, bond_force, overlap, ratio}
+      .run(Hertz<ffi::NativeType<DT>>{hertz.typed_data()}, with_ratio);
   return ffi::Error::Success();
 }
 
@@ -935,11 +961,11 @@ ffi::Error plastic_forces(ffi::ThreadPool pool, Buf<DT> u, Buf<ffi::S32> bond_i,
                           Buf<DT> d0_norm, Buf<DT> gap0, Buf<ffi::S32> table, Buf<DT> signs, Buf<DT> hertz,
                           Buf<DT> delta_y, Buf<DT> delta_p, Buf<DT> alpha, Buf<DT> beta, Buf<DT> linear_scale,
                           Buf<DT> two_radius, Buf<DT> c2, Buf<DT> delta_max, Buf<DT> k_un, Buf<DT> delta_r,
-                          ffi::ResultBuffer<DT> force, ffi::ResultBuffer<DT> bond_force,
-                          ffi::ResultBuffer<DT> overlap) {
-  const auto law = plastic<DT>(hertz, delta_y, delta_p, alpha, beta, linear_scale, two_radius, c2, delta_max, k_un,
-                               delta_r);
-  run<DT>(pool, u, bond_i, bond_j, d0, d0_norm, gap0, table, signs, law, force, bond_force, overlap);
+                          Buf<DT> limit, ffi::ResultBuffer<DT> force, ffi::ResultBuffer<DT> bond_force,
+                          ffi::ResultBuffer<DT> overlap, ffi::ResultBuffer<DT> ratio, bool with_ratio) {
+  BondPass<DT>{pool, u, d0, d0_norm, gap0, signs, limit, bond_i, bond_j, table, force, bond_force, overlap, ratio}
+      .run(plastic<DT>(hertz, delta_y, delta_p, alpha, beta, linear_scale, two_radius, c2, delta_max, k_un, delta_r),
+           with_ratio);
   return ffi::Error::Success();
 }
 
@@ -1182,14 +1208,16 @@ ffi::Error kinematics_vjp(ffi::ThreadPool pool, Buf<DT> u, Buf<DT> v, Buf<ffi::S
 #define GCJAX_SYMBOL(name) gcjax_##name##_f64
 #endif
 
-// the pool; u, bond_i, bond_j, d0, d0_norm, gap0, table, signs; the law's per-bond operands;
-// returns (force (N, 3), bond force (B,), overlap (B,))
+// the pool; u, bond_i, bond_j, d0, d0_norm, gap0, table, signs; the law's per-bond operands; the overlap limits
+// (B,); returns (force (N, 3), bond force (B,), overlap (B,), the largest overlap ratio ()) and takes with_ratio
 #define GCJAX_GEOMETRY(DT) ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<Buf<DT>>().Arg<Buf<ffi::S32>>() \
     .Arg<Buf<ffi::S32>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<ffi::S32>>().Arg<Buf<DT>>()
-#define GCJAX_HERTZ(DT) GCJAX_GEOMETRY(DT).Arg<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>()
+#define GCJAX_FORCES_RETURN(DT) .Arg<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>() \
+    .Attr<bool>("with_ratio")
+#define GCJAX_HERTZ(DT) GCJAX_GEOMETRY(DT).Arg<Buf<DT>>() GCJAX_FORCES_RETURN(DT)
 #define GCJAX_PLASTIC(DT) GCJAX_GEOMETRY(DT).Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
     .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
-    .Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>()
+    GCJAX_FORCES_RETURN(DT)
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(hertz), hertz_forces<GCJAX_DT>, GCJAX_HERTZ(GCJAX_DT));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(plastic), plastic_forces<GCJAX_DT>, GCJAX_PLASTIC(GCJAX_DT));

@@ -224,9 +224,14 @@ class _Bonds:
                           self.signs.astype(u.dtype), bar_delta, bar_delta if bar_rate is None else bar_rate,
                           with_rate=with_rate)
 
-    def forces(self, kind, u, law_operands):
-        """(force sums (N, 3), bond forces (B,), overlaps (B,)) of the C++ law ``kind`` ("hertz" or "plastic")."""
-        return self._call(kind, u, (u.shape, (self.n_bonds,), (self.n_bonds,)), *self._geometry(u), *law_operands)
+    def forces(self, kind, u, law_operands, limit):
+        """(force sums (N, 3), bond forces (B,), overlaps (B,), :func:`overlap_ratio` of the overlaps and ``limit``
+        (each bond's overlap limit) or, with ``limit`` None, None) of the C++ law ``kind`` ("hertz" or
+        "plastic")."""
+        out = self._call(kind, u, (u.shape, (self.n_bonds,), (self.n_bonds,), ()), *self._geometry(u), *law_operands,
+                         *_per_bond((self.gap0 if limit is None else limit,), self.n_bonds, u.dtype),
+                         with_ratio=limit is not None)
+        return (*out[:3], None if limit is None else out[3])
 
     def push(self, u, bond_force):
         """The force sums (N, 3) of bond forces F (B,) given: the sums of F n."""
@@ -256,11 +261,18 @@ def bond_kinematics(geometry: dict, *, with_rate: bool):
     return _with_vjp(call, backward)
 
 
+def overlap_ratio(delta, limit):
+    """The largest overlap over its limit, max(0, max_b delta_b / limit_b): NaN where any ratio is (jnp.max's); the
+    guard's measure of overlap beyond the law's range (gcjax._rollout._guard_update)."""
+    return jnp.max(delta / limit, initial=0.0)
+
+
 def bond_forces(kind: str, geometry: dict, law):
-    """The bond forces (B,), their per-particle sums (N, 3) and the overlaps (B,) of displacements ``u`` as a
-    function ``f(u, bond, delta_max, curve)`` run by the kernel: with ``kind`` "hertz" or "plastic" (the exact law) in
-    one pass that evaluates the law in C++; with "given" the kinematics pass, ``law`` in JAX (the smoothed law)
-    and the push pass. ``law(delta, bond, delta_max, curve)``: the contact law in JAX (the C++ laws' reference).
+    """The bond forces (B,), their per-particle sums (N, 3), the overlaps (B,) of displacements ``u`` and, given each
+    bond's overlap ``limit`` (B,; else None), :func:`overlap_ratio` (the guard's measure, in the same pass; else None)
+    as a function ``f(u, bond, delta_max, curve, limit)`` run by the kernel: with ``kind`` "hertz" or "plastic" (the
+    exact law) in one pass that evaluates the law in C++ (the ratio exact: a max in any order); with "given" the
+    kinematics pass, ``law`` in JAX (the smoothed law) and the push pass. ``law(delta, bond, delta_max, curve)``: the contact law in JAX (the C++ laws' reference).
     ``geometry``: the bond arrays ``bond_i``, ``bond_j``, ``d0``, ``d0_norm``, ``gap0`` and the (N, Z) slot
     ``table`` and ``signs`` (constants of the scene).
 
@@ -273,27 +285,31 @@ def bond_forces(kind: str, geometry: dict, law):
     _require()
     bonds = _Bonds(geometry)
 
-    def call(u, bond, delta_max, curve):
+    def call(u, bond, delta_max, curve, limit):
         if kind == "given":
             delta = bonds.kinematics(u, u, with_rate=False)[0]
             bond_force = law(delta, bond, delta_max, curve).astype(u.dtype)
-            return bond_force, bonds.push(u, bond_force), delta
-        force, bond_force, delta = bonds.forces(kind, u, _law_arrays(kind, bonds.n_bonds, bond, delta_max, curve,
-                                                                      u.dtype))
-        return bond_force, force, delta
+            return bond_force, bonds.push(u, bond_force), delta, None if limit is None else overlap_ratio(delta, limit)
+        force, bond_force, delta, ratio = bonds.forces(
+            kind, u, _law_arrays(kind, bonds.n_bonds, bond, delta_max, curve, u.dtype), limit)
+        return bond_force, force, delta, ratio
 
     def backward(arguments, cotangent):
-        u, *others = arguments
+        u, *others, limit = arguments
         delta = bonds.kinematics(u, u, with_rate=False)[0]
         bond_force, pull = jax.vjp(law, delta, *others)
         # the law is elementwise: its slopes are the cotangent of ones pulled back to delta. Reverse mode, as the
         # reference's: forward mode overflows where an unselected branch's tangent does (a far precursor,
         # delta ~ 1e-302 m: the transition branch's (beta / delta) delta is inf there, times a switch weight of 0)
         slope = pull(jnp.ones_like(bond_force))[0]
-        bar_bond_force, bar_force, bar_delta = cotangent
+        bar_bond_force, bar_force, bar_delta, bar_ratio = cotangent
+        bar_limit = None
+        if limit is not None:  # the ratio's: 1 / limit at the largest overlap ratio
+            bar_from_ratio, bar_limit = jax.vjp(overlap_ratio, delta, limit)[1](bar_ratio)
+            bar_delta = bar_delta + bar_from_ratio
         bar_u, bar_bond_force = bonds.push_vjp(u, *(x.astype(u.dtype) for x in (bond_force, slope, bar_force,
                                                                                 bar_bond_force, bar_delta)))
-        return (bar_u, *pull(bar_bond_force.astype(bond_force.dtype))[1:])
+        return (bar_u, *pull(bar_bond_force.astype(bond_force.dtype))[1:], bar_limit)
 
     return _with_vjp(call, backward)
 

@@ -208,7 +208,7 @@ class _Static:
     friction: object = None  # the scene's gcjax.Friction: tangential forces and rotations; None: frictionless
     starts_apart: bool = False  # no contact overlaps at the start (_starts_apart): the energy given is kinetic
     kernel: bool = False  # bond forces and bond history from the compiled kernel (gcjax._kernel)
-    law_kernel: bool = False  # structured paths: the exact law and its history, or the smoothed law's reverse pass, in C++
+    law_kernel: bool = False  # structured paths: the exact law and history, or the smoothed law's reverse pass, in C++
     step_kernel: bool = False  # a collinear chain's whole RK4 step in one kernel call (_fused_chain)
 
 
@@ -907,9 +907,10 @@ def _guard_update(static, energy0):
     above 1.1 x (energy given + work of the loads) or a neighbour list that overflowed sets (step, code,
     index) and freezes the state. Each step
     costs a few reductions to scalars (the largest overlap ratios, the kinetic energy, made non-finite where
-    any displacement is), or none where the compiled chain step ``measured`` (bond ratio, kinetic energy) in its
-    own passes; the offending particle or bond is searched for only on the step that stops the run (from the
-    step's state: its overlaps recomputed there where they were measured)."""
+    any displacement is), fewer where a kernel ``measured`` (bond ratio, kinetic energy; either None where it did
+    not) in its own passes: the bond kernel the ratio, the compiled chain step both; the offending particle or bond
+    is searched for only on the step that stops the run (from the step's state: its overlaps recomputed there
+    where a kernel measured them)."""
 
     def update(guard: _Guard, view: _StepView, external, new_state: _State, measured=None):
         state, kin, n, arrays = view.state, view.kin, view.n, view.arrays
@@ -920,12 +921,11 @@ def _guard_update(static, energy0):
         if external is not None:
             work = work + jnp.sum(external * (new_state.displacement - state.displacement))
         error = guard.error
-        if measured is None:
-            bond_ratio = jnp.max(kin[0] / limits[0], initial=0.0)
-            # NaN or inf where any velocity or displacement is (one pass over the particles)
+        bond_ratio, kinetic = (None, None) if measured is None else measured
+        if bond_ratio is None:
+            bond_ratio = _kernel.overlap_ratio(kin[0], limits[0])
+        if kinetic is None:  # NaN or inf where any velocity or displacement is (one pass over the particles)
             kinetic = _kinetic_energy(arrays, mass, new_state, poisoned=True)[1]
-        else:
-            bond_ratio, kinetic = measured
         wall_ratio = jnp.max(2.0 * kin[3] / limits[1], initial=0.0)
         overlap = jnp.where(error[1] == 0, jnp.maximum(guard.overlap, jnp.maximum(bond_ratio, wall_ratio)),
                             guard.overlap)
@@ -1255,7 +1255,7 @@ def _fused_step(static: _Static, arrays):
 
         first = forces(u)
         new = rk4_step(lambda s: (s[1], acceleration(forces(s[0])[1])), (u, v), dt, k1=(v, acceleration(first[1])))[0]
-        ratio = jnp.max(_bond_kinematics(static, arrays, u)[0] / limit, initial=0.0)
+        ratio = _kernel.overlap_ratio(_bond_kinematics(static, arrays, u)[0], limit)
         no_flats = jnp.zeros(0, u.dtype)
         return first, new, (ratio, _kinetic_energy(arrays, mass, _State(*new, no_flats, no_flats), poisoned=True)[1])
 
@@ -1300,20 +1300,23 @@ def _pass(static: _Static, arrays, mat: Material, thresholds, end=None):
             state, contacts, history, curves, previous = _refresh_contacts(static, arrays, base_params, mat, state,
                                                                            contacts, history, curves, previous)
         here, params = _with_contacts(arrays, base_params, contacts)
-        bonds = None
+        bonds = measured = None  # the first stage's bond forces and sums, the guard's measures, from a kernel
+        limit = _overlap_limits(params)[0]
         if kernel_forces is not None and measure is None:  # the overlaps from the first stage's bond pass
-            *bonds, delta = _kept_in_reverse(kernel_forces(state.displacement, params[0], None, None))
+            *bonds, delta, ratio = kernel_forces(state.displacement, params[0], None, None, limit)
+            bonds, measured = _kept_in_reverse(bonds), (ratio, None)
             kin, peaks = (delta, None, None, _wall_overlaps(static, here, state), None), None
         else:
             kin, peaks, history, previous, curves = _contact_history(static, here, params, state, history, curves,
                                                                      previous, n, grow, measure)
         bond_law = (history[0], curves[0]) if static.law.has_history else (None, None)
         if kernel_forces is not None and bonds is None:
-            bonds = _kept_in_reverse(kernel_forces(state.displacement, params[0], *bond_law)[:2])
+            bond_force, force, _, ratio = kernel_forces(state.displacement, params[0], *bond_law, limit)
+            bonds, measured = _kept_in_reverse((bond_force, force)), (ratio, None)
         external = _external_force(static, here, n, dtype)
         if fused is not None:  # the whole step in one kernel call: its first stage's forces feed the observers
             bonds, moved, measured = fused(state.displacement, state.velocity, params[0], *bond_law, external,
-                                           params[2], dt, _overlap_limits(params)[0])
+                                           params[2], dt, limit)
         k1, forces = _forces(static, here, params, state, history, external, kin, curves, bonds=bonds)
         if static.friction is not None:  # the slips returned to the tangent planes and Coulomb limits (k1 is theirs)
             state = state._replace(bond_slip=forces[4][0], wall_slip=forces[4][1])
@@ -1327,12 +1330,12 @@ def _pass(static: _Static, arrays, mat: Material, thresholds, end=None):
             if kernel_forces is None:
                 return _forces(static, here, params, s, history, external, _kinematics(static, here, s), curves)[0]
             kin_s = (None, None, None, _wall_overlaps(static, here, s), None)
-            bonds_s = _kept_in_reverse(kernel_forces(s.displacement, params[0], *bond_law)[:2])
+            bonds_s = _kept_in_reverse(kernel_forces(s.displacement, params[0], *bond_law, None)[:2])
             return _forces(static, here, params, s, history, external, kin_s, curves, bonds=bonds_s)[0]
 
         stepped = _integrate(static, derivative, state, k1, dt) if fused is None else \
             state._replace(displacement=moved[0], velocity=moved[1])
-        checks, new_state = guard(checks, view, external, stepped, None if fused is None else measured)
+        checks, new_state = guard(checks, view, external, stepped, measured)
         return (new_state, contacts, history, curves, previous, records, checks), outputs
 
     def block(carry, first):

@@ -86,9 +86,12 @@ def test_kernel_reverse_passes_equal_the_jax_reference(law, dtype):
     curve = unloading_curve(delta_max, loading_force(delta_max, bond), bond) if law.kind == "plastic" else None
     history = (delta_max, curve) if law.kind == "plastic" else (None, None)
 
-    def reference_forces(u, bond, delta_max, curve):
+    limit = jnp.asarray(rng.uniform(0.3, 1.0, b), dtype) * bond.delta_p  # some overlaps beyond it
+
+    def reference_forces(u, bond, delta_max, curve, limit):
         delta, normal = _bond_kinematics(static, arrays, u)
-        return *_bond_forces(static, arrays, bond, (delta_max, None), (delta, normal, None), (curve, None)), delta
+        return (*_bond_forces(static, arrays, bond, (delta_max, None), (delta, normal, None), (curve, None)), delta,
+                _kernel.overlap_ratio(delta, limit))
 
     def reference_kinematics(u, v):
         delta, normal = _bond_kinematics(static, arrays, u)
@@ -96,21 +99,25 @@ def test_kernel_reverse_passes_equal_the_jax_reference(law, dtype):
 
     tolerance = 1e-10 if dtype == jnp.float64 else 1e-4
     cotangent = (jnp.asarray(rng.normal(size=b), dtype), jnp.asarray(rng.normal(size=(n, 3)), dtype),
-                 jnp.asarray(rng.normal(size=b) * float(jnp.max(bond.stiffness)), dtype))  # forces, sums, overlaps
-    results = [jax.vjp(f, u, bond, *history) for f in (_kernel_forces(static, arrays), reference_forces)]
+                 jnp.asarray(rng.normal(size=b) * float(jnp.max(bond.stiffness)), dtype),  # forces, sums, overlaps,
+                 jnp.asarray(float(jnp.max(bond.stiffness)) * scale, dtype))  # the largest overlap ratio
+    results = [jax.vjp(f, u, bond, *history, limit) for f in (_kernel_forces(static, arrays), reference_forces)]
     (kernel, pull), (general, pull_general) = results
     delta = _bond_kinematics(static, arrays, u)[0]
     if law.kind == "plastic":  # every branch: unloading, Hertz, the transition and the linear branch
         assert np.any(np.asarray(delta > bond.delta_p)) and np.any(np.asarray((delta < delta_max) & (delta > 0)))
         assert np.any(np.asarray((delta > bond.delta_y) & (delta < bond.delta_p) & (delta > delta_max)))
     assert np.any(np.asarray(delta < 0)) and float(jnp.max(jnp.abs(general[0]))) > 0
+    assert float(general[3]) > 1.0  # some overlap beyond its limit
+    if dtype == jnp.float64:  # the kernel's ratio is exactly that of its own overlaps
+        assert float(kernel[3]) == float(_kernel.overlap_ratio(kernel[2], limit))
     _assert_trees_close(kernel, general, tolerance, "forward")
     _assert_trees_close(pull(cotangent), pull_general(cotangent), tolerance, "reverse")
     if dtype == jnp.float64:  # a far precursor: bond 0 closed by 1e-302 m (the others of its particle j too)
         tiny = jnp.zeros_like(u).at[int(arrays["bond_j"][0])].set(-1e-302 * arrays["d0"][0] / arrays["d0_norm"][0])
         assert 0 < float(_bond_kinematics(static, arrays, tiny)[0][0]) < 1e-300
-        (_, pull), (_, pull_general) = (jax.vjp(f, tiny, bond, *history) for f in (_kernel_forces(static, arrays),
-                                                                                reference_forces))
+        (_, pull), (_, pull_general) = (jax.vjp(f, tiny, bond, *history, limit)
+                                        for f in (_kernel_forces(static, arrays), reference_forces))
         reverse = pull(cotangent)
         assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(reverse))
         _assert_trees_close(reverse, pull_general(cotangent), tolerance, "reverse, far precursor")
