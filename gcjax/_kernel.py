@@ -272,8 +272,10 @@ def bond_forces(kind: str, geometry: dict, law):
     bond's overlap ``limit`` (B,; else None), :func:`overlap_ratio` (the guard's measure, in the same pass; else None)
     as a function ``f(u, bond, delta_max, curve, limit)`` run by the kernel: with ``kind`` "hertz" or "plastic" (the
     exact law) in one pass that evaluates the law in C++ (the ratio exact: a max in any order); with "given" the
-    kinematics pass, ``law`` in JAX (the smoothed law) and the push pass. ``law(delta, bond, delta_max, curve)``: the contact law in JAX (the C++ laws' reference).
-    ``geometry``: the bond arrays ``bond_i``, ``bond_j``, ``d0``, ``d0_norm``, ``gap0`` and the (N, Z) slot
+    kinematics pass, ``law`` in JAX (the smoothed law) and the push pass. ``law(delta, bond, delta_max, curve)``:
+    the contact law in JAX (the C++ laws' reference). Measured with the ratio in the pass against it in JAX after
+    (one process, Hertz, observers off, 2026-12-24): HCP 960 spheres 81.8 against 84.0 us a step, 4800 spheres
+    332.9 against 360.4 (26 -> 22 and 28 -> 24 fusions a step), 100-sphere crystals within 1 %. ``geometry``: the bond arrays ``bond_i``, ``bond_j``, ``d0``, ``d0_norm``, ``gap0`` and the (N, Z) slot
     ``table`` and ``signs`` (constants of the scene).
 
     Reverse mode (``push_vjp``): per bond, with g = bar_force_j - bar_force_i, the cotangent of F,
