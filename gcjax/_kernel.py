@@ -275,8 +275,9 @@ def bond_forces(kind: str, geometry: dict, law):
     kinematics pass, ``law`` in JAX (the smoothed law) and the push pass. ``law(delta, bond, delta_max, curve)``:
     the contact law in JAX (the C++ laws' reference). Measured with the ratio in the pass against it in JAX after
     (one process, Hertz, observers off, 2026-12-24): HCP 960 spheres 81.8 against 84.0 us a step, 4800 spheres
-    332.9 against 360.4 (26 -> 22 and 28 -> 24 fusions a step), 100-sphere crystals within 1 %. ``geometry``: the bond arrays ``bond_i``, ``bond_j``, ``d0``, ``d0_norm``, ``gap0`` and the (N, Z) slot
-    ``table`` and ``signs`` (constants of the scene).
+    332.9 against 360.4 (26 -> 22 and 28 -> 24 fusions a step), 100-sphere crystals within 1 %. ``geometry``: the
+    bond arrays ``bond_i``, ``bond_j``, ``d0``, ``d0_norm``, ``gap0`` and the (N, Z) slot ``table`` and ``signs``
+    (constants of the scene).
 
     Reverse mode (``push_vjp``): per bond, with g = bar_force_j - bar_force_i, the cotangent of F,
     bar_F = g.n + bar_bond_force, and of the separation, (F/|d|)(g - (g.n) n) - (bar_F F' + bar_delta) n, summed
