@@ -1232,7 +1232,10 @@ def _fused_chain(static: _Static) -> bool:
     on the axial path with bonds and loads alone (no flats, no friction), Hertz or the exact plastic law, RK4.
     Measured (2026-12-22, one process, alternating, medians of seven): Hertz 1000 beads 19.8 -> 15.0 us a step
     (observers off), 29.2 -> 24.3 (default observers), 100 beads 4.0 -> 3.4 and 4.5 -> 4.1; the exact law against
-    the slices with its compiled law 28.4 -> 28.4 (1000 beads, default observers), 7.6 -> 6.3 (100 beads)."""
+    the slices with its compiled law 28.4 -> 28.4 (1000 beads, default observers), 7.6 -> 6.3 (100 beads). The
+    guard's two measures in the call (2026-12-24, three pairs of processes, old and new code alternating, each
+    against the bare stencil in its process): 1000 beads, Hertz, observers off 0.88-0.90 -> 0.77-0.80 of the
+    stencil (15 -> 8 fusions a step), the plastic law with default observers 1.66-1.69 -> 1.60-1.62 (20 -> 14)."""
     return (static.axial == "collinear" and not static.law.smoothing and static.integrator == "rk4"
             and not static.n_flats and static.friction is None and static.neighbours is None
             and not static.rate_dependent and static.n_bonds > 0)
