@@ -1217,8 +1217,9 @@ KERNEL_FORCES = "gcjax_kernel_forces"  # what a step recomputed in reverse mode 
 
 
 def _kept_in_reverse(values) -> list:
-    """The compiled kernel's bond forces, per-particle sums (and overlaps), named :data:`KERNEL_FORCES` so that a
-    step checkpointed with ``"step"`` keeps them: its recomputation in the backward pass then runs no force pass
+    """The compiled kernel's bond forces, per-particle sums (and overlaps, the guard's overlap ratio), named
+    :data:`KERNEL_FORCES` so that a step checkpointed with ``"step"`` keeps them: its recomputation in the backward
+    pass then runs no force pass
     (their reverse pass needs only their arguments, the step's state). Measured (240-sphere 3D crystal, smoothed
     law, base, T = 500, five alternating processes, session 23): the gradient 0.216-0.223 s against 0.238-0.268 s
     recomputing them (gradient / forward ~3.7 against ~4.2; with two host devices, three alternations, 0.232-0.271
@@ -1306,8 +1307,8 @@ def _pass(static: _Static, arrays, mat: Material, thresholds, end=None):
         bonds = measured = None  # the first stage's bond forces and sums, the guard's measures, from a kernel
         limit = _overlap_limits(params)[0]
         if kernel_forces is not None and measure is None:  # the overlaps from the first stage's bond pass
-            *bonds, delta, ratio = kernel_forces(state.displacement, params[0], None, None, limit)
-            bonds, measured = _kept_in_reverse(bonds), (ratio, None)
+            *bonds, delta, ratio = _kept_in_reverse(kernel_forces(state.displacement, params[0], None, None, limit))
+            measured = (ratio, None)
             kin, peaks = (delta, None, None, _wall_overlaps(static, here, state), None), None
         else:
             kin, peaks, history, previous, curves = _contact_history(static, here, params, state, history, curves,
@@ -1315,7 +1316,8 @@ def _pass(static: _Static, arrays, mat: Material, thresholds, end=None):
         bond_law = (history[0], curves[0]) if static.law.has_history else (None, None)
         if kernel_forces is not None and bonds is None:
             bond_force, force, _, ratio = kernel_forces(state.displacement, params[0], *bond_law, limit)
-            bonds, measured = _kept_in_reverse((bond_force, force)), (ratio, None)
+            *bonds, ratio = _kept_in_reverse((bond_force, force, ratio))
+            measured = (ratio, None)
         external = _external_force(static, here, n, dtype)
         if fused is not None:  # the whole step in one kernel call: its first stage's forces feed the observers
             bonds, moved, measured = fused(state.displacement, state.velocity, params[0], *bond_law, external,
