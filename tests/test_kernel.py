@@ -32,6 +32,55 @@ def test_the_kernel_builds_here():
     assert _kernel.available(), _kernel.status()
 
 
+def test_the_build_takes_the_widest_vectors_the_cpu_has():
+    """AVX-512 (512-bit vectors preferred) only where /proc/cpuinfo lists every subset the build asks for, AVX2
+    where it lists avx2, else the baseline build."""
+    line = "processor\t: 0\nflags\t\t: fpu sse2 {}\n"
+    assert _kernel._cpu_flags(line.format("avx2 avx512f avx512dq avx512vl avx512bw")) == (
+        "-mavx2", "-mavx512f", "-mavx512dq", "-mavx512vl", "-mprefer-vector-width=512")
+    assert _kernel._cpu_flags(line.format("avx2 avx512f avx512dq")) == ("-mavx2",)  # no avx512vl
+    assert _kernel._cpu_flags(line.format("avx avx2_not_a_flag")) == ()
+    assert _kernel._cpu_flags("model name : no flags line\n") == ()
+
+
+@pytest.mark.slow  # ~35 s: two builds of the library
+@pytest.mark.skipif("-mavx512f" not in _kernel._cpu_flags(), reason="no AVX-512 here")
+def test_the_avx512_build_gives_the_avx2_builds_bits(tmp_path):
+    """The library built with AVX-512 and with AVX2 alone (each in a process of its own) gives the same bits: the
+    final states of the compiled chain step (plastic) and of the bond kernel on a periodic hexagonal crystal (the
+    exact law, default observers) and its gradient."""
+    code = ("import dataclasses, sys, hashlib, numpy as np, jax, jax.numpy as jnp, gcjax, gcjax._kernel as k\n"
+            "if sys.argv[1] == 'avx2': k._cpu_flags = lambda cpuinfo=None: ('-mavx2',)\n"
+            "jax.config.update('jax_enable_x64', True)\n"
+            "assert k.available(), k.status()\n"
+            "h = hashlib.sha1()\n"
+            "v = np.zeros((300, 3)); v[0, 2] = -1.5\n"
+            "lattice = gcjax.hexagonal(8, 6)\n"
+            "scenes = [gcjax.make_scene(gcjax.chain(300), 'ss440c', velocity=v),\n"
+            "          gcjax.make_scene(lattice, ['ss440c', 'brass260'], np.arange(48) % 2,\n"
+            "                           loads=[gcjax.wave_drive(lattice, 2e3, duration=15e-6)])]\n"
+            "for scene in scenes:\n"
+            "    run = gcjax.make_rollout(scene, steps=300, dt=gcjax.default_time_step(scene))\n"
+            "    m = scene.particle_material()\n"
+            "    out = jax.jit(run)(m)\n"
+            "    h.update(np.asarray(out.velocity).tobytes() + np.asarray(out.displacement).tobytes())\n"
+            "    grad = jax.jit(jax.grad(lambda e: jnp.sum(run(dataclasses.replace(m, youngs_modulus=e))\n"
+            "                                              .velocity ** 2)))(jnp.asarray(m.youngs_modulus))\n"
+            "    h.update(np.asarray(grad).tobytes())\n"
+            "print(run.path, h.hexdigest())\n")
+    digests = []
+    for vectors in ("avx512", "avx2"):
+        env = dict(os.environ, JAX_PLATFORMS="cpu", GCJAX_KERNEL_CACHE=str(tmp_path / vectors), GCJAX_PROGRESS="0")
+        done = subprocess.run([sys.executable, "-c", code, vectors], env=env, capture_output=True, text=True,
+                              timeout=600)
+        assert done.returncode == 0, done.stderr[-2000:]
+        digests.append(done.stdout.split()[-1])
+        assert "compiled bond kernel" in done.stdout
+    builds = [sorted(p.name for p in (tmp_path / vectors).glob("*.so")) for vectors in ("avx512", "avx2")]
+    assert len(builds[0]) == len(builds[1]) == 1 and builds[0] != builds[1]  # two builds, two sets of flags
+    assert digests[0] == digests[1]
+
+
 def _scene(case, law):
     rng = np.random.default_rng(3)
     if case == "chain":  # a chain on the bond table (structured=False): an impactor flat on a base
