@@ -2103,12 +2103,25 @@ def _hold_after(observables: Observables, step: int) -> Observables:
                                 layer_speed=hold(observables.layer_speed))
 
 
+def _loops_over_members(run) -> bool:
+    """Whether a device runs its members of a batch one after another (``lax.map``) rather than vmapped: where
+    ``run`` is a rollout on the compiled bond kernel, whose calls under ``vmap`` run once per member with the rest
+    of the step vectorised around them. Measured (2026-12-24, one process, the bench's batching scene: a
+    100-sphere hexagonal crystal, plastic, 500 steps; ms per simulation at batch 1 / 4 / 16): vmap 14.7 / 21.0 /
+    18.0, ``lax.map`` 12.1 / 11.9 / 11.5, the results bit for bit the same; sharded over two host devices, a batch
+    of 8: vmap 64.5 ms per simulation, ``shard_map`` of ``lax.map`` 6.0 (960-sphere HCP, 200 steps: 96.3 against
+    19.5). The structured paths' chains keep ``vmap``, which vectorises their kernels' JAX references
+    (``gcjax sweep``)."""
+    return getattr(run, "path", None) == "compiled bond kernel"
+
+
 def run_batch(run, batch, *extra, devices=None):
-    """``jax.vmap(run)`` over a batch (leading axis of every leaf of ``batch`` and ``extra``), sharded
-    over ``devices`` (default: ``jax.devices()``, every device of every process) along the batch axis with
-    ``jax.sharding``. A batch that does not split evenly is padded with copies of its last member, whose
-    results are dropped. Results equal the single-device ones (to round-off: the programs may order sums
-    differently).
+    """``run`` over a batch (leading axis of every leaf of ``batch`` and ``extra``), sharded over ``devices``
+    (default: ``jax.devices()``, every device of every process) along the batch axis with ``jax.sharding``:
+    ``jax.vmap(run)``, or where the rollout runs the compiled bond kernel each device's members one after another
+    (``jax.shard_map`` of ``lax.map``; :func:`_loops_over_members`). A batch that does not split evenly is padded
+    with copies of its last member, whose results are dropped. Results equal the single-device ones (to round-off:
+    the programs may order sums differently).
 
     Several processes (hosts, or processes on one machine): each runs the same program, calls
     ``jax.distributed.initialize(...)`` before any computation (on CPUs after
@@ -2129,7 +2142,13 @@ def run_batch(run, batch, *extra, devices=None):
     placed = jax.tree_util.tree_map(  # each process fills the shards of its own devices
         lambda x: jax.make_array_from_callback(x.shape, sharding, lambda index: x[index]),
         jax.tree_util.tree_map(pad, (batch, *extra)))
-    result = jax.jit(jax.vmap(run))(*placed)
+    if _loops_over_members(run):
+        batched = jax.shard_map(lambda *members: jax.lax.map(lambda one: run(*one), members), mesh=mesh,
+                                in_specs=PartitionSpec("batch"), out_specs=PartitionSpec("batch"),
+                                check_vma=False)  # each device's members alone: no collectives to check
+    else:
+        batched = jax.vmap(run)
+    result = jax.jit(batched)(*placed)
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
 

@@ -164,7 +164,9 @@ print("ok", jax.process_index())
 
 
 def test_sharded_batch_equals_single_device():
-    """A batch sharded over two host devices gives the single-device result (to round-off)."""
+    """A batch sharded over two host devices gives the single-device result (to round-off): on the compiled bond
+    kernel each device's members one after another (shard_map of lax.map), on the pure-JAX bond table
+    (kernel=False) vmapped; each equal to the vmapped batch on one device to round-off."""
     code = """
 import os
 os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
@@ -178,13 +180,19 @@ base = scene.particle_material()
 ys = jnp.array([400e6, 600e6, 800e6, 1000e6])
 batch = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (4,) + x.shape), base)
 batch = gcjax.Material(batch.youngs_modulus, batch.poisson_ratio, batch.density, ys[:, None] * jnp.ones(base.yield_stress.shape), batch.rate_constant)
+assert run.path == "compiled bond kernel" and gcjax._rollout._loops_over_members(run)
 sharded = gcjax.run_batch(run, batch)
 assert len(sharded.displacement.sharding.device_set) == 2
 single = jax.jit(jax.vmap(run))(jax.device_put(batch, jax.devices()[0]))
+general = gcjax.make_rollout(scene, steps=300, dt=gcjax.default_time_step(scene), kernel=False)
+assert not gcjax._rollout._loops_over_members(general)
+vmapped = gcjax.run_batch(general, batch)
+assert len(vmapped.displacement.sharding.device_set) == 2
 # the same to round-off: the two compiled programs may order sums differently (lateral components of a
 # plane wave are exactly zero in theory and ~1e-18 m in both)
 scale = float(np.max(np.abs(np.asarray(single.displacement))))
 np.testing.assert_allclose(np.asarray(sharded.displacement), np.asarray(single.displacement), rtol=1e-12, atol=1e-12 * scale)
+np.testing.assert_allclose(np.asarray(vmapped.displacement), np.asarray(single.displacement), rtol=1e-12, atol=1e-12 * scale)
 # a batch of 3 on 2 devices is padded with a copy of its last member, and the padding dropped
 odd = gcjax.run_batch(run, jax.tree_util.tree_map(lambda x: x[:3], batch))
 assert odd.displacement.shape[0] == 3
