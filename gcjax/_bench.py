@@ -260,15 +260,21 @@ def _compiled(function, *args):
 # ------------------------------------------------------------------------------------------- batching
 
 def batching(quick: bool) -> list[dict]:
+    """Seconds per simulation of a batch of copies of a 100-sphere crystal on one device (the compiled bond
+    kernel, plastic), ``vmap`` against ``lax.map`` (one member after another: what ``run_batch`` does on each
+    device for such a rollout, ``gcjax._rollout._loops_over_members``), per batch size, timed in turn."""
     lattice = hexagonal(20, 5)
     scene = _drive_scene(lattice)
     run = make_rollout(scene, steps=500, dt=stability_limit(scene) / 20, observe=Observe(peak_force=False))
     base = scene.particle_material()
-    rows = []
+    rows, calls = [], []
     for size in ((1, 4, 16) if quick else (1, 2, 4, 8, 16, 32, 64)):
         batch = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (size,) + x.shape), base)
-        seconds = _median_time(jax.jit(jax.vmap(run)), batch, repeats=2)
-        rows.append(dict(batch=size, seconds_per_simulation=seconds / size))
+        for mode, batched in (("vmap", jax.vmap(run)), ("lax.map", lambda b: jax.lax.map(run, b))):
+            calls.append((jax.jit(batched), (batch,)))
+            rows.append(dict(batch=size, mode=mode))
+    for row, seconds in zip(rows, _interleaved_times(calls, rounds=2, repeats=1)):
+        row["seconds_per_simulation"] = seconds / row["batch"]
     return rows
 
 

@@ -598,9 +598,15 @@ def plot_bench(report, out):
     if "batching" in report:
         rows = report["batching"]
         fig, ax = plt.subplots(figsize=(5, 3.6))
-        ax.semilogx([r["batch"] for r in rows], [r["seconds_per_simulation"] for r in rows], "o-", base=2)
-        ax.set_xlabel("batch size (vmap)")
+        for mode, marker in (("vmap", "o-"), ("lax.map", "s--")):  # rows before 2026-12-24 have no mode: vmap
+            chosen = [r for r in rows if r.get("mode", "vmap") == mode]
+            if chosen:
+                ax.semilogx([r["batch"] for r in chosen], [r["seconds_per_simulation"] for r in chosen], marker,
+                            base=2, label=mode + (" (run_batch's, compiled bond kernel)" if mode == "lax.map" else ""))
+        ax.set_xlabel("batch size (copies of a 100-sphere crystal, one device)")
         ax.set_ylabel("seconds per simulation")
+        ax.set_ylim(bottom=0)
+        ax.legend(fontsize=8)
         _save(fig, out / "batching.png")
 
     if "stability" in report:
