@@ -79,7 +79,8 @@ def _cpu_flags(cpuinfo: str | None = None) -> tuple[str, ...]:
 
 @functools.cache
 def _build() -> tuple[bool, str]:
-    """(registered, what happened): build the library if its cache entry is missing, load it, register it."""
+    """(registered, what happened): build the library if its cache entry is missing (with the widest vectors this
+    CPU has, else, where the compiler refuses their flags, the next narrower ones), load it, register it."""
     if os.environ.get("GCJAX_KERNEL", "1") == "0":
         return False, "off (GCJAX_KERNEL=0)"
     if jax.default_backend() != "cpu":
@@ -88,22 +89,28 @@ def _build() -> tuple[bool, str]:
     if compiler is None:
         return False, "no C++ compiler (set CXX, or install g++)"
     include = jax.ffi.include_dir()
-    flags = FLAGS + _cpu_flags()
-    key = hashlib.sha256(b"\0".join([SOURCE.read_bytes(), " ".join(flags).encode(), compiler.encode(),
-                                     jax.__version__.encode(), str(include).encode()])).hexdigest()[:16]
-    library = _cache_dir() / f"bonds-{key}.so"
-    try:
-        if not library.exists():
-            library.parent.mkdir(parents=True, exist_ok=True)
-            failure = _compile(compiler, flags, include, library)
-            if failure:
-                return False, f"the build failed ({compiler}): {failure[-400:]}"
-        handle = ctypes.cdll.LoadLibrary(str(library))
-    except OSError as error:  # an unwritable cache (set GCJAX_KERNEL_CACHE), a library that does not load
-        return False, f"{type(error).__name__}: {error}"
-    for name in TARGETS:
-        jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(handle, name)), platform="cpu")
-    return True, f"built ({library})"
+    widest, failures = _cpu_flags(), []
+    for vectors in dict.fromkeys((widest, widest[:1], ())):  # AVX-512, AVX2, the baseline: the first that builds
+        flags = FLAGS + vectors
+        key = hashlib.sha256(b"\0".join([SOURCE.read_bytes(), " ".join(flags).encode(), compiler.encode(),
+                                         jax.__version__.encode(), str(include).encode()])).hexdigest()[:16]
+        library = _cache_dir() / f"bonds-{key}.so"
+        try:
+            if not library.exists():
+                library.parent.mkdir(parents=True, exist_ok=True)
+                failure = _compile(compiler, flags, include, library)
+                if failure:  # a compiler that lacks these vector flags: try the next narrower ones
+                    failures.append(failure)
+                    continue
+            handle = ctypes.cdll.LoadLibrary(str(library))
+        except OSError as error:  # an unwritable cache (set GCJAX_KERNEL_CACHE), a library that does not load
+            return False, f"{type(error).__name__}: {error}"
+        for name in TARGETS:
+            jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(handle, name)), platform="cpu")
+        fallback = f"; with {' '.join(vectors) or 'the baseline flags'}, as {len(failures)} wider build(s) failed: " \
+                   f"{failures[0][-300:]}" if failures else ""
+        return True, f"built ({library}){fallback}"
+    return False, f"the build failed ({compiler}): {failures[0][-400:]}"
 
 
 def _compile(compiler, flags, include, library) -> str:

@@ -81,6 +81,24 @@ def test_the_avx512_build_gives_the_avx2_builds_bits(tmp_path):
     assert digests[0] == digests[1]
 
 
+@pytest.mark.slow  # ~25 s: a build of the library
+@pytest.mark.skipif("-mavx512f" not in _kernel._cpu_flags(), reason="no AVX-512 here")
+def test_a_compiler_without_the_avx512_flags_builds_with_avx2(tmp_path):
+    """Where the compiler refuses the AVX-512 flags, the kernel is built with AVX2 and its status says why."""
+    compiler = tmp_path / "no-avx512-g++"
+    compiler.write_text('#!/bin/sh\ncase "$*" in *-mavx512f*) echo "unrecognized: -mavx512f" >&2; exit 1;; esac\n'
+                        'exec g++ "$@"\n')
+    compiler.chmod(0o755)
+    code = ("import gcjax._kernel as k\n"
+            "assert k.available(), k.status()\n"
+            "print(k.status())\n")
+    env = dict(os.environ, JAX_PLATFORMS="cpu", GCJAX_KERNEL_CACHE=str(tmp_path / "cache"), CXX=str(compiler))
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "with -mavx2, as 1 wider build(s) failed: unrecognized: -mavx512f" in done.stdout
+    assert len(list((tmp_path / "cache").glob("*.so"))) == 1
+
+
 def _scene(case, law):
     rng = np.random.default_rng(3)
     if case == "chain":  # a chain on the bond table (structured=False): an impactor flat on a base
