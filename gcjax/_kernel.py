@@ -56,15 +56,15 @@ AVX512 = ("avx512f", "avx512dq", "avx512vl")  # the AVX-512 subsets the build as
 
 
 def _cpu_flags(cpuinfo: str | None = None) -> tuple[str, ...]:
-    """The widest vectors this CPU (``cpuinfo``: the text of /proc/cpuinfo, read where None) has: AVX-512 with 512-bit vectors preferred where it has :data:`AVX512`
-    (eight doubles a vector instruction), else ``-mavx2`` where it has AVX2 (four; 1.2-1.6x on the bond pass
-    against the baseline), else nothing: the baseline x86-64 / aarch64 build. Each lane's arithmetic is IEEE
-    either way (no FMA contraction, no reassociation), so the results are the same bits: AVX-512 against AVX2 on
-    this VM's EPYC (2026-12-24, two pairs of processes alternating, every final state's hash equal), the 1000-bead
-    chain's compiled step 6.40, 6.53 -> 4.44, 4.57 us (Hertz) and 14.1, 13.5 -> 10.1, 10.4 (plastic, default
-    observers), the 100-sphere hexagonal and HCP crystals 8.00, 7.85 -> 6.89, 7.23 and 12.9, 13.0 -> 10.6, 11.2
-    (Hertz), the 960-sphere HCP 81.8, 79.2 -> 72.3, 70.6 (Hertz) and 123, 115 -> 108, 110 (plastic). The flags
-    are part of the library's cache key, so a cache shared by other CPUs holds a build for each."""
+    """The widest vectors this CPU (``cpuinfo``: the text of /proc/cpuinfo, read where None) has: AVX-512 with 512-bit
+    vectors preferred where it has :data:`AVX512` (eight doubles a vector instruction), else ``-mavx2`` where it has
+    AVX2 (four; 1.2-1.6x on the bond pass against the baseline), else nothing: the baseline x86-64 / aarch64 build. Each
+    lane's arithmetic is IEEE either way (no FMA contraction, no reassociation), so the results are the same bits:
+    AVX-512 against AVX2 on this VM's EPYC (2026-12-24, two pairs of processes alternating, every final state's hash
+    equal), the 1000-bead chain's compiled step 6.40, 6.53 -> 4.44, 4.57 us (Hertz) and 14.1, 13.5 -> 10.1, 10.4
+    (plastic, default observers), the 100-sphere hexagonal and HCP crystals 8.00, 7.85 -> 6.89, 7.23 and 12.9, 13.0 ->
+    10.6, 11.2 (Hertz), the 960-sphere HCP 81.8, 79.2 -> 72.3, 70.6 (Hertz) and 123, 115 -> 108, 110 (plastic). The
+    flags are part of the library's cache key, so a cache shared by other CPUs holds a build for each."""
     if cpuinfo is None:
         try:
             cpuinfo = Path("/proc/cpuinfo").read_text()

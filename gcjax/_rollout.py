@@ -1218,11 +1218,11 @@ KERNEL_FORCES = "gcjax_kernel_forces"  # what a step recomputed in reverse mode 
 
 def _kept_in_reverse(values) -> list:
     """The compiled kernel's bond forces, per-particle sums (and overlaps, the guard's overlap ratio), named
-    :data:`KERNEL_FORCES` so that a step checkpointed with ``"step"`` keeps them: its recomputation in the backward
-    pass then runs no force pass (their reverse pass needs only their arguments, the step's state). Measured (240-sphere 3D crystal, smoothed
-    law, base, T = 500, five alternating processes, session 23): the gradient 0.216-0.223 s against 0.238-0.268 s
-    recomputing them (gradient / forward ~3.7 against ~4.2; with two host devices, three alternations, 0.232-0.271
-    against 0.263-0.279 s), bit-identical, 50.6 against 39.6 MiB of temporaries. With ``"sqrt"`` (each step
+    :data:`KERNEL_FORCES` so that a step checkpointed with ``"step"`` keeps them: its recomputation in the backward pass
+    then runs no force pass (their reverse pass needs only their arguments, the step's state). Measured (240-sphere 3D
+    crystal, smoothed law, base, T = 500, five alternating processes, session 23): the gradient 0.216-0.223 s against
+    0.238-0.268 s recomputing them (gradient / forward ~3.7 against ~4.2; with two host devices, three alternations,
+    0.232-0.271 against 0.263-0.279 s), bit-identical, 50.6 against 39.6 MiB of temporaries. With ``"sqrt"`` (each step
     recomputed inside its blocks) the same to round-off: 9.4e-17 relative on the design tests' smoothed problem."""
     return [checkpoint_name(x, KERNEL_FORCES) for x in values]
 
