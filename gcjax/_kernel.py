@@ -89,10 +89,10 @@ def _build() -> tuple[bool, str]:
     if compiler is None:
         return False, "no C++ compiler (set CXX, or install g++)"
     include = jax.ffi.include_dir()
-    widest, failures = _cpu_flags(), []
+    widest, failures, source = _cpu_flags(), [], SOURCE.read_bytes()
     for vectors in dict.fromkeys((widest, widest[:1], ())):  # AVX-512, AVX2, the baseline: the first that builds
         flags = FLAGS + vectors
-        key = hashlib.sha256(b"\0".join([SOURCE.read_bytes(), " ".join(flags).encode(), compiler.encode(),
+        key = hashlib.sha256(b"\0".join([source, " ".join(flags).encode(), compiler.encode(),
                                          jax.__version__.encode(), str(include).encode()])).hexdigest()[:16]
         library = _cache_dir() / f"bonds-{key}.so"
         try:

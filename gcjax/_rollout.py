@@ -926,7 +926,7 @@ def _guard_update(static, energy0):
             bond_ratio = _kernel.overlap_ratio(kin[0], limits[0])
         if kinetic is None:  # NaN or inf where any velocity or displacement is (one pass over the particles)
             kinetic = _kinetic_energy(arrays, mass, new_state, poisoned=True)[1]
-        wall_ratio = jnp.max(2.0 * kin[3] / limits[1], initial=0.0)
+        wall_ratio = _kernel.overlap_ratio(2.0 * kin[3], limits[1])
         overlap = jnp.where(error[1] == 0, jnp.maximum(guard.overlap, jnp.maximum(bond_ratio, wall_ratio)),
                             guard.overlap)
         bad_state = ~jnp.isfinite(kinetic + jnp.sum(new_state.flat_displacement))
@@ -1249,16 +1249,17 @@ def _fused_step(static: _Static, arrays):
     measures of :func:`_guard_update`: the largest bond overlap ratio at the step's start (bonds' ``limit``), the
     new state's kinetic energy (made non-finite where any displacement is)."""
     def reference(u, v, bond, delta_max, curve, load, mass, dt, limit):
-        def forces(x):
-            return _bond_forces(static, arrays, bond, (delta_max, None), (*_bond_kinematics(static, arrays, x), None),
-                                (curve,))
+        def forces(kinematics):
+            return _bond_forces(static, arrays, bond, (delta_max, None), (*kinematics, None), (curve,))
 
         def acceleration(force):
             return (force if load is None else force + load) / mass[:, None]
 
-        first = forces(u)
-        new = rk4_step(lambda s: (s[1], acceleration(forces(s[0])[1])), (u, v), dt, k1=(v, acceleration(first[1])))[0]
-        ratio = _kernel.overlap_ratio(_bond_kinematics(static, arrays, u)[0], limit)
+        start = _bond_kinematics(static, arrays, u)  # the first stage's overlaps, and the guard's
+        first = forces(start)
+        new = rk4_step(lambda s: (s[1], acceleration(forces(_bond_kinematics(static, arrays, s[0]))[1])), (u, v), dt,
+                       k1=(v, acceleration(first[1])))[0]
+        ratio = _kernel.overlap_ratio(start[0], limit)
         no_flats = jnp.zeros(0, u.dtype)
         return first, new, (ratio, _kinetic_energy(arrays, mass, _State(*new, no_flats, no_flats), poisoned=True)[1])
 
