@@ -4,6 +4,7 @@ quotes ratios measured in the same run (this machine's timings are noisy)."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import json
@@ -17,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _rollout
 from ._contact import ContactLaw, contact_parameters
 from ._friction import Friction
 from ._lattice import chain, hcp, hexagonal
@@ -375,7 +377,9 @@ def step_cost(quick: bool) -> list[dict]:
     """Per-step time, passes over memory (fusions) per step and compile time of the 1000-bead chain on
     its structured path (z component only, shifted slices, no square root) and on the general bond table,
     beside the bare plain-JAX stencil of issue 11; of the 960-sphere periodic HCP crystal (bond table and
-    compiled kernel); and of 100-sphere scenes (:func:`_small_scenes`). Every case is compiled first and
+    compiled kernel, and the kernel's table step forced past its bond limit); and of 100-sphere scenes
+    (:func:`_small_scenes`: the chosen path and, in 2D and 3D, the kernel's bond pass a stage in place of its table
+    step, :func:`_table_step_bonds`). Every case is compiled first and
     then all are timed in turn (:func:`_interleaved_times`), so that each ratio compares the same minutes."""
     off = Observe(peak_speed=False, peak_force=False, flat_force=False)
     n, steps = 1000, 1000 if quick else 4000
@@ -394,8 +398,13 @@ def step_cost(quick: bool) -> list[dict]:
                      fusions_per_step=_step_passes(compiled), compile_s=time.perf_counter() - start))
     calls.append((compiled, (u0, v0)))
 
-    def add(scene_label, label, scene, case_steps, observe, **options):
-        compiled, material_, compile_s, path = _compiled_rollout(scene, case_steps, observe, **options)
+    def add(scene_label, label, scene, case_steps, observe, *, table_step_bonds=None, **options):
+        # table_step_bonds: the compiled table step's bond limit in place of TABLE_STEP_BONDS (0: the bond pass a
+        # stage), for the step that decided it
+        with _table_step_bonds(table_step_bonds):
+            compiled, material_, compile_s, path = _compiled_rollout(scene, case_steps, observe, **options)
+        if table_step_bonds is not None:
+            path += ", forced past its bond limit" if table_step_bonds else ", no table step (the bond pass a stage)"
         rows.append(dict(scene=scene_label, case=f"gcjax {label}, {path}", steps=case_steps,
                          fusions_per_step=_step_passes(compiled), compile_s=compile_s))
         calls.append((compiled, (material_,)))
@@ -415,17 +424,34 @@ def step_cost(quick: bool) -> list[dict]:
             add("1000-bead chain", label, scene, steps, observe, dt=step_dt, structured=structured, kernel=kernel)
     crystal = hcp(12, 10, 8)
     for label, law in (("hertz", ContactLaw(kind="hertz")), ("plastic", ContactLaw())):
+        scene = _drive_scene(crystal, law=law, name="ss302")
         for kernel in (False, True):
-            add("960-sphere HCP", f"{label}, observers off", _drive_scene(crystal, law=law, name="ss302"),
-                100 if quick else 400, off, kernel=kernel)
+            add("960-sphere HCP", f"{label}, observers off", scene, 100 if quick else 400, off, kernel=kernel)
+        add("960-sphere HCP", f"{label}, observers off", scene, 100 if quick else 400, off, kernel=True,
+            table_step_bonds=10 ** 9)
     for scene_label, label, scene, observe in _small_scenes(off):
         add(scene_label, label, scene, 2000, observe)  # the path gcjax chooses
+        if scene.lattice.dimension > 1:
+            add(scene_label, label, scene, 2000, observe, table_step_bonds=0)
     for row, seconds in zip(rows, _interleaved_times(calls)):
         row["seconds_per_step"] = seconds / row.pop("steps")
     stencil = rows[0]["seconds_per_step"]
     for row in rows:
         row["ratio_to_stencil"] = row["seconds_per_step"] / stencil
     return rows
+
+
+@contextlib.contextmanager
+def _table_step_bonds(limit):
+    """:func:`make_rollout` with ``limit`` (None: as it is) in place of the compiled table step's bond limit
+    (:data:`gcjax._rollout.TABLE_STEP_BONDS`): 0 runs the kernel's bond pass at each RK4 stage and the integrator in
+    XLA, a large limit the table step at any size; the step-cost section measures both beside the chosen step."""
+    chosen = _rollout.TABLE_STEP_BONDS
+    _rollout.TABLE_STEP_BONDS = chosen if limit is None else limit
+    try:
+        yield
+    finally:
+        _rollout.TABLE_STEP_BONDS = chosen
 
 
 def _small_scenes(off):

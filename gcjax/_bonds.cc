@@ -266,12 +266,22 @@ inline Separation<T> separation(int64_t e, const T* __restrict u, const int32_t*
   return {x, y, z, r, delta};
 }
 
+// The first n elements of a scratch vector, from a 64-byte boundary (a cache line, an AVX-512 vector): a vector's
+// own storage is 16-byte aligned, and a vectorised loop over a misaligned array splits its loads across lines.
+template <typename T>
+T* aligned(std::vector<T>& scratch, int64_t n) {
+  constexpr int64_t kLine = 64, kExtra = kLine / sizeof(T);
+  scratch.resize(n + kExtra);
+  const auto address = reinterpret_cast<std::uintptr_t>(scratch.data());
+  return reinterpret_cast<T*>((address + kLine - 1) & ~std::uintptr_t(kLine - 1));
+}
+
 // Rows (b + 1, 3) of per-bond vectors in ``scratch``, the last one (the slot table's pad b) zero.
 template <typename T>
 T* padded_rows(std::vector<T>& scratch, int64_t b) {
-  scratch.resize(3 * (b + 1));
-  for (int c = 0; c < 3; ++c) scratch[3 * b + c] = T(0);
-  return scratch.data();
+  T* rows = aligned(scratch, 3 * (b + 1));
+  for (int c = 0; c < 3; ++c) rows[3 * b + c] = T(0);
+  return rows;
 }
 
 // out[p] = sum over p's slots z of signs[p, z] rows[table[p, z]] (gcjax._rollout._bond_sum): + at j, - at i, in
@@ -309,10 +319,10 @@ inline T larger(T candidate, T so_far) {  // max propagating NaN
 
 template <typename T>
 struct Measures {
-  alignas(32) T largest[kLanes] = {}, kinetic[kLanes] = {};
+  alignas(64) T largest[kLanes] = {}, kinetic[kLanes] = {};
 
   void ratios(int64_t bonds, const T* __restrict delta, const T* __restrict limit) {
-    alignas(32) T r[kChunk];
+    alignas(64) T r[kChunk];
     for (int64_t k = 0; k < bonds; ++k) r[k] = delta[k] / limit[k];
     int64_t k = 0;
     for (; k + kLanes <= bonds; k += kLanes)
@@ -321,7 +331,7 @@ struct Measures {
   }
 
   void energies(int64_t m, const T* __restrict mass, const T* __restrict u, const T* __restrict v) {
-    alignas(32) T e[kChunk];
+    alignas(64) T e[kChunk];
     for (int64_t k = 0; k < m; ++k) e[k] = T(0.5) * mass[k] * (v[k] * v[k]) + T(0) * u[k];
     int64_t k = 0;
     for (; k + kLanes <= m; k += kLanes)
@@ -354,7 +364,7 @@ void bond_pass(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, const
   T* __restrict chunk_ratio = chunk_ratios.data();  // each chunk's largest delta / limit (this thread's vector)
   in_chunks(pool, b, [&](int64_t first, int64_t last) {
     for (int64_t begin = first; begin < last; begin += kChunk) {
-      T delta[kChunk], dist[kChunk], dx[kChunk], dy[kChunk], dz[kChunk];
+      alignas(64) T delta[kChunk], dist[kChunk], dx[kChunk], dy[kChunk], dz[kChunk];
       const int64_t m = std::min(last - begin, kChunk);
       for (int64_t k = 0; k < m; ++k) {  // geometry: gathers, then straight-line arithmetic (vectorised)
         const Separation<T> g = separation(begin + k, u, bond_i, bond_j, d0, d0_norm, gap0);
@@ -458,16 +468,17 @@ void rk4(int64_t n, const T* u, const T* v, const T* load, const T* mass, T dt, 
   Measures<T> measures;
   const int64_t b = n - 1;
   static thread_local std::vector<T> scratch;
-  scratch.resize(5 * n);
-  T* const a[3] = {scratch.data(), scratch.data() + n, scratch.data() + 2 * n};  // k1-k3's accelerations
-  T* const stage_v[2] = {scratch.data() + 3 * n, scratch.data() + 4 * n};        // k2, k3's velocities
+  const int64_t stride = (n + 7) / 8 * 8;  // each array from a 64-byte boundary
+  T* const base = aligned(scratch, 5 * stride);
+  T* const a[3] = {base, base + stride, base + 2 * stride};  // k1-k3's accelerations
+  T* const stage_v[2] = {base + 3 * stride, base + 4 * stride};  // k2, k3's velocities
   const T half = T(0.5) * dt, h[4] = {T(0), half, half, dt};  // stage s: x = u + h[s] v', v' of stage s - 1
   const T* previous_v[4] = {nullptr, v, stage_v[0], stage_v[1]};
   for (int s = 0; s < 4; ++s) {
     T before = T(0);  // the push of the bond before the block
     for (int64_t begin = 0; begin < n; begin += kBlock) {
       const int64_t end = std::min(n, begin + kBlock), m = end - begin, bonds = std::min(end, b) - begin;
-      alignas(32) T x[kBlock + 1], delta[kBlock], stage_bond_force[kBlock], push[kBlock + 1], force[kBlock];
+      alignas(64) T x[kBlock + 1], delta[kBlock], stage_bond_force[kBlock], push[kBlock + 1], force[kBlock];
       positions(begin, std::min(n, end + 1), u, previous_v[s], h[s], x);
       overlaps(bonds, gap0 + begin, sign, x, delta);
       if (s == 0) measures.ratios(bonds, delta, limit + begin);
@@ -492,6 +503,83 @@ void rk4(int64_t n, const T* u, const T* v, const T* load, const T* mass, T dt, 
 }
 
 }  // namespace chain
+
+// The bond table's RK4 step (no flats, no friction), in the arithmetic that XLA makes of gcjax._integrate.rk4_step
+// and gcjax._rollout._forces (its optimised HLO, 2026-12-24): per stage the positions x = u + h v' over the 3N
+// components, the bond pass (bond_pass: the overlaps, the law, the pushes and their sums through the slot table),
+// a = (F + F_load) (1 / m) (XLA multiplies by the reciprocal of the masses broadcast over the components) and the
+// stage velocity v + h a of the stage before; the last stage ends in u + (v + 2 v_2 + 2 v_3 + v_4) (dt (1 / 6)), and
+// the same for v (XLA takes the division by 6 as a product and folds it into dt).
+namespace table {
+
+template <bool kLoad, typename T>
+void accelerations(int64_t m, const T* __restrict force, const T* __restrict load, const T* __restrict inverse_mass,
+                   T* __restrict a) {
+  for (int64_t k = 0; k < m; ++k) a[k] = (kLoad ? force[k] + load[k] : force[k]) * inverse_mass[k];
+}
+
+template <bool kLoad, typename T>
+void increment(int64_t m, const T* __restrict u, const T* __restrict v, const T* __restrict force,
+               const T* __restrict load, const T* __restrict inverse_mass, T dt, const T* __restrict a0,
+               const T* __restrict a1, const T* __restrict a2, const T* __restrict v0, const T* __restrict v1,
+               T* __restrict u_new, T* __restrict v_new) {
+  const T sixth = dt * (T(1) / T(6));
+  for (int64_t k = 0; k < m; ++k) {
+    const T a3 = (kLoad ? force[k] + load[k] : force[k]) * inverse_mass[k];
+    const T v2 = v[k] + dt * a2[k];
+    u_new[k] = u[k] + (v[k] + T(2) * v0[k] + T(2) * v1[k] + v2) * sixth;
+    v_new[k] = v[k] + (a0[k] + T(2) * a1[k] + T(2) * a2[k] + a3) * sixth;
+  }
+}
+
+template <bool kLoad, typename T, typename Law>
+void rk4(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, const T* u, const T* v, const T* load,
+         const T* mass, T dt, const int32_t* bond_i, const int32_t* bond_j, const T* d0, const T* d0_norm,
+         const T* gap0, const int32_t* table, const T* signs, const T* limit, const Law& law, T* first_bond_force,
+         T* first_force, T* first_overlap, T* u_new, T* v_new, T* ratio, T* kinetic) {
+  const int64_t m = 3 * n;
+  static thread_local std::vector<T> scratch, stage_bond_force;
+  const int64_t stride = (m + 7) / 8 * 8;  // each array from a 64-byte boundary
+  T* const base = aligned(scratch, 9 * stride);
+  T* const bond_force = aligned(stage_bond_force, b);
+  T* const a[3] = {base, base + stride, base + 2 * stride};  // k1-k3's accelerations
+  T* const stage_v[2] = {base + 3 * stride, base + 4 * stride};  // k2, k3's velocities
+  T* const x = base + 5 * stride;
+  T* const force = base + 6 * stride;
+  T* const component_mass = base + 7 * stride;  // each particle's mass and its reciprocal, on its components
+  T* const inverse_mass = base + 8 * stride;
+  for (int64_t p = 0; p < n; ++p) {
+    std::fill(component_mass + 3 * p, component_mass + 3 * p + 3, mass[p]);
+    std::fill(inverse_mass + 3 * p, inverse_mass + 3 * p + 3, T(1) / mass[p]);
+  }
+  const T half = T(0.5) * dt, h[4] = {T(0), half, half, dt};
+  const T* previous_v[4] = {nullptr, v, stage_v[0], stage_v[1]};
+  for (int s = 0; s < 4; ++s) {
+    if (s == 0) {
+      *ratio = T(0);
+      bond_pass(pool, n, b, width, u, bond_i, bond_j, d0, d0_norm, gap0, table, signs, law, first_force,
+                first_bond_force, first_overlap, limit, ratio);
+    } else {
+      chain::positions(0, m, u, previous_v[s], h[s], x);
+      bond_pass(pool, n, b, width, x, bond_i, bond_j, d0, d0_norm, gap0, table, signs, law, force, bond_force);
+    }
+    const T* sum = s ? force : first_force;
+    if (s < 3) {
+      accelerations<kLoad>(m, sum, load, inverse_mass, a[s]);
+      if (s) chain::stage_velocities(m, v, h[s], a[s - 1], stage_v[s - 1]);
+    } else {
+      increment<kLoad>(m, u, v, sum, load, inverse_mass, dt, a[0], a[1], a[2], stage_v[0], stage_v[1], u_new,
+                       v_new);
+    }
+  }
+  Measures<T> measures;
+  for (int64_t begin = 0; begin < m; begin += kChunk)
+    measures.energies(std::min(kChunk, m - begin), component_mass + begin, u_new + begin, v_new + begin);
+  T unused;
+  measures.write(&unused, kinetic);
+}
+
+}  // namespace table
 
 // The kinematics kernel: each bond's overlap and, with ``rate``, its overlap rate
 // d delta/dt = -(v_j - v_i).n (gcjax._rollout._bond_kinematics and _overlap_rates), for the step's start.
@@ -1013,6 +1101,61 @@ ffi::Error chain_plastic_rk4(Buf<DT> u, Buf<DT> v, Buf<DT> load, Buf<DT> mass, B
   return ffi::Error::Success();
 }
 
+// The bond table's RK4 step under ``law`` (table::rk4): u, v (N, 3), the load (N, 3; unread without with_load),
+// the masses (N,), dt (), the bond geometry and slot table, each bond's overlap limit (B,); returns the bond forces,
+// force sums and overlaps at the step's start, the new (u, v) and the guard's measures (the largest overlap ratio,
+// the kinetic energy: ()).
+template <ffi::DataType DT>
+struct TableStep {
+  ffi::ThreadPool& pool;
+  Buf<DT> &u, &v, &load, &mass, &dt;
+  Buf<ffi::S32> &bond_i, &bond_j;
+  Buf<DT> &d0, &d0_norm, &gap0;
+  Buf<ffi::S32>& table;
+  Buf<DT> &signs, &limit;
+  ffi::ResultBuffer<DT> &first_bond_force, &first_force, &first_overlap, &u_new, &v_new, &ratio, &kinetic;
+
+  template <typename Law>
+  void run(const Law& law, bool with_load) {
+    using T = ffi::NativeType<DT>;
+    const auto step = with_load ? table::rk4<true, T, Law> : table::rk4<false, T, Law>;
+    step(pool, u.dimensions()[0], bond_i.dimensions()[0], table.dimensions()[1], u.typed_data(), v.typed_data(),
+         load.typed_data(), mass.typed_data(), dt.typed_data()[0], bond_i.typed_data(), bond_j.typed_data(),
+         d0.typed_data(), d0_norm.typed_data(), gap0.typed_data(), table.typed_data(), signs.typed_data(),
+         limit.typed_data(), law, first_bond_force->typed_data(), first_force->typed_data(),
+         first_overlap->typed_data(), u_new->typed_data(), v_new->typed_data(), ratio->typed_data(),
+         kinetic->typed_data());
+  }
+};
+
+#define GCJAX_TABLE_STEP_PARAMETERS                                                                                  \
+  ffi::ThreadPool pool, Buf<DT> u, Buf<DT> v, Buf<DT> load, Buf<DT> mass, Buf<DT> dt, Buf<ffi::S32> bond_i,          \
+      Buf<ffi::S32> bond_j, Buf<DT> d0, Buf<DT> d0_norm, Buf<DT> gap0, Buf<ffi::S32> table, Buf<DT> signs,           \
+      Buf<DT> limit
+#define GCJAX_TABLE_STEP_RESULTS                                                                                     \
+  ffi::ResultBuffer<DT> first_bond_force, ffi::ResultBuffer<DT> first_force, ffi::ResultBuffer<DT> first_overlap,   \
+      ffi::ResultBuffer<DT> u_new, ffi::ResultBuffer<DT> v_new, ffi::ResultBuffer<DT> ratio,                         \
+      ffi::ResultBuffer<DT> kinetic, bool with_load
+#define GCJAX_TABLE_STEP(...)                                                                                        \
+  TableStep<DT>{pool, u, v, load, mass, dt, bond_i, bond_j, d0, d0_norm, gap0, table, signs, limit,                 \
+                first_bond_force, first_force, first_overlap, u_new, v_new, ratio, kinetic}                          \
+      .run(__VA_ARGS__, with_load)
+
+template <ffi::DataType DT>
+ffi::Error table_hertz_rk4(GCJAX_TABLE_STEP_PARAMETERS, Buf<DT> hertz, GCJAX_TABLE_STEP_RESULTS) {
+  GCJAX_TABLE_STEP(Hertz<ffi::NativeType<DT>>{hertz.typed_data()});
+  return ffi::Error::Success();
+}
+
+template <ffi::DataType DT>
+ffi::Error table_plastic_rk4(GCJAX_TABLE_STEP_PARAMETERS, Buf<DT> hertz, Buf<DT> delta_y, Buf<DT> delta_p,
+                             Buf<DT> alpha, Buf<DT> beta, Buf<DT> linear_scale, Buf<DT> two_radius, Buf<DT> c2,
+                             Buf<DT> delta_max, Buf<DT> k_un, Buf<DT> delta_r, GCJAX_TABLE_STEP_RESULTS) {
+  GCJAX_TABLE_STEP(plastic<DT>(hertz, delta_y, delta_p, alpha, beta, linear_scale, two_radius, c2, delta_max, k_un,
+                               delta_r));
+  return ffi::Error::Success();
+}
+
 // The exact plastic law alone on given overlaps (the structured paths, whose slices stay in JAX): the bond forces (B,).
 template <ffi::DataType DT>
 ffi::Error plastic_law(ffi::ThreadPool pool, Buf<DT> delta, Buf<DT> hertz, Buf<DT> delta_y, Buf<DT> delta_p,
@@ -1238,6 +1381,24 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(chain_hertz_rk4), chain_hertz_rk4<GCJ
                               GCJAX_CHAIN_HERTZ_RK4(GCJAX_DT));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(chain_plastic_rk4), chain_plastic_rk4<GCJAX_DT>,
                               GCJAX_CHAIN_PLASTIC_RK4(GCJAX_DT));
+
+// the pool; u, v (N, 3), the load (N, 3), the masses (N,), dt (), bond_i, bond_j, d0, d0_norm, gap0, table, signs,
+// the overlap limits (B,) and the law's per-bond operands; returns the first stage's bond forces (B,), force sums
+// (N, 3) and overlaps (B,), the new (u, v), the largest overlap ratio and the kinetic energy ()
+#define GCJAX_TABLE_RK4(DT) ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
+    .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<ffi::S32>>().Arg<Buf<ffi::S32>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
+    .Arg<Buf<DT>>().Arg<Buf<ffi::S32>>().Arg<Buf<DT>>().Arg<Buf<DT>>()
+#define GCJAX_TABLE_RK4_RETURNS(DT) .Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>() \
+    .Ret<Buf<DT>>().Ret<Buf<DT>>().Attr<bool>("with_load")
+#define GCJAX_TABLE_HERTZ_RK4(DT) GCJAX_TABLE_RK4(DT).Arg<Buf<DT>>() GCJAX_TABLE_RK4_RETURNS(DT)
+#define GCJAX_TABLE_PLASTIC_RK4(DT) GCJAX_TABLE_RK4(DT).Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
+    .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
+    .Arg<Buf<DT>>() GCJAX_TABLE_RK4_RETURNS(DT)
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(table_hertz_rk4), table_hertz_rk4<GCJAX_DT>,
+                              GCJAX_TABLE_HERTZ_RK4(GCJAX_DT));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(table_plastic_rk4), table_plastic_rk4<GCJAX_DT>,
+                              GCJAX_TABLE_PLASTIC_RK4(GCJAX_DT));
 
 // delta (B,) and the plastic law's 11 per-bond operands; returns the bond forces (B,)
 #define GCJAX_PLASTIC_LAW(DT) ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \

@@ -33,8 +33,8 @@ import numpy as np
 
 from ._contact import SWITCH_FLOOR
 
-__all__ = ["available", "status", "bond_kinematics", "bond_forces", "chain_rk4_step", "plastic_law", "smoothed_law",
-           "grown_history"]
+__all__ = ["available", "status", "bond_kinematics", "bond_forces", "chain_rk4_step", "table_rk4_step", "plastic_law",
+           "smoothed_law", "grown_history"]
 
 SOURCE = Path(__file__).with_name("_bonds.cc")
 # IEEE arithmetic as written (no FMA contraction: the same round-off as the JAX reference), without errno or
@@ -45,7 +45,8 @@ TARGETS = tuple(f"gcjax_{name}_{dtype}" for name in ("hertz", "plastic", "histor
                                                     "plastic_law",
                                                     "smoothed_law", "smoothed_law_vjp", "push", "push_vjp",
                                                     "kinematics_vjp", "chain_hertz_rk4",
-                                                    "chain_plastic_rk4") for dtype in ("f64", "f32"))
+                                                    "chain_plastic_rk4", "table_hertz_rk4",
+                                                    "table_plastic_rk4") for dtype in ("f64", "f32"))
 
 
 def _cache_dir() -> Path:
@@ -376,6 +377,34 @@ def chain_rk4_step(kind: str, gap0, sign: float, reference):
     else:
         function = jax.custom_vjp(batched)
         function.defvjp(lambda *args: jax.vjp(reference, *args), lambda pull, cotangent: pull(cotangent))
+    return function
+
+
+def table_rk4_step(kind: str, geometry: dict, reference):
+    """One RK4 step of the bond table without flats or friction in one kernel call, ``f(u, v, bond, delta_max, curve,
+    load, mass, dt, limit) -> ((bond forces (B,), force sums (N, 3), overlaps (B,)) at the step's start, (u, v)
+    after the step, (largest overlap ratio, kinetic energy))`` (``u``, ``v``, ``load`` (N, 3); ``load`` or None;
+    ``limit`` (B,) each bond's overlap limit): per stage the bond pass of :func:`bond_forces` (the C++ law ``kind``,
+    "hertz" or "plastic", the exact law with its history fixed over the step), a = (F + load) / m and the stage
+    states and increment of :func:`gcjax._integrate.rk4_step`, in its arithmetic; the guard's measures as
+    :func:`chain_rk4_step`'s (the kinetic energy summed over the 3N components in eight lanes: equal to round-off).
+    ``reference``: the same function on :func:`bond_forces`'s calls and ``rk4_step``; the derivatives are its
+    (``custom_vjp``, whose primal then runs in place of the call), and a ``vmap`` batch runs the call once per
+    member. ``geometry``: the bond arrays and slot table, as :func:`bond_forces`'s."""
+    _require()
+    bonds = _Bonds(geometry)
+
+    def call(u, v, bond, delta_max, curve, load, mass, dt, limit):
+        n_bonds, shape = bonds.n_bonds, u.shape
+        out = bonds._call(f"table_{kind}_rk4", u, ((n_bonds,), shape, (n_bonds,), shape, shape, (), ()), u, v,
+                          u if load is None else load, mass.astype(u.dtype), jnp.asarray(dt, u.dtype),
+                          *bonds._pairs(u), bonds.table, bonds.signs.astype(u.dtype),
+                          *_per_bond((limit,), n_bonds, u.dtype),
+                          *_law_arrays(kind, n_bonds, bond, delta_max, curve, u.dtype), with_load=load is not None)
+        return out[:3], out[3:5], out[5:]
+
+    function = jax.custom_vjp(call)
+    function.defvjp(lambda *args: jax.vjp(reference, *args), lambda pull, cotangent: pull(cotangent))
     return function
 
 

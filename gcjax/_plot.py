@@ -700,8 +700,9 @@ def _step_bars(ax, labels, times, colours, notes, xlabel):
 
 def _plot_step_cost(rows, path):
     """Per-step time against the bare stencil, with the passes over memory (fusions) of each step."""
-    fig, ax = plt.subplots(figsize=(9.5, 0.42 * len(rows) + 1.4))
-    labels = [f"{r['scene']}: {r['case']}" for r in rows]
+    fig, ax = plt.subplots(figsize=(11, 0.42 * len(rows) + 1.4))
+    labels = [f"{r['scene']}: {r['case']}".replace("compiled bond kernel, compiled step", "kernel's table step")
+              .replace("compiled bond kernel", "bond kernel") for r in rows]
     times = [r["seconds_per_step"] * 1e6 for r in rows]
     colours = ["tab:gray" if "peer" in r["case"] else "tab:green" if "slices" in r["case"]
                else "tab:orange" if "kernel" in r["case"] else "tab:blue"

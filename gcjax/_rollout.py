@@ -209,7 +209,7 @@ class _Static:
     starts_apart: bool = False  # no contact overlaps at the start (_starts_apart): the energy given is kinetic
     kernel: bool = False  # bond forces and bond history from the compiled kernel (gcjax._kernel)
     law_kernel: bool = False  # structured paths: the exact law and history, or the smoothed law's reverse pass, in C++
-    step_kernel: bool = False  # a collinear chain's whole RK4 step in one kernel call (_fused_chain)
+    step_kernel: bool = False  # the whole RK4 step in one kernel call: a collinear chain's or the bond table's
 
 
 def _neighbour_table(n, i, j):
@@ -1179,7 +1179,7 @@ def _path_name(static: _Static) -> str:
     slices with ", compiled plastic law" where the kernel evaluates the exact law and the history, ", compiled law
     reverse pass" where it differentiates the smoothed law, ", compiled step" where it runs the whole RK4 step."""
     if static.kernel:
-        return "compiled bond kernel"
+        return "compiled bond kernel" + (", compiled step" if static.step_kernel else "")
     if not static.axial and static.topology != "chain":
         return "bond table"
     law = ", compiled step" if static.step_kernel else "" if not static.law_kernel else \
@@ -1266,6 +1266,44 @@ def _fused_step(static: _Static, arrays):
     return _kernel.chain_rk4_step(static.law.kind, arrays["gap0"], static.axial_sign, reference)
 
 
+TABLE_STEP_BONDS = 2048  # the most bonds of a scene whose RK4 step the kernel runs in one call (_fused_table)
+
+
+def _fused_table(static: _Static) -> bool:
+    """Whether the step's RK4 runs as one kernel call on the bond table (:func:`gcjax._kernel.table_rk4_step`): the
+    compiled bond kernel's scenes without flats, friction or a neighbour list, Hertz or the exact plastic law, RK4,
+    with at most :data:`TABLE_STEP_BONDS` bonds (the kernel's bond pass on one thread). Measured (2026-12-24, one
+    process, the call and the bond pass a stage alternating, each its least of nine rounds; `gcjax bench`'s
+    step-cost section times both): 100-sphere crystals, 22 -> 12 passes a step with observers off, 27 -> 17 with the
+    default ones: hexagonal Hertz 9.57 -> 8.26 us, plastic 15.64 -> 14.20, HCP Hertz 14.41 -> 13.61, plastic
+    23.35 -> 21.70; 288 spheres (1728 bonds) 0.99x, 384 (2304) 1.01x; 960 spheres (5760 bonds, the pass on two
+    threads) 1.02-1.13x slower, as session 28 found it: so not there."""
+    return (static.kernel and not static.law.smoothing and static.integrator == "rk4" and not static.n_flats
+            and static.friction is None and static.neighbours is None and not static.rate_dependent
+            and static.n_bonds <= TABLE_STEP_BONDS)
+
+
+def _table_step(static: _Static, arrays, kernel_forces):
+    """The bond table's RK4 step as one kernel call, ``f(u, v, bond, delta_max, curve, load, mass, dt, limit) ->
+    ((bond forces, force sums, overlaps) at the step's start, (u, v) after it, the guard's measures)``; its reference
+    (and derivatives) what the step runs without it: the bond pass ``kernel_forces`` (:func:`_kernel_forces`) at
+    each stage, :func:`_forces`'s a = (F + load) / m, :func:`gcjax._integrate.rk4_step` and the measures of
+    :func:`_guard_update`, as :func:`_fused_step`'s."""
+    def reference(u, v, bond, delta_max, curve, load, mass, dt, limit):
+        def acceleration(force):
+            return (force if load is None else force + load) / mass[:, None]
+
+        bond_force, force, delta, ratio = _kept_in_reverse(kernel_forces(u, bond, delta_max, curve, limit))
+        new = rk4_step(lambda s: (s[1], acceleration(_kept_in_reverse(kernel_forces(s[0], bond, delta_max, curve,
+                                                                                    None)[:2])[1])),
+                       (u, v), dt, k1=(v, acceleration(force)))[0]
+        no_flats = jnp.zeros(0, u.dtype)
+        kinetic = _kinetic_energy(arrays, mass, _State(*new, no_flats, no_flats), poisoned=True)[1]
+        return (bond_force, force, delta), new, (ratio, kinetic)
+
+    return _kernel.table_rk4_step(static.law.kind, arrays, reference)
+
+
 def _pass(static: _Static, arrays, mat: Material, thresholds, end=None):
     """One rollout over ``static.steps`` steps of ``arrays["dt"]`` (``end``, traced: the blocks from step ``end``
     on skipped, their outputs 0); ``thresholds`` (N,) for arrival crossings or None. Each step reads as:
@@ -1296,7 +1334,19 @@ def _pass(static: _Static, arrays, mat: Material, thresholds, end=None):
     # the kernel's kinematics pass (the arithmetic of _bond_kinematics and _bond_rates); without a history or
     # in-step peaks (Hertz, lean observers) the first stage's bond pass gives the step's overlaps: no such pass
     measure = _kernel.bond_kinematics(arrays, with_rate=tracked) if static.kernel and tracked else None
-    fused = _fused_step(static, arrays) if static.step_kernel else None
+    fused = _fused_step(static, arrays) if static.step_kernel and not static.kernel else None
+    table_step = _table_step(static, arrays, kernel_forces) if static.step_kernel and static.kernel else None
+
+    def first_stage(state, bond, bond_law, external, mass, limit):
+        """The kernel's first bond pass: the bond forces and sums and the overlaps at the step's start, the guard's
+        measures and, where one call runs the whole step (:func:`_fused_table`), the new (u, v), else None."""
+        if table_step is not None:
+            first, moved, measured = table_step(state.displacement, state.velocity, bond, *bond_law, external, mass,
+                                                dt, limit)
+            *bonds, delta = _kept_in_reverse(first)
+            return bonds, delta, measured, moved
+        *bonds, delta, ratio = _kept_in_reverse(kernel_forces(state.displacement, bond, *bond_law, limit))
+        return bonds, delta, (ratio, None), None
 
     def step(carry, n):
         state, contacts, history, curves, previous, records, checks = carry
@@ -1304,21 +1354,19 @@ def _pass(static: _Static, arrays, mat: Material, thresholds, end=None):
             state, contacts, history, curves, previous = _refresh_contacts(static, arrays, base_params, mat, state,
                                                                            contacts, history, curves, previous)
         here, params = _with_contacts(arrays, base_params, contacts)
-        bonds = measured = None  # the first stage's bond forces and sums, the guard's measures, from a kernel
+        # the first stage's bond forces and sums, the guard's measures and the new (u, v), from a kernel
+        bonds = measured = moved = None
         limit = _overlap_limits(params)[0]
+        external = _external_force(static, here, n, dtype)
         if kernel_forces is not None and measure is None:  # the overlaps from the first stage's bond pass
-            *bonds, delta, ratio = _kept_in_reverse(kernel_forces(state.displacement, params[0], None, None, limit))
-            measured = (ratio, None)
+            bonds, delta, measured, moved = first_stage(state, params[0], (None, None), external, params[2], limit)
             kin, peaks = (delta, None, None, _wall_overlaps(static, here, state), None), None
         else:
             kin, peaks, history, previous, curves = _contact_history(static, here, params, state, history, curves,
                                                                      previous, n, grow, measure)
         bond_law = (history[0], curves[0]) if static.law.has_history else (None, None)
         if kernel_forces is not None and bonds is None:
-            bond_force, force, _, ratio = kernel_forces(state.displacement, params[0], *bond_law, limit)
-            *bonds, ratio = _kept_in_reverse((bond_force, force, ratio))
-            measured = (ratio, None)
-        external = _external_force(static, here, n, dtype)
+            bonds, _, measured, moved = first_stage(state, params[0], bond_law, external, params[2], limit)
         if fused is not None:  # the whole step in one kernel call: its first stage's forces feed the observers
             bonds, moved, measured = fused(state.displacement, state.velocity, params[0], *bond_law, external,
                                            params[2], dt, limit)
@@ -1338,7 +1386,7 @@ def _pass(static: _Static, arrays, mat: Material, thresholds, end=None):
             bonds_s = _kept_in_reverse(kernel_forces(s.displacement, params[0], *bond_law, None)[:2])
             return _forces(static, here, params, s, history, external, kin_s, curves, bonds=bonds_s)[0]
 
-        stepped = _integrate(static, derivative, state, k1, dt) if fused is None else \
+        stepped = _integrate(static, derivative, state, k1, dt) if moved is None else \
             state._replace(displacement=moved[0], velocity=moved[1])
         checks, new_state = guard(checks, view, external, stepped, measured)
         return (new_state, contacts, history, curves, previous, records, checks), outputs
@@ -1538,7 +1586,9 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
     bonds and sphere-flat contacts: the chain gradient 0.74-0.82 of the pure-JAX one's time with the law's reverse
     pass (2026-12-22, :func:`_kernel_law`), and 0.6-0.75 of that with the history too (2026-12-23). A
     collinear chain without flats or friction (Hertz or the exact law) runs each whole RK4 step as one kernel call
-    (:func:`_fused_chain`; derivatives and ``vmap`` through the slices).
+    (:func:`_fused_chain`; derivatives and ``vmap`` through the slices), and so does a bond-table scene on the kernel
+    without flats or friction of at most :data:`TABLE_STEP_BONDS` bonds (:func:`_fused_table`; derivatives through
+    the bond pass a stage, a ``vmap`` batch once per member; ``run.path`` "compiled bond kernel, compiled step").
 
     A scene with a :class:`gcjax.NeighbourList` runs on the bond-table path with the list rebuilt in the loop
     (``structured`` does not apply); its Observables add ``contact_pairs`` (the final pairs of the history's
@@ -1559,6 +1609,7 @@ def make_rollout(scene: Scene, *, steps: int, dt: float, observe: Observe = Obse
     # a collinear chain whose whole step the kernel runs has the kernel it requires
     bond_kernel, law_kernel = _kernel_choice(scene, static, None if step_kernel else kernel)
     static = dataclasses.replace(static, kernel=bond_kernel, law_kernel=law_kernel, step_kernel=step_kernel)
+    static = dataclasses.replace(static, step_kernel=step_kernel or _fused_table(static))
     static = dataclasses.replace(static, checkpoint=_resolved_checkpoint(checkpoint, static))
     fraction = observe.arrival_fraction
 
@@ -2112,7 +2163,7 @@ def _loops_over_members(run) -> bool:
     of 8: vmap 64.5 ms per simulation, ``shard_map`` of ``lax.map`` 6.0 (960-sphere HCP, 200 steps: 96.3 against
     19.5). The structured paths' chains keep ``vmap``, which vectorises their kernels' JAX references
     (``gcjax sweep``)."""
-    return getattr(run, "path", None) == "compiled bond kernel"
+    return getattr(run, "path", "").startswith("compiled bond kernel")
 
 
 def run_batch(run, batch, *extra, devices=None):

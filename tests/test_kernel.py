@@ -529,3 +529,145 @@ def test_every_checkpoint_scheme_gives_one_gradient_on_both_paths():
         for scheme, gradient in gradients.items():
             np.testing.assert_allclose(gradient, reference, rtol=1e-10, atol=1e-12 * np.max(np.abs(reference)),
                                        err_msg=f"{law}, {scheme}")
+
+
+def _free_crystal(case, law):
+    """Bond-table scenes without flats, whose whole RK4 step the kernel runs (gcjax._kernel.table_rk4_step): the
+    wave drive on a periodic HCP crystal with a random two-material layout ("hcp-drive"), and an oblique striker
+    layer on a free-sided hexagonal crystal ("hex-striker")."""
+    if case == "hcp-drive":
+        lattice = gcjax.hcp(4, 4, 4)
+        layout = np.random.default_rng(5).integers(0, 2, lattice.n_particles)
+        return gcjax.make_scene(lattice, ["ss302", "brass260"], layout, law=law,
+                                loads=[gcjax.wave_drive(lattice, 2 * FP, duration=15e-6)])
+    lattice = gcjax.hexagonal(6, 8, periodic=False)
+    velocity = np.zeros((lattice.n_particles, 3))
+    velocity[lattice.layer == 0] = (0.3, 0.0, -2.0)
+    return gcjax.make_scene(lattice, ["ss440c", "al2017"], lattice.layer % 2, law=law, velocity=velocity)
+
+
+def _table_step_runs(scene, monkeypatch, **options):
+    """The rollouts of ``scene`` on the compiled table step, on the bond pass a stage (the step without it) and on the
+    pure-JAX bond table, each ``jax.jit``-ed."""
+    fused = gcjax.make_rollout(scene, kernel=True, **options)
+    with monkeypatch.context() as patch:
+        patch.setattr(gcjax._rollout, "_fused_table", lambda static: False)
+        staged = gcjax.make_rollout(scene, kernel=True, **options)
+    general = gcjax.make_rollout(scene, kernel=False, structured=False, **options)
+    assert (fused.path, staged.path, general.path) == ("compiled bond kernel, compiled step", "compiled bond kernel",
+                                                       "bond table")
+    return [jax.jit(run) for run in (fused, staged, general)]
+
+
+@pytest.mark.parametrize("case,law,dtype", [("hcp-drive", PLASTIC, jnp.float64), ("hex-striker", HERTZ, jnp.float64),
+                                            pytest.param("hex-striker", PLASTIC, jnp.float32, marks=pytest.mark.slow),
+                                            ("hcp-drive", HERTZ, jnp.float32)],
+                         ids=["hcp-plastic-f64", "hex-hertz-f64", "hex-plastic-f32", "hcp-hertz-f32"])
+def test_the_compiled_table_step_equals_the_bond_pass_and_the_bond_table(case, law, dtype, monkeypatch):
+    """A bond-table scene without flats runs each RK4 step as one kernel call; its records (observers fed the call's
+    first stage, the history, the final state) equal the kernel's bond pass a stage and the pure-JAX bond table's to
+    1e-12 (float64) or 2e-5 (float32) of each field's largest value (XLA reassociates the RK4 sums' constants
+    differently from one program to the next: equal to round-off, not bit for bit)."""
+    scene = _free_crystal(case, law)
+    runs = _table_step_runs(scene, monkeypatch, steps=300, dt=gcjax.default_time_step(scene), observe=OBSERVE,
+                            dtype=dtype)
+    fused, staged, general = (run(scene.particle_material()) for run in runs)
+    assert [int(r.error[1]) for r in (fused, staged, general)] == [0, 0, 0]
+    assert float(jnp.max(jnp.abs(general.velocity[:, 2] - general.velocity[0, 2]))) > 0  # the wave moved them
+    if law.has_history and dtype == jnp.float64:  # the plastic branches were reached
+        assert float(jnp.max(general.history[0])) > float(gcjax.contact_parameters(
+            gcjax.material("ss302"), gcjax.material("brass260"), R, R).delta_y)
+    for reference in (staged, general):
+        assert_records_close(fused, reference, 1e-12 if dtype == jnp.float64 else 2e-5)
+
+
+def test_the_compiled_table_step_stops_where_the_bond_pass_stops(monkeypatch):
+    """The guards of a run on the compiled table step (fed its first stage and its new state) stop it at the same
+    step, with the same code and particle or bond, as the bond pass a stage, holding the same state and peak
+    overlap ratio (to 1e-12): an overlap beyond the law's range (a 400 m/s striker), a kinetic energy above the
+    bound (dt 1e4 x the stability limit) and a non-finite state (a NaN Young's modulus)."""
+    for speed, factor, code in ((400.0, 1 / 20, 2), (1.0, 1e4, 4), (1.0, 1 / 20, 1)):
+        scene = _free_crystal("hex-striker", PLASTIC)
+        scene = dataclasses.replace(scene, velocity=np.asarray(scene.velocity) * speed / 2.0)
+        mat = scene.particle_material()
+        if code == 1:
+            mat = dataclasses.replace(mat, youngs_modulus=jnp.asarray(mat.youngs_modulus).at[30].set(jnp.nan))
+        fused, staged, _ = _table_step_runs(scene, monkeypatch, steps=300,
+                                            dt=gcjax.stability_limit(scene) * factor)
+        fast, slow = fused(mat), staged(mat)
+        assert np.asarray(fast.error).tolist() == np.asarray(slow.error).tolist()
+        assert int(slow.error[1]) == code and int(slow.error[0]) > 0
+        np.testing.assert_allclose(float(fast.peak_overlap_ratio), float(slow.peak_overlap_ratio), rtol=1e-12)
+        np.testing.assert_allclose(fast.displacement, slow.displacement, rtol=0,
+                                   atol=1e-12 * float(jnp.max(jnp.abs(slow.displacement))))
+
+
+@pytest.mark.parametrize("law", [HERTZ, pytest.param(PLASTIC, marks=pytest.mark.slow)], ids=["hertz", "plastic"])
+def test_the_compiled_table_steps_gradient_and_batch_are_the_bond_pass_steps(law, monkeypatch):
+    """The compiled table step's reverse pass is its reference's (the bond pass a stage, custom_vjp): the gradient of
+    the final speeds in Young's modulus and density equals the step without it to 1e-10 of its largest entry; a
+    vmapped batch of two layouts equals the runs one by one to 1e-12."""
+    scene = _free_crystal("hcp-drive", law)
+    m0 = scene.particle_material()
+    fused, staged, _ = _table_step_runs(scene, monkeypatch, steps=120, dt=gcjax.default_time_step(scene),
+                                        observe=gcjax.Observe(energy=True))
+
+    def loss(run):
+        return lambda e, rho: jnp.sum(run(dataclasses.replace(m0, youngs_modulus=e, density=rho)).velocity ** 2)
+
+    args = (jnp.asarray(m0.youngs_modulus), jnp.asarray(m0.density))
+    fast, slow = (jax.jit(jax.grad(loss(run), argnums=(0, 1)))(*args) for run in (fused, staged))
+    for a, b in zip(fast, slow):
+        assert float(jnp.max(jnp.abs(b))) > 0
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-10 * float(jnp.max(jnp.abs(b))))
+    batch = jax.tree_util.tree_map(lambda x: jnp.stack([x, 1.2 * x]), m0)
+    together = jax.jit(jax.vmap(fused))(batch)
+    for k in range(2):
+        alone = fused(jax.tree_util.tree_map(lambda x: x[k], batch))
+        assert_records_close(jax.tree_util.tree_map(lambda x: x[k], together), alone, 1e-12)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32], ids=["f64", "f32"])
+def test_the_compiled_table_steps_guard_measures_equal_their_definitions(dtype):
+    """The table step's two guard measures (gcjax._kernel.table_rk4_step), against NumPy on its own inputs and
+    outputs: the largest max(0, delta / limit) over the bonds at the step's start, exactly in float64 (1e-6 relative
+    in float32), and the new state's kinetic energy sum(0.5 m |v|^2) to 1e-12 (float64) or 1e-5 (float32) relative
+    (summed over the 3N components in eight lanes); NaN where a displacement is."""
+    lattice = gcjax.hcp(3, 3, 4)
+    scene = gcjax.make_scene(lattice, "ss440c", law=HERTZ)
+    static, arrays = _prepare(scene, 10, 1e-8, gcjax.Observe(), dtype, "none")
+    static = dataclasses.replace(static, kernel=True)
+    step = jax.jit(_kernel.table_rk4_step("hertz", arrays, None))
+    bond = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), _parameters(static, arrays,
+                                                                               scene.particle_material())[0])
+    rng = np.random.default_rng(1)
+    n, b = lattice.n_particles, int(arrays["bond_i"].shape[0])
+    mass = jnp.asarray(rng.uniform(1e-3, 2e-3, n), dtype)
+    limit = jnp.asarray(rng.uniform(0.5e-6, 1.5e-6, b), dtype)
+    u = jnp.asarray(rng.uniform(-3e-7, 3e-7, (n, 3)), dtype)
+    v = jnp.asarray(rng.uniform(-1.0, 1.0, (n, 3)), dtype)
+    (_, _, delta), (_, v_new), (ratio, kinetic) = step(u, v, bond, None, (), None, mass, jnp.asarray(1e-8, dtype),
+                                                       limit)
+    assert float(jnp.max(delta)) > 0  # some bonds overlap
+    expected = max(0.0, float(np.max(np.asarray(delta, np.float64) / np.asarray(limit, np.float64))))
+    np.testing.assert_allclose(float(ratio), expected, rtol=0 if dtype == jnp.float64 else 1e-6)
+    energy = float(np.sum(0.5 * np.asarray(mass, np.float64)[:, None] * np.asarray(v_new, np.float64) ** 2))
+    np.testing.assert_allclose(float(kinetic), energy, rtol=1e-12 if dtype == jnp.float64 else 1e-5)
+    poisoned = step(u.at[4, 1].set(jnp.nan), v, bond, None, (), None, mass, jnp.asarray(1e-8, dtype), limit)
+    assert np.isnan(float(poisoned[2][1]))
+
+
+def test_the_table_step_is_chosen_for_scenes_without_flats_up_to_its_bond_count():
+    """The compiled table step where it applies and pays (gcjax._rollout._fused_table): a small crystal without
+    flats, Hertz or the exact law; not with a flat, the smoothed law, or more than TABLE_STEP_BONDS bonds (the 960-
+    sphere HCP crystal, 5760, whose bond pass a stage measured faster)."""
+    def path(lattice, law=PLASTIC, **options):
+        scene = gcjax.make_scene(lattice, "ss302", law=law, loads=[gcjax.wave_drive(lattice, FP)], **options)
+        return gcjax.make_rollout(scene, steps=8, dt=1e-8).path
+
+    small, large = gcjax.hcp(4, 4, 4), gcjax.hcp(12, 10, 8)
+    assert path(small) == path(small, HERTZ) == "compiled bond kernel, compiled step"
+    assert path(small, flats=[gcjax.base_flat(small)]) == path(small, SMOOTHED) == "compiled bond kernel"
+    assert len(gcjax._lattice.find_bonds(large.positions, large.radius, large.periodic, large.box)[0]) > \
+        gcjax._rollout.TABLE_STEP_BONDS
+    assert path(large) == "compiled bond kernel"
