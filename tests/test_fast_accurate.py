@@ -180,7 +180,7 @@ base = scene.particle_material()
 ys = jnp.array([400e6, 600e6, 800e6, 1000e6])
 batch = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (4,) + x.shape), base)
 batch = gcjax.Material(batch.youngs_modulus, batch.poisson_ratio, batch.density, ys[:, None] * jnp.ones(base.yield_stress.shape), batch.rate_constant)
-assert run.path == "compiled bond kernel" and gcjax._rollout._loops_over_members(run)
+assert run.path == "compiled bond kernel, compiled step" and gcjax._rollout._loops_over_members(run)
 sharded = gcjax.run_batch(run, batch)
 assert len(sharded.displacement.sharding.device_set) == 2
 single = jax.jit(jax.vmap(run))(jax.device_put(batch, jax.devices()[0]))

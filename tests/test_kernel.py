@@ -4,6 +4,7 @@ float32, to round-off; gradients (differentiated through the JAX reference) and 
 build here: CI runs on the machine kind the project supports."""
 
 import dataclasses
+import functools
 import os
 import subprocess
 import sys
@@ -671,3 +672,25 @@ def test_the_table_step_is_chosen_for_scenes_without_flats_up_to_its_bond_count(
     assert len(gcjax._lattice.find_bonds(large.positions, large.radius, large.periodic, large.box)[0]) > \
         gcjax._rollout.TABLE_STEP_BONDS
     assert path(large) == "compiled bond kernel"
+
+
+@pytest.mark.slow  # ~25 s: three gradient compiles
+def test_every_checkpoint_scheme_gives_one_gradient_on_the_table_step():
+    """"none", "step" and "sqrt" (121 steps, 11 blocks of 11) give one gradient through the compiled table step
+    (its custom_vjp inside jax.checkpoint and the named first-stage results), to 1e-12 of its largest entry."""
+    scene = _free_crystal("hcp-drive", PLASTIC)
+    m0 = scene.particle_material()
+    gradients = []
+    for scheme in ("none", "step", "sqrt"):
+        run = gcjax.make_rollout(scene, steps=121, dt=gcjax.default_time_step(scene), checkpoint=scheme,
+                                 observe=gcjax.Observe(energy=True))
+        assert run.path == "compiled bond kernel, compiled step" and run.steps == 121
+        loss = functools.partial(_final_speeds_squared, run, m0)
+        gradients.append(jax.jit(jax.grad(loss))(jnp.asarray(m0.youngs_modulus)))
+    assert float(jnp.max(jnp.abs(gradients[0]))) > 0
+    for other in gradients[1:]:
+        np.testing.assert_allclose(other, gradients[0], rtol=0, atol=1e-12 * float(jnp.max(jnp.abs(gradients[0]))))
+
+
+def _final_speeds_squared(run, m0, youngs_modulus):
+    return jnp.sum(run(dataclasses.replace(m0, youngs_modulus=youngs_modulus)).velocity ** 2)
