@@ -386,8 +386,10 @@ def table_rk4_step(kind: str, geometry: dict, reference):
     after the step, (largest overlap ratio, kinetic energy))`` (``u``, ``v``, ``load`` (N, 3); ``load`` or None;
     ``limit`` (B,) each bond's overlap limit): per stage the bond pass of :func:`bond_forces` (the C++ law ``kind``,
     "hertz" or "plastic", the exact law with its history fixed over the step), a = (F + load) / m and the stage
-    states and increment of :func:`gcjax._integrate.rk4_step`, in its arithmetic; the guard's measures as
-    :func:`chain_rk4_step`'s (the kinetic energy summed over the 3N components in eight lanes: equal to round-off).
+    states and increment of :func:`gcjax._integrate.rk4_step`, in the arithmetic XLA makes of them (the masses'
+    reciprocals, dt / 6 folded into one product: ``_bonds.cc`` ``table::rk4``), which XLA itself reassociates
+    differently from one program to the next: equal to round-off; the guard's measures as :func:`chain_rk4_step`'s
+    (the kinetic energy summed over the 3N components in eight lanes: equal to round-off).
     ``reference``: the same function on :func:`bond_forces`'s calls and ``rk4_step``; the derivatives are its
     (``custom_vjp``, whose primal then runs in place of the call), and a ``vmap`` batch runs the call once per
     member. ``geometry``: the bond arrays and slot table, as :func:`bond_forces`'s."""
