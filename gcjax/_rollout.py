@@ -2178,7 +2178,7 @@ def run_batch(run, batch, *extra, devices=None):
     ``jax.distributed.initialize(...)`` before any computation (on CPUs after
     ``jax.config.update("jax_cpu_collectives_implementation", "gloo")``) and passes the same whole batch;
     each device computes its members, and every process gets the whole result back (as host arrays)."""
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+    from jax.sharding import NamedSharding, PartitionSpec
 
     devices = jax.devices() if devices is None else list(devices)
     size = jax.tree_util.tree_leaves(batch)[0].shape[0]
@@ -2188,23 +2188,34 @@ def run_batch(run, batch, *extra, devices=None):
         x = np.asarray(x)
         return np.concatenate([x, np.repeat(x[-1:], padded - size, axis=0)]) if padded > size else x
 
-    mesh = Mesh(np.asarray(devices), ("batch",))
+    mesh, program = _batch_program(run, tuple(devices))
     sharding = NamedSharding(mesh, PartitionSpec("batch"))
     placed = jax.tree_util.tree_map(  # each process fills the shards of its own devices
         lambda x: jax.make_array_from_callback(x.shape, sharding, lambda index: x[index]),
         jax.tree_util.tree_map(pad, (batch, *extra)))
+    result = program(*placed)
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        result = multihost_utils.process_allgather(result, tiled=True)
+    return jax.tree_util.tree_map(lambda x: x[:size], result) if padded > size else result
+
+
+@functools.lru_cache(maxsize=8)
+def _batch_program(run, devices: tuple):
+    """(mesh, jitted program) of :func:`run_batch` for ``run`` over ``devices``, made once a pair: a loop of
+    ``run_batch`` calls on one rollout compiles once (until session 40 each call jitted a new wrapper, compiling
+    again; the last 8 pairs are kept)."""
+    from jax.sharding import Mesh, PartitionSpec
+
+    mesh = Mesh(np.asarray(devices), ("batch",))
     if _loops_over_members(run):
         batched = jax.shard_map(lambda *members: jax.lax.map(lambda one: run(*one), members), mesh=mesh,
                                 in_specs=PartitionSpec("batch"), out_specs=PartitionSpec("batch"),
                                 check_vma=False)  # each device's members alone: no collectives to check
     else:
         batched = jax.vmap(run)
-    result = jax.jit(batched)(*placed)
-    if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
-        result = multihost_utils.process_allgather(result, tiled=True)
-    return jax.tree_util.tree_map(lambda x: x[:size], result) if padded > size else result
+    return mesh, jax.jit(batched)
 
 
 def use_host_cores(count: int | None = None) -> int:

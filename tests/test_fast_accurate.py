@@ -5,6 +5,7 @@ import os
 import subprocess
 import sys
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -161,6 +162,22 @@ print("ok", jax.process_index())
     for k, (w, (out, err)) in enumerate(zip(workers, outputs)):
         assert w.returncode == 0, err[-3000:]
         assert f"ok {k}" in out
+
+
+def test_repeated_run_batch_calls_compile_once():
+    """run_batch on one rollout makes its program once (gcjax._rollout._batch_program): a second call with another
+    batch of the same shape compiles nothing, and each gives the vmapped runs' result."""
+    velocity = np.zeros((8, 3))
+    velocity[0, 2] = -0.5
+    scene = gcjax.make_scene(gcjax.chain(8), "ss440c", velocity=velocity)
+    run = gcjax.make_rollout(scene, steps=50, dt=gcjax.default_time_step(scene))
+    base = scene.particle_material()
+    for scale in (1.0, 1.3):
+        batch = jax.tree_util.tree_map(lambda x: jnp.stack([x, scale * x]), base)
+        together = gcjax.run_batch(run, batch)
+        np.testing.assert_allclose(np.asarray(together.velocity), np.asarray(jax.jit(jax.vmap(run))(batch).velocity),
+                                   rtol=1e-12, atol=1e-18)
+    assert gcjax._rollout._batch_program(run, tuple(jax.devices()))[1]._cache_size() == 1
 
 
 def test_sharded_batch_equals_single_device():
