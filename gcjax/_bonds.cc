@@ -1357,10 +1357,11 @@ ffi::Error kinematics_vjp(ffi::ThreadPool pool, Buf<DT> u, Buf<DT> v, Buf<ffi::S
     .Arg<Buf<ffi::S32>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<ffi::S32>>().Arg<Buf<DT>>()
 #define GCJAX_FORCES_RETURN(DT) .Arg<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>() \
     .Attr<bool>("with_ratio")
+// the exact plastic law's 11 per-bond operands (Plastic's fields, in order), in every handler that takes them
+#define GCJAX_PLASTIC_OPERANDS(DT) .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
+    .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>()
 #define GCJAX_HERTZ(DT) GCJAX_GEOMETRY(DT).Arg<Buf<DT>>() GCJAX_FORCES_RETURN(DT)
-#define GCJAX_PLASTIC(DT) GCJAX_GEOMETRY(DT).Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
-    .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
-    GCJAX_FORCES_RETURN(DT)
+#define GCJAX_PLASTIC(DT) GCJAX_GEOMETRY(DT) GCJAX_PLASTIC_OPERANDS(DT) GCJAX_FORCES_RETURN(DT)
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(hertz), hertz_forces<GCJAX_DT>, GCJAX_HERTZ(GCJAX_DT));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(plastic), plastic_forces<GCJAX_DT>, GCJAX_PLASTIC(GCJAX_DT));
@@ -1373,9 +1374,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(plastic), plastic_forces<GCJAX_DT>, G
 #define GCJAX_CHAIN_RK4_RETURNS(DT) .Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>() \
     .Ret<Buf<DT>>().Ret<Buf<DT>>().Attr<bool>("with_load").Attr<double>("sign")
 #define GCJAX_CHAIN_HERTZ_RK4(DT) GCJAX_CHAIN_RK4(DT).Arg<Buf<DT>>() GCJAX_CHAIN_RK4_RETURNS(DT)
-#define GCJAX_CHAIN_PLASTIC_RK4(DT) GCJAX_CHAIN_RK4(DT).Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
-    .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
-    .Arg<Buf<DT>>() GCJAX_CHAIN_RK4_RETURNS(DT)
+#define GCJAX_CHAIN_PLASTIC_RK4(DT) GCJAX_CHAIN_RK4(DT) GCJAX_PLASTIC_OPERANDS(DT) GCJAX_CHAIN_RK4_RETURNS(DT)
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(chain_hertz_rk4), chain_hertz_rk4<GCJAX_DT>,
                               GCJAX_CHAIN_HERTZ_RK4(GCJAX_DT));
@@ -1391,9 +1390,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(chain_plastic_rk4), chain_plastic_rk4
 #define GCJAX_TABLE_RK4_RETURNS(DT) .Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>() \
     .Ret<Buf<DT>>().Ret<Buf<DT>>().Attr<bool>("with_load")
 #define GCJAX_TABLE_HERTZ_RK4(DT) GCJAX_TABLE_RK4(DT).Arg<Buf<DT>>() GCJAX_TABLE_RK4_RETURNS(DT)
-#define GCJAX_TABLE_PLASTIC_RK4(DT) GCJAX_TABLE_RK4(DT).Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
-    .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
-    .Arg<Buf<DT>>() GCJAX_TABLE_RK4_RETURNS(DT)
+#define GCJAX_TABLE_PLASTIC_RK4(DT) GCJAX_TABLE_RK4(DT) GCJAX_PLASTIC_OPERANDS(DT) GCJAX_TABLE_RK4_RETURNS(DT)
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(table_hertz_rk4), table_hertz_rk4<GCJAX_DT>,
                               GCJAX_TABLE_HERTZ_RK4(GCJAX_DT));
@@ -1401,18 +1398,16 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(table_plastic_rk4), table_plastic_rk4
                               GCJAX_TABLE_PLASTIC_RK4(GCJAX_DT));
 
 // delta (B,) and the plastic law's 11 per-bond operands; returns the bond forces (B,)
-#define GCJAX_PLASTIC_LAW(DT) ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
-    .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
-    .Arg<Buf<DT>>().Arg<Buf<DT>>().Ret<Buf<DT>>()
+#define GCJAX_PLASTIC_LAW(DT) ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<Buf<DT>>() GCJAX_PLASTIC_OPERANDS(DT) \
+    .Ret<Buf<DT>>()
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(plastic_law), plastic_law<GCJAX_DT>, GCJAX_PLASTIC_LAW(GCJAX_DT));
 
 // the smoothed law alone: as the exact law's, with the attributes half_width (w / 2) and floor; its reverse pass:
 // delta, the 11 operands and the cotangent of the forces, returning 12 cotangents
 #define GCJAX_SMOOTHED_ATTRS .Attr<double>("half_width").Attr<double>("floor")
-#define GCJAX_SMOOTHED_LAW_VJP(DT) ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
-    .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
-    .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>() \
+#define GCJAX_SMOOTHED_LAW_VJP(DT) ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<Buf<DT>>() GCJAX_PLASTIC_OPERANDS(DT) \
+    .Arg<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>() \
     .Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>() \
     .Ret<Buf<DT>>().Ret<Buf<DT>>() GCJAX_SMOOTHED_ATTRS
 
