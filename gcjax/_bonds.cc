@@ -276,6 +276,14 @@ T* aligned(std::vector<T>& scratch, int64_t n) {
   return reinterpret_cast<T*>((address + kLine - 1) & ~std::uintptr_t(kLine - 1));
 }
 
+// n rounded up to whole 64-byte lines of T: the stride of arrays laid end to end in one aligned() scratch vector,
+// so that each starts on a line too.
+template <typename T>
+constexpr int64_t line_stride(int64_t n) {
+  constexpr int64_t kPerLine = 64 / sizeof(T);
+  return (n + kPerLine - 1) / kPerLine * kPerLine;
+}
+
 // Rows (b + 1, 3) of per-bond vectors in ``scratch``, the last one (the slot table's pad b) zero.
 template <typename T>
 T* padded_rows(std::vector<T>& scratch, int64_t b) {
@@ -468,7 +476,7 @@ void rk4(int64_t n, const T* u, const T* v, const T* load, const T* mass, T dt, 
   Measures<T> measures;
   const int64_t b = n - 1;
   static thread_local std::vector<T> scratch;
-  const int64_t stride = (n + 7) / 8 * 8;  // each array from a 64-byte boundary
+  const int64_t stride = line_stride<T>(n);
   T* const base = aligned(scratch, 5 * stride);
   T* const a[3] = {base, base + stride, base + 2 * stride};  // k1-k3's accelerations
   T* const stage_v[2] = {base + 3 * stride, base + 4 * stride};  // k2, k3's velocities
@@ -539,7 +547,7 @@ void rk4(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, const T* u,
          T* first_force, T* first_overlap, T* u_new, T* v_new, T* ratio, T* kinetic) {
   const int64_t m = 3 * n;
   static thread_local std::vector<T> scratch, stage_bond_force;
-  const int64_t stride = (m + 7) / 8 * 8;  // each array from a 64-byte boundary
+  const int64_t stride = line_stride<T>(m);
   T* const base = aligned(scratch, 9 * stride);
   T* const bond_force = aligned(stage_bond_force, b);
   T* const a[3] = {base, base + stride, base + 2 * stride};  // k1-k3's accelerations
@@ -556,7 +564,6 @@ void rk4(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, const T* u,
   const T* previous_v[4] = {nullptr, v, stage_v[0], stage_v[1]};
   for (int s = 0; s < 4; ++s) {
     if (s == 0) {
-      *ratio = T(0);
       bond_pass(pool, n, b, width, u, bond_i, bond_j, d0, d0_norm, gap0, table, signs, law, first_force,
                 first_bond_force, first_overlap, limit, ratio);
     } else {

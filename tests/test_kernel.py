@@ -552,7 +552,7 @@ def _table_step_runs(scene, monkeypatch, **options):
     pure-JAX bond table, each ``jax.jit``-ed."""
     fused = gcjax.make_rollout(scene, kernel=True, **options)
     with monkeypatch.context() as patch:
-        patch.setattr(gcjax._rollout, "_fused_table", lambda static: False)
+        patch.setattr(gcjax._rollout, "TABLE_STEP_BONDS", 0)
         staged = gcjax.make_rollout(scene, kernel=True, **options)
     general = gcjax.make_rollout(scene, kernel=False, structured=False, **options)
     assert (fused.path, staged.path, general.path) == ("compiled bond kernel, compiled step", "compiled bond kernel",
