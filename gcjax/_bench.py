@@ -1093,6 +1093,63 @@ def peers(quick: bool) -> dict:
 
 # ------------------------------------------------------------------------------------------- driver
 
+def kernel_variant(source, *, flags=(), quick: bool = False, rounds: int = 9,
+                   prefix: str = "gcjaxvariant") -> list[dict]:
+    """A changed copy of the compiled bond kernel's source (``gcjax/_bonds.cc``) against the kernel, in one process:
+    each scene compiled for both (:func:`gcjax._kernel.load_variant`), both programs timed in turn
+    (:func:`_interleaved_times`), and their final states compared. Scenes: the 1000-bead chain (Hertz, observers
+    off; plastic, default observers), the 100-sphere scenes of :func:`_small_scenes` and the 960-sphere periodic
+    HCP crystal (Hertz and plastic, observers off); ``quick``: the 100-sphere hexagonal and HCP crystals alone.
+    Rows: seconds per step of each, their ratio (variant / kernel) and the largest difference of the final
+    displacements and velocities relative to their largest magnitude (0: the same bits); ``prefix``: the variant's
+    handler names (:func:`gcjax._kernel.load_variant`). Why in one process: alternating processes gave this VM's
+    20 % swings between processes (2026-12-25, one change, the 100-sphere HCP Hertz step: 14.4-19.8 us for the
+    kernel against 11.8-18.4 for the variant over four pairs); in one process, the machine otherwise idle, two builds
+    of the same vector code read 0.979-1.024 on the scenes run on one thread, 0.751-1.008 on the 960-sphere crystal,
+    whose passes split over two threads (README, the compiled bond kernel, session 42)."""
+    import re
+
+    from . import _kernel
+
+    _kernel.load_variant(source, flags=tuple(flags), prefix=prefix)
+    off = Observe(peak_speed=False, peak_force=False, flat_force=False)
+    scenes = [(label, case, scene, observe, 2000) for label, case, scene, observe in _small_scenes(off)
+              if not quick or label.startswith(("100-sphere hexagonal", "100-sphere HCP"))]
+    if not quick:
+        velocity = np.zeros((1000, 3))
+        velocity[0, 2] = -1.0
+        for case, law, observe in (("hertz, observers off", ContactLaw(kind="hertz"), off),
+                                   ("plastic, default observers", ContactLaw(), Observe())):
+            scenes.insert(0, ("1000-bead chain", case, make_scene(chain(1000), "ss440c", law=law, velocity=velocity),
+                              observe, 1000))
+        crystal = hcp(12, 10, 8)
+        scenes += [("960-sphere HCP", f"{name}, observers off", _drive_scene(crystal, law=law, name="ss302"), off, 200)
+                   for name, law in (("hertz", ContactLaw(kind="hertz")), ("plastic", ContactLaw()))]
+    rows, calls = [], []
+    for label, case, scene, observe, steps in scenes:
+        pair = []
+        for context in (contextlib.nullcontext(), _kernel.variant(prefix)):
+            with context:
+                compiled, material_, _, path = _compiled_rollout(scene, steps, observe)
+            pair.append(compiled)
+            calls.append((compiled, (material_,)))
+        handlers = [set(re.findall(r'custom_call_target="([a-z]+)_', p.as_text())) for p in pair]
+        if handlers != [{"gcjax"}, {prefix}]:
+            raise RuntimeError(f"kernel variant: the {label} ({case}) programs call the handlers of {handlers[0]} and "
+                               f"{handlers[1]}, not of gcjax and {prefix} alone ({path}); is the kernel on for it?")
+        finals = [np.concatenate([np.ravel(x) for x in (o.displacement, o.velocity)])
+                  for o in (p(material_) for p in pair)]
+        scale = float(np.max(np.abs(finals[0]))) or 1.0
+        rows.append(dict(scene=label, case=f"{case}, {path}", steps=steps,
+                         max_relative_difference=float(np.max(np.abs(finals[1] - finals[0]))) / scale))
+    times = _interleaved_times(calls, rounds=rounds)
+    for row, kernel_s, variant_s in zip(rows, times[::2], times[1::2]):
+        steps = row.pop("steps")
+        row.update(kernel_seconds_per_step=kernel_s / steps, variant_seconds_per_step=variant_s / steps,
+                   ratio=variant_s / kernel_s)
+    return rows
+
+
 SECTIONS = {"work_precision": work_precision, "throughput": throughput, "gradients": gradients,
             "batching": batching, "step_cost": step_cost, "progress_cost": progress_cost,
             "specialisation": specialisation, "symmetry": symmetry, "neighbour_list": neighbour_list,

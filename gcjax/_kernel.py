@@ -19,6 +19,7 @@ to round-off (``tests/test_kernel.py``).
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import functools
 import hashlib
@@ -34,7 +35,7 @@ import numpy as np
 from ._contact import SWITCH_FLOOR
 
 __all__ = ["available", "status", "bond_kinematics", "bond_forces", "chain_rk4_step", "table_rk4_step", "plastic_law",
-           "smoothed_law", "grown_history"]
+           "smoothed_law", "grown_history", "load_variant", "variant"]
 
 SOURCE = Path(__file__).with_name("_bonds.cc")
 # IEEE arithmetic as written (no FMA contraction: the same round-off as the JAX reference), without errno or
@@ -93,9 +94,7 @@ def _build() -> tuple[bool, str]:
     widest, failures, source = _cpu_flags(), [], SOURCE.read_bytes()
     for vectors in dict.fromkeys((widest, widest[:1], ())):  # AVX-512, AVX2, the baseline: the first that builds
         flags = FLAGS + vectors
-        key = hashlib.sha256(b"\0".join([source, " ".join(flags).encode(), compiler.encode(),
-                                         jax.__version__.encode(), str(include).encode()])).hexdigest()[:16]
-        library = _cache_dir() / f"bonds-{key}.so"
+        library = _library_path(source, flags, compiler, include)
         try:
             if not library.exists():
                 library.parent.mkdir(parents=True, exist_ok=True)
@@ -103,25 +102,44 @@ def _build() -> tuple[bool, str]:
                 if failure:  # a compiler that lacks these vector flags: try the next narrower ones
                     failures.append(failure)
                     continue
-            handle = ctypes.cdll.LoadLibrary(str(library))
+            _register(library, "gcjax")
         except OSError as error:  # an unwritable cache (set GCJAX_KERNEL_CACHE), a library that does not load
             return False, f"{type(error).__name__}: {error}"
-        for name in TARGETS:
-            jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(handle, name)), platform="cpu")
+        _BUILD["flags"], _BUILD["compiler"] = flags, compiler
         fallback = f"; with {' '.join(vectors) or 'the baseline flags'}, as {len(failures)} wider build(s) failed: " \
                    f"{failures[0][-300:]}" if failures else ""
         return True, f"built ({library}){fallback}"
     return False, f"the build failed ({compiler}): {failures[0][-400:]}"
 
 
-def _compile(compiler, flags, include, library) -> str:
-    """Build ``library`` from :data:`SOURCE`: its float64 and float32 handlers as two objects compiled at once
-    (12-13 s each here, against 25 s for one object holding both), then linked; the library appears atomically
-    (a concurrent process sees the whole of it or nothing). Returns the compiler's errors, or "" on success."""
+_BUILD = {}  # the flags and compiler of the library that _build registered: a variant's build takes them
+
+
+def _library_path(source: bytes, flags, compiler, include) -> Path:
+    """The cache entry of the library built from ``source`` with ``flags`` by ``compiler`` for this jax."""
+    key = hashlib.sha256(b"\0".join([source, " ".join(flags).encode(), compiler.encode(),
+                                     jax.__version__.encode(), str(include).encode()])).hexdigest()[:16]
+    return _cache_dir() / f"bonds-{key}.so"
+
+
+def _register(library: Path, prefix: str):
+    """Load ``library`` and register its handlers (:data:`TARGETS`, each ``gcjax_...`` in the library) as
+    ``prefix_...``."""
+    handle = ctypes.cdll.LoadLibrary(str(library))
+    for name in TARGETS:
+        jax.ffi.register_ffi_target(prefix + name[len("gcjax"):], jax.ffi.pycapsule(getattr(handle, name)),
+                                    platform="cpu")
+
+
+def _compile(compiler, flags, include, library, source: Path = SOURCE) -> str:
+    """Build ``library`` from ``source`` (default :data:`SOURCE`): its float64 and float32 handlers as two objects
+    compiled at once (12-13 s each here, against 25 s for one object holding both), then linked; the library appears
+    atomically (a concurrent process sees the whole of it or nothing). Returns the compiler's errors, or "" on
+    success."""
     partial = library.with_name(f"{library.name}.{os.getpid()}.part")
     objects = [partial.with_suffix(f".{k}.o") for k in range(len(PRECISIONS))]
     try:
-        compiles = [subprocess.Popen([compiler, *flags, *defines, "-I", str(include), "-c", str(SOURCE), "-o", str(o)],
+        compiles = [subprocess.Popen([compiler, *flags, *defines, "-I", str(include), "-c", str(source), "-o", str(o)],
                                      stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
                     for defines, o in zip(PRECISIONS, objects)]
         errors = [(c.communicate()[1], c.returncode) for c in compiles]
@@ -154,8 +172,46 @@ def _require():
         raise RuntimeError(f"the compiled bond kernel is not available: {status()}")
 
 
+_PREFIX = ["gcjax"]  # the prefix of the handlers that calls traced now run: gcjax's, or a variant's (variant())
+
+
 def _target(name, dtype):
-    return f"gcjax_{name}_{'f64' if dtype == jnp.float64 else 'f32'}"
+    return f"{_PREFIX[0]}_{name}_{'f64' if dtype == jnp.float64 else 'f32'}"
+
+
+def load_variant(source, *, flags=(), prefix: str = "gcjaxvariant") -> Path:
+    """Build ``source`` (a changed copy of ``gcjax/_bonds.cc`` with the same handlers) with the kernel's own flags
+    and compiler plus ``flags``, into the kernel cache, and register its handlers under ``prefix`` beside gcjax's;
+    programs traced inside :func:`variant` run them. For measuring a change to the kernel against the kernel in
+    one process (``gcjax bench --kernel-variant``), where this VM's speed changes between processes. Returns the
+    library's path; a source that does not build raises a ValueError with the compiler's errors."""
+    _require()
+    source = Path(source)
+    if not source.is_file():
+        raise ValueError(f"kernel variant source: {str(source)!r} is not a file; give a changed copy of {SOURCE}")
+    if not prefix.isidentifier() or prefix == "gcjax":
+        raise ValueError(f"kernel variant prefix: got {prefix!r}; use an identifier other than 'gcjax'")
+    flags = (*_BUILD["flags"], *flags)
+    include = jax.ffi.include_dir()
+    library = _library_path(source.read_bytes(), flags, _BUILD["compiler"], include)
+    if not library.exists():
+        failure = _compile(_BUILD["compiler"], flags, include, library, source)
+        if failure:
+            raise ValueError(f"kernel variant source: {str(source)!r} does not build: {failure[-2000:]}")
+    _register(library, prefix)
+    return library
+
+
+@contextlib.contextmanager
+def variant(prefix: str = "gcjaxvariant"):
+    """Within it, kernel calls traced (jit, make_rollout's programs) run the handlers :func:`load_variant`
+    registered under ``prefix``."""
+    before = _PREFIX[0]
+    _PREFIX[0] = prefix
+    try:
+        yield
+    finally:
+        _PREFIX[0] = before
 
 
 # the compiled steps' offender candidates (gcjax._rollout._offender_candidates): bond, first non-finite, hottest

@@ -484,9 +484,34 @@ def _cmd_design(args):
               + ", ".join(f"{k} {v:.4g}" for k, v in out["robustness"]["spread"].items()))
 
 
+def _cmd_kernel_variant(args):
+    from pathlib import Path
+
+    from ._bench import kernel_variant
+
+    rows = kernel_variant(args.kernel_variant, flags=args.kernel_flags.split(), quick=args.quick)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "kernel_variant.json").write_text(json.dumps(dict(source=str(args.kernel_variant),
+                                                             flags=args.kernel_flags, rows=rows), indent=1))
+    if args.json:
+        _emit(dict(rows=rows), True, "")
+        return
+    print(f"{'scene':<30s} {'case':<58s} {'kernel us':>10s} {'variant us':>10s} {'ratio':>6s} {'max rel diff':>12s}")
+    for row in rows:
+        times = f"{row['kernel_seconds_per_step'] * 1e6:10.2f} {row['variant_seconds_per_step'] * 1e6:10.2f}"
+        print(f"{row['scene']:<30s} {row['case'][:58]:<58s} {times} {row['ratio']:6.3f} "
+              f"{row['max_relative_difference']:12.1e}")
+    print(f"ratio: variant / kernel, each its least of nine rounds timed in turn; kernel_variant.json in {out}/")
+
+
 def _cmd_bench(args):
     from ._bench import run_bench
 
+    if args.kernel_variant is not None:
+        if args.only is not None:
+            raise _UsageError("bench: --only and --kernel-variant: give one (the variant runs its own scenes)")
+        return _cmd_kernel_variant(args)
     sections = None if args.only is None else [name.strip() for name in args.only.split(",") if name.strip()]
     report = run_bench(args.out, quick=args.quick, sections=sections, progress=_progress_lines(args))
     if args.json:
@@ -674,10 +699,16 @@ def _parser():
     from ._bench import SECTIONS
 
     p = sub.add_parser("bench", help="benchmarks: speed against error, step cost, gradients, scaling, peers")
-    p.add_argument("--quick", action="store_true", help="smaller sizes (all sections in about 6 minutes here)")
+    p.add_argument("--quick", action="store_true",
+                   help="smaller sizes (all sections in 2.5-5 minutes here, the VM's fast and slow spells)")
     p.add_argument("--out", default="results/bench")
     p.add_argument("--only", default=None, metavar="SECTION[,SECTION]",
                    help=f"run only these sections ({', '.join(SECTIONS)}), merged into an existing bench.json")
+    p.add_argument("--kernel-variant", default=None, metavar="FILE",
+                   help="instead of the sections: time a changed copy of gcjax/_bonds.cc against the kernel in one "
+                        "process (step-cost scenes; --quick: the 100-sphere crystals) and write kernel_variant.json")
+    p.add_argument("--kernel-flags", default="", metavar="FLAGS",
+                   help="with --kernel-variant: compiler flags added to the kernel's for the variant's build")
     p.add_argument("--json", action="store_true")
     p.set_defaults(run=_cmd_bench)
 

@@ -50,6 +50,8 @@ def test_collide_json(capsys):
     (["contact", "ss302", "--radius", "0"], "--radius"),
     (["nonsense"], "invalid choice"),
     (["droptower", "--cells", "5"], "--cells must be >= 6"),
+    (["bench", "--kernel-variant", "no_such_bonds.cc"], "kernel variant source: 'no_such_bonds.cc' is not a file"),
+    (["bench", "--kernel-variant", "x.cc", "--only", "peers"], "--only and --kernel-variant"),
 ])
 def test_bad_arguments_one_line_exit_2(capsys, argv, word):
     code, out, err = run(capsys, *argv)

@@ -5,6 +5,7 @@ build here: CI runs on the machine kind the project supports."""
 
 import dataclasses
 import functools
+import math
 import os
 import subprocess
 import sys
@@ -722,3 +723,50 @@ def test_every_checkpoint_scheme_gives_one_gradient_on_the_table_step():
 
 def _final_speeds_squared(run, m0, youngs_modulus):
     return jnp.sum(run(dataclasses.replace(m0, youngs_modulus=youngs_modulus)).velocity ** 2)
+
+
+def test_a_kernel_variant_is_checked_before_it_is_built(tmp_path):
+    """load_variant names the field and the fix for a missing source or a prefix that would replace gcjax's
+    handlers, before any build, and gives the compiler's errors for a source that does not build; variant() routes the calls traced inside it and restores gcjax's on the way out,
+    also when the body raises."""
+    with pytest.raises(ValueError, match="kernel variant source: .*not a file"):
+        _kernel.load_variant(tmp_path / "missing.cc")
+    with pytest.raises(ValueError, match="kernel variant prefix: got 'gcjax'"):
+        _kernel.load_variant(_kernel.SOURCE, prefix="gcjax")
+    with pytest.raises(ValueError, match="kernel variant prefix: got 'a-b'"):
+        _kernel.load_variant(_kernel.SOURCE, prefix="a-b")
+    broken = tmp_path / "broken.cc"
+    broken.write_text("this is not C++;\n")
+    with pytest.raises(ValueError, match="broken.cc' does not build: .*error"):
+        _kernel.load_variant(broken)
+    with pytest.raises(KeyError):
+        with _kernel.variant("mine"):
+            assert _kernel._target("history", jnp.float32) == "mine_history_f32"
+            raise KeyError("inside")
+    assert _kernel._target("history", jnp.float64) == "gcjax_history_f64"
+
+
+@pytest.mark.slow  # ~40 s: a build of the changed library and eight programs
+def test_a_kernel_variant_runs_beside_the_kernel_in_one_process(tmp_path):
+    """gcjax bench --kernel-variant: an unchanged copy of the source (the kernel's own library, registered under a
+    second prefix) gives the same bits in every scene; a copy whose push takes one division (F / |d|) d instead of
+    F (d / |d|) differs from it by round-off alone (at most 1e-11 of the largest final displacement or velocity),
+    in every scene, as every scene's step pushes through that pass; each row times both."""
+    from gcjax._bench import kernel_variant
+
+    text = _kernel.SOURCE.read_text()
+    same = tmp_path / "same.cc"
+    same.write_text(text)
+    old = "p[0] = f * (dx[k] / r);\n        p[1] = f * (dy[k] / r);\n        p[2] = f * (dz[k] / r);"
+    assert text.count(old) == 1, "the bond pass's push changed: update this test's variant"
+    changed = tmp_path / "one_division.cc"
+    changed.write_text(text.replace(old, "p[0] = (f / r) * dx[k];\n        p[1] = (f / r) * dy[k];\n"
+                                         "        p[2] = (f / r) * dz[k];"))
+    for source, prefix in ((same, "gcjaxsame"), (changed, "gcjaxdivision")):
+        rows = kernel_variant(source, quick=True, rounds=1, prefix=prefix)
+        assert len(rows) == 4 and all(row["ratio"] > 0 and math.isfinite(row["ratio"]) for row in rows)
+        differences = [row["max_relative_difference"] for row in rows]
+        if source is same:
+            assert differences == [0.0] * 4
+        else:
+            assert all(0 < d < 1e-11 for d in differences), differences
