@@ -727,8 +727,8 @@ def _final_speeds_squared(run, m0, youngs_modulus):
 
 def test_a_kernel_variant_is_checked_before_it_is_built(tmp_path):
     """load_variant names the field and the fix for a missing source or a prefix that would replace gcjax's
-    handlers, before any build, and gives the compiler's errors for a source that does not build; variant() routes the calls traced inside it and restores gcjax's on the way out,
-    also when the body raises."""
+    handlers, before any build, and gives the compiler's errors for a source that does not build; variant() routes
+    the calls traced inside it and restores gcjax's on the way out, also when the body raises."""
     with pytest.raises(ValueError, match="kernel variant source: .*not a file"):
         _kernel.load_variant(tmp_path / "missing.cc")
     with pytest.raises(ValueError, match="kernel variant prefix: got 'gcjax'"):
