@@ -487,8 +487,11 @@ def _cmd_design(args):
 def _cmd_kernel_variant(args):
     from pathlib import Path
 
+    from . import _kernel
     from ._bench import kernel_variant
 
+    if not _kernel.available():
+        raise _UsageError(f"bench --kernel-variant: the compiled bond kernel is not available here: {_kernel.status()}")
     rows = kernel_variant(args.kernel_variant, flags=args.kernel_flags.split(), quick=args.quick)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

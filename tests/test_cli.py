@@ -127,3 +127,14 @@ def test_droptower_command_reports_the_struck_spheres(capsys):
     data = json.loads(out)
     assert code == 0 and data["struck"] == 19 and data["particles"] == 72
     assert len(data["force"]) == len(data["time"]) and max(data["force"]) == pytest.approx(data["peak_force"])
+
+
+def test_kernel_variant_without_the_kernel_is_one_line_exit_2(capsys, monkeypatch):
+    """gcjax bench --kernel-variant where the compiled bond kernel is off says so in one line, with the reason."""
+    from gcjax import _kernel
+
+    monkeypatch.setattr(_kernel, "available", lambda: False)
+    monkeypatch.setattr(_kernel, "status", lambda: "off (GCJAX_KERNEL=0)")
+    code, out, err = run(capsys, "bench", "--kernel-variant", "my_bonds.cc")
+    assert code == 2 and out == "" and err.count("\n") == 1
+    assert "compiled bond kernel is not available here: off (GCJAX_KERNEL=0)" in err and "Traceback" not in err
