@@ -407,7 +407,8 @@ def step_cost(quick: bool) -> list[dict]:
     beside the bare plain-JAX stencil of issue 11; of the 960-sphere periodic HCP crystal (bond table and
     compiled kernel, and the kernel's table step forced past its bond limit); and of 100-sphere scenes
     (:func:`_small_scenes`: the chosen path and, in 2D and 3D, the kernel's bond pass a stage in place of its table
-    step, :func:`_table_step_bonds`). Every case is compiled first and
+    step, :func:`_table_step_bonds`, and for the plastic law the table step with the history in calls of its own,
+    :data:`gcjax._rollout.TABLE_HISTORY_STEP` off). Every case is compiled first and
     then all are timed in turn (:func:`_interleaved_times`), so that each ratio compares the same minutes."""
     off = Observe(peak_speed=False, peak_force=False, flat_force=False)
     n, steps = 1000, 1000 if quick else 4000
@@ -427,13 +428,16 @@ def step_cost(quick: bool) -> list[dict]:
                      compile_s=time.perf_counter() - start))
     calls.append((compiled, (u0, v0)))
 
-    def add(scene_label, label, scene, case_steps, observe, *, table_step_bonds=None, **options):
+    def add(scene_label, label, scene, case_steps, observe, *, table_step_bonds=None, history_step=True, **options):
         # table_step_bonds: the compiled table step's bond limit in place of TABLE_STEP_BONDS (0: the bond pass a
-        # stage), for the step that decided it
-        with _table_step_bonds(table_step_bonds):
+        # stage); history_step False: the plastic table step's history in calls of its own; for the step that
+        # decided each
+        with _table_step_bonds(table_step_bonds, history_step=history_step):
             compiled, material_, compile_s, path = _compiled_rollout(scene, case_steps, observe, **options)
         if table_step_bonds is not None:
             path += ", forced past its bond limit" if table_step_bonds else ", no table step (the bond pass a stage)"
+        if not history_step:
+            path += ", the history in calls of its own"
         rows.append(dict(scene=scene_label, case=f"gcjax {label}, {path}", steps=case_steps,
                          fusions_per_step=_step_passes(compiled), thunks_per_step=_step_thunks(compiled),
                          compile_s=compile_s))
@@ -463,6 +467,8 @@ def step_cost(quick: bool) -> list[dict]:
         add(scene_label, label, scene, 2000, observe)  # the path gcjax chooses
         if scene.lattice.dimension > 1:
             add(scene_label, label, scene, 2000, observe, table_step_bonds=0)
+            if scene.law.has_history:
+                add(scene_label, label, scene, 2000, observe, history_step=False)
     for row, seconds in zip(rows, _interleaved_times(calls)):
         row["seconds_per_step"] = seconds / row.pop("steps")
     stencil = rows[0]["seconds_per_step"]
@@ -472,16 +478,19 @@ def step_cost(quick: bool) -> list[dict]:
 
 
 @contextlib.contextmanager
-def _table_step_bonds(limit):
+def _table_step_bonds(limit, *, history_step: bool = True):
     """:func:`make_rollout` with ``limit`` (None: as it is) in place of the compiled table step's bond limit
     (:data:`gcjax._rollout.TABLE_STEP_BONDS`): 0 runs the kernel's bond pass at each RK4 stage and the integrator in
-    XLA, a large limit the table step at any size; the step-cost section measures both beside the chosen step."""
-    chosen = _rollout.TABLE_STEP_BONDS
-    _rollout.TABLE_STEP_BONDS = chosen if limit is None else limit
+    XLA, a large limit the table step at any size; ``history_step`` False: the plastic table step with the bonds'
+    kinematics and history in calls of their own (:data:`gcjax._rollout.TABLE_HISTORY_STEP`). The step-cost section
+    measures each beside the chosen step."""
+    chosen = _rollout.TABLE_STEP_BONDS, _rollout.TABLE_HISTORY_STEP
+    _rollout.TABLE_STEP_BONDS = chosen[0] if limit is None else limit
+    _rollout.TABLE_HISTORY_STEP = chosen[1] and history_step
     try:
         yield
     finally:
-        _rollout.TABLE_STEP_BONDS = chosen
+        _rollout.TABLE_STEP_BONDS, _rollout.TABLE_HISTORY_STEP = chosen
 
 
 def _small_scenes(off):

@@ -9,7 +9,8 @@
 // are straight-line loops that g++ vectorises (built with -fno-math-errno -fno-trapping-math, which change no
 // value, and -ffp-contract=off: no fused multiply-adds). Also here: the kinematics pass (overlaps and overlap
 // rates at a step's start), the history pass, the push pass (forces given by a law in JAX), the reverse passes
-// of the bond and kinematics passes, and a collinear chain's whole RK4 step.
+// of the bond and kinematics passes, a collinear chain's whole RK4 step and the bond table's (with the exact
+// plastic law, its history grown in the first stage: HistoryGrowth).
 #include <algorithm>
 #include <atomic>
 #include <cmath>
@@ -458,11 +459,17 @@ void guard_step(const Watch<T>& watch, const Measures<T>& measures, bool with_lo
     if (from != to) std::copy(from, from + m, to);
 }
 
-template <typename T, typename Law>
+// The bond pass's hook between a chunk's geometry and its law: none (HistoryGrowth grows the history there).
+struct NoGrowth {
+  template <typename T>
+  void operator()(int64_t, int64_t, const T*, const T*, const T*, const T*, const T*) const {}
+};
+
+template <typename T, typename Law, typename Grow = NoGrowth>
 void bond_pass(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, const T* u, const int32_t* bond_i,
                const int32_t* bond_j, const T* d0, const T* d0_norm, const T* gap0, const int32_t* table,
                const T* signs, const Law& law, T* force, T* bond_force, T* overlap = nullptr,
-               const T* limit = nullptr, T* ratio = nullptr) {
+               const T* limit = nullptr, T* ratio = nullptr, const Grow& grow = Grow{}) {
   static thread_local std::vector<T> scratch, chunk_ratios;
   T* __restrict push = padded_rows(scratch, b);  // the pushes F n
   if (limit) chunk_ratios.assign((b + kChunk - 1) / kChunk, T(0));
@@ -479,6 +486,7 @@ void bond_pass(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, const
         dy[k] = g.y;
         dz[k] = g.z;
       }
+      grow(begin, m, delta, dx, dy, dz, dist);  // before the law, which may read what it grows
       law.forces(begin, m, delta, bond_force + begin);
       if (overlap) std::copy(delta, delta + m, overlap + begin);
       if (limit) {
@@ -643,12 +651,12 @@ void increment(int64_t m, const T* __restrict u, const T* __restrict v, const T*
   }
 }
 
-template <bool kLoad, typename T, typename Law>
+template <bool kLoad, typename T, typename Law, typename Grow>
 void rk4(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, const T* u, const T* v, const T* load,
          const T* mass, T dt, const int32_t* bond_i, const int32_t* bond_j, const T* d0, const T* d0_norm,
          const T* gap0, const int32_t* table, const T* signs, const T* limit, const Law& law, T* first_bond_force,
          T* first_force, T* first_overlap, T* u_new, T* v_new, T* ratio, T* kinetic, const Watch<T>& watch,
-         T* work_after, int32_t* candidates) {
+         T* work_after, int32_t* candidates, const Grow& grow) {
   const int64_t m = 3 * n;
   static thread_local std::vector<T> scratch, stage_bond_force;
   const int64_t stride = line_stride<T>(m);
@@ -671,7 +679,7 @@ void rk4(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, const T* u,
   for (int s = 0; s < 4; ++s) {
     if (s == 0) {
       bond_pass(pool, n, b, width, u, bond_i, bond_j, d0, d0_norm, gap0, table, signs, law, first_force,
-                first_bond_force, first_overlap, limit, ratio);
+                first_bond_force, first_overlap, limit, ratio, grow);
     } else {
       chain::positions(0, m, u, previous_v[s], h[s], x);
       bond_pass(pool, n, b, width, x, bond_i, bond_j, d0, d0_norm, gap0, table, signs, law, force, bond_force);
@@ -964,6 +972,36 @@ inline T hermite_peak(T y0, T d0, T y1, T d1, T h) {
   return hermite_max(y0, d0, y1, d1, h).value;
 }
 
+// Bond e's history grown to the in-step ``peak``: delta_max, F_max = F_load(peak) where it grew, and where it grew
+// beyond first yield the unloading curve (k_un, delta_r) and, given ``new_dissipated``, the plastic work W_load -
+// stored energy; elsewhere the carried values (the new arrays may be the old ones' buffers: each bond's entries are
+// read before they are written).
+template <typename T>
+inline void grow_bond(const Law<T>& law, bool guard, int64_t e, T peak, const T* delta_max, const T* force_max,
+                      const T* k_un, const T* delta_r, const T* dissipated, T* new_delta_max, T* new_force_max,
+                      T* new_k_un, T* new_delta_r, T* new_dissipated) {
+  const bool grew = peak > delta_max[e];
+  const T dmax = grew ? peak : delta_max[e];
+  typename Law<T>::Logs logs;
+  const T fmax = grew ? law.loading(e, peak, logs) : force_max[e];
+  new_delta_max[e] = dmax;
+  new_force_max[e] = fmax;
+  if (!(grew && dmax > law.delta_y[e])) {
+    new_k_un[e] = k_un[e];
+    new_delta_r[e] = delta_r[e];
+    if (new_dissipated) new_dissipated[e] = dissipated[e];
+    return;
+  }
+  const auto q = law.curve(e, dmax, fmax, guard, new_dissipated != nullptr, logs);
+  new_k_un[e] = q.k;
+  new_delta_r[e] = q.dr;
+  if (new_dissipated) {
+    const T floor = T(0.4) * q.k * pow25(-q.dr);
+    const T stored = dmax > std::max(q.dr, T(0)) ? T(0.4) * q.k * pow25(dmax - q.dr) - floor : T(0);
+    new_dissipated[e] = q.work - stored;
+  }
+}
+
 template <typename T>
 void history_pass(ffi::ThreadPool& pool, int64_t b, const T* delta, const T* rate, const T* last_delta,
                   const T* last_rate, bool started, T dt, const T* delta_max, const T* force_max,
@@ -986,31 +1024,49 @@ void history_pass(ffi::ThreadPool& pool, int64_t b, const T* delta, const T* rat
     // step's carry holds them without a copy)
     std::copy(delta + begin, delta + end, new_last_delta + begin);
     std::copy(rate + begin, rate + end, new_last_rate + begin);
-    const T* peak = out_peak;
-    for (int64_t e = begin; e < end; ++e) {
-      const bool grew = peak[e] > delta_max[e];
-      const T dmax = grew ? peak[e] : delta_max[e];
-      typename Law<T>::Logs logs;
-      const T fmax = grew ? law.loading(e, peak[e], logs) : force_max[e];
-      new_delta_max[e] = dmax;
-      new_force_max[e] = fmax;
-      if (!(grew && dmax > law.delta_y[e])) {
-        new_k_un[e] = k_un[e];
-        new_delta_r[e] = delta_r[e];
-        if (new_dissipated) new_dissipated[e] = dissipated[e];
-        continue;
-      }
-      const auto q = law.curve(e, dmax, fmax, guard, new_dissipated != nullptr, logs);
-      new_k_un[e] = q.k;
-      new_delta_r[e] = q.dr;
-      if (new_dissipated) {
-        const T floor = T(0.4) * q.k * pow25(-q.dr);
-        const T stored = dmax > std::max(q.dr, T(0)) ? T(0.4) * q.k * pow25(dmax - q.dr) - floor : T(0);
-        new_dissipated[e] = q.work - stored;
-      }
-    }
+    for (int64_t e = begin; e < end; ++e)
+      grow_bond(law, guard, e, out_peak[e], delta_max, force_max, k_un, delta_r, dissipated, new_delta_max,
+                new_force_max, new_k_un, new_delta_r, new_dissipated);
   });
 }
+
+// The history grown in a step's first stage (table::rk4's hook, the table_history_rk4 handler): for a chunk of the
+// bond pass, between its geometry (overlaps delta, separations d, lengths |d|) and its law, each bond's overlap rate
+// -(v_j - v_i).(d / |d|) (kinematics_chunk's arithmetic), the in-step peak of the step that ended and the samples
+// kept for the next (history_pass's) and the history grown to the peak (grow_bond), so that the law reads the grown
+// history: the kinematics, history and table passes of a step in one pass, with their results.
+template <typename T>
+struct HistoryGrowth {
+  const Law<T>& law;
+  bool guard, started;
+  T dt;
+  const T* v;
+  const int32_t *bond_i, *bond_j;
+  const T *last_delta, *last_rate, *delta_max, *force_max, *k_un, *delta_r, *dissipated;
+  T *peak, *new_last_delta, *new_last_rate, *new_delta_max, *new_force_max, *new_k_un, *new_delta_r,
+      *new_dissipated;  // new_dissipated: nullptr without the plastic work
+
+  void operator()(int64_t begin, int64_t m, const T* delta, const T* dx, const T* dy, const T* dz,
+                  const T* dist) const {
+    alignas(64) T rate[kChunk];
+    for (int64_t k = 0; k < m; ++k) {
+      const int64_t i = bond_i[begin + k], j = bond_j[begin + k];
+      const T dv0 = v[3 * j] - v[3 * i], dv1 = v[3 * j + 1] - v[3 * i + 1], dv2 = v[3 * j + 2] - v[3 * i + 2];
+      rate[k] = -(dv0 * (dx[k] / dist[k]) + dv1 * (dy[k] / dist[k]) + dv2 * (dz[k] / dist[k]));
+    }
+    T* __restrict out = peak + begin;
+    if (started)
+      for (int64_t k = 0; k < m; ++k)
+        out[k] = hermite_peak(last_delta[begin + k], last_rate[begin + k], delta[k], rate[k], dt);
+    else
+      std::copy(delta, delta + m, out);
+    std::copy(delta, delta + m, new_last_delta + begin);  // after the peaks read the last samples (in place)
+    std::copy(rate, rate + m, new_last_rate + begin);
+    for (int64_t e = begin; e < begin + m; ++e)
+      grow_bond(law, guard, e, peak[e], delta_max, force_max, k_un, delta_r, dissipated, new_delta_max,
+                new_force_max, new_k_un, new_delta_r, new_dissipated);
+  }
+};
 
 // The cotangents of the exact virgin loading curve's operands (virgin_loading; delta > 0) for the cotangent g of its
 // value, added to g_delta and to g (hertz, delta_y, delta_p, alpha, beta, linear_scale, two_radius, c2): none to
@@ -1255,17 +1311,17 @@ struct TableStep {
   ffi::ResultBuffer<DT> &first_bond_force, &first_force, &first_overlap, &u_new, &v_new, &ratio, &kinetic, &work_after;
   ffi::ResultBuffer<ffi::S32>& candidates;
 
-  template <typename Law>
-  void run(const Law& law, bool with_load, double kinetic_bound) {
+  template <typename Law, typename Grow = NoGrowth>
+  void run(const Law& law, bool with_load, double kinetic_bound, const Grow& grow = Grow{}) {
     using T = ffi::NativeType<DT>;
-    const auto step = with_load ? table::rk4<true, T, Law> : table::rk4<false, T, Law>;
+    const auto step = with_load ? table::rk4<true, T, Law, Grow> : table::rk4<false, T, Law, Grow>;
     step(pool, u.dimensions()[0], bond_i.dimensions()[0], table.dimensions()[1], u.typed_data(), v.typed_data(),
          load.typed_data(), mass.typed_data(), dt.typed_data()[0], bond_i.typed_data(), bond_j.typed_data(),
          d0.typed_data(), d0_norm.typed_data(), gap0.typed_data(), table.typed_data(), signs.typed_data(),
          limit.typed_data(), law, first_bond_force->typed_data(), first_force->typed_data(),
          first_overlap->typed_data(), u_new->typed_data(), v_new->typed_data(), ratio->typed_data(),
          kinetic->typed_data(), watch(energy0, work, error, kinetic_bound), work_after->typed_data(),
-         candidates->typed_data());
+         candidates->typed_data(), grow);
   }
 };
 
@@ -1293,6 +1349,50 @@ ffi::Error table_hertz_rk4(GCJAX_TABLE_STEP_PARAMETERS, Buf<DT> hertz, GCJAX_TAB
 template <ffi::DataType DT>
 ffi::Error table_plastic_rk4(GCJAX_TABLE_STEP_PARAMETERS, GCJAX_PLASTIC_PARAMETERS, GCJAX_TABLE_STEP_RESULTS) {
   GCJAX_TABLE_STEP(plastic<DT>(GCJAX_PLASTIC_ARGUMENTS));
+  return ffi::Error::Success();
+}
+
+// The exact plastic law's table step that grows the history in its first stage (HistoryGrowth): the operands of
+// table_plastic_rk4 (delta_max, k_un, delta_r: the history before the step), then the history law's four more
+// (F_y, sigma_y, E*, stiffness), the last step's samples (overlaps and rates), started (()), F_max and the plastic
+// work (unread without with_dissipation); returns table_plastic_rk4's results, then grown_history's: the in-step
+// peaks, the grown delta_max, F_max, k_un, delta_r and plastic work (zeros without it), and this step's samples. The
+// step's law reads the grown history.
+template <ffi::DataType DT>
+ffi::Error table_history_rk4(GCJAX_TABLE_STEP_PARAMETERS, GCJAX_PLASTIC_PARAMETERS, Buf<DT> force_y,
+                             Buf<DT> yield_stress, Buf<DT> modulus, Buf<DT> stiffness, Buf<DT> last_delta,
+                             Buf<DT> last_rate, ffi::Buffer<ffi::S32, 0> started, Buf<DT> force_max,
+                             Buf<DT> dissipated, ffi::ResultBuffer<DT> first_bond_force,
+                             ffi::ResultBuffer<DT> first_force, ffi::ResultBuffer<DT> first_overlap,
+                             ffi::ResultBuffer<DT> u_new, ffi::ResultBuffer<DT> v_new, ffi::ResultBuffer<DT> ratio,
+                             ffi::ResultBuffer<DT> kinetic, ffi::ResultBuffer<DT> work_after,
+                             ffi::ResultBuffer<ffi::S32> candidates, ffi::ResultBuffer<DT> peak,
+                             ffi::ResultBuffer<DT> new_delta_max, ffi::ResultBuffer<DT> new_force_max,
+                             ffi::ResultBuffer<DT> new_k_un, ffi::ResultBuffer<DT> new_delta_r,
+                             ffi::ResultBuffer<DT> new_dissipated, ffi::ResultBuffer<DT> new_last_delta,
+                             ffi::ResultBuffer<DT> new_last_rate, bool with_load, double kinetic_bound, bool guard,
+                             bool with_dissipation) {
+  using T = ffi::NativeType<DT>;
+  const Law<T> history_law{hertz.typed_data(), delta_y.typed_data(), delta_p.typed_data(), alpha.typed_data(),
+                           beta.typed_data(), linear_scale.typed_data(), two_radius.typed_data(), c2.typed_data(),
+                           force_y.typed_data(), yield_stress.typed_data(), modulus.typed_data(),
+                           stiffness.typed_data(), T(0)};
+  const HistoryGrowth<T> growth{history_law, guard, started.typed_data()[0] != 0, dt.typed_data()[0],
+                                v.typed_data(), bond_i.typed_data(), bond_j.typed_data(), last_delta.typed_data(),
+                                last_rate.typed_data(), delta_max.typed_data(), force_max.typed_data(),
+                                k_un.typed_data(), delta_r.typed_data(), dissipated.typed_data(), peak->typed_data(),
+                                new_last_delta->typed_data(), new_last_rate->typed_data(),
+                                new_delta_max->typed_data(), new_force_max->typed_data(), new_k_un->typed_data(),
+                                new_delta_r->typed_data(), with_dissipation ? new_dissipated->typed_data() : nullptr};
+  const Plastic<T> law{hertz.typed_data(), delta_y.typed_data(), delta_p.typed_data(), alpha.typed_data(),
+                       beta.typed_data(), linear_scale.typed_data(), two_radius.typed_data(), c2.typed_data(),
+                       new_delta_max->typed_data(), new_k_un->typed_data(), new_delta_r->typed_data()};
+  TableStep<DT>{pool, u, v, load, mass, dt, bond_i, bond_j, d0, d0_norm, gap0, table, signs, limit, energy0, work,
+                error, first_bond_force, first_force, first_overlap, u_new, v_new, ratio, kinetic, work_after,
+                candidates}
+      .run(law, with_load, kinetic_bound, growth);
+  if (!with_dissipation)
+    std::fill(new_dissipated->typed_data(), new_dissipated->typed_data() + bond_i.dimensions()[0], T(0));
   return ffi::Error::Success();
 }
 
@@ -1534,6 +1634,16 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(table_hertz_rk4), table_hertz_rk4<GCJ
                               GCJAX_TABLE_HERTZ_RK4(GCJAX_DT));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(table_plastic_rk4), table_plastic_rk4<GCJAX_DT>,
                               GCJAX_TABLE_PLASTIC_RK4(GCJAX_DT));
+// table_plastic_rk4's operands, F_y, sigma_y, E*, stiffness, the last overlaps and rates, started (()), F_max and the
+// plastic work; its results, then the peaks, delta_max, F_max, k_un, delta_r, plastic work, overlaps and rates (B,)
+#define GCJAX_TABLE_HISTORY_RK4(DT) GCJAX_TABLE_RK4(DT) GCJAX_PLASTIC_OPERANDS(DT) .Arg<Buf<DT>>().Arg<Buf<DT>>() \
+    .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<ffi::Buffer<ffi::S32, 0>>().Arg<Buf<DT>>() \
+    .Arg<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>() \
+    .Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<ffi::S32>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>() \
+    .Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Attr<bool>("with_load") \
+    .Attr<double>("kinetic_bound").Attr<bool>("guard").Attr<bool>("with_dissipation")
+XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(table_history_rk4), table_history_rk4<GCJAX_DT>,
+                              GCJAX_TABLE_HISTORY_RK4(GCJAX_DT));
 
 // delta (B,) and the plastic law's 11 per-bond operands; returns the bond forces (B,)
 #define GCJAX_PLASTIC_LAW(DT) ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<Buf<DT>>() GCJAX_PLASTIC_OPERANDS(DT) \

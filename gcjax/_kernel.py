@@ -8,7 +8,8 @@ use (``$CXX``, else ``g++``; the headers ship with jaxlib) into ``$GCJAX_KERNEL_
 be built, or JAX does not run on the CPU, the pure-JAX bond table runs instead (:func:`status` says why).
 
 A collinear chain without flats runs its whole RK4 step as one call (:func:`chain_rk4_step`; its derivatives and
-``vmap`` take its JAX reference).
+``vmap`` take its JAX reference), and so does a bond table without flats up to 2048 bonds (:func:`table_rk4_step`;
+with the exact plastic law :func:`table_history_rk4_step`, which also grows the bonds' history).
 
 Reverse mode: the bond and kinematics passes have reverse passes of their own in C++ (the law's derivatives
 from its JAX reference, elementwise), and so has the smoothed law alone (also used as the reverse pass of the
@@ -34,8 +35,8 @@ import numpy as np
 
 from ._contact import SWITCH_FLOOR
 
-__all__ = ["available", "status", "bond_kinematics", "bond_forces", "chain_rk4_step", "table_rk4_step", "plastic_law",
-           "smoothed_law", "grown_history", "load_variant", "variant"]
+__all__ = ["available", "status", "bond_kinematics", "bond_forces", "chain_rk4_step", "table_rk4_step",
+           "table_history_rk4_step", "plastic_law", "smoothed_law", "grown_history", "load_variant", "variant"]
 
 SOURCE = Path(__file__).with_name("_bonds.cc")
 # IEEE arithmetic as written (no FMA contraction: the same round-off as the JAX reference), without errno or
@@ -47,7 +48,8 @@ TARGETS = tuple(f"gcjax_{name}_{dtype}" for name in ("hertz", "plastic", "histor
                                                     "smoothed_law", "smoothed_law_vjp", "push", "push_vjp",
                                                     "kinematics_vjp", "chain_hertz_rk4",
                                                     "chain_plastic_rk4", "table_hertz_rk4",
-                                                    "table_plastic_rk4") for dtype in ("f64", "f32"))
+                                                    "table_plastic_rk4", "table_history_rk4")
+                for dtype in ("f64", "f32"))
 
 
 def _cache_dir() -> Path:
@@ -495,6 +497,56 @@ def table_rk4_step(kind: str, geometry: dict, reference, *, kinetic_bound: float
                           kinetic_bound=np.float64(kinetic_bound))
         ratio, kinetic, work_after, candidates = out[5:]
         return out[:3], out[3:5], (ratio, kinetic, candidates, work_after)
+
+    function = jax.custom_vjp(call)
+    function.defvjp(lambda *args: jax.vjp(reference, *args), lambda pull, cotangent: pull(cotangent))
+    return function
+
+
+# table_history_rk4's history written in place: delta_max, F_max, k_un, delta_r (operands 24, 34, 25, 26) and the
+# last samples (31, 32) as the grown ones and this step's (results 10-13, 15, 16), beside the state and work
+_HISTORY_IN_PLACE = {**_STATE_IN_PLACE[3], 24: 10, 34: 11, 25: 12, 26: 13, 31: 15, 32: 16}
+
+
+def table_history_rk4_step(geometry: dict, reference, *, kinetic_bound: float, energy_guard: bool,
+                           dissipation: bool):
+    """The exact plastic law's :func:`table_rk4_step` that grows the bonds' history in its first stage, in one kernel
+    call: ``f(u, v, bond, last, started, delta_max, force_max, curve, dissipated, load, mass, dt, limit, energy0,
+    work, error) -> (table_rk4_step's three results, grown_history's six)``, the step's law on the grown history.
+    Between the first stage's geometry and its law, chunk by chunk, each bond's overlap rate from the stage's
+    normals, the in-step peak since ``last`` (the (overlap, rate) samples of the step before; ``started`` 0 at the
+    first step) and the history grown to it (``_bonds.cc`` ``HistoryGrowth``): what :func:`bond_kinematics`,
+    :func:`grown_history` and :func:`table_rk4_step` compute in turn, in their arithmetic, without the separate
+    kinematics pass, which repeats the first stage's geometry (a second one cost the 100-sphere HCP plastic step
+    3.0 us of 19.4, 2026-12-25), nor two of the step's thunks. The history and the state are written in place.
+    ``reference``: the same function on those three calls, whose derivatives and ``vmap`` it takes (custom_vjp);
+    ``energy_guard``, ``dissipation``: as :func:`grown_history`'s (without ``dissipation``, ``dissipated`` None and
+    the plastic work returned None)."""
+    _require()
+    bonds = _Bonds(geometry)
+
+    def call(u, v, bond, last, started, delta_max, force_max, curve, dissipated, load, mass, dt, limit, energy0,
+             work, error):
+        n_bonds, shape, dtype = bonds.n_bonds, u.shape, u.dtype
+        history_law = _per_bond((bond.force_y, bond.yield_stress, bond.effective_modulus, bond.stiffness), n_bonds,
+                                dtype)
+        # without the plastic work its operand is not read: an array that is not written in place
+        aliases = {**_HISTORY_IN_PLACE, **({35: 14} if dissipated is not None else {})}
+        out = bonds._call("table_history_rk4", u, ((n_bonds,), shape, (n_bonds,), shape, shape, (), (), ()), u, v,
+                          _load_operand(load, u), mass.astype(dtype), jnp.asarray(dt, dtype), *bonds._pairs(u),
+                          bonds.table, bonds.signs.astype(dtype), *_per_bond((limit,), n_bonds, dtype),
+                          *_scalars((energy0, work), dtype), error,
+                          *_law_arrays("plastic", n_bonds, bond, delta_max, curve, dtype), *history_law,
+                          *_per_bond(last, n_bonds, dtype), jnp.asarray(started, jnp.int32),
+                          *_per_bond((force_max, history_law[0] if dissipated is None else dissipated), n_bonds,
+                                     dtype),
+                          extra=(_CANDIDATES, *(jax.ShapeDtypeStruct((n_bonds,), dtype),) * 8), aliases=aliases,
+                          with_load=load is not None, kinetic_bound=np.float64(kinetic_bound),
+                          guard=bool(energy_guard), with_dissipation=bool(dissipation))
+        ratio, kinetic, work_after, candidates, peak, *grown = out[5:]
+        grown = (peak, grown[0], grown[1], (grown[2], grown[3]), grown[4] if dissipation else None,
+                 (grown[5], grown[6]))
+        return out[:3], out[3:5], (ratio, kinetic, candidates, work_after), grown
 
     function = jax.custom_vjp(call)
     function.defvjp(lambda *args: jax.vjp(reference, *args), lambda pull, cotangent: pull(cotangent))

@@ -1047,8 +1047,9 @@ def _grown_bond_history(static, bond, peak, delta_max, force_max, curve, dissipa
     return (new_max, new_force, *_unless_all(~changed, lambda: carried, recomputed))
 
 
-def _kernel_grown(static, grow, params, history, curves, kin, rates, previous, n, dt):
-    """The in-step peaks, history and curves of a step from the kernel ``grow``: the bonds', and the sphere-flat
+def _kernel_grown(static, grow, params, history, curves, kin, rates, previous, n, dt, bonds_grown=None):
+    """The in-step peaks, history and curves of a step from the kernel ``grow``: the bonds' (or ``bonds_grown``, what
+    ``grow`` returns for them, where the step's call grew them: :func:`_table_history_step`), and the sphere-flat
     contacts' where :func:`_wall_law_in_kernel` (else from the JAX path, their curves recomputed when one yields):
     (peaks, previous, history, curves)."""
     bond, wall, _ = params
@@ -1066,8 +1067,9 @@ def _kernel_grown(static, grow, params, history, curves, kin, rates, previous, n
         wall_curve, wall_work = _unless_all(~_grew_past_yield(wall_max, history[2], wall),
                                             lambda: (curves[1], works[1]),
                                             lambda: _contact_curves(static, wall, wall_max, wall_force, dissipation))
-    bond_peak, delta_max, force_max, bond_curve, bond_work, bond_now = grow(
-        now[:2], previous[:2], started, dt, bond, history[0], history[1], curves[0], works[0])
+    if bonds_grown is None:
+        bonds_grown = grow(now[:2], previous[:2], started, dt, bond, history[0], history[1], curves[0], works[0])
+    bond_peak, delta_max, force_max, bond_curve, bond_work, bond_now = bonds_grown
     return ((bond_peak, None, *peaks[2:]), (*bond_now, *now[2:]), (delta_max, force_max, wall_max, wall_force),
             (bond_curve, wall_curve, (bond_work, wall_work) if dissipation else None))
 
@@ -1316,6 +1318,9 @@ def _guarded_step(arrays, mass, delta, limit, state, new, load, energy0, work, e
 
 
 TABLE_STEP_BONDS = 2048  # the most bonds of a scene whose RK4 step the kernel runs in one call (_fused_table)
+# whether that call also grows the exact plastic law's bond history (_table_history_step); False: the kinematics,
+# history and step calls in turn (the reference the tests and the bench compare it with)
+TABLE_HISTORY_STEP = True
 
 
 def _fused_table(static: _Static) -> bool:
@@ -1352,6 +1357,22 @@ def _table_step(static: _Static, arrays, kernel_forces):
     return _kernel.table_rk4_step(static.law.kind, arrays, reference, kinetic_bound=KINETIC_BOUND)
 
 
+def _table_history_step(static: _Static, table_step, measure, grow, arrays):
+    """The bond table's plastic RK4 step that grows the bonds' history in its first stage, one kernel call
+    (:func:`gcjax._kernel.table_history_rk4_step`), ``f(u, v, bond, last, started, delta_max, force_max, curve,
+    dissipated, load, mass, dt, limit, energy0, work, error) -> (table_step's results, grow's)``; its reference (and
+    derivatives) the three calls it replaces: the kinematics ``measure``, the history ``grow``
+    (:func:`_kernel_history`) and the table step ``table_step`` (:func:`_table_step`) on the grown history.
+    Measured (2026-12-25, `gcjax bench`'s step cost, one process): see README, the compiled bond kernel."""
+    def reference(u, v, bond, last, started, delta_max, force_max, curve, dissipated, load, mass, dt, limit, energy0,
+                  work, error):
+        grown = grow(measure(u, v), last, started, dt, bond, delta_max, force_max, curve, dissipated)
+        return (*table_step(u, v, bond, grown[1], grown[3], load, mass, dt, limit, energy0, work, error), grown)
+
+    return _kernel.table_history_rk4_step(arrays, reference, kinetic_bound=KINETIC_BOUND,
+                                          energy_guard=static.law.energy_guard, dissipation=static.observe.energy)
+
+
 def _pass(static: _Static, arrays, mat: Material, thresholds, end=None):
     """One rollout over ``static.steps`` steps of ``arrays["dt"]`` (``end``, traced: the blocks from step ``end``
     on skipped, their outputs 0); ``thresholds`` (N,) for arrival crossings or None. Each step reads as:
@@ -1385,6 +1406,10 @@ def _pass(static: _Static, arrays, mat: Material, thresholds, end=None):
     measure = _kernel.bond_kinematics(arrays, with_rate=tracked) if static.kernel and tracked else None
     fused = _fused_step(static, arrays) if static.step_kernel and not static.kernel else None
     table_step = _table_step(static, arrays, kernel_forces) if static.step_kernel and static.kernel else None
+    # the exact plastic law's table step grows the bonds' history in its first stage (no walls: the table step has
+    # no flats)
+    history_step = _table_history_step(static, table_step, measure, grow, arrays) \
+        if table_step is not None and grow is not None and measure is not None and TABLE_HISTORY_STEP else None
 
     def first_stage(state, bond, bond_law, external, mass, limit, checks):
         """The kernel's first bond pass: the bond forces and sums and the overlaps at the step's start, the guard's
@@ -1407,7 +1432,17 @@ def _pass(static: _Static, arrays, mat: Material, thresholds, end=None):
         bonds = measured = moved = None
         limit = _overlap_limits(params)[0]
         external = _external_force(static, here, n, dtype)
-        if kernel_forces is not None and measure is None:  # the overlaps from the first stage's bond pass
+        if history_step is not None:  # kinematics, history and the step in one call
+            works = curves[2] if curves[2] is not None else (None, None)
+            first, moved, measured, grown = history_step(
+                state.displacement, state.velocity, params[0], previous[:2], (n > 0).astype(jnp.int32), history[0],
+                history[1], curves[0], works[0], external, params[2], dt, limit, energy0, checks.work, checks.error)
+            *bonds, delta = _kept_in_reverse(first)
+            kin = (delta, None, None, _wall_overlaps(static, here, state), None)
+            peaks, previous, history, curves = _kernel_grown(static, grow, params, history, curves, kin,
+                                                             (None, _wall_rates(static, here, state)), previous, n,
+                                                             dt, bonds_grown=grown)
+        elif kernel_forces is not None and measure is None:  # the overlaps from the first stage's bond pass
             bonds, delta, measured, moved = first_stage(state, params[0], (None, None), external, params[2], limit,
                                                         checks)
             kin, peaks = (delta, None, None, _wall_overlaps(static, here, state), None), None

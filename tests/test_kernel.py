@@ -17,7 +17,7 @@ import pytest
 
 import gcjax
 from _records import assert_records_close
-from gcjax import _kernel
+from gcjax import _bench, _kernel
 from gcjax._contact import _curve_and_dissipation, loading_force, unloading_curve
 from gcjax._rollout import (_bond_forces, _bond_kinematics, _bond_rates, _grown_bond_history, _hermite_step_peak,
                             _kernel_choice, _kernel_forces, _kernel_history, _parameters, _prepare)
@@ -770,3 +770,53 @@ def test_a_kernel_variant_runs_beside_the_kernel_in_one_process(tmp_path):
             assert differences == [0.0] * 4
         else:
             assert all(0 < d < 1e-11 for d in differences), differences
+
+
+def _history_step_runs(scene, monkeypatch, **options):
+    """``scene``'s rollouts on the compiled table step that grows the history in its first stage and on the three
+    calls it replaces (kinematics, history, table step), each ``jax.jit``-ed, with their step's thunks."""
+    runs = []
+    for fused in (True, False):
+        with monkeypatch.context() as patch:
+            patch.setattr(gcjax._rollout, "TABLE_HISTORY_STEP", fused)
+            run = gcjax.make_rollout(scene, kernel=True, **options)
+            assert run.path == "compiled bond kernel, compiled step"
+            compiled = jax.jit(run).lower(scene.particle_material()).compile()
+        assert ("gcjax_table_history_rk4" in compiled.as_text()) == fused
+        runs.append((compiled, _bench._step_thunks(compiled)))
+    return runs
+
+
+@pytest.mark.parametrize("case,dtype", [("hcp-drive", jnp.float64), ("hex-striker", jnp.float32)])
+def test_the_table_step_that_grows_the_history_equals_its_three_calls(case, dtype, monkeypatch):
+    """The exact plastic law's table step grows the bonds' history in its first stage (gcjax._kernel.
+    table_history_rk4_step): every record (the in-step peak forces, the energy ledger with its plastic work, the
+    history, the frames, the final state) equals the kinematics, history and table-step calls in turn bit for bit,
+    periodic HCP under the wave drive (float64) and a free hexagonal crystal struck obliquely (float32), with two
+    thunks a step fewer."""
+    scene = _free_crystal(case, PLASTIC)
+    (fused, fused_thunks), (three, three_thunks) = _history_step_runs(
+        scene, monkeypatch, steps=300, dt=gcjax.default_time_step(scene), observe=OBSERVE, dtype=dtype)
+    a, b = fused(scene.particle_material()), three(scene.particle_material())
+    assert int(a.error[1]) == 0 and float(jnp.max(b.history[0])) > 0
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert fused_thunks == three_thunks - 2
+
+
+@pytest.mark.slow  # ~20 s: two gradient compiles
+def test_the_table_step_that_grows_the_history_has_its_three_calls_gradient(monkeypatch):
+    """The reverse pass of the history-growing table step is its reference's (the three calls, custom_vjp): the
+    gradient of the final speeds in Young's modulus equals theirs bit for bit."""
+    scene = _free_crystal("hcp-drive", PLASTIC)
+    m0 = scene.particle_material()
+    gradients = []
+    for fused in (True, False):
+        with monkeypatch.context() as patch:
+            patch.setattr(gcjax._rollout, "TABLE_HISTORY_STEP", fused)
+            run = gcjax.make_rollout(scene, kernel=True, steps=120, dt=gcjax.default_time_step(scene),
+                                     observe=gcjax.Observe(energy=True))
+            loss = functools.partial(_final_speeds_squared, run, m0)
+            gradients.append(np.asarray(jax.jit(jax.grad(loss))(jnp.asarray(m0.youngs_modulus))))
+    assert np.max(np.abs(gradients[0])) > 0
+    np.testing.assert_array_equal(gradients[0], gradients[1])
