@@ -694,13 +694,13 @@ def _step_bars(ax, labels, times, colours, notes, xlabel):
     ax.set_yticks(range(len(times)), labels, fontsize=7)
     ax.invert_yaxis()
     ax.set_xscale("log")
-    ax.set_xlim(right=max(times) * 400)
+    ax.set_xlim(right=max(times) * 3000)  # room for the longest bar's note
     ax.set_xlabel(xlabel)
 
 
 def _plot_step_cost(rows, path):
     """Per-step time against the bare stencil, with the passes over memory (fusions) and thunks of each step."""
-    fig, ax = plt.subplots(figsize=(11, 0.42 * len(rows) + 1.4))
+    fig, ax = plt.subplots(figsize=(12, 0.42 * len(rows) + 1.4))
     labels = [f"{r['scene']}: {r['case']}".replace("compiled bond kernel, compiled step", "kernel's table step")
               .replace("compiled bond kernel", "bond kernel") for r in rows]
     times = [r["seconds_per_step"] * 1e6 for r in rows]
