@@ -1362,8 +1362,10 @@ def _table_history_step(static: _Static, table_step, measure, grow, arrays):
     (:func:`gcjax._kernel.table_history_rk4_step`), ``f(u, v, bond, last, started, delta_max, force_max, curve,
     dissipated, load, mass, dt, limit, energy0, work, error) -> (table_step's results, grow's)``; its reference (and
     derivatives) the three calls it replaces: the kinematics ``measure``, the history ``grow``
-    (:func:`_kernel_history`) and the table step ``table_step`` (:func:`_table_step`) on the grown history.
-    Measured (2026-12-25, `gcjax bench`'s step cost, one process): see README, the compiled bond kernel."""
+    (:func:`_kernel_history`) and the table step ``table_step`` (:func:`_table_step`) on the grown history, whose
+    records and gradients it gives bit for bit (tests/test_kernel.py). Measured against them (2026-12-25, one process,
+    each its least of nine rounds, default observers): hexagonal 10 x 10 13.19 -> 11.29 us a step, HCP 5 x 5 x 4
+    20.96 -> 18.01, HCP 12 x 6 x 4 58.1 -> 50.1; 14 -> 12 thunks a step."""
     def reference(u, v, bond, last, started, delta_max, force_max, curve, dissipated, load, mass, dt, limit, energy0,
                   work, error):
         grown = grow(measure(u, v), last, started, dt, bond, delta_max, force_max, curve, dissipated)
