@@ -308,6 +308,19 @@ class _Bonds:
         return jax.ffi.ffi_call(_target(name, u.dtype), out, vmap_method="sequential",
                                 input_output_aliases=aliases)(*operands, **attributes)
 
+    def table_step(self, name, u, v, load, mass, dt, limit, energy0, work, error, operands, *, extra=(),
+                   aliases=None, **attributes):
+        """A compiled table step's call (:func:`table_rk4_step`, :func:`table_history_rk4_step`): the state, load,
+        masses, dt, bond geometry and slot table, overlap limits and the guard's operands, then ``operands``; its
+        results the table step's (first-stage bond forces, sums and overlaps, new u and v, ratio, kinetic energy,
+        work after, offender candidates), then ``extra``."""
+        n_bonds, shape = self.n_bonds, u.shape
+        return self._call(name, u, ((n_bonds,), shape, (n_bonds,), shape, shape, (), (), ()), u, v,
+                          _load_operand(load, u), mass.astype(u.dtype), jnp.asarray(dt, u.dtype), *self._pairs(u),
+                          self.table, self.signs.astype(u.dtype), *_per_bond((limit,), n_bonds, u.dtype),
+                          *_scalars((energy0, work), u.dtype), error, *operands, extra=(_CANDIDATES, *extra),
+                          aliases=aliases, **attributes)
+
     def _pairs(self, u):
         return (self.i, self.j, *(x.astype(u.dtype) for x in (self.d0, self.d0_norm, self.gap0)))
 
@@ -487,14 +500,10 @@ def table_rk4_step(kind: str, geometry: dict, reference, *, kinetic_bound: float
     bonds = _Bonds(geometry)
 
     def call(u, v, bond, delta_max, curve, load, mass, dt, limit, energy0, work, error):
-        n_bonds, shape = bonds.n_bonds, u.shape
-        out = bonds._call(f"table_{kind}_rk4", u, ((n_bonds,), shape, (n_bonds,), shape, shape, (), (), ()), u, v,
-                          _load_operand(load, u), mass.astype(u.dtype), jnp.asarray(dt, u.dtype),
-                          *bonds._pairs(u), bonds.table, bonds.signs.astype(u.dtype),
-                          *_per_bond((limit,), n_bonds, u.dtype), *_scalars((energy0, work), u.dtype), error,
-                          *_law_arrays(kind, n_bonds, bond, delta_max, curve, u.dtype), extra=(_CANDIDATES,),
-                          aliases=_STATE_IN_PLACE[3], with_load=load is not None,
-                          kinetic_bound=np.float64(kinetic_bound))
+        out = bonds.table_step(f"table_{kind}_rk4", u, v, load, mass, dt, limit, energy0, work, error,
+                               _law_arrays(kind, bonds.n_bonds, bond, delta_max, curve, u.dtype),
+                               aliases=_STATE_IN_PLACE[3], with_load=load is not None,
+                               kinetic_bound=np.float64(kinetic_bound))
         ratio, kinetic, work_after, candidates = out[5:]
         return out[:3], out[3:5], (ratio, kinetic, candidates, work_after)
 
@@ -527,22 +536,18 @@ def table_history_rk4_step(geometry: dict, reference, *, kinetic_bound: float, e
 
     def call(u, v, bond, last, started, delta_max, force_max, curve, dissipated, load, mass, dt, limit, energy0,
              work, error):
-        n_bonds, shape, dtype = bonds.n_bonds, u.shape, u.dtype
+        n_bonds, dtype = bonds.n_bonds, u.dtype
         history_law = _per_bond((bond.force_y, bond.yield_stress, bond.effective_modulus, bond.stiffness), n_bonds,
                                 dtype)
         # without the plastic work its operand is not read: an array that is not written in place
         aliases = {**_HISTORY_IN_PLACE, **({35: 14} if dissipated is not None else {})}
-        out = bonds._call("table_history_rk4", u, ((n_bonds,), shape, (n_bonds,), shape, shape, (), (), ()), u, v,
-                          _load_operand(load, u), mass.astype(dtype), jnp.asarray(dt, dtype), *bonds._pairs(u),
-                          bonds.table, bonds.signs.astype(dtype), *_per_bond((limit,), n_bonds, dtype),
-                          *_scalars((energy0, work), dtype), error,
-                          *_law_arrays("plastic", n_bonds, bond, delta_max, curve, dtype), *history_law,
-                          *_per_bond(last, n_bonds, dtype), jnp.asarray(started, jnp.int32),
-                          *_per_bond((force_max, history_law[0] if dissipated is None else dissipated), n_bonds,
-                                     dtype),
-                          extra=(_CANDIDATES, *(jax.ShapeDtypeStruct((n_bonds,), dtype),) * 8), aliases=aliases,
-                          with_load=load is not None, kinetic_bound=np.float64(kinetic_bound),
-                          guard=bool(energy_guard), with_dissipation=bool(dissipation))
+        operands = (*_law_arrays("plastic", n_bonds, bond, delta_max, curve, dtype), *history_law,
+                    *_per_bond(last, n_bonds, dtype), jnp.asarray(started, jnp.int32),
+                    *_per_bond((force_max, history_law[0] if dissipated is None else dissipated), n_bonds, dtype))
+        out = bonds.table_step("table_history_rk4", u, v, load, mass, dt, limit, energy0, work, error, operands,
+                               extra=(jax.ShapeDtypeStruct((n_bonds,), dtype),) * 8, aliases=aliases,
+                               with_load=load is not None, kinetic_bound=np.float64(kinetic_bound),
+                               guard=bool(energy_guard), with_dissipation=bool(dissipation))
         ratio, kinetic, work_after, candidates, peak, *grown = out[5:]
         grown = (peak, grown[0], grown[1], (grown[2], grown[3]), grown[4] if dissipation else None,
                  (grown[5], grown[6]))
