@@ -1375,10 +1375,113 @@ def _table_history_step(static: _Static, table_step, measure, grow, arrays):
                                           energy_guard=static.law.energy_guard, dissipation=static.observe.energy)
 
 
+class _StepStart(NamedTuple):
+    """A step's contacts at its start and what a kernel computed of its first stage (None where it did not)."""
+
+    kin: tuple  # _kinematics (or the kernel's overlaps: the rest None)
+    peaks: tuple | None  # the in-step peaks of the step just taken (_step_peaks), where tracked
+    history: tuple  # the plastic history grown to them
+    previous: tuple | None  # the in-step peaks' record (the step's start samples)
+    curves: tuple  # the unloading curves of ``history``
+    bonds: tuple | None  # the first stage's bond forces and per-particle sums, from a kernel
+    measured: tuple | None  # the guard's measures, from a kernel (ratio; kinetic energy, candidates, work or None)
+    moved: tuple | None  # the step's new (u, v), where one kernel call ran the whole step
+
+
+class _Contacts(NamedTuple):
+    """The bond forces of a step, one of four ways (:func:`_contacts`): ``start(state, history, curves, previous, n,
+    arrays, params, external, checks) -> _StepStart``; ``derivative(arrays, params, history, curves, external)`` the
+    RK4 stages' state derivative ``s -> ds/dt`` with the history fixed over the step."""
+
+    start: object
+    derivative: object
+
+
+def _contacts(static: _Static, arrays, energy0) -> _Contacts:
+    """How the step reaches its bonds, chosen once: (1) the exact plastic law's table step, kinematics, history
+    and RK4 in one kernel call (:func:`_table_history_step`); (2) with no history or in-step peaks, the kernel's
+    first bond pass (or table step), whose overlaps are the step's; (3) the kinematics, peaks and history
+    (:func:`_contact_history`, in JAX or the kernel's passes), then the first stage's forces from the kernel's bond
+    pass or table step, or the chain's one-call step (:func:`_fused_step`), or (4) nothing more: :func:`_forces`
+    computes them (the JAX path)."""
+    dt = arrays["dt"]
+    tracked = static.law.has_history or static.observe.peak_force or static.observe.flat_contacts
+    kernel_forces = _kernel_forces(static, arrays) if static.kernel else None
+    # the history kernel grows the history of either plastic law, with a reverse pass of its own
+    grow = _kernel_history(static) if ((static.kernel or static.law_kernel) and static.law.has_history) else None
+    # the kernel's kinematics pass (the arithmetic of _bond_kinematics and _bond_rates); without a history or
+    # in-step peaks (Hertz, lean observers) the first stage's bond pass gives the step's overlaps: no such pass
+    measure = _kernel.bond_kinematics(arrays, with_rate=tracked) if static.kernel and tracked else None
+    fused = _fused_step(static, arrays) if static.step_kernel and not static.kernel else None
+    table_step = _table_step(static, arrays, kernel_forces) if static.step_kernel and static.kernel else None
+    # the exact plastic law's table step grows the bonds' history in its first stage (no walls: the table step has
+    # no flats)
+    history_step = _table_history_step(static, table_step, measure, grow, arrays) \
+        if table_step is not None and grow is not None and measure is not None and TABLE_HISTORY_STEP else None
+
+    def bond_law(history, curves):
+        return (history[0], curves[0]) if static.law.has_history else (None, None)
+
+    def first_stage(state, params, law, external, checks):
+        """The kernel's first bond pass: the bond forces and sums and the overlaps at the step's start, the guard's
+        measures and, where one call runs the whole step (:func:`_fused_table`), the new (u, v), else None."""
+        bond, limit = params[0], _overlap_limits(params)[0]
+        if table_step is not None:
+            first, moved, measured = table_step(state.displacement, state.velocity, bond, *law, external, params[2],
+                                                dt, limit, energy0, checks.work, checks.error)
+            *bonds, delta = _kept_in_reverse(first)
+            return bonds, delta, measured, moved
+        *bonds, delta, ratio = _kept_in_reverse(kernel_forces(state.displacement, bond, *law, limit))
+        return bonds, delta, (ratio, None, None, None), None
+
+    def grown_in_the_step(state, history, curves, previous, n, here, params, external, checks):  # (1)
+        works = curves[2] if curves[2] is not None else (None, None)
+        first, moved, measured, grown = history_step(
+            state.displacement, state.velocity, params[0], previous[:2], (n > 0).astype(jnp.int32), history[0],
+            history[1], curves[0], works[0], external, params[2], dt, _overlap_limits(params)[0], energy0,
+            checks.work, checks.error)
+        *bonds, delta = _kept_in_reverse(first)
+        kin = (delta, None, None, _wall_overlaps(static, here, state), None)
+        peaks, previous, history, curves = _kernel_grown(static, grow, params, history, curves, kin,
+                                                         (None, _wall_rates(static, here, state)), previous, n, dt,
+                                                         bonds_grown=grown)
+        return _StepStart(kin, peaks, history, previous, curves, bonds, measured, moved)
+
+    def overlaps_of_the_first_stage(state, history, curves, previous, n, here, params, external, checks):  # (2)
+        bonds, delta, measured, moved = first_stage(state, params, (None, None), external, checks)
+        kin = (delta, None, None, _wall_overlaps(static, here, state), None)
+        return _StepStart(kin, None, history, previous, curves, bonds, measured, moved)
+
+    def history_then_forces(state, history, curves, previous, n, here, params, external, checks):  # (3), (4)
+        kin, peaks, history, previous, curves = _contact_history(static, here, params, state, history, curves,
+                                                                 previous, n, grow, measure)
+        law, bonds, measured, moved = bond_law(history, curves), None, None, None
+        if kernel_forces is not None:
+            bonds, _, measured, moved = first_stage(state, params, law, external, checks)
+        elif fused is not None:  # the whole step in one kernel call: its first stage's forces feed the observers
+            bonds, moved, measured = fused(state.displacement, state.velocity, params[0], *law, external, params[2],
+                                           dt, _overlap_limits(params)[0], energy0, checks.work, checks.error)
+        return _StepStart(kin, peaks, history, previous, curves, bonds, measured, moved)
+
+    def derivative(here, params, history, curves, external):
+        def of(s):
+            if kernel_forces is None:
+                return _forces(static, here, params, s, history, external, _kinematics(static, here, s), curves)[0]
+            kin = (None, None, None, _wall_overlaps(static, here, s), None)
+            bonds = _kept_in_reverse(kernel_forces(s.displacement, params[0], *bond_law(history, curves), None)[:2])
+            return _forces(static, here, params, s, history, external, kin, curves, bonds=bonds)[0]
+        return of
+
+    start = grown_in_the_step if history_step is not None else \
+        overlaps_of_the_first_stage if kernel_forces is not None and measure is None else history_then_forces
+    return _Contacts(start, derivative)
+
+
 def _pass(static: _Static, arrays, mat: Material, thresholds, end=None):
     """One rollout over ``static.steps`` steps of ``arrays["dt"]`` (``end``, traced: the blocks from step ``end``
     on skipped, their outputs 0); ``thresholds`` (N,) for arrival crossings or None. Each step reads as:
-    contacts (the neighbour list, kinematics, peaks, history), forces, observers, integrator, guards."""
+    the neighbour list, the contacts and first-stage forces (:func:`_contacts`), the forces, observers, integrator
+    and guard."""
     base_params = _parameters(static, arrays, mat)
     obs = static.observe
     dtype = arrays["d0"].dtype
@@ -1399,30 +1502,7 @@ def _pass(static: _Static, arrays, mat: Material, thresholds, end=None):
     guard0 = _Guard(jnp.array([-1, 0, -1], dtype=jnp.int32), jnp.zeros((), dtype), jnp.zeros((), dtype))
     tracked = static.law.has_history or obs.peak_force or obs.flat_contacts  # in-step peaks are needed
     previous0 = history0 if tracked else None
-
-    kernel_forces = _kernel_forces(static, arrays) if static.kernel else None
-    # the history kernel grows the history of either plastic law, with a reverse pass of its own
-    grow = _kernel_history(static) if ((static.kernel or static.law_kernel) and static.law.has_history) else None
-    # the kernel's kinematics pass (the arithmetic of _bond_kinematics and _bond_rates); without a history or
-    # in-step peaks (Hertz, lean observers) the first stage's bond pass gives the step's overlaps: no such pass
-    measure = _kernel.bond_kinematics(arrays, with_rate=tracked) if static.kernel and tracked else None
-    fused = _fused_step(static, arrays) if static.step_kernel and not static.kernel else None
-    table_step = _table_step(static, arrays, kernel_forces) if static.step_kernel and static.kernel else None
-    # the exact plastic law's table step grows the bonds' history in its first stage (no walls: the table step has
-    # no flats)
-    history_step = _table_history_step(static, table_step, measure, grow, arrays) \
-        if table_step is not None and grow is not None and measure is not None and TABLE_HISTORY_STEP else None
-
-    def first_stage(state, bond, bond_law, external, mass, limit, checks):
-        """The kernel's first bond pass: the bond forces and sums and the overlaps at the step's start, the guard's
-        measures and, where one call runs the whole step (:func:`_fused_table`), the new (u, v), else None."""
-        if table_step is not None:
-            first, moved, measured = table_step(state.displacement, state.velocity, bond, *bond_law, external, mass,
-                                                dt, limit, energy0, checks.work, checks.error)
-            *bonds, delta = _kept_in_reverse(first)
-            return bonds, delta, measured, moved
-        *bonds, delta, ratio = _kept_in_reverse(kernel_forces(state.displacement, bond, *bond_law, limit))
-        return bonds, delta, (ratio, None, None, None), None
+    bond_contacts = _contacts(static, arrays, energy0)
 
     def step(carry, n):
         state, contacts, history, curves, previous, records, checks = carry
@@ -1430,52 +1510,20 @@ def _pass(static: _Static, arrays, mat: Material, thresholds, end=None):
             state, contacts, history, curves, previous = _refresh_contacts(static, arrays, base_params, mat, state,
                                                                            contacts, history, curves, previous)
         here, params = _with_contacts(arrays, base_params, contacts)
-        # the first stage's bond forces and sums, the guard's measures and the new (u, v), from a kernel
-        bonds = measured = moved = None
-        limit = _overlap_limits(params)[0]
         external = _external_force(static, here, n, dtype)
-        if history_step is not None:  # kinematics, history and the step in one call
-            works = curves[2] if curves[2] is not None else (None, None)
-            first, moved, measured, grown = history_step(
-                state.displacement, state.velocity, params[0], previous[:2], (n > 0).astype(jnp.int32), history[0],
-                history[1], curves[0], works[0], external, params[2], dt, limit, energy0, checks.work, checks.error)
-            *bonds, delta = _kept_in_reverse(first)
-            kin = (delta, None, None, _wall_overlaps(static, here, state), None)
-            peaks, previous, history, curves = _kernel_grown(static, grow, params, history, curves, kin,
-                                                             (None, _wall_rates(static, here, state)), previous, n,
-                                                             dt, bonds_grown=grown)
-        elif kernel_forces is not None and measure is None:  # the overlaps from the first stage's bond pass
-            bonds, delta, measured, moved = first_stage(state, params[0], (None, None), external, params[2], limit,
-                                                        checks)
-            kin, peaks = (delta, None, None, _wall_overlaps(static, here, state), None), None
-        else:
-            kin, peaks, history, previous, curves = _contact_history(static, here, params, state, history, curves,
-                                                                     previous, n, grow, measure)
-        bond_law = (history[0], curves[0]) if static.law.has_history else (None, None)
-        if kernel_forces is not None and bonds is None:
-            bonds, _, measured, moved = first_stage(state, params[0], bond_law, external, params[2], limit, checks)
-        if fused is not None:  # the whole step in one kernel call: its first stage's forces feed the observers
-            bonds, moved, measured = fused(state.displacement, state.velocity, params[0], *bond_law, external,
-                                           params[2], dt, limit, energy0, checks.work, checks.error)
-        k1, forces = _forces(static, here, params, state, history, external, kin, curves, bonds=bonds)
+        start = bond_contacts.start(state, history, curves, previous, n, here, params, external, checks)
+        history, previous, curves = start.history, start.previous, start.curves
+        k1, forces = _forces(static, here, params, state, history, external, start.kin, curves, bonds=start.bonds)
         if static.friction is not None:  # the slips returned to the tangent planes and Coulomb limits (k1 is theirs)
             state = state._replace(bond_slip=forces[4][0], wall_slip=forces[4][1])
-        view = _StepView(n, state, history, kin, peaks, curves, forces,
+        view = _StepView(n, state, history, start.kin, start.peaks, curves, forces,
                          jnp.sum(state.velocity * arrays["axis"], axis=-1), checks.work, here, params, contacts)
         updates = {name: observers[name].update(records[name], view) for name in observers}
         records = {name: carry_ for name, (carry_, _) in updates.items()}
         outputs = {name: out for name, (_, out) in updates.items() if out is not None}
-
-        def derivative(s):
-            if kernel_forces is None:
-                return _forces(static, here, params, s, history, external, _kinematics(static, here, s), curves)[0]
-            kin_s = (None, None, None, _wall_overlaps(static, here, s), None)
-            bonds_s = _kept_in_reverse(kernel_forces(s.displacement, params[0], *bond_law, None)[:2])
-            return _forces(static, here, params, s, history, external, kin_s, curves, bonds=bonds_s)[0]
-
-        stepped = _integrate(static, derivative, state, k1, dt) if moved is None else \
-            state._replace(displacement=moved[0], velocity=moved[1])
-        checks, new_state = guard(checks, view, external, stepped, measured)
+        stepped = state._replace(displacement=start.moved[0], velocity=start.moved[1]) if start.moved is not None \
+            else _integrate(static, bond_contacts.derivative(here, params, history, curves, external), state, k1, dt)
+        checks, new_state = guard(checks, view, external, stepped, start.measured)
         return (new_state, contacts, history, curves, previous, records, checks), outputs
 
     def block(carry, first):
