@@ -407,8 +407,8 @@ def step_cost(quick: bool) -> list[dict]:
     beside the bare plain-JAX stencil of issue 11; of the 960-sphere periodic HCP crystal (bond table and
     compiled kernel, and the kernel's table step forced past its bond limit); and of 100-sphere scenes
     (:func:`_small_scenes`: the chosen path and, in 2D and 3D, the kernel's bond pass a stage in place of its table
-    step, :func:`_table_step_bonds`, and for the plastic law the table step with the history in calls of its own,
-    :data:`gcjax._rollout.TABLE_HISTORY_STEP` off). Every case is compiled first and
+    step, :func:`_table_step_bonds`), and for the plastic law the compiled chain and table steps with the history in
+    calls of their own (:data:`gcjax._rollout.HISTORY_STEP` off). Every case is compiled first and
     then all are timed in turn (:func:`_interleaved_times`), so that each ratio compares the same minutes."""
     off = Observe(peak_speed=False, peak_force=False, flat_force=False)
     n, steps = 1000, 1000 if quick else 4000
@@ -430,7 +430,7 @@ def step_cost(quick: bool) -> list[dict]:
 
     def add(scene_label, label, scene, case_steps, observe, *, table_step_bonds=None, history_step=True, **options):
         # table_step_bonds: the compiled table step's bond limit in place of TABLE_STEP_BONDS (0: the bond pass a
-        # stage); history_step False: the plastic table step's history in calls of its own; for the step that
+        # stage); history_step False: the plastic compiled steps' history in calls of its own; for the step that
         # decided each
         with _table_step_bonds(table_step_bonds, history_step=history_step):
             compiled, material_, compile_s, path = _compiled_rollout(scene, case_steps, observe, **options)
@@ -456,6 +456,8 @@ def step_cost(quick: bool) -> list[dict]:
     for label, scene, observe, step_dt, paths in cases:
         for structured, kernel in paths:
             add("1000-bead chain", label, scene, steps, observe, dt=step_dt, structured=structured, kernel=kernel)
+        if scene.law.has_history:
+            add("1000-bead chain", label, scene, steps, observe, dt=step_dt, history_step=False)
     crystal = hcp(12, 10, 8)
     for label, law in (("hertz", ContactLaw(kind="hertz")), ("plastic", ContactLaw())):
         scene = _drive_scene(crystal, law=law, name="ss302")
@@ -467,8 +469,8 @@ def step_cost(quick: bool) -> list[dict]:
         add(scene_label, label, scene, 2000, observe)  # the path gcjax chooses
         if scene.lattice.dimension > 1:
             add(scene_label, label, scene, 2000, observe, table_step_bonds=0)
-            if scene.law.has_history:
-                add(scene_label, label, scene, 2000, observe, history_step=False)
+        if scene.law.has_history:
+            add(scene_label, label, scene, 2000, observe, history_step=False)
     for row, seconds in zip(rows, _interleaved_times(calls)):
         row["seconds_per_step"] = seconds / row.pop("steps")
     stencil = rows[0]["seconds_per_step"]
@@ -481,16 +483,16 @@ def step_cost(quick: bool) -> list[dict]:
 def _table_step_bonds(limit, *, history_step: bool = True):
     """:func:`make_rollout` with ``limit`` (None: as it is) in place of the compiled table step's bond limit
     (:data:`gcjax._rollout.TABLE_STEP_BONDS`): 0 runs the kernel's bond pass at each RK4 stage and the integrator in
-    XLA, a large limit the table step at any size; ``history_step`` False: the plastic table step with the bonds'
-    kinematics and history in calls of their own (:data:`gcjax._rollout.TABLE_HISTORY_STEP`). The step-cost section
+    XLA, a large limit the table step at any size; ``history_step`` False: the plastic chain and table steps with the
+    bonds' kinematics and history in calls of their own (:data:`gcjax._rollout.HISTORY_STEP`). The step-cost section
     measures each beside the chosen step."""
-    chosen = _rollout.TABLE_STEP_BONDS, _rollout.TABLE_HISTORY_STEP
+    chosen = _rollout.TABLE_STEP_BONDS, _rollout.HISTORY_STEP
     _rollout.TABLE_STEP_BONDS = chosen[0] if limit is None else limit
-    _rollout.TABLE_HISTORY_STEP = chosen[1] and history_step
+    _rollout.HISTORY_STEP = chosen[1] and history_step
     try:
         yield
     finally:
-        _rollout.TABLE_STEP_BONDS, _rollout.TABLE_HISTORY_STEP = chosen
+        _rollout.TABLE_STEP_BONDS, _rollout.HISTORY_STEP = chosen
 
 
 def _small_scenes(off):

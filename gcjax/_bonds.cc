@@ -10,7 +10,7 @@
 // value, and -ffp-contract=off: no fused multiply-adds). Also here: the kinematics pass (overlaps and overlap
 // rates at a step's start), the history pass, the push pass (forces given by a law in JAX), the reverse passes
 // of the bond and kinematics passes, a collinear chain's whole RK4 step and the bond table's (with the exact
-// plastic law, its history grown in the first stage: HistoryGrowth).
+// plastic law, each with its history grown in the first stage: ChainHistoryGrowth, HistoryGrowth).
 #include <algorithm>
 #include <atomic>
 #include <cmath>
@@ -459,10 +459,11 @@ void guard_step(const Watch<T>& watch, const Measures<T>& measures, bool with_lo
     if (from != to) std::copy(from, from + m, to);
 }
 
-// The bond pass's hook between a chunk's geometry and its law: none (HistoryGrowth grows the history there).
+// The bond pass's (and chain::rk4's) hook between a chunk's geometry and its law: none (HistoryGrowth and
+// ChainHistoryGrowth grow the history there).
 struct NoGrowth {
-  template <typename T>
-  void operator()(int64_t, int64_t, const T*, const T*, const T*, const T*, const T*) const {}
+  template <typename... Geometry>
+  void operator()(Geometry&&...) const {}
 };
 
 template <typename T, typename Law, typename Grow = NoGrowth>
@@ -574,10 +575,11 @@ void increment(int64_t m, const T* __restrict u, const T* __restrict v, const T*
 // The step of n beads (u, v, load, mass: n each; load read with kLoad): the bond forces and force sums at the
 // step's start (first_bond_force (n - 1), first_force (n)), the new state and the guard's Measures (ratio: each
 // bond's overlap over its ``limit``, at the step's start; kinetic: of the new state).
-template <bool kLoad, typename T, typename Law>
+// ``grow`` (the first stage's hook, ChainHistoryGrowth or none) sees each block's overlaps before its law.
+template <bool kLoad, typename T, typename Law, typename Grow = NoGrowth>
 void rk4(int64_t n, const T* u, const T* v, const T* load, const T* mass, T dt, const T* gap0, T sign,
          const T* limit, const Law& law, T* first_bond_force, T* first_force, T* u_new, T* v_new, T* ratio,
-         T* kinetic, const Watch<T>& watch, T* work_after, int32_t* candidates) {
+         T* kinetic, const Watch<T>& watch, T* work_after, int32_t* candidates, const Grow& grow = Grow{}) {
   Measures<T> measures;
   const int64_t b = n - 1;
   static thread_local std::vector<T> scratch;
@@ -596,7 +598,10 @@ void rk4(int64_t n, const T* u, const T* v, const T* load, const T* mass, T dt, 
       alignas(64) T x[kBlock + 1], delta[kBlock], stage_bond_force[kBlock], push[kBlock + 1], force[kBlock];
       positions(begin, std::min(n, end + 1), u, previous_v[s], h[s], x);
       overlaps(bonds, gap0 + begin, sign, x, delta);
-      if (s == 0) measures.ratios(bonds, delta, limit + begin);
+      if (s == 0) {
+        measures.ratios(bonds, delta, limit + begin);
+        grow(begin, bonds, delta);  // before the law, which may read what it grows
+      }
       T* bond_force = s ? stage_bond_force : first_bond_force + begin;
       law.forces(begin, bonds, delta, bond_force);
       T* sum = s ? force : first_force + begin;  // the stage's force sums (the step's start: returned)
@@ -1054,6 +1059,12 @@ struct HistoryGrowth {
       const T dv0 = v[3 * j] - v[3 * i], dv1 = v[3 * j + 1] - v[3 * i + 1], dv2 = v[3 * j + 2] - v[3 * i + 2];
       rate[k] = -(dv0 * (dx[k] / dist[k]) + dv1 * (dy[k] / dist[k]) + dv2 * (dz[k] / dist[k]));
     }
+    grow(begin, m, delta, rate);
+  }
+
+  // bonds begin..begin + m: the in-step peaks from the last samples and these (overlaps delta, rates rate), these
+  // kept for the next step, the history grown to the peaks
+  void grow(int64_t begin, int64_t m, const T* delta, const T* rate) const {
     T* __restrict out = peak + begin;
     if (started)
       for (int64_t k = 0; k < m; ++k)
@@ -1065,6 +1076,22 @@ struct HistoryGrowth {
     for (int64_t e = begin; e < begin + m; ++e)
       grow_bond(law, guard, e, peak[e], delta_max, force_max, k_un, delta_r, dissipated, new_delta_max,
                 new_force_max, new_k_un, new_delta_r, new_dissipated);
+  }
+};
+
+// The history grown in a collinear chain's first stage (chain::rk4's hook, the chain_history_rk4 handler): for a
+// block of the chain's bonds, from its overlaps, each bond's overlap rate -(v_k+1 - v_k) s (the axial path's
+// gcjax._rollout._bond_rates, the normal the sign s of d0_z) and HistoryGrowth's peaks, samples and growth.
+template <typename T>
+struct ChainHistoryGrowth {
+  const HistoryGrowth<T>& growth;
+  T sign;
+
+  void operator()(int64_t begin, int64_t bonds, const T* delta) const {
+    alignas(64) T rate[kChunk];
+    const T* __restrict v = growth.v + begin;
+    for (int64_t k = 0; k < bonds; ++k) rate[k] = -((v[k + 1] - v[k]) * sign);
+    growth.grow(begin, bonds, delta, rate);
   }
 };
 
@@ -1257,15 +1284,15 @@ struct ChainStep {
   ffi::ResultBuffer<DT> &first_bond_force, &first_force, &u_new, &v_new, &ratio, &kinetic, &work_after;
   ffi::ResultBuffer<ffi::S32>& candidates;
 
-  template <typename Law>
-  void run(const Law& law, bool with_load, double sign, double kinetic_bound) {
+  template <typename Law, typename Grow = NoGrowth>
+  void run(const Law& law, bool with_load, double sign, double kinetic_bound, const Grow& grow = Grow{}) {
     using T = ffi::NativeType<DT>;
-    const auto step = with_load ? chain::rk4<true, T, Law> : chain::rk4<false, T, Law>;
+    const auto step = with_load ? chain::rk4<true, T, Law, Grow> : chain::rk4<false, T, Law, Grow>;
     step(u.dimensions()[0], u.typed_data(), v.typed_data(), load.typed_data(), mass.typed_data(),
          dt.typed_data()[0], gap0.typed_data(), T(sign), limit.typed_data(), law, first_bond_force->typed_data(),
          first_force->typed_data(), u_new->typed_data(), v_new->typed_data(), ratio->typed_data(),
          kinetic->typed_data(), watch(energy0, work, error, kinetic_bound), work_after->typed_data(),
-         candidates->typed_data());
+         candidates->typed_data(), grow);
   }
 };
 
@@ -1352,47 +1379,87 @@ ffi::Error table_plastic_rk4(GCJAX_TABLE_STEP_PARAMETERS, GCJAX_PLASTIC_PARAMETE
   return ffi::Error::Success();
 }
 
-// The exact plastic law's table step that grows the history in its first stage (HistoryGrowth): the operands of
-// table_plastic_rk4 (delta_max, k_un, delta_r: the history before the step), then the history law's four more
-// (F_y, sigma_y, E*, stiffness), the last step's samples (overlaps and rates), started (()), F_max and the plastic
-// work (unread without with_dissipation); returns table_plastic_rk4's results, then grown_history's: the in-step
-// peaks, the grown delta_max, F_max, k_un, delta_r and plastic work (zeros without it), and this step's samples. The
-// step's law reads the grown history.
-template <ffi::DataType DT>
-ffi::Error table_history_rk4(GCJAX_TABLE_STEP_PARAMETERS, GCJAX_PLASTIC_PARAMETERS, Buf<DT> force_y,
-                             Buf<DT> yield_stress, Buf<DT> modulus, Buf<DT> stiffness, Buf<DT> last_delta,
-                             Buf<DT> last_rate, ffi::Buffer<ffi::S32, 0> started, Buf<DT> force_max,
-                             Buf<DT> dissipated, ffi::ResultBuffer<DT> first_bond_force,
-                             ffi::ResultBuffer<DT> first_force, ffi::ResultBuffer<DT> first_overlap,
-                             ffi::ResultBuffer<DT> u_new, ffi::ResultBuffer<DT> v_new, ffi::ResultBuffer<DT> ratio,
-                             ffi::ResultBuffer<DT> kinetic, ffi::ResultBuffer<DT> work_after,
-                             ffi::ResultBuffer<ffi::S32> candidates, ffi::ResultBuffer<DT> peak,
-                             ffi::ResultBuffer<DT> new_delta_max, ffi::ResultBuffer<DT> new_force_max,
-                             ffi::ResultBuffer<DT> new_k_un, ffi::ResultBuffer<DT> new_delta_r,
-                             ffi::ResultBuffer<DT> new_dissipated, ffi::ResultBuffer<DT> new_last_delta,
-                             ffi::ResultBuffer<DT> new_last_rate, bool with_load, double kinetic_bound, bool guard,
-                             bool with_dissipation) {
+// The operands and results of a step that grows the bonds' history in its first stage (table_history_rk4,
+// chain_history_rk4): after the exact law's (delta_max, k_un, delta_r: the history before the step), the history
+// law's four more (F_y, sigma_y, E*, stiffness), the last step's samples (overlaps and rates), started (()), F_max
+// and the plastic work (unread without with_dissipation); after the step's results, the in-step peaks, the grown
+// delta_max, F_max, k_un, delta_r and plastic work (zeros without it), and this step's samples.
+#define GCJAX_HISTORY_STEP_PARAMETERS                                                                                \
+  Buf<DT> force_y, Buf<DT> yield_stress, Buf<DT> modulus, Buf<DT> stiffness, Buf<DT> last_delta,                    \
+      Buf<DT> last_rate, ffi::Buffer<ffi::S32, 0> started, Buf<DT> force_max, Buf<DT> dissipated
+#define GCJAX_HISTORY_STEP_RESULTS                                                                                   \
+  ffi::ResultBuffer<DT> peak, ffi::ResultBuffer<DT> new_delta_max, ffi::ResultBuffer<DT> new_force_max,             \
+      ffi::ResultBuffer<DT> new_k_un, ffi::ResultBuffer<DT> new_delta_r, ffi::ResultBuffer<DT> new_dissipated,       \
+      ffi::ResultBuffer<DT> new_last_delta, ffi::ResultBuffer<DT> new_last_rate
+#define GCJAX_HISTORY_STEP_ARGUMENTS                                                                                 \
+  GCJAX_PLASTIC_ARGUMENTS, force_y, yield_stress, modulus, stiffness, last_delta, last_rate, started, force_max,     \
+      dissipated, peak, new_delta_max, new_force_max, new_k_un, new_delta_r, new_dissipated, new_last_delta,       \
+      new_last_rate
+
+// Runs ``step(law, growth)`` with the step's exact law on the grown history and the HistoryGrowth that grows it (v:
+// the velocities; bond_i, bond_j: the bonds' particles, unread by a chain's), then zeros the plastic work without it.
+template <ffi::DataType DT, typename Step>
+void grown_in_the_step(GCJAX_PLASTIC_PARAMETERS, GCJAX_HISTORY_STEP_PARAMETERS, GCJAX_HISTORY_STEP_RESULTS,
+                       ffi::NativeType<DT> dt, const ffi::NativeType<DT>* v, const int32_t* bond_i,
+                       const int32_t* bond_j, int64_t bonds, bool guard, bool with_dissipation, const Step& step) {
   using T = ffi::NativeType<DT>;
   const Law<T> history_law{hertz.typed_data(), delta_y.typed_data(), delta_p.typed_data(), alpha.typed_data(),
                            beta.typed_data(), linear_scale.typed_data(), two_radius.typed_data(), c2.typed_data(),
                            force_y.typed_data(), yield_stress.typed_data(), modulus.typed_data(),
                            stiffness.typed_data(), T(0)};
-  const HistoryGrowth<T> growth{history_law, guard, started.typed_data()[0] != 0, dt.typed_data()[0],
-                                v.typed_data(), bond_i.typed_data(), bond_j.typed_data(), last_delta.typed_data(),
-                                last_rate.typed_data(), delta_max.typed_data(), force_max.typed_data(),
-                                k_un.typed_data(), delta_r.typed_data(), dissipated.typed_data(), peak->typed_data(),
-                                new_last_delta->typed_data(), new_last_rate->typed_data(),
-                                new_delta_max->typed_data(), new_force_max->typed_data(), new_k_un->typed_data(),
-                                new_delta_r->typed_data(), with_dissipation ? new_dissipated->typed_data() : nullptr};
+  const HistoryGrowth<T> growth{history_law, guard, started.typed_data()[0] != 0, dt, v, bond_i, bond_j,
+                                last_delta.typed_data(), last_rate.typed_data(), delta_max.typed_data(),
+                                force_max.typed_data(), k_un.typed_data(), delta_r.typed_data(),
+                                dissipated.typed_data(), peak->typed_data(), new_last_delta->typed_data(),
+                                new_last_rate->typed_data(), new_delta_max->typed_data(), new_force_max->typed_data(),
+                                new_k_un->typed_data(), new_delta_r->typed_data(),
+                                with_dissipation ? new_dissipated->typed_data() : nullptr};
   const Plastic<T> law{hertz.typed_data(), delta_y.typed_data(), delta_p.typed_data(), alpha.typed_data(),
                        beta.typed_data(), linear_scale.typed_data(), two_radius.typed_data(), c2.typed_data(),
                        new_delta_max->typed_data(), new_k_un->typed_data(), new_delta_r->typed_data()};
-  TableStep<DT>{pool, u, v, load, mass, dt, bond_i, bond_j, d0, d0_norm, gap0, table, signs, limit, energy0, work,
-                error, first_bond_force, first_force, first_overlap, u_new, v_new, ratio, kinetic, work_after,
-                candidates}
-      .run(law, with_load, kinetic_bound, growth);
-  if (!with_dissipation)
-    std::fill(new_dissipated->typed_data(), new_dissipated->typed_data() + bond_i.dimensions()[0], T(0));
+  step(law, growth);
+  if (!with_dissipation) std::fill(new_dissipated->typed_data(), new_dissipated->typed_data() + bonds, T(0));
+}
+
+// The exact plastic law's table step that grows the history in its first stage (HistoryGrowth): the operands of
+// table_plastic_rk4, then the history's (GCJAX_HISTORY_STEP_PARAMETERS); returns table_plastic_rk4's results, then
+// the history's. The step's law reads the grown history.
+template <ffi::DataType DT>
+ffi::Error table_history_rk4(GCJAX_TABLE_STEP_PARAMETERS, GCJAX_PLASTIC_PARAMETERS, GCJAX_HISTORY_STEP_PARAMETERS,
+                             ffi::ResultBuffer<DT> first_bond_force, ffi::ResultBuffer<DT> first_force,
+                             ffi::ResultBuffer<DT> first_overlap, ffi::ResultBuffer<DT> u_new,
+                             ffi::ResultBuffer<DT> v_new, ffi::ResultBuffer<DT> ratio, ffi::ResultBuffer<DT> kinetic,
+                             ffi::ResultBuffer<DT> work_after, ffi::ResultBuffer<ffi::S32> candidates,
+                             GCJAX_HISTORY_STEP_RESULTS, bool with_load, double kinetic_bound, bool guard,
+                             bool with_dissipation) {
+  grown_in_the_step<DT>(GCJAX_HISTORY_STEP_ARGUMENTS, dt.typed_data()[0], v.typed_data(), bond_i.typed_data(),
+                        bond_j.typed_data(), bond_i.dimensions()[0], guard, with_dissipation,
+                        [&](const auto& law, const auto& growth) {
+                          TableStep<DT>{pool, u, v, load, mass, dt, bond_i, bond_j, d0, d0_norm, gap0, table,
+                                        signs, limit, energy0, work, error, first_bond_force, first_force,
+                                        first_overlap, u_new, v_new, ratio, kinetic, work_after, candidates}
+                              .run(law, with_load, kinetic_bound, growth);
+                        });
+  return ffi::Error::Success();
+}
+
+// The exact plastic law's chain step that grows the history in its first stage (ChainHistoryGrowth): the operands
+// of chain_plastic_rk4, then the history's (GCJAX_HISTORY_STEP_PARAMETERS); returns chain_plastic_rk4's results,
+// then the history's. The step's law reads the grown history.
+template <ffi::DataType DT>
+ffi::Error chain_history_rk4(GCJAX_CHAIN_STEP_PARAMETERS, GCJAX_PLASTIC_PARAMETERS, GCJAX_HISTORY_STEP_PARAMETERS,
+                             ffi::ResultBuffer<DT> first_bond_force, ffi::ResultBuffer<DT> first_force,
+                             ffi::ResultBuffer<DT> u_new, ffi::ResultBuffer<DT> v_new, ffi::ResultBuffer<DT> ratio,
+                             ffi::ResultBuffer<DT> kinetic, ffi::ResultBuffer<DT> work_after,
+                             ffi::ResultBuffer<ffi::S32> candidates, GCJAX_HISTORY_STEP_RESULTS, bool with_load,
+                             double sign, double kinetic_bound, bool guard, bool with_dissipation) {
+  using T = ffi::NativeType<DT>;
+  grown_in_the_step<DT>(GCJAX_HISTORY_STEP_ARGUMENTS, dt.typed_data()[0], v.typed_data(), nullptr, nullptr,
+                        gap0.dimensions()[0], guard, with_dissipation, [&](const auto& law, const auto& growth) {
+                          ChainStep<DT>{u, v, load, mass, dt, gap0, limit, energy0, work, error, first_bond_force,
+                                        first_force, u_new, v_new, ratio, kinetic, work_after, candidates}
+                              .run(law, with_load, sign, kinetic_bound, ChainHistoryGrowth<T>{growth, T(sign)});
+                        });
   return ffi::Error::Success();
 }
 
@@ -1634,16 +1701,26 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(table_hertz_rk4), table_hertz_rk4<GCJ
                               GCJAX_TABLE_HERTZ_RK4(GCJAX_DT));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(table_plastic_rk4), table_plastic_rk4<GCJAX_DT>,
                               GCJAX_TABLE_PLASTIC_RK4(GCJAX_DT));
-// table_plastic_rk4's operands, F_y, sigma_y, E*, stiffness, the last overlaps and rates, started (()), F_max and the
-// plastic work; its results, then the peaks, delta_max, F_max, k_un, delta_r, plastic work, overlaps and rates (B,)
-#define GCJAX_TABLE_HISTORY_RK4(DT) GCJAX_TABLE_RK4(DT) GCJAX_PLASTIC_OPERANDS(DT) .Arg<Buf<DT>>().Arg<Buf<DT>>() \
-    .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<ffi::Buffer<ffi::S32, 0>>().Arg<Buf<DT>>() \
-    .Arg<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>() \
-    .Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<ffi::S32>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>() \
-    .Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Attr<bool>("with_load") \
-    .Attr<double>("kinetic_bound").Attr<bool>("guard").Attr<bool>("with_dissipation")
+// a step's history operands after the exact law's: F_y, sigma_y, E*, stiffness, the last overlaps and rates, started
+// (()), F_max and the plastic work; its results after the step's: the peaks, delta_max, F_max, k_un, delta_r, plastic
+// work, overlaps and rates (B,); its attributes after the step's: the energy guard and the plastic work
+#define GCJAX_HISTORY_STEP_OPERANDS(DT) .Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>().Arg<Buf<DT>>() \
+    .Arg<Buf<DT>>().Arg<ffi::Buffer<ffi::S32, 0>>().Arg<Buf<DT>>().Arg<Buf<DT>>()
+#define GCJAX_HISTORY_STEP_RETURNS(DT) .Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>() \
+    .Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>()
+#define GCJAX_HISTORY_STEP_ATTRS .Attr<bool>("guard").Attr<bool>("with_dissipation")
+#define GCJAX_TABLE_HISTORY_RK4(DT) GCJAX_TABLE_RK4(DT) GCJAX_PLASTIC_OPERANDS(DT) GCJAX_HISTORY_STEP_OPERANDS(DT) \
+    .Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>() \
+    .Ret<Buf<DT>>().Ret<Buf<ffi::S32>>() GCJAX_HISTORY_STEP_RETURNS(DT).Attr<bool>("with_load") \
+    .Attr<double>("kinetic_bound") GCJAX_HISTORY_STEP_ATTRS
+#define GCJAX_CHAIN_HISTORY_RK4(DT) GCJAX_CHAIN_RK4(DT) GCJAX_PLASTIC_OPERANDS(DT) GCJAX_HISTORY_STEP_OPERANDS(DT) \
+    .Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>() \
+    .Ret<Buf<ffi::S32>>() GCJAX_HISTORY_STEP_RETURNS(DT).Attr<bool>("with_load").Attr<double>("sign") \
+    .Attr<double>("kinetic_bound") GCJAX_HISTORY_STEP_ATTRS
 XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(table_history_rk4), table_history_rk4<GCJAX_DT>,
                               GCJAX_TABLE_HISTORY_RK4(GCJAX_DT));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(chain_history_rk4), chain_history_rk4<GCJAX_DT>,
+                              GCJAX_CHAIN_HISTORY_RK4(GCJAX_DT));
 
 // delta (B,) and the plastic law's 11 per-bond operands; returns the bond forces (B,)
 #define GCJAX_PLASTIC_LAW(DT) ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<Buf<DT>>() GCJAX_PLASTIC_OPERANDS(DT) \

@@ -48,7 +48,7 @@ TARGETS = tuple(f"gcjax_{name}_{dtype}" for name in ("hertz", "plastic", "histor
                                                     "smoothed_law", "smoothed_law_vjp", "push", "push_vjp",
                                                     "kinematics_vjp", "chain_hertz_rk4",
                                                     "chain_plastic_rk4", "table_hertz_rk4",
-                                                    "table_plastic_rk4", "table_history_rk4")
+                                                    "table_plastic_rk4", "table_history_rk4", "chain_history_rk4")
                 for dtype in ("f64", "f32"))
 
 
@@ -458,16 +458,10 @@ def chain_rk4_step(kind: str, gap0, sign: float, reference, *, kinetic_bound: fl
     _require()
 
     def call(u, v, bond, delta_max, curve, load, mass, dt, limit, energy0, work, error):
-        shape, n_bonds = jax.ShapeDtypeStruct(u.shape, u.dtype), u.shape[0] - 1
-        scalar = jax.ShapeDtypeStruct((), u.dtype)
-        law = _law_arrays(kind, n_bonds, bond, delta_max, curve, u.dtype)
-        bond_force, force, u_new, v_new, ratio, kinetic, work_after, candidates = jax.ffi.ffi_call(
-            _target(f"chain_{kind}_rk4", u.dtype),
-            (jax.ShapeDtypeStruct((n_bonds,), u.dtype), shape, shape, shape, scalar, scalar, scalar, _CANDIDATES),
-            vmap_method="sequential", input_output_aliases=_STATE_IN_PLACE[2])(
-                u, v, _load_operand(load, u), mass.astype(u.dtype), *_scalars((dt, gap0), u.dtype),
-                *_per_bond((limit,), n_bonds, u.dtype), *_scalars((energy0, work), u.dtype), error, *law,
-                with_load=load is not None, sign=np.float64(sign), kinetic_bound=np.float64(kinetic_bound))
+        law = _law_arrays(kind, u.shape[0] - 1, bond, delta_max, curve, u.dtype)
+        out = _chain_step(f"chain_{kind}_rk4", gap0, sign, kinetic_bound, u, v, load, mass, dt, limit, energy0,
+                          work, error, law, aliases=_STATE_IN_PLACE[2])
+        bond_force, force, u_new, v_new, ratio, kinetic, work_after, candidates = out
         return (bond_force, force), (u_new, v_new), (ratio, kinetic, candidates, work_after)
 
     batched = _batched_as(reference, call)
@@ -477,6 +471,80 @@ def chain_rk4_step(kind: str, gap0, sign: float, reference, *, kinetic_bound: fl
     else:
         function = jax.custom_vjp(batched)
         function.defvjp(lambda *args: jax.vjp(reference, *args), lambda pull, cotangent: pull(cotangent))
+    return function
+
+
+def _chain_step(name, gap0, sign, kinetic_bound, u, v, load, mass, dt, limit, energy0, work, error, operands, *,
+                extra=(), aliases, **attributes):
+    """A compiled chain step's call (:func:`chain_rk4_step`, :func:`chain_history_rk4_step`): the state, load,
+    masses, dt, gap0, overlap limits and the guard's operands, then ``operands``; its results the chain step's
+    (first-stage bond forces and sums, new u and v, ratio, kinetic energy, work after, offender candidates), then
+    ``extra``."""
+    shape, n_bonds = jax.ShapeDtypeStruct(u.shape, u.dtype), u.shape[0] - 1
+    scalar = jax.ShapeDtypeStruct((), u.dtype)
+    return jax.ffi.ffi_call(
+        _target(name, u.dtype),
+        (jax.ShapeDtypeStruct((n_bonds,), u.dtype), shape, shape, shape, scalar, scalar, scalar, _CANDIDATES, *extra),
+        vmap_method="sequential", input_output_aliases=aliases)(
+            u, v, _load_operand(load, u), mass.astype(u.dtype), *_scalars((dt, gap0), u.dtype),
+            *_per_bond((limit,), n_bonds, u.dtype), *_scalars((energy0, work), u.dtype), error, *operands,
+            with_load=load is not None, sign=np.float64(sign), kinetic_bound=np.float64(kinetic_bound), **attributes)
+
+
+def _history_operands(bond, last, started, delta_max, force_max, curve, dissipated, n_bonds, dtype):
+    """A history step's operands after the step's (:func:`table_history_rk4_step`, :func:`chain_history_rk4_step`):
+    the exact law's (on the history before the step), the history law's F_y, sigma_y, E*, stiffness, the last samples,
+    ``started`` and F_max and the plastic work (F_y, unread, in its place without it: an array not written in
+    place)."""
+    history_law = _per_bond((bond.force_y, bond.yield_stress, bond.effective_modulus, bond.stiffness), n_bonds, dtype)
+    return (*_law_arrays("plastic", n_bonds, bond, delta_max, curve, dtype), *history_law,
+            *_per_bond(last, n_bonds, dtype), jnp.asarray(started, jnp.int32),
+            *_per_bond((force_max, history_law[0] if dissipated is None else dissipated), n_bonds, dtype))
+
+
+def _history_aliases(state_aliases, first, results, dissipation):
+    """A history step's ``input_output_aliases``: the state's, and its history written in place: delta_max, k_un,
+    delta_r (operands ``first`` + 8, 9, 10; ``first`` the exact law's first operand), the last samples (+ 15, 16),
+    F_max (+ 18) and, with ``dissipation``, the plastic work (+ 19) as the grown ones and this step's (results
+    ``results`` + 1, 3, 4, 6, 7, 2, 5; ``results`` the in-step peaks)."""
+    history = {first + 8: results + 1, first + 18: results + 2, first + 9: results + 3, first + 10: results + 4,
+               first + 15: results + 6, first + 16: results + 7}
+    return {**state_aliases, **history, **({first + 19: results + 5} if dissipation else {})}
+
+
+def _grown(out, dissipation):
+    """A history step's last eight results as :func:`grown_history`'s six."""
+    peak, delta_max, force_max, k_un, delta_r, dissipated, *now = out
+    return peak, delta_max, force_max, (k_un, delta_r), dissipated if dissipation else None, tuple(now)
+
+
+def chain_history_rk4_step(gap0, sign: float, reference, *, kinetic_bound: float, energy_guard: bool,
+                           dissipation: bool):
+    """The exact plastic law's :func:`chain_rk4_step` that grows the bonds' history in its first stage, in one kernel
+    call: ``f(u, v, bond, last, started, delta_max, force_max, curve, dissipated, load, mass, dt, limit, energy0,
+    work, error) -> ((bond forces, force sums, overlaps) at the step's start, (u, v), the guard's measures,
+    grown_history's six)``, the step's law on the grown history: block by block, between the first stage's overlaps
+    and its law, each bond's overlap rate -(v_k+1 - v_k) s, the in-step peak since ``last`` (``started`` 0 at the
+    first step) and the history grown to it (``_bonds.cc`` ``ChainHistoryGrowth``), as :func:`table_history_rk4_step`
+    does on the bond table; the overlaps returned are the grown history's samples. ``reference``: the same function
+    on the axial path's kinematics, :func:`grown_history` and :func:`chain_rk4_step` (custom_vjp; its ``vmap`` batch
+    the reference's, vectorised, as :func:`chain_rk4_step`'s)."""
+    _require()
+
+    def call(u, v, bond, last, started, delta_max, force_max, curve, dissipated, load, mass, dt, limit, energy0,
+             work, error):
+        n_bonds, dtype = u.shape[0] - 1, u.dtype
+        operands = _history_operands(bond, last, started, delta_max, force_max, curve, dissipated, n_bonds, dtype)
+        out = _chain_step("chain_history_rk4", gap0, sign, kinetic_bound, u, v, load, mass, dt, limit, energy0, work,
+                          error, operands, extra=(jax.ShapeDtypeStruct((n_bonds,), dtype),) * 8,
+                          aliases=_history_aliases(_STATE_IN_PLACE[2], 10, 8, dissipated is not None),
+                          guard=bool(energy_guard), with_dissipation=bool(dissipation))
+        bond_force, force, u_new, v_new, ratio, kinetic, work_after, candidates = out[:8]
+        grown = _grown(out[8:], dissipation)
+        return (bond_force, force, grown[5][0]), (u_new, v_new), (ratio, kinetic, candidates, work_after), grown
+
+    function = jax.custom_vjp(_batched_as(reference, call))
+    function.defvjp(lambda *args: jax.vjp(reference, *args), lambda pull, cotangent: pull(cotangent))
     return function
 
 
@@ -512,11 +580,6 @@ def table_rk4_step(kind: str, geometry: dict, reference, *, kinetic_bound: float
     return function
 
 
-# table_history_rk4's history written in place: delta_max, F_max, k_un, delta_r (operands 24, 34, 25, 26) and the
-# last samples (31, 32) as the grown ones and this step's (results 10-13, 15, 16), beside the state and work
-_HISTORY_IN_PLACE = {**_STATE_IN_PLACE[3], 24: 10, 34: 11, 25: 12, 26: 13, 31: 15, 32: 16}
-
-
 def table_history_rk4_step(geometry: dict, reference, *, kinetic_bound: float, energy_guard: bool,
                            dissipation: bool):
     """The exact plastic law's :func:`table_rk4_step` that grows the bonds' history in its first stage, in one kernel
@@ -537,21 +600,14 @@ def table_history_rk4_step(geometry: dict, reference, *, kinetic_bound: float, e
     def call(u, v, bond, last, started, delta_max, force_max, curve, dissipated, load, mass, dt, limit, energy0,
              work, error):
         n_bonds, dtype = bonds.n_bonds, u.dtype
-        history_law = _per_bond((bond.force_y, bond.yield_stress, bond.effective_modulus, bond.stiffness), n_bonds,
-                                dtype)
-        # without the plastic work its operand is not read: an array that is not written in place
-        aliases = {**_HISTORY_IN_PLACE, **({35: 14} if dissipated is not None else {})}
-        operands = (*_law_arrays("plastic", n_bonds, bond, delta_max, curve, dtype), *history_law,
-                    *_per_bond(last, n_bonds, dtype), jnp.asarray(started, jnp.int32),
-                    *_per_bond((force_max, history_law[0] if dissipated is None else dissipated), n_bonds, dtype))
+        operands = _history_operands(bond, last, started, delta_max, force_max, curve, dissipated, n_bonds, dtype)
         out = bonds.table_step("table_history_rk4", u, v, load, mass, dt, limit, energy0, work, error, operands,
-                               extra=(jax.ShapeDtypeStruct((n_bonds,), dtype),) * 8, aliases=aliases,
+                               extra=(jax.ShapeDtypeStruct((n_bonds,), dtype),) * 8,
+                               aliases=_history_aliases(_STATE_IN_PLACE[3], 16, 9, dissipated is not None),
                                with_load=load is not None, kinetic_bound=np.float64(kinetic_bound),
                                guard=bool(energy_guard), with_dissipation=bool(dissipation))
-        ratio, kinetic, work_after, candidates, peak, *grown = out[5:]
-        grown = (peak, grown[0], grown[1], (grown[2], grown[3]), grown[4] if dissipation else None,
-                 (grown[5], grown[6]))
-        return out[:3], out[3:5], (ratio, kinetic, candidates, work_after), grown
+        ratio, kinetic, work_after, candidates = out[5:9]
+        return out[:3], out[3:5], (ratio, kinetic, candidates, work_after), _grown(out[9:], dissipation)
 
     function = jax.custom_vjp(call)
     function.defvjp(lambda *args: jax.vjp(reference, *args), lambda pull, cotangent: pull(cotangent))

@@ -1270,7 +1270,9 @@ def _fused_chain(static: _Static) -> bool:
     the slices with its compiled law 28.4 -> 28.4 (1000 beads, default observers), 7.6 -> 6.3 (100 beads). The
     guard's two measures in the call (2026-12-24, three pairs of processes, old and new code alternating, each
     against the bare stencil in its process): 1000 beads, Hertz, observers off 0.88-0.90 -> 0.77-0.80 of the
-    stencil (15 -> 8 fusions a step), the plastic law with default observers 1.66-1.69 -> 1.60-1.62 (20 -> 14)."""
+    stencil (15 -> 8 fusions a step), the plastic law with default observers 1.66-1.69 -> 1.60-1.62 (20 -> 14).
+    The exact law's step grows the history in its call (:func:`_chain_history_step`, 2026-12-25, one process, nine
+    rounds, default observers): 1000 beads 15.63 -> 11.85 us, 100 beads 4.28 -> 3.29 (14 -> 11 thunks a step)."""
     return (static.axial == "collinear" and not static.law.smoothing and static.integrator == "rk4"
             and not static.n_flats and static.friction is None and static.neighbours is None
             and not static.rate_dependent and static.n_bonds > 0)
@@ -1318,9 +1320,10 @@ def _guarded_step(arrays, mass, delta, limit, state, new, load, energy0, work, e
 
 
 TABLE_STEP_BONDS = 2048  # the most bonds of a scene whose RK4 step the kernel runs in one call (_fused_table)
-# whether that call also grows the exact plastic law's bond history (_table_history_step); False: the kinematics,
-# history and step calls in turn (the reference the tests and the bench compare it with)
-TABLE_HISTORY_STEP = True
+# whether the compiled steps (the bond table's and a chain's) also grow the exact plastic law's bond history
+# (_table_history_step, _chain_history_step); False: the kinematics, history and step calls in turn (the reference the
+# tests and the bench compare them with)
+HISTORY_STEP = True
 
 
 def _fused_table(static: _Static) -> bool:
@@ -1398,8 +1401,8 @@ class _Contacts(NamedTuple):
 
 
 def _contacts(static: _Static, arrays, energy0) -> _Contacts:
-    """How the step reaches its bonds, chosen once: (1) the exact plastic law's table step, kinematics, history
-    and RK4 in one kernel call (:func:`_table_history_step`); (2) with no history or in-step peaks, the kernel's
+    """How the step reaches its bonds, chosen once: (1) the exact plastic law's table or chain step, kinematics,
+    history and RK4 in one kernel call (:func:`_table_history_step`, :func:`_chain_history_step`); (2) with no history or in-step peaks, the kernel's
     first bond pass (or table step), whose overlaps are the step's; (3) the kinematics, peaks and history
     (:func:`_contact_history`, in JAX or the kernel's passes), then the first stage's forces from the kernel's bond
     pass or table step, or the chain's one-call step (:func:`_fused_step`), or (4) nothing more: :func:`_forces`
@@ -1414,10 +1417,14 @@ def _contacts(static: _Static, arrays, energy0) -> _Contacts:
     measure = _kernel.bond_kinematics(arrays, with_rate=tracked) if static.kernel and tracked else None
     fused = _fused_step(static, arrays) if static.step_kernel and not static.kernel else None
     table_step = _table_step(static, arrays, kernel_forces) if static.step_kernel and static.kernel else None
-    # the exact plastic law's table step grows the bonds' history in its first stage (no walls: the table step has
-    # no flats)
-    history_step = _table_history_step(static, table_step, measure, grow, arrays) \
-        if table_step is not None and grow is not None and measure is not None and TABLE_HISTORY_STEP else None
+    # the exact plastic law's table and chain steps grow the bonds' history in their first stage (no walls: they
+    # have no flats)
+    history_step = None
+    if HISTORY_STEP and grow is not None:
+        if table_step is not None and measure is not None:
+            history_step = _table_history_step(static, table_step, measure, grow, arrays)
+        elif fused is not None:
+            history_step = _chain_history_step(static, fused, grow, arrays)
 
     def bond_law(history, curves):
         return (history[0], curves[0]) if static.law.has_history else (None, None)
@@ -1475,6 +1482,26 @@ def _contacts(static: _Static, arrays, energy0) -> _Contacts:
     start = grown_in_the_step if history_step is not None else \
         overlaps_of_the_first_stage if kernel_forces is not None and measure is None else history_then_forces
     return _Contacts(start, derivative)
+
+
+def _chain_history_step(static: _Static, chain_step, grow, arrays):
+    """A collinear chain's plastic RK4 step that grows the bonds' history in its first stage, one kernel call
+    (:func:`gcjax._kernel.chain_history_rk4_step`), ``f(u, v, bond, last, started, delta_max, force_max, curve,
+    dissipated, load, mass, dt, limit, energy0, work, error) -> ((chain_step's first-stage forces, the overlaps),
+    chain_step's other results, grow's)``, as :func:`_table_history_step`; its reference (and derivatives) what it
+    replaces: the axial path's kinematics (:func:`_bond_kinematics`, :func:`_bond_rates`), the history ``grow``
+    (:func:`_kernel_history`) and the chain step ``chain_step`` (:func:`_fused_step`) on the grown history."""
+    def reference(u, v, bond, last, started, delta_max, force_max, curve, dissipated, load, mass, dt, limit, energy0,
+                  work, error):
+        delta, normal = _bond_kinematics(static, arrays, u)
+        grown = grow((delta, _bond_rates(static, arrays, v, normal)), last, started, dt, bond, delta_max, force_max,
+                     curve, dissipated)
+        first, moved, measured = chain_step(u, v, bond, grown[1], grown[3], load, mass, dt, limit, energy0, work,
+                                            error)
+        return (*first, delta), moved, measured, grown
+
+    return _kernel.chain_history_rk4_step(arrays["gap0"], static.axial_sign, reference, kinetic_bound=KINETIC_BOUND,
+                                          energy_guard=static.law.energy_guard, dissipation=static.observe.energy)
 
 
 def _pass(static: _Static, arrays, mat: Material, thresholds, end=None):

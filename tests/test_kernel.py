@@ -773,49 +773,69 @@ def test_a_kernel_variant_runs_beside_the_kernel_in_one_process(tmp_path):
 
 
 def _history_step_runs(scene, monkeypatch, **options):
-    """``scene``'s rollouts on the compiled table step that grows the history in its first stage and on the three
-    calls it replaces (kinematics, history, table step), each ``jax.jit``-ed, with their step's thunks."""
+    """``scene``'s rollouts on the compiled table or chain step that grows the history in its first stage and on the
+    three calls it replaces (kinematics, history, step), each ``jax.jit``-ed, with their step's thunks."""
+    chain = scene.lattice.dimension == 1
+    path, handler = ("axial slices, compiled step", "chain") if chain else ("compiled bond kernel, compiled step",
+                                                                           "table")
     runs = []
     for fused in (True, False):
         with monkeypatch.context() as patch:
-            patch.setattr(gcjax._rollout, "TABLE_HISTORY_STEP", fused)
-            run = gcjax.make_rollout(scene, kernel=True, **options)
-            assert run.path == "compiled bond kernel, compiled step"
+            patch.setattr(gcjax._rollout, "HISTORY_STEP", fused)
+            run = gcjax.make_rollout(scene, kernel=None if chain else True, **options)
+            assert run.path == path
             compiled = jax.jit(run).lower(scene.particle_material()).compile()
-        assert ("gcjax_table_history_rk4" in compiled.as_text()) == fused
+        assert (f"gcjax_{handler}_history_rk4" in compiled.as_text()) == fused
         runs.append((compiled, _bench._step_thunks(compiled)))
     return runs
 
 
-@pytest.mark.parametrize("case,dtype", [("hcp-drive", jnp.float64), ("hex-striker", jnp.float32)])
-def test_the_table_step_that_grows_the_history_equals_its_three_calls(case, dtype, monkeypatch):
-    """The exact plastic law's table step grows the bonds' history in its first stage (gcjax._kernel.
-    table_history_rk4_step): every record (the in-step peak forces, the energy ledger with its plastic work, the
-    history, the frames, the final state) equals the kinematics, history and table-step calls in turn bit for bit,
-    periodic HCP under the wave drive (float64) and a free hexagonal crystal struck obliquely (float32), with two
-    thunks a step fewer."""
-    scene = _free_crystal(case, PLASTIC)
+def _plastic_chain(case):
+    """Collinear chains whose whole plastic RK4 step the kernel runs (gcjax._kernel.chain_history_rk4_step): a
+    two-material chain struck at 3 m/s ("chain-striker"), and one under the wave drive ("chain-drive")."""
+    lattice = gcjax.chain(80)
+    layout = np.random.default_rng(7).integers(0, 2, lattice.n_particles)
+    if case == "chain-drive":
+        return gcjax.make_scene(lattice, ["ss302", "brass260"], layout, law=PLASTIC,
+                                loads=[gcjax.wave_drive(lattice, 2 * FP, duration=15e-6)])
+    velocity = np.zeros((lattice.n_particles, 3))
+    velocity[0, 2] = -3.0
+    return gcjax.make_scene(lattice, ["ss440c", "al2017"], layout, law=PLASTIC, velocity=velocity)
+
+
+@pytest.mark.parametrize("case,dtype", [("hcp-drive", jnp.float64), ("hex-striker", jnp.float32),
+                                        ("chain-striker", jnp.float64), ("chain-drive", jnp.float32)])
+def test_the_step_that_grows_the_history_equals_its_three_calls(case, dtype, monkeypatch):
+    """The exact plastic law's table and chain steps grow the bonds' history in their first stage (gcjax._kernel.
+    table_history_rk4_step, chain_history_rk4_step): every record (the in-step peak forces, the energy ledger with its
+    plastic work, the history, the frames, the final state) equals the kinematics, history and step calls in turn
+    bit for bit, periodic HCP under the wave drive (float64), a free hexagonal crystal struck obliquely (float32), a
+    struck two-material chain (float64) and a driven one (float32), with two thunks a step fewer (three on a chain,
+    whose kinematics are XLA's)."""
+    scene = _plastic_chain(case) if case.startswith("chain") else _free_crystal(case, PLASTIC)
     (fused, fused_thunks), (three, three_thunks) = _history_step_runs(
         scene, monkeypatch, steps=300, dt=gcjax.default_time_step(scene), observe=OBSERVE, dtype=dtype)
     a, b = fused(scene.particle_material()), three(scene.particle_material())
     assert int(a.error[1]) == 0 and float(jnp.max(b.history[0])) > 0
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    assert fused_thunks == three_thunks - 2
+    assert fused_thunks == three_thunks - (3 if case.startswith("chain") else 2)
 
 
-@pytest.mark.slow  # ~20 s: two gradient compiles
-def test_the_table_step_that_grows_the_history_has_its_three_calls_gradient(monkeypatch):
-    """The reverse pass of the history-growing table step is its reference's (the three calls, custom_vjp): the
-    gradient of the final speeds in Young's modulus equals theirs bit for bit."""
-    scene = _free_crystal("hcp-drive", PLASTIC)
+@pytest.mark.slow  # ~30 s: four gradient compiles
+@pytest.mark.parametrize("case", ["hcp-drive", "chain-drive"])
+def test_the_step_that_grows_the_history_has_its_three_calls_gradient(case, monkeypatch):
+    """The reverse pass of the history-growing table and chain steps is their reference's (the three calls,
+    custom_vjp): the gradient of the final speeds in Young's modulus equals theirs bit for bit."""
+    chain = case.startswith("chain")
+    scene = _plastic_chain(case) if chain else _free_crystal(case, PLASTIC)
     m0 = scene.particle_material()
     gradients = []
     for fused in (True, False):
         with monkeypatch.context() as patch:
-            patch.setattr(gcjax._rollout, "TABLE_HISTORY_STEP", fused)
-            run = gcjax.make_rollout(scene, kernel=True, steps=120, dt=gcjax.default_time_step(scene),
-                                     observe=gcjax.Observe(energy=True))
+            patch.setattr(gcjax._rollout, "HISTORY_STEP", fused)
+            run = gcjax.make_rollout(scene, kernel=None if chain else True, steps=120,
+                                     dt=gcjax.default_time_step(scene), observe=gcjax.Observe(energy=True))
             loss = functools.partial(_final_speeds_squared, run, m0)
             gradients.append(np.asarray(jax.jit(jax.grad(loss))(jnp.asarray(m0.youngs_modulus))))
     assert np.max(np.abs(gradients[0])) > 0
