@@ -55,10 +55,10 @@ from ._rollout import SimulationError as SimulationError
 from ._rollout import SimulationResult as SimulationResult
 from ._rollout import default_time_step as default_time_step
 from ._rollout import make_rollout as make_rollout
-from ._rollout import run_batch as run_batch
-from ._rollout import use_host_cores as use_host_cores
-from ._rollout import simulate as simulate
-from ._rollout import simulate_many as simulate_many
+from ._simulate import run_batch as run_batch
+from ._simulate import use_host_cores as use_host_cores
+from ._simulate import simulate as simulate
+from ._simulate import simulate_many as simulate_many
 from ._rollout import stability_limit as stability_limit
 from ._neighbours import NeighbourList as NeighbourList
 from ._friction import Friction as Friction

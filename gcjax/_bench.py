@@ -264,7 +264,7 @@ def _compiled(function, *args):
 def batching(quick: bool) -> list[dict]:
     """Seconds per simulation of a batch of copies of a 100-sphere crystal on one device (the compiled bond
     kernel, plastic), ``vmap`` against ``lax.map`` (one member after another: what ``run_batch`` does on each
-    device for such a rollout, ``gcjax._rollout._loops_over_members``), per batch size, timed in turn."""
+    device for such a rollout, ``gcjax._simulate._loops_over_members``), per batch size, timed in turn."""
     lattice = hexagonal(20, 5)
     scene = _drive_scene(lattice)
     run = make_rollout(scene, steps=500, dt=stability_limit(scene) / 20, observe=Observe(peak_force=False))

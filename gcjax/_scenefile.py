@@ -377,7 +377,8 @@ def run_scene_file(path, out_dir, *, frames: str | None = None, movie: bool = Fa
     from ._export import FRAME_FORMATS, write_frames
     from ._plot import animate_frames
     from ._results import RESULT_FILE, save_result
-    from ._rollout import SimulationError, simulate
+    from ._rollout import SimulationError
+    from ._simulate import simulate
 
     if frames is not None and frames not in FRAME_FORMATS:
         raise ValueError(f"--frames: got {frames!r}; use one of {', '.join(FRAME_FORMATS)}")

@@ -11,7 +11,8 @@ from ._analysis import local_wave_speeds, mean_wave_speed, normalized_speed, ser
 from ._contact import ContactLaw, contact_parameters
 from ._lattice import Lattice, chain, fcc, hcp, hexagonal
 from ._materials import Material, material
-from ._rollout import Observe, simulate
+from ._rollout import Observe
+from ._simulate import simulate
 from ._scene import make_scene, wave_drive
 
 __all__ = ["ORIENTATIONS", "wave_lattice", "wave_scene", "wave_duration", "wave_speed", "analyse_wave", "WAVE_OBSERVE", "ARRIVAL_FRACTION",

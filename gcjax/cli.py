@@ -775,7 +775,7 @@ def _run(args) -> None:
     import warnings
 
     from ._progress import set_progress
-    from ._rollout import use_host_cores
+    from ._simulate import use_host_cores
 
     use_host_cores()  # one XLA device per core, before the first computation: batches use both
     _enable_compilation_cache(measuring=args.run is _cmd_bench)

@@ -165,7 +165,7 @@ print("ok", jax.process_index())
 
 
 def test_repeated_run_batch_calls_compile_once():
-    """run_batch on one rollout makes its program once (gcjax._rollout._batch_program): a second call with another
+    """run_batch on one rollout makes its program once (gcjax._simulate._batch_program): a second call with another
     batch of the same shape compiles nothing, and each gives the vmapped runs' result."""
     velocity = np.zeros((8, 3))
     velocity[0, 2] = -0.5
@@ -177,7 +177,7 @@ def test_repeated_run_batch_calls_compile_once():
         together = gcjax.run_batch(run, batch)
         np.testing.assert_allclose(np.asarray(together.velocity), np.asarray(jax.jit(jax.vmap(run))(batch).velocity),
                                    rtol=1e-12, atol=1e-18)
-    assert gcjax._rollout._batch_program(run, tuple(jax.devices()))[1]._cache_size() == 1
+    assert gcjax._simulate._batch_program(run, tuple(jax.devices()))[1]._cache_size() == 1
 
 
 def test_sharded_batch_equals_single_device():
@@ -197,12 +197,12 @@ base = scene.particle_material()
 ys = jnp.array([400e6, 600e6, 800e6, 1000e6])
 batch = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (4,) + x.shape), base)
 batch = gcjax.Material(batch.youngs_modulus, batch.poisson_ratio, batch.density, ys[:, None] * jnp.ones(base.yield_stress.shape), batch.rate_constant)
-assert run.path == "compiled bond kernel, compiled step" and gcjax._rollout._loops_over_members(run)
+assert run.path == "compiled bond kernel, compiled step" and gcjax._simulate._loops_over_members(run)
 sharded = gcjax.run_batch(run, batch)
 assert len(sharded.displacement.sharding.device_set) == 2
 single = jax.jit(jax.vmap(run))(jax.device_put(batch, jax.devices()[0]))
 general = gcjax.make_rollout(scene, steps=300, dt=gcjax.default_time_step(scene), kernel=False)
-assert not gcjax._rollout._loops_over_members(general)
+assert not gcjax._simulate._loops_over_members(general)
 vmapped = gcjax.run_batch(general, batch)
 assert len(vmapped.displacement.sharding.device_set) == 2
 # the same to round-off: the two compiled programs may order sums differently (lateral components of a
@@ -263,7 +263,7 @@ assert many[1].reduction is not None and (many[1].dt, many[1].steps) == (2e-8, 1
 ran_on = {d for r in many for x in jax.tree_util.tree_leaves(r.observables) if isinstance(x, jax.Array)
           for d in x.devices()}  # the smallest cell's records are expanded on the host
 assert ran_on == set(jax.devices())
-plans = [gcjax._rollout._planned_job(scene, **dict(dict(duration=3e-5, observe=observe), **options))
+plans = [gcjax._simulate._planned_job(scene, **dict(dict(duration=3e-5, observe=observe), **options))
          for scene, options in [(struck, {}), (driven, own)]]
 assert plans[0].work > plans[1].work  # so the struck scene ran first, on the first device, as every time
 assert {d for x in jax.tree_util.tree_leaves(many[0].observables) if isinstance(x, jax.Array)
@@ -305,7 +305,7 @@ def test_runs_of_one_structure_share_a_program_and_equal_simulate():
 import os
 os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
 import jax, numpy as np, gcjax
-from gcjax import _rollout
+from gcjax import _simulate
 lattice = gcjax.hexagonal(6, 4, periodic=(False, False, False))
 def struck(layout, speed, kind="plastic"):
     flats = [gcjax.base_flat(lattice), gcjax.impactor(lattice, mass=0.05, speed=speed)]
@@ -315,17 +315,17 @@ runs = [(struck(half, 2.0), dict(duration=3e-5)), (struck(1 - half, 3.0), dict(d
         (struck(half, 3.0), dict(duration=2e-5)), (struck(half, 2.0, "hertz"), dict(duration=3e-5))]
 observe = gcjax.Observe(energy=True, frames_every=50)
 made, compiles = [], []
-original = _rollout.make_rollout
-_rollout.make_rollout = lambda *a, **k: made.append(1) or original(*a, **k)
+original = _simulate.make_rollout
+_simulate.make_rollout = lambda *a, **k: made.append(1) or original(*a, **k)
 jax.monitoring.register_event_duration_secs_listener(
     lambda event, seconds, **kw: compiles.append(kw.get("fun_name")) if event.endswith("backend_compile_duration")
     and kw.get("fun_name") in ("jit(run)", "jit(<lambda>)") else None)
 many = gcjax.simulate_many(runs, observe=observe)
-_rollout.make_rollout = original
+_simulate.make_rollout = original
 assert len(made) == 2 and sorted(compiles) == ["jit(<lambda>)", "jit(run)"], (made, compiles)
 # the three plastic runs: one program, compiled once and run by both workers; the Hertz run its own
-plans = [_rollout._planned_job(scene, observe=observe, **options) for scene, options in runs]
-queues = _rollout._shared_out([p.work for p in plans], 2, groups=[0, 0, 0, 3], compile_cost=_rollout.COMPILE_WORK)
+plans = [_simulate._planned_job(scene, observe=observe, **options) for scene, options in runs]
+queues = _simulate._shared_out([p.work for p in plans], 2, groups=[0, 0, 0, 3], compile_cost=_simulate.COMPILE_WORK)
 assert all(any(k in q for k in (0, 1, 2)) for q in queues), queues  # both workers ran plastic runs
 # (a uniform layout would run on its smallest periodic cell: another structure, a program of its own)
 for (scene, options), result in zip(runs, many):
@@ -348,7 +348,7 @@ print("ok")
 def test_runs_share_a_program_only_where_it_gives_their_own_run():
     """_speed_scale: the factor on the first run's initial velocities, only where it gives the other's exactly
     in the run's dtype and nothing else but materials differs; a traced step count needs frames."""
-    from gcjax._rollout import _planned_job, _speed_scale
+    from gcjax._simulate import _planned_job, _speed_scale
 
     lattice = gcjax.hexagonal(5, 3, periodic=(False, False, False))
 
@@ -375,7 +375,7 @@ def test_runs_share_a_program_only_where_it_gives_their_own_run():
 def test_runs_are_shared_out_among_devices_largest_first_to_the_least_loaded():
     """simulate_many's schedule (longest processing time first), fixed before any run so that a repeated call
     compiles each run for the same device (the compilation cache's key holds it)."""
-    from gcjax._rollout import _shared_out
+    from gcjax._simulate import _shared_out
 
     assert _shared_out([3, 9, 4, 4, 2, 8], 2) == [[1, 3, 4], [5, 2, 0]]  # loads 15 and 15
     assert _shared_out([1, 1, 1], 1) == [[0, 1, 2]]
@@ -394,7 +394,7 @@ def test_a_shared_program_compiles_on_the_queue_planned_to_reach_it_first():
     """_shared_homes: each shared program's home is the queue whose first run of it starts first in the
     schedule (earlier runs' costs summed; the first queue of equals), so the same call compiles it for the same
     device every time and no queue waits for a program its home queue was planned to reach later."""
-    from gcjax._rollout import _shared_homes
+    from gcjax._simulate import _shared_homes
 
     shared = object()  # a run's program (only None or not matters)
     programs = [None, None, shared, shared]
@@ -438,22 +438,22 @@ def test_workers_waiting_for_a_shared_program_stop_when_its_compiling_worker_sto
 import os, time
 os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
 import jax, numpy as np, gcjax
-from gcjax import _rollout
+from gcjax import _simulate
 lattice = gcjax.hexagonal(6, 4, periodic=(False, False, False))
 def struck(speed, kind="plastic", target=lattice):
     flats = [gcjax.base_flat(target), gcjax.impactor(target, mass=0.05, speed=speed)]
     return gcjax.make_scene(target, "ss440c", flats=flats, law=gcjax.ContactLaw(kind=kind))
 runs = [struck(2.0, "hertz", gcjax.hexagonal(4, 3, periodic=(False, False, False))),  # fails, slowly, on queue 0
         struck(2.0), struck(3.0)]  # two that share a program, compiled on queue 0 (its home), run on 0 and 1
-_rollout._shared_out = lambda *args, **kwargs: [[0, 1], [2]]
-_rollout._shared_homes = lambda *args: {1: 0}  # queue 1 waits for queue 0's compile from the start
-original = _rollout._compiled_job
+_simulate._shared_out = lambda *args, **kwargs: [[0, 1], [2]]
+_simulate._shared_homes = lambda *args: {1: 0}  # queue 1 waits for queue 0's compile from the start
+original = _simulate._compiled_job
 def failing(plan, **kwargs):
     if plan.scene is runs[0]:
         time.sleep(1.0)  # queue 1 is waiting by then (it waits from its start)
         raise RuntimeError("boom")
     return original(plan, **kwargs)
-_rollout._compiled_job = failing
+_simulate._compiled_job = failing
 try:
     gcjax.simulate_many(runs, duration=2e-5, observe=gcjax.Observe(frames_every=50))
 except RuntimeError as error:

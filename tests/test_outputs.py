@@ -184,7 +184,7 @@ def test_scenes_beyond_the_range_warn_and_others_do_not(monkeypatch):
     def compiled(*args, **kwargs):  # the warning comes first: stop simulate where it would compile
         raise RuntimeError("compiling")
 
-    monkeypatch.setattr(gcjax._rollout, "make_rollout", compiled)
+    monkeypatch.setattr(gcjax._simulate, "make_rollout", compiled)
     lattice = gcjax.hexagonal(4, 3)
     fast = gcjax.make_scene(lattice, "ss302", flats=[gcjax.impactor(lattice, mass=0.1, speed=50.0)])
     slow = gcjax.make_scene(lattice, "ss302", flats=[gcjax.impactor(lattice, mass=0.1, speed=5.0)])

@@ -133,7 +133,8 @@ def test_invalid_scene_files_get_a_clear_error_before_compiling(tmp_path, capsys
     def no_compile(*args, **kwargs):
         raise AssertionError("an invalid scene file reached the rollout")
 
-    monkeypatch.setattr(gcjax._rollout, "make_rollout", no_compile)
+    for module in (gcjax._rollout, gcjax._simulate):  # make_rollout, and simulate's name for it
+        monkeypatch.setattr(module, "make_rollout", no_compile)
     code, out, err = _run(tmp_path, data, capsys)
     lines = err.strip().splitlines()
     assert code == 2 and out == ""

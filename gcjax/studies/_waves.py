@@ -10,7 +10,8 @@ import numpy as np
 
 from .._contact import ContactLaw
 from .._materials import Material
-from .._rollout import default_time_step, make_rollout, run_batch
+from .._rollout import default_time_step, make_rollout
+from .._simulate import run_batch
 from .._scene import make_scene, wave_drive
 from .._symmetry import reduce_scene
 from .._wavespeed import DRIVE_DURATION, WAVE_OBSERVE, analyse_wave, wave_duration, wave_lattice

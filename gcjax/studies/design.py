@@ -34,7 +34,8 @@ from .._design import (Design, base_patch, flat_peak_force, mass_penalty, optimi
                        transmitted_angle)
 from .._lattice import chain, hexagonal
 from .._materials import material, mix_materials, sphere_mass
-from .._rollout import Observe, _loops_over_members, default_time_step, make_rollout
+from .._rollout import Observe, default_time_step, make_rollout
+from .._simulate import _loops_over_members
 from .._scene import base_flat, make_scene, wave_drive
 from .guide import FIRST_STRIPED_ROW, guide_scene, stripe_layout
 from .impact import RADIUS, hand_layouts, impact_metrics, impact_scene, plate_layouts, plate_scene

@@ -33,7 +33,8 @@ from .._contact import ContactLaw
 from .._friction import Friction
 from .._lattice import fcc, hcp
 from .._materials import material
-from .._rollout import Observe, simulate_many
+from .._rollout import Observe
+from .._simulate import simulate_many
 from .._scene import FOOTPRINT_TOLERANCE, base_flat, central_sphere, flat_contacts, hexagon, impactor, make_scene
 
 __all__ = ["drop_tower", "drop_towers", "seed_cases", "extent_series", "extent_cases", "extent_table",

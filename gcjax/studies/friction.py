@@ -27,7 +27,7 @@ from .._friction import Friction
 from .._lattice import chain
 from .._materials import material as get_material
 from .._materials import sphere_mass
-from .._rollout import simulate
+from .._simulate import simulate
 from .._scene import base_flat, make_scene
 
 __all__ = ["CASES", "ANGLES", "impact_scene", "rebound", "gcjax_rebound", "lammps_rebound", "rigid_rebound",

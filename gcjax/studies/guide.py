@@ -21,7 +21,8 @@ from .._analysis import momentum_weighted_angle, series_arrival_times
 from .._contact import ContactLaw, contact_parameters
 from .._lattice import hexagonal
 from .._materials import material, sphere_mass
-from .._rollout import Observe, default_time_step, simulate_many
+from .._rollout import Observe, default_time_step
+from .._simulate import simulate_many
 from .._scene import make_scene, wave_drive
 from . import defaults_of
 

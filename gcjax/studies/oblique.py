@@ -27,7 +27,8 @@ from .._contact import ContactLaw
 from .._design import transmitted_angle
 from .._friction import Friction
 from .._materials import sphere_mass
-from .._rollout import Observe, simulate_many
+from .._rollout import Observe
+from .._simulate import simulate_many
 from . import defaults_of
 from .impact import RADIUS, impact_scene
 
