@@ -140,6 +140,11 @@ SLOW = {
     # 6 s tests of the chain kernel's blocks added: the bench's cores child sharded on two devices (12 s, three
     # processes; `gcjax bench` runs it too) moves here
     "test_bench.py::test_the_cores_sections_sharded_rollout_equals_the_one_device_rollout",
+    # then 4m35s in the working tree and 4m40s from a fresh clone for 309 (1 skipped) in session 43 (a slow spell;
+    # 3m24s an hour before), with two chain cases of the history-growing step added: two 10-12 s tests move here,
+    # each with siblings in the default run (the kernel's other bond-table scenes; the plastic law's load case)
+    "test_kernel.py::test_kernel_equals_the_bond_table[hcp-large-plastic-float64]",
+    "test_structured.py::test_the_compiled_plastic_law_equals_the_jax_law_on_the_slices[impact-float64]",
 }
 # Later default runs (this VM has a normal and a slow mode, the bare plain-JAX stencil at ~9.7 against 24-26
 # us/step; the README quotes the latest): 2m35s for 229 (1 skipped) from a fresh clone late on 2026-12-17 (3m42s
