@@ -503,10 +503,10 @@ def _history_operands(bond, last, started, delta_max, force_max, curve, dissipat
 
 
 def _history_aliases(state_aliases, first, results, dissipation):
-    """A history step's ``input_output_aliases``: the state's, and its history written in place: delta_max, k_un,
-    delta_r (operands ``first`` + 8, 9, 10; ``first`` the exact law's first operand), the last samples (+ 15, 16),
-    F_max (+ 18) and, with ``dissipation``, the plastic work (+ 19) as the grown ones and this step's (results
-    ``results`` + 1, 3, 4, 6, 7, 2, 5; ``results`` the in-step peaks)."""
+    """A history step's ``input_output_aliases``: the state's, and its history written in place as the grown one and
+    this step's samples. Operands from ``first`` (the exact law's first): delta_max + 8, k_un + 9, delta_r + 10, the
+    last samples + 15, + 16, F_max + 18, the plastic work + 19 (only with ``dissipation``); results from ``results``
+    (the in-step peaks): delta_max + 1, F_max + 2, k_un + 3, delta_r + 4, the plastic work + 5, the samples + 6, + 7."""
     history = {first + 8: results + 1, first + 18: results + 2, first + 9: results + 3, first + 10: results + 4,
                first + 15: results + 6, first + 16: results + 7}
     return {**state_aliases, **history, **({first + 19: results + 5} if dissipation else {})}
