@@ -513,7 +513,7 @@ def _history_aliases(state_aliases, first, results, dissipation):
 
 
 def _grown(out, dissipation):
-    """A history step's last eight results as :func:`grown_history`'s six."""
+    """The history call's eight results (:func:`grown_history`; a history step's last eight) as its six."""
     peak, delta_max, force_max, k_un, delta_r, dissipated, *now = out
     return peak, delta_max, force_max, (k_un, delta_r), dissipated if dissipation else None, tuple(now)
 
@@ -715,7 +715,7 @@ def grown_history(*, energy_guard: bool, dissipation: bool, reference, batched_r
                                input_output_aliases=aliases)(
             *operands(now, last, started, dt, delta_max, force_max, curve, dissipated,
                       law_of(bond, n_bonds, dtype)), **attributes)
-        return out[0], out[1], out[2], (out[3], out[4]), out[5] if dissipation else None, (out[6], out[7])
+        return _grown(out, dissipation)
 
     def backward(arguments, cotangent):
         now, last, started, dt, bond, delta_max, force_max, curve, dissipated = arguments

@@ -1372,6 +1372,32 @@ def _table_history_step(static: _Static, table_step, measure, grow, arrays):
                                           energy_guard=static.law.energy_guard, dissipation=static.observe.energy)
 
 
+def _chain_history_step(static: _Static, chain_step, grow, arrays):
+    """A collinear chain's plastic RK4 step that grows the bonds' history in its first stage, one kernel call
+    (:func:`gcjax._kernel.chain_history_rk4_step`), ``f(u, v, bond, last, started, delta_max, force_max, curve,
+    dissipated, load, mass, dt, limit, energy0, work, error) -> ((chain_step's first-stage forces, the overlaps),
+    chain_step's other results, grow's)``, as :func:`_table_history_step`; its reference (and derivatives) what it
+    replaces: the axial path's kinematics (:func:`_bond_kinematics`, :func:`_bond_rates`), the history ``grow``
+    (:func:`_kernel_history`) and the chain step ``chain_step`` (:func:`_fused_step`) on the grown history."""
+    def reference(u, v, bond, last, started, delta_max, force_max, curve, dissipated, load, mass, dt, limit, energy0,
+                  work, error):
+        delta, normal = _bond_kinematics(static, arrays, u)
+        grown = grow((delta, _bond_rates(static, arrays, v, normal)), last, started, dt, bond, delta_max, force_max,
+                     curve, dissipated)
+        first, moved, measured = chain_step(u, v, bond, grown[1], grown[3], load, mass, dt, limit, energy0, work,
+                                            error)
+        return (*first, delta), moved, measured, grown
+
+    return _kernel.chain_history_rk4_step(arrays["gap0"], static.axial_sign, reference, kinetic_bound=KINETIC_BOUND,
+                                          energy_guard=static.law.energy_guard, dissipation=static.observe.energy)
+
+
+def _tracks_peaks(static: _Static) -> bool:
+    """Whether the step tracks the in-step peaks (their (overlap, rate) samples carried from step to step): for the
+    plastic history, the peak-force observer or the sphere-flat contacts' records."""
+    return static.law.has_history or static.observe.peak_force or static.observe.flat_contacts
+
+
 class _StepStart(NamedTuple):
     """A step's contacts at its start and what a kernel computed of its first stage (None where it did not)."""
 
@@ -1402,7 +1428,7 @@ def _contacts(static: _Static, arrays, energy0) -> _Contacts:
     forces from the kernel's bond pass or table step, or the chain's one-call step (:func:`_fused_step`), or (4)
     nothing more: :func:`_forces` computes them (the JAX path)."""
     dt = arrays["dt"]
-    tracked = static.law.has_history or static.observe.peak_force or static.observe.flat_contacts
+    tracked = _tracks_peaks(static)
     kernel_forces = _kernel_forces(static, arrays) if static.kernel else None
     # the history kernel grows the history of either plastic law, with a reverse pass of its own
     grow = _kernel_history(static) if ((static.kernel or static.law_kernel) and static.law.has_history) else None
@@ -1478,26 +1504,6 @@ def _contacts(static: _Static, arrays, energy0) -> _Contacts:
     return _Contacts(start, derivative)
 
 
-def _chain_history_step(static: _Static, chain_step, grow, arrays):
-    """A collinear chain's plastic RK4 step that grows the bonds' history in its first stage, one kernel call
-    (:func:`gcjax._kernel.chain_history_rk4_step`), ``f(u, v, bond, last, started, delta_max, force_max, curve,
-    dissipated, load, mass, dt, limit, energy0, work, error) -> ((chain_step's first-stage forces, the overlaps),
-    chain_step's other results, grow's)``, as :func:`_table_history_step`; its reference (and derivatives) what it
-    replaces: the axial path's kinematics (:func:`_bond_kinematics`, :func:`_bond_rates`), the history ``grow``
-    (:func:`_kernel_history`) and the chain step ``chain_step`` (:func:`_fused_step`) on the grown history."""
-    def reference(u, v, bond, last, started, delta_max, force_max, curve, dissipated, load, mass, dt, limit, energy0,
-                  work, error):
-        delta, normal = _bond_kinematics(static, arrays, u)
-        grown = grow((delta, _bond_rates(static, arrays, v, normal)), last, started, dt, bond, delta_max, force_max,
-                     curve, dissipated)
-        first, moved, measured = chain_step(u, v, bond, grown[1], grown[3], load, mass, dt, limit, energy0, work,
-                                            error)
-        return (*first, delta), moved, measured, grown
-
-    return _kernel.chain_history_rk4_step(arrays["gap0"], static.axial_sign, reference, kinetic_bound=KINETIC_BOUND,
-                                          energy_guard=static.law.energy_guard, dissipation=static.observe.energy)
-
-
 def _pass(static: _Static, arrays, mat: Material, thresholds, end=None):
     """One rollout over ``static.steps`` steps of ``arrays["dt"]`` (``end``, traced: the blocks from step ``end``
     on skipped, their outputs 0); ``thresholds`` (N,) for arrival crossings or None. Each step reads as:
@@ -1521,8 +1527,7 @@ def _pass(static: _Static, arrays, mat: Material, thresholds, end=None):
     energy0 = _energy_given(static, arrays0, params0, state0)
     guard = _guard_update(static, energy0)
     guard0 = _Guard(jnp.array([-1, 0, -1], dtype=jnp.int32), jnp.zeros((), dtype), jnp.zeros((), dtype))
-    tracked = static.law.has_history or obs.peak_force or obs.flat_contacts  # in-step peaks are needed
-    previous0 = history0 if tracked else None
+    previous0 = history0 if _tracks_peaks(static) else None
     bond_contacts = _contacts(static, arrays, energy0)
 
     def step(carry, n):
