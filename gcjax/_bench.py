@@ -412,10 +412,8 @@ def step_cost(quick: bool) -> list[dict]:
     then all are timed in turn (:func:`_interleaved_times`), so that each ratio compares the same minutes."""
     off = Observe(peak_speed=False, peak_force=False, flat_force=False)
     n, steps = 1000, 1000 if quick else 4000
-    velocity = np.zeros((n, 3))
-    velocity[0, 2] = -1.0
     rows, calls = [], []
-    hertz_chain = make_scene(chain(n), "ss440c", law=ContactLaw(kind="hertz"), velocity=velocity)
+    hertz_chain = _struck_chain(n, ContactLaw(kind="hertz"))
     steel = material("ss440c")
     k_hertz = float(contact_parameters(steel, steel, RADIUS, RADIUS).hertz_coefficient)
     dt = stability_limit(hertz_chain) / DEFAULT_SAFETY
@@ -443,7 +441,7 @@ def step_cost(quick: bool) -> list[dict]:
                          compile_s=compile_s))
         calls.append((compiled, (material_,)))
 
-    plastic_chain = make_scene(chain(n), "ss440c", velocity=velocity)
+    plastic_chain = _struck_chain(n, ContactLaw())
     # the path gcjax chooses (structured, kernel None), the general bond table (pure JAX) and, for the plastic
     # law, the pure-JAX slices whose whole-array lax.conds the compiled plastic law replaced; at 0.1 m/s no
     # contact yields (every step takes the conds' branches without logarithms), at 1 m/s the front yields at
@@ -451,7 +449,7 @@ def step_cost(quick: bool) -> list[dict]:
     chosen, table, jax_slices = (True, None), (False, False), (True, False)
     cases = [("hertz, observers off", hertz_chain, off, None, (chosen, table)),
              ("plastic, default observers", plastic_chain, Observe(), None, (chosen, jax_slices, table)),
-             ("plastic at 0.1 m/s (never yields)", make_scene(chain(n), "ss440c", velocity=0.1 * velocity), Observe(),
+             ("plastic at 0.1 m/s (never yields)", _struck_chain(n, ContactLaw(), speed=0.1), Observe(),
               stability_limit(plastic_chain) / DEFAULT_SAFETY, (chosen, jax_slices))]
     for label, scene, observe, step_dt, paths in cases:
         for structured, kernel in paths:
@@ -477,6 +475,14 @@ def step_cost(quick: bool) -> list[dict]:
     for row in rows:
         row["ratio_to_stencil"] = row["seconds_per_step"] / stencil
     return rows
+
+
+def _struck_chain(n, law, *, speed=1.0):
+    """The step-cost, progress-cost and kernel-variant chain: ``n`` SS440C beads under ``law``, the first moving at
+    ``speed`` (m/s) along -z."""
+    velocity = np.zeros((n, 3))
+    velocity[0, 2] = -speed
+    return make_scene(chain(n), "ss440c", law=law, velocity=velocity)
 
 
 @contextlib.contextmanager
@@ -517,10 +523,7 @@ def progress_cost(quick: bool) -> list[dict]:
     from ._progress import REPORTS
 
     off = Observe(peak_speed=False, peak_force=False, flat_force=False)
-    velocity = np.zeros((1000, 3))
-    velocity[0, 2] = -1.0
-    cases = [("1000-bead chain, hertz, observers off",
-              make_scene(chain(1000), "ss440c", law=ContactLaw(kind="hertz"), velocity=velocity), off, 8000),
+    cases = [("1000-bead chain, hertz, observers off", _struck_chain(1000, ContactLaw(kind="hertz")), off, 8000),
              ("960-sphere HCP, plastic, default observers", _drive_scene(hcp(12, 10, 8), name="ss302"), Observe(), 800)]
     rows = []
     for label, scene, observe, steps in cases:
@@ -1127,11 +1130,9 @@ def kernel_variant(source, *, flags=(), quick: bool = False, rounds: int = 9,
     scenes = [(label, case, scene, observe, 2000) for label, case, scene, observe in _small_scenes(off)
               if not quick or label.startswith(("100-sphere hexagonal", "100-sphere HCP"))]
     if not quick:
-        velocity = np.zeros((1000, 3))
-        velocity[0, 2] = -1.0
         for case, law, observe in (("hertz, observers off", ContactLaw(kind="hertz"), off),
                                    ("plastic, default observers", ContactLaw(), Observe())):
-            scenes.insert(0, ("1000-bead chain", case, make_scene(chain(1000), "ss440c", law=law, velocity=velocity),
+            scenes.insert(0, ("1000-bead chain", case, _struck_chain(1000, law),
                               observe, 1000))
         crystal = hcp(12, 10, 8)
         scenes += [("960-sphere HCP", f"{name}, observers off", _drive_scene(crystal, law=law, name="ss302"), off, 200)
