@@ -294,23 +294,41 @@ T* padded_rows(std::vector<T>& scratch, int64_t b) {
 }
 
 // out[p] = sum over p's slots z of signs[p, z] rows[table[p, z]] (gcjax._rollout._bond_sum): + at j, - at i, in
-// the table's order.
+// the table's order, for particles begin..end. kWidth > 0: the table's width known to the compiler, which then
+// unrolls the slots (0: ``width``, read at run time); the same sums bit for bit.
+template <int64_t kWidth, typename T>
+void table_rows(int64_t begin, int64_t end, int64_t width, const int32_t* __restrict table, const T* __restrict signs,
+                const T* __restrict rows, T* __restrict out) {
+  const int64_t slots = kWidth > 0 ? kWidth : width;
+  for (int64_t p = begin; p < end; ++p) {
+    T s0 = T(0), s1 = T(0), s2 = T(0);
+    for (int64_t z = 0; z < slots; ++z) {
+      const T sign = signs[p * slots + z];
+      const T* q = rows + 3 * int64_t(table[p * slots + z]);
+      s0 += sign * q[0];
+      s1 += sign * q[1];
+      s2 += sign * q[2];
+    }
+    out[3 * p] = s0;
+    out[3 * p + 1] = s1;
+    out[3 * p + 2] = s2;
+  }
+}
+
+// table_rows over every particle, the width of the crystals gcjax builds unrolled: 6 (hexagonal) and 12 (HCP, FCC).
+// The bond pass's sums were a sixth of the 100-sphere crystals' steps; unrolled, the steps took 0.85-0.93 of
+// the time (2D) and 0.78-0.99 (3D), the same bits (gcjax bench --kernel-variant --quick, two runs, 2026-12-25).
 template <typename T>
 void table_sum(ffi::ThreadPool& pool, int64_t n, int64_t width, const int32_t* table, const T* signs, const T* rows,
                T* out) {
   in_chunks(pool, n, [&](int64_t begin, int64_t end) {
-    for (int64_t p = begin; p < end; ++p) {
-      T s0 = T(0), s1 = T(0), s2 = T(0);
-      for (int64_t z = 0; z < width; ++z) {
-        const T sign = signs[p * width + z];
-        const T* q = rows + 3 * int64_t(table[p * width + z]);
-        s0 += sign * q[0];
-        s1 += sign * q[1];
-        s2 += sign * q[2];
-      }
-      out[3 * p] = s0;
-      out[3 * p + 1] = s1;
-      out[3 * p + 2] = s2;
+    switch (width) {
+      case 6:
+        return table_rows<6>(begin, end, width, table, signs, rows, out);
+      case 12:
+        return table_rows<12>(begin, end, width, table, signs, rows, out);
+      default:
+        return table_rows<0>(begin, end, width, table, signs, rows, out);
     }
   });
 }

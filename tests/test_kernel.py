@@ -199,6 +199,32 @@ def test_kernel_reverse_passes_equal_the_jax_reference(law, dtype):
 
 
 
+@pytest.mark.parametrize("case,width", [("hex-periodic", 6), ("hcp-free", 12)])
+def test_the_unrolled_table_widths_sum_as_the_run_time_loop(case, width):
+    """The kernel unrolls the per-particle sums over slot tables 6 wide (hexagonal) and 12 wide (HCP, FCC)
+    (_bonds.cc, table_sum); the same table with one more empty slot (bond index B, sign 0) takes the loop over a
+    width read at run time. The bond pass (forces, sums, overlaps) and its reverse pass, whose cotangents are sums
+    over the same table, equal bit for bit."""
+    scene = _scene(case, PLASTIC)
+    static, arrays = _prepare(scene, 10, 1e-8, gcjax.Observe(), jnp.float64, "none", structured=False)
+    assert arrays["table"].shape[1] == width
+    padded = dict(arrays, table=jnp.pad(arrays["table"], ((0, 0), (0, 1)), constant_values=static.n_bonds),
+                  signs=jnp.pad(arrays["signs"], ((0, 0), (0, 1))))
+    bond = _parameters(static, arrays, scene.particle_material())[0]
+    rng = np.random.default_rng(3)
+    u = jnp.asarray(rng.normal(0.0, 0.6 * float(jnp.max(bond.delta_p)), (static.n_particles, 3)))
+    delta_max = jnp.asarray(rng.uniform(0.0, 1.5, static.n_bonds)) * bond.delta_p
+    curve = unloading_curve(delta_max, loading_force(delta_max, bond), bond)
+    cotangent = (jnp.asarray(rng.normal(size=static.n_bonds)), jnp.asarray(rng.normal(size=(static.n_particles, 3))),
+                 jnp.zeros(static.n_bonds), jnp.zeros(()))
+    (unrolled, pull), (general, pull_general) = (jax.vjp(_kernel_forces(static, a), u, bond, delta_max, curve,
+                                                         bond.delta_p) for a in (arrays, padded))
+    assert float(jnp.max(jnp.abs(general[1]))) > 0
+    for what, a, b in (("forward", unrolled, general), ("reverse", pull(cotangent), pull_general(cotangent))):
+        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=what)
+
+
 CASES = [("chain", PLASTIC, jnp.float64), ("hex-periodic", HERTZ, jnp.float64), ("hex-periodic", PLASTIC, jnp.float32),
          ("hex-periodic", SMOOTHED, jnp.float64),
          ("hcp-free", PLASTIC, jnp.float64), ("hcp-free", HERTZ, jnp.float32), ("fcc-striker", PLASTIC, jnp.float64),
