@@ -85,10 +85,14 @@ struct Plastic {
       const bool unloading = x < peak;
       const T elastic = (unloading ? unloading_stiffness : virgin) * pow15(unloading ? x - rest : x);
       out[k] = x > T(0) ? elastic : T(0);
-      yielding += (x > T(0)) & !unloading & !(x < delta_y[e]);
+      yielding += beyond_yield(e, x);
     }
-    if (yielding)
-      for (int64_t k = 0; k < m; ++k) out[k] = (*this)(begin + k, delta[k]);
+    if (yielding)  // until 2026-12-25 every bond of the chunk again: the 100-sphere steps 2-4 % longer
+      for (int64_t k = 0; k < m; ++k)
+        if (beyond_yield(begin + k, delta[k])) out[k] = virgin_loading(*this, begin + k, delta[k]);
+  }
+  bool beyond_yield(int64_t e, T x) const {  // loading (not unloading) beyond first yield
+    return (x > T(0)) & !(x < delta_max[e]) & !(x < delta_y[e]);
   }
 };
 
