@@ -499,17 +499,19 @@ void bond_pass(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, const
   T* __restrict chunk_ratio = chunk_ratios.data();  // each chunk's largest delta / limit (this thread's vector)
   in_chunks(pool, b, [&](int64_t first, int64_t last) {
     for (int64_t begin = first; begin < last; begin += kChunk) {
-      alignas(64) T delta[kChunk], dist[kChunk], dx[kChunk], dy[kChunk], dz[kChunk];
+      alignas(64) T delta[kChunk], nx[kChunk], ny[kChunk], nz[kChunk];
       const int64_t m = std::min(last - begin, kChunk);
-      for (int64_t k = 0; k < m; ++k) {  // geometry: gathers, then straight-line arithmetic (vectorised)
+      // geometry: gathers, then straight-line arithmetic (vectorised); the normals kept for the pushes and the
+      // growth's rates (until 2026-12-25 d and |d|, each divided by the other: 3 divisions a bond more in the first
+      // stage, a store more in each; the 100-sphere Hertz steps 0.96-0.97 of the time, the same bits)
+      for (int64_t k = 0; k < m; ++k) {
         const Separation<T> g = separation(begin + k, u, bond_i, bond_j, d0, d0_norm, gap0);
         delta[k] = g.delta;
-        dist[k] = g.dist;
-        dx[k] = g.x;
-        dy[k] = g.y;
-        dz[k] = g.z;
+        nx[k] = g.x / g.dist;
+        ny[k] = g.y / g.dist;
+        nz[k] = g.z / g.dist;
       }
-      grow(begin, m, delta, dx, dy, dz, dist);  // before the law, which may read what it grows
+      grow(begin, m, delta, nx, ny, nz);  // before the law, which may read what it grows
       law.forces(begin, m, delta, bond_force + begin);
       if (overlap) std::copy(delta, delta + m, overlap + begin);
       if (limit) {
@@ -518,11 +520,11 @@ void bond_pass(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, const
         chunk_ratio[begin / kChunk] = measures.largest_ratio();
       }
       for (int64_t k = 0; k < m; ++k) {
-        const T f = bond_force[begin + k], r = dist[k];
+        const T f = bond_force[begin + k];
         T* p = push + 3 * (begin + k);
-        p[0] = f * (dx[k] / r);
-        p[1] = f * (dy[k] / r);
-        p[2] = f * (dz[k] / r);
+        p[0] = f * nx[k];
+        p[1] = f * ny[k];
+        p[2] = f * nz[k];
       }
     }
   });
@@ -1058,8 +1060,8 @@ void history_pass(ffi::ThreadPool& pool, int64_t b, const T* delta, const T* rat
 }
 
 // The history grown in a step's first stage (table::rk4's hook, the table_history_rk4 handler): for a chunk of the
-// bond pass, between its geometry (overlaps delta, separations d, lengths |d|) and its law, each bond's overlap rate
-// -(v_j - v_i).(d / |d|) (kinematics_chunk's arithmetic), the in-step peak of the step that ended and the samples
+// bond pass, between its geometry (overlaps delta, normals n = d / |d|) and its law, each bond's overlap rate
+// -(v_j - v_i).n (kinematics_chunk's arithmetic), the in-step peak of the step that ended and the samples
 // kept for the next (history_pass's) and the history grown to the peak (grow_bond), so that the law reads the grown
 // history: the kinematics, history and table passes of a step in one pass, with their results.
 template <typename T>
@@ -1073,13 +1075,12 @@ struct HistoryGrowth {
   T *peak, *new_last_delta, *new_last_rate, *new_delta_max, *new_force_max, *new_k_un, *new_delta_r,
       *new_dissipated;  // new_dissipated: nullptr without the plastic work
 
-  void operator()(int64_t begin, int64_t m, const T* delta, const T* dx, const T* dy, const T* dz,
-                  const T* dist) const {
+  void operator()(int64_t begin, int64_t m, const T* delta, const T* nx, const T* ny, const T* nz) const {
     alignas(64) T rate[kChunk];
     for (int64_t k = 0; k < m; ++k) {
       const int64_t i = bond_i[begin + k], j = bond_j[begin + k];
       const T dv0 = v[3 * j] - v[3 * i], dv1 = v[3 * j + 1] - v[3 * i + 1], dv2 = v[3 * j + 2] - v[3 * i + 2];
-      rate[k] = -(dv0 * (dx[k] / dist[k]) + dv1 * (dy[k] / dist[k]) + dv2 * (dz[k] / dist[k]));
+      rate[k] = -(dv0 * nx[k] + dv1 * ny[k] + dv2 * nz[k]);
     }
     grow(begin, m, delta, rate);
   }
