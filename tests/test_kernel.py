@@ -775,19 +775,19 @@ def test_a_kernel_variant_is_checked_before_it_is_built(tmp_path):
 @pytest.mark.slow  # ~40 s: a build of the changed library and eight programs
 def test_a_kernel_variant_runs_beside_the_kernel_in_one_process(tmp_path):
     """gcjax bench --kernel-variant: an unchanged copy of the source (the kernel's own library, registered under a
-    second prefix) gives the same bits in every scene; a copy whose push takes one division (F / |d|) d instead of
-    F (d / |d|) differs from it by round-off alone (at most 1e-11 of the largest final displacement or velocity),
-    in every scene, as every scene's step pushes through that pass; each row times both."""
+    second prefix) gives the same bits in every scene; a copy whose bond normals take one division, d (1 / |d|),
+    instead of d / |d| differs from it by round-off alone (at most 1e-11 of the largest final displacement or
+    velocity), in every scene, as every scene's step pushes through that pass; each row times both."""
     from gcjax._bench import kernel_variant
 
     text = _kernel.SOURCE.read_text()
     same = tmp_path / "same.cc"
     same.write_text(text)
-    old = "p[0] = f * (dx[k] / r);\n        p[1] = f * (dy[k] / r);\n        p[2] = f * (dz[k] / r);"
-    assert text.count(old) == 1, "the bond pass's push changed: update this test's variant"
+    old = "nx[k] = g.x / g.dist;\n        ny[k] = g.y / g.dist;\n        nz[k] = g.z / g.dist;"
+    assert text.count(old) == 1, "the bond pass's normals changed: update this test's variant"
     changed = tmp_path / "one_division.cc"
-    changed.write_text(text.replace(old, "p[0] = (f / r) * dx[k];\n        p[1] = (f / r) * dy[k];\n"
-                                         "        p[2] = (f / r) * dz[k];"))
+    changed.write_text(text.replace(old, "const T inverse = T(1) / g.dist;\n        nx[k] = g.x * inverse;\n"
+                                         "        ny[k] = g.y * inverse;\n        nz[k] = g.z * inverse;"))
     for source, prefix in ((same, "gcjaxsame"), (changed, "gcjaxdivision")):
         rows = kernel_variant(source, quick=True, rounds=1, prefix=prefix)
         assert len(rows) == 4 and all(row["ratio"] > 0 and math.isfinite(row["ratio"]) for row in rows)
