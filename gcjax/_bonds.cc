@@ -320,8 +320,9 @@ void table_rows(int64_t begin, int64_t end, int64_t width, const int32_t* __rest
 }
 
 // table_rows over every particle, the width of the crystals gcjax builds unrolled: 6 (hexagonal) and 12 (HCP, FCC).
-// The bond pass's sums were a sixth of the 100-sphere crystals' steps; unrolled, the steps took 0.85-0.93 of
-// the time (2D) and 0.78-0.99 (3D), the same bits (gcjax bench --kernel-variant --quick, two runs, 2026-12-25).
+// The bond pass's sums were a sixth to a quarter of the 100-sphere crystals' steps; unrolled, the hexagonal Hertz
+// and plastic and HCP Hertz and plastic steps took 0.88, 0.91, 0.95 and 0.98 of the time (medians of five
+// gcjax bench --kernel-variant runs, 2026-12-25), the same bits.
 template <typename T>
 void table_sum(ffi::ThreadPool& pool, int64_t n, int64_t width, const int32_t* table, const T* signs, const T* rows,
                T* out) {
