@@ -220,9 +220,8 @@ def test_the_unrolled_table_widths_sum_as_the_run_time_loop(case, width):
     (unrolled, pull), (general, pull_general) = (jax.vjp(_kernel_forces(static, a), u, bond, delta_max, curve,
                                                          bond.delta_p) for a in (arrays, padded))
     assert float(jnp.max(jnp.abs(general[1]))) > 0
-    for what, a, b in (("forward", unrolled, general), ("reverse", pull(cotangent), pull_general(cotangent))):
-        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
-            np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=what)
+    _assert_trees_close(unrolled, general, 0.0, "forward")  # tolerance 0: the same bits
+    _assert_trees_close(pull(cotangent), pull_general(cotangent), 0.0, "reverse")
 
 
 CASES = [("chain", PLASTIC, jnp.float64), ("hex-periodic", HERTZ, jnp.float64), ("hex-periodic", PLASTIC, jnp.float32),
