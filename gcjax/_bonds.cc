@@ -200,27 +200,78 @@ struct Smoothed {
     const Terms q = terms(e, delta);
     return q.un + q.b3.s * (q.loading.load - q.un);
   }
-  // out: the cotangents of delta and of the 11 operands (hertz, ..., delta_r), each at bond e
-  void vjp(int64_t e, T delta, T g, T* const* out) const {
-    for (int k = 0; k < 12; ++k) out[k][e] = T(0);
-    if (!(delta > T(0))) return;
-    const Terms q = terms(e, delta);
-    T g_delta = T(0), g_law[8] = {};
-    // F = un + s3 (load - un), s3 at max(delta_max, floor delta_y)
-    const T g_un = g * (T(1) - q.b3.s), g_load = g * q.b3.s, g3 = g * (q.loading.load - q.un);
-    g_delta += g3 * q.b3.ds_dx;
-    if (delta_max[e] > floor * delta_y[e])
-      out[9][e] = g3 * q.b3.ds_dat;
-    else
-      g_law[1] += g3 * q.b3.ds_dat * floor;
-    // un = k_un (delta - delta_r)^(3/2)
-    const T g_xu = q.xu > T(0) ? g_un * k_un[e] * T(1.5) * std::sqrt(q.xu) : T(0);
-    out[10][e] = g_un * pow15(q.xu);
-    out[11][e] = -g_xu;
-    g_delta += g_xu;
-    smoothed_loading_vjp(*this, e, delta, q.loading, g_load, g_delta, g_law);
-    out[0][e] = g_delta;
-    for (int k = 0; k < 8; ++k) out[k + 1][e] = g_law[k];
+  // The reverse pass over the bonds begin..begin + m (m <= kChunk) at overlaps delta[k] for cotangents g[k] of the
+  // forces, into lanes[0][k] the force, lanes[1][k] the cotangent of delta and lanes[2 + o][k] that of operand o
+  // (hertz, ..., delta_r); 0 where delta <= 0. Bond by bond the arithmetic of terms() and of
+  // smoothed_loading_vjp() (the same sums in the same order), in one straight-line loop g++ vectorises (the
+  // logarithms first, in a loop of their own, each only where the first blend's weight is not 0): until 2026-12-25
+  // a scalar loop that took ~3x XLA's vectorised law.
+  static constexpr int kOutputs = 13;
+  void vjp_chunk(int64_t begin, int64_t m, const T* __restrict delta, const T* __restrict g,
+                 T (&__restrict lanes)[kOutputs][kChunk]) const {
+    alignas(64) T lg[kChunk], blended[kChunk];  // blended: 1 where the first blend's weight is not 0, else 0
+    for (int64_t k = 0; k < m; ++k) {
+      const Blend<T> b1 = blend(delta[k], delta_y[begin + k], c);
+      blended[k] = b1.s + b1.ds_dx != T(0) ? T(1) : T(0);  // s != 0 or ds/dx != 0: both >= 0 (or NaN)
+    }
+    for (int64_t k = 0; k < m; ++k) {
+      const T x = delta[k], dy = delta_y[begin + k];
+      lg[k] = blended[k] != T(0) ? std::log(x > T(0.5) * dy ? x : dy) : T(0);
+    }
+    // the operands as local restrict pointers and ivdep (the lanes do not alias them): else g++ keeps the loop
+    // scalar (its branches, and more alias checks than it versions a loop for)
+    const T *__restrict hertz = this->hertz, *__restrict delta_y = this->delta_y, *__restrict delta_p = this->delta_p,
+            *__restrict alpha = this->alpha, *__restrict beta = this->beta, *__restrict linear_scale = this->linear_scale,
+            *__restrict two_radius = this->two_radius, *__restrict c2 = this->c2, *__restrict delta_max = this->delta_max,
+            *__restrict k_un = this->k_un, *__restrict delta_r = this->delta_r;
+    const T c = this->c, floor = this->floor;
+#pragma GCC ivdep
+    for (int64_t k = 0; k < m; ++k) {
+      const int64_t e = begin + k;
+      const T x = delta[k], dy = delta_y[e], gk = g[k];
+      // the loading curve (smoothed_loading)
+      const T hz = hertz[e] * pow15(x), ts = x > T(0.5) * dy ? x : dy;
+      const Blend<T> b1 = blend(x, dy, c), b2 = blend(x, delta_p[e], c);
+      const bool bl = blended[k] != T(0);
+      const T tr = bl ? ts * (alpha[e] + beta[e] * lg[k]) : T(0);
+      const T lin = linear_scale[e] * (two_radius[e] * x + c2[e]);
+      const T f1 = hz + b1.s * (tr - hz), load = f1 + b2.s * (lin - f1);
+      // the unloading curve and its blend into the loading curve (terms)
+      const T xu = x - delta_r[e], un = k_un[e] * pow15(xu), lowest = floor * dy;
+      const bool above_floor = delta_max[e] > lowest;
+      const Blend<T> b3 = blend(x, above_floor ? delta_max[e] : lowest, c);
+      // F = un + s3 (load - un), s3 at max(delta_max, floor delta_y)
+      const T g_un = gk * (T(1) - b3.s), g_load = gk * b3.s, g3 = gk * (load - un);
+      const T g_xu = xu > T(0) ? g_un * k_un[e] * T(1.5) * std::sqrt(xu) : T(0);
+      // load = f1 + s2 (lin - f1), s2 at delta_p; lin = linear_scale (two_radius delta + c2)
+      const T g_f1 = g_load * (T(1) - b2.s), g_lin = g_load * b2.s, g2 = g_load * (lin - f1);
+      // f1 = hz + s1 (tr - hz), s1 at delta_y; hz = hertz delta^(3/2); tr = ts (alpha + beta ln ts)
+      const T g_hz = g_f1 * (T(1) - b1.s), g_tr = g_f1 * b1.s, g1 = g_f1 * (tr - hz);
+      const T g_ts = g_tr * (alpha[e] + beta[e] * lg[k] + beta[e]);
+      const bool at_delta = x > T(0.5) * dy;
+      T g_delta = g3 * b3.ds_dx;
+      g_delta += g_xu;
+      g_delta += g2 * b2.ds_dx + g_lin * linear_scale[e] * two_radius[e];
+      g_delta += g1 * b1.ds_dx + g_hz * hertz[e] * T(1.5) * std::sqrt(x);
+      g_delta += at_delta ? g_ts : T(0);
+      T g_delta_y = above_floor ? T(0) : g3 * b3.ds_dat * floor;
+      g_delta_y += g1 * b1.ds_dat;
+      g_delta_y += at_delta ? T(0) : g_ts;
+      const bool positive = x > T(0);
+      lanes[0][k] = positive ? un + b3.s * (load - un) : T(0);
+      lanes[1][k] = positive ? g_delta : T(0);
+      lanes[2][k] = positive ? g_hz * pow15(x) : T(0);
+      lanes[3][k] = positive ? g_delta_y : T(0);
+      lanes[4][k] = positive ? g2 * b2.ds_dat : T(0);
+      lanes[5][k] = positive ? g_tr * ts : T(0);
+      lanes[6][k] = positive ? g_tr * ts * lg[k] : T(0);
+      lanes[7][k] = positive ? g_lin * (two_radius[e] * x + c2[e]) : T(0);
+      lanes[8][k] = positive ? g_lin * linear_scale[e] * x : T(0);
+      lanes[9][k] = positive ? g_lin * linear_scale[e] : T(0);
+      lanes[10][k] = positive ? (above_floor ? g3 * b3.ds_dat : T(0)) : T(0);
+      lanes[11][k] = positive ? g_un * pow15(xu) : T(0);
+      lanes[12][k] = positive ? -g_xu : T(0);
+    }
   }
 };
 
@@ -801,6 +852,53 @@ void push_vjp_pass(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, c
       rows[3 * e] = bend * (gx - along * nx) - stretch * nx;
       rows[3 * e + 1] = bend * (gy - along * ny) - stretch * ny;
       rows[3 * e + 2] = bend * (gz - along * nz) - stretch * nz;
+    }
+  });
+  table_sum(pool, n, width, table, signs, rows, bar_u);
+}
+
+// push_vjp_pass with the smoothed law in C++ (``law``): per chunk of bonds the separations, normals and
+// bar_F = g.n + bar_bond_force, then the law's reverse pass for bar_F (Smoothed::vjp_chunk: F, F' bar_F and the
+// cotangents of its 11 operands, written to bar_law), then the rows (F / |d|) (g - (g.n) n) - (F' bar_F + bar_delta) n
+// summed through the slot table. One pass where the law's reverse
+// derivative in JAX ran as ~45 XLA passes an RK4 stage beside the kinematics and push_vjp calls.
+template <typename T>
+void smoothed_push_vjp_pass(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, const T* u,
+                            const int32_t* bond_i, const int32_t* bond_j, const T* d0, const T* d0_norm,
+                            const T* gap0, const int32_t* table, const T* signs, const Smoothed<T>& law,
+                            const T* bar_force, const T* bar_bond_force, const T* bar_delta, T* bar_u,
+                            T* const* bar_law) {
+  static thread_local std::vector<T> scratch;
+  T* __restrict rows = padded_rows(scratch, b);
+  in_chunks(pool, b, [&](int64_t first, int64_t last) {
+    for (int64_t begin = first; begin < last; begin += kChunk) {
+      const int64_t m = std::min(last - begin, kChunk);
+      alignas(64) T delta[kChunk], dist[kChunk], nx[kChunk], ny[kChunk], nz[kChunk], gx[kChunk], gy[kChunk],
+          gz[kChunk], along[kChunk], bar[kChunk];
+      alignas(64) T lanes[Smoothed<T>::kOutputs][kChunk];
+      for (int64_t k = 0; k < m; ++k) {
+        const int64_t e = begin + k, i = bond_i[e], j = bond_j[e];
+        const Separation<T> s = separation(e, u, bond_i, bond_j, d0, d0_norm, gap0);
+        delta[k] = s.delta;
+        dist[k] = s.dist;
+        nx[k] = s.x / s.dist;
+        ny[k] = s.y / s.dist;
+        nz[k] = s.z / s.dist;
+        gx[k] = bar_force[3 * j] - bar_force[3 * i];
+        gy[k] = bar_force[3 * j + 1] - bar_force[3 * i + 1];
+        gz[k] = bar_force[3 * j + 2] - bar_force[3 * i + 2];
+        along[k] = gx[k] * nx[k] + gy[k] * ny[k] + gz[k] * nz[k];
+        bar[k] = along[k] + bar_bond_force[e];
+      }
+      law.vjp_chunk(begin, m, delta, bar, lanes);
+      for (int64_t k = 0; k < m; ++k) {
+        const T bend = lanes[0][k] / dist[k], stretch = lanes[1][k] + bar_delta[begin + k];
+        T* r = rows + 3 * (begin + k);
+        r[0] = bend * (gx[k] - along[k] * nx[k]) - stretch * nx[k];
+        r[1] = bend * (gy[k] - along[k] * ny[k]) - stretch * ny[k];
+        r[2] = bend * (gz[k] - along[k] * nz[k]) - stretch * nz[k];
+      }
+      for (int o = 0; o < 11; ++o) std::copy(lanes[o + 2], lanes[o + 2] + m, bar_law[o] + begin);
     }
   });
   table_sum(pool, n, width, table, signs, rows, bar_u);
@@ -1543,8 +1641,37 @@ ffi::Error smoothed_law_vjp(ffi::ThreadPool pool, Buf<DT> delta, GCJAX_PLASTIC_P
                       o8->typed_data(), o9->typed_data(), o10->typed_data(), o11->typed_data()};
   const T *overlap = delta.typed_data(), *g = bar_force.typed_data();
   in_chunks(pool, delta.dimensions()[0], [&](int64_t first, int64_t last) {
-    for (int64_t e = first; e < last; ++e) law.vjp(e, overlap[e], g[e], out);
+    for (int64_t begin = first; begin < last; begin += kChunk) {
+      const int64_t m = std::min(last - begin, kChunk);
+      alignas(64) T lanes[Smoothed<T>::kOutputs][kChunk];
+      law.vjp_chunk(begin, m, overlap + begin, g + begin, lanes);
+      for (int o = 0; o < 12; ++o) std::copy(lanes[o + 1], lanes[o + 1] + m, out[o] + begin);
+    }
   });
+  return ffi::Error::Success();
+}
+
+// The bond pass's reverse pass with the smoothed law in C++ (gcjax._kernel.bond_forces "smoothed"): the geometry,
+// the law's 11 operands, the cotangents of the force sums (N, 3), of the bond forces and of the overlaps (B,);
+// returns the cotangents of u (N, 3) and of the 11 operands (B,).
+template <ffi::DataType DT>
+ffi::Error smoothed_push_vjp(ffi::ThreadPool pool, Buf<DT> u, Buf<ffi::S32> bond_i, Buf<ffi::S32> bond_j, Buf<DT> d0,
+                             Buf<DT> d0_norm, Buf<DT> gap0, Buf<ffi::S32> table, Buf<DT> signs,
+                             GCJAX_PLASTIC_PARAMETERS, Buf<DT> bar_force, Buf<DT> bar_bond_force, Buf<DT> bar_delta,
+                             ffi::ResultBuffer<DT> bar_u, ffi::ResultBuffer<DT> o0, ffi::ResultBuffer<DT> o1,
+                             ffi::ResultBuffer<DT> o2, ffi::ResultBuffer<DT> o3, ffi::ResultBuffer<DT> o4,
+                             ffi::ResultBuffer<DT> o5, ffi::ResultBuffer<DT> o6, ffi::ResultBuffer<DT> o7,
+                             ffi::ResultBuffer<DT> o8, ffi::ResultBuffer<DT> o9, ffi::ResultBuffer<DT> o10,
+                             double half_width, double floor) {
+  using T = ffi::NativeType<DT>;
+  T* const bar_law[11] = {o0->typed_data(), o1->typed_data(), o2->typed_data(), o3->typed_data(),
+                          o4->typed_data(), o5->typed_data(), o6->typed_data(), o7->typed_data(),
+                          o8->typed_data(), o9->typed_data(), o10->typed_data()};
+  smoothed_push_vjp_pass(pool, u.dimensions()[0], bond_i.dimensions()[0], table.dimensions()[1], u.typed_data(),
+                         bond_i.typed_data(), bond_j.typed_data(), d0.typed_data(), d0_norm.typed_data(),
+                         gap0.typed_data(), table.typed_data(), signs.typed_data(),
+                         smoothed<DT>(GCJAX_PLASTIC_ARGUMENTS, half_width, floor), bar_force.typed_data(),
+                         bar_bond_force.typed_data(), bar_delta.typed_data(), bar_u->typed_data(), bar_law);
   return ffi::Error::Success();
 }
 
@@ -1764,6 +1891,14 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(smoothed_law), smoothed_law<GCJAX_DT>
                               GCJAX_PLASTIC_LAW(GCJAX_DT) GCJAX_SMOOTHED_ATTRS);
 XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(smoothed_law_vjp), smoothed_law_vjp<GCJAX_DT>,
                               GCJAX_SMOOTHED_LAW_VJP(GCJAX_DT));
+// the geometry, the 11 operands and the cotangents of the force sums, bond forces and overlaps; returns 12 (above)
+XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(smoothed_push_vjp), smoothed_push_vjp<GCJAX_DT>,
+                              GCJAX_GEOMETRY(GCJAX_DT) GCJAX_PLASTIC_OPERANDS(GCJAX_DT).Arg<Buf<GCJAX_DT>>()
+                                  .Arg<Buf<GCJAX_DT>>().Arg<Buf<GCJAX_DT>>().Ret<Buf<GCJAX_DT>>()
+                                  .Ret<Buf<GCJAX_DT>>().Ret<Buf<GCJAX_DT>>().Ret<Buf<GCJAX_DT>>()
+                                  .Ret<Buf<GCJAX_DT>>().Ret<Buf<GCJAX_DT>>().Ret<Buf<GCJAX_DT>>()
+                                  .Ret<Buf<GCJAX_DT>>().Ret<Buf<GCJAX_DT>>().Ret<Buf<GCJAX_DT>>()
+                                  .Ret<Buf<GCJAX_DT>>().Ret<Buf<GCJAX_DT>>() GCJAX_SMOOTHED_ATTRS);
 
 // delta, rate, last delta, last rate (B,), started (s32[]), dt ([]), delta_max, force_max, k_un, delta_r, dissipated;
 // the law's 12 per-bond parameters; returns the in-step peak, the new five and the next step's last delta and rate

@@ -45,7 +45,8 @@ FLAGS = ("-O3", "-std=c++17", "-fPIC", "-fno-math-errno", "-fno-trapping-math", 
 PRECISIONS = ((), ("-DGCJAX_F32",))  # one object each (float64, float32), compiled side by side, linked into one
 TARGETS = tuple(f"gcjax_{name}_{dtype}" for name in ("hertz", "plastic", "history", "history_vjp", "kinematics",
                                                     "plastic_law",
-                                                    "smoothed_law", "smoothed_law_vjp", "push", "push_vjp",
+                                                    "smoothed_law", "smoothed_law_vjp", "smoothed_push_vjp", "push",
+                                                    "push_vjp",
                                                     "kinematics_vjp", "chain_hertz_rk4",
                                                     "chain_plastic_rk4", "table_hertz_rk4",
                                                     "table_plastic_rk4", "table_history_rk4", "chain_history_rk4")
@@ -327,6 +328,14 @@ class _Bonds:
     def _geometry(self, u):
         return (u, *self._pairs(u), self.table, self.signs.astype(u.dtype))
 
+    def smoothed_push_vjp(self, u, law_arrays, bar_force, bar_bond_force, bar_delta, smoothing):
+        """(cotangent of u (N, 3), cotangents of the smoothed law's 11 operands ``law_arrays`` (B,) each) of the bond
+        pass with the smoothed law of relative blend width ``smoothing``, for the cotangents of its force sums, bond
+        forces and overlaps: the law's reverse pass in C++ inside push_vjp's pass."""
+        out = self._call("smoothed_push_vjp", u, (u.shape,) + ((self.n_bonds,),) * 11, *self._geometry(u),
+                         *law_arrays, bar_force, bar_bond_force, bar_delta, **_smoothing_attributes(smoothing))
+        return out[0], out[1:]
+
     def kinematics(self, u, v, *, with_rate):
         """Overlaps (B,) and, ``with_rate``, overlap rates (B,; else zeros)."""
         return self._call("kinematics", u, ((self.n_bonds,),) * 2, u, v, *self._pairs(u), with_rate=with_rate)
@@ -381,35 +390,58 @@ def overlap_ratio(delta, limit):
     return jnp.max(delta / limit, initial=0.0)
 
 
-def bond_forces(kind: str, geometry: dict, law):
+def bond_forces(kind: str, geometry: dict, law, *, smoothing: float = 0.0):
     """The bond forces (B,), their per-particle sums (N, 3), the overlaps (B,) of displacements ``u`` and, given each
     bond's overlap ``limit`` (B,; else None), :func:`overlap_ratio` (the guard's measure, in the same pass; else None)
     as a function ``f(u, bond, delta_max, curve, limit)`` run by the kernel: with ``kind`` "hertz" or "plastic" (the
-    exact law) in one pass that evaluates the law in C++ (the ratio exact: a max in any order); with "given" the
-    kinematics pass, ``law`` in JAX (the smoothed law) and the push pass. ``law(delta, bond, delta_max, curve)``:
-    the contact law in JAX (the C++ laws' reference). Measured with the ratio in the pass against it in JAX after
+    exact law) in one pass that evaluates the law in C++ (the ratio exact: a max in any order); with "smoothed" (the
+    smoothed law of relative blend width ``smoothing``) the kinematics pass, ``law`` in JAX (which XLA vectorises)
+    and the push pass. ``law(delta, bond, delta_max, curve)``: the contact law in JAX (the C++ laws' reference).
+    Measured with the ratio in the pass against it in JAX after
     (one process, Hertz, observers off, 2026-12-24): HCP 960 spheres 81.8 against 84.0 us a step, 4800 spheres
     332.9 against 360.4 (26 -> 22 and 28 -> 24 fusions a step), 100-sphere crystals within 1 %. ``geometry``: the
     bond arrays ``bond_i``, ``bond_j``, ``d0``, ``d0_norm``, ``gap0`` and the (N, Z) slot ``table`` and ``signs``
     (constants of the scene).
 
-    Reverse mode (``push_vjp``): per bond, with g = bar_force_j - bar_force_i, the cotangent of F,
-    bar_F = g.n + bar_bond_force, and of the separation, (F/|d|)(g - (g.n) n) - (bar_F F' + bar_delta) n, summed
-    through the slot table by the kernel; F' = dF/d delta and the parameters' and history's cotangents from
-    ``law``'s JAX reverse derivative, elementwise over the bonds (no gathers or scatters in XLA). (Measured
-    2026-12-18: taking g.n from the kinematics pass first and the law's reverse pass once, for bar_F, with F' left
-    to it, was 10-15 % slower for the gradient of a 240-sphere crystal.)"""
+    Reverse mode: per bond, with g = bar_force_j - bar_force_i, the cotangent of F, bar_F = g.n + bar_bond_force, and
+    of the separation, (F/|d|)(g - (g.n) n) - (bar_F F' + bar_delta) n, summed through the slot table by the kernel
+    (``push_vjp``); F' = dF/d delta and the parameters' and history's cotangents from ``law``'s JAX reverse derivative
+    for the exact laws, elementwise over the bonds; for the smoothed law the kernel's own (``smoothed_push_vjp``: the
+    law's reverse pass for bar_F inside the same pass, vectorised). Measured on the 240-sphere crystal's gradient (gcjax
+    bench "gradients", 500 steps, ``"step"``, four processes alternating with the JAX reverse derivative, 2026-12-25):
+    0.328, 0.314 -> 0.295, 0.284 s (gradient / forward 4.00, 3.55 -> 3.22, 3.12); jax.profiler: 500 -> 340 thunks and
+    1200 -> 950 thread-us a step. (Session 24's scalar C++ law reverse pass, which g++ did not vectorise, was slower
+    than XLA's.)"""
     _require()
     bonds = _Bonds(geometry)
 
     def call(u, bond, delta_max, curve, limit):
-        if kind == "given":
+        if kind == "smoothed":
             delta = bonds.kinematics(u, u, with_rate=False)[0]
             bond_force = law(delta, bond, delta_max, curve).astype(u.dtype)
             return bond_force, bonds.push(u, bond_force), delta, None if limit is None else overlap_ratio(delta, limit)
         force, bond_force, delta, ratio = bonds.forces(
             kind, u, _law_arrays(kind, bonds.n_bonds, bond, delta_max, curve, u.dtype), limit)
         return bond_force, force, delta, ratio
+
+    def ratio_cotangent(delta, limit, bar_delta, bar_ratio):
+        """(bar_delta with the ratio's cotangent added: 1 / limit at the largest overlap ratio, the limits'), or
+        (bar_delta, None) without a ratio."""
+        if limit is None:
+            return bar_delta, None
+        bar_from_ratio, bar_limit = jax.vjp(overlap_ratio, delta, limit)[1](bar_ratio)
+        return bar_delta + bar_from_ratio, bar_limit
+
+    def smoothed_backward(arguments, cotangent):
+        u, bond, delta_max, curve, limit = arguments
+        (bar_bond_force, bar_force, bar_delta), bar_ratio = (x.astype(u.dtype) for x in cotangent[:3]), cotangent[3]
+        law_arrays, pull = jax.vjp(lambda *r: _law_arrays("plastic", bonds.n_bonds, *r, u.dtype), bond, delta_max,
+                                   curve)
+        if limit is not None:  # the ratio's cotangent needs the overlaps first
+            bar_delta, bar_limit = ratio_cotangent(bonds.kinematics(u, u, with_rate=False)[0], limit, bar_delta,
+                                                   bar_ratio)
+        bar_u, bar_law = bonds.smoothed_push_vjp(u, law_arrays, bar_force, bar_bond_force, bar_delta, smoothing)
+        return (bar_u, *pull(tuple(bar_law)), None if limit is None else bar_limit)
 
     def backward(arguments, cotangent):
         u, *others, limit = arguments
@@ -420,15 +452,12 @@ def bond_forces(kind: str, geometry: dict, law):
         # delta ~ 1e-302 m: the transition branch's (beta / delta) delta is inf there, times a switch weight of 0)
         slope = pull(jnp.ones_like(bond_force))[0]
         bar_bond_force, bar_force, bar_delta, bar_ratio = cotangent
-        bar_limit = None
-        if limit is not None:  # the ratio's: 1 / limit at the largest overlap ratio
-            bar_from_ratio, bar_limit = jax.vjp(overlap_ratio, delta, limit)[1](bar_ratio)
-            bar_delta = bar_delta + bar_from_ratio
+        bar_delta, bar_limit = ratio_cotangent(delta, limit, bar_delta, bar_ratio)
         bar_u, bar_bond_force = bonds.push_vjp(u, *(x.astype(u.dtype) for x in (bond_force, slope, bar_force,
                                                                                 bar_bond_force, bar_delta)))
         return (bar_u, *pull(bar_bond_force.astype(bond_force.dtype))[1:], bar_limit)
 
-    return _with_vjp(call, backward)
+    return _with_vjp(call, smoothed_backward if kind == "smoothed" else backward)
 
 
 def chain_rk4_step(kind: str, gap0, sign: float, reference, *, kinetic_bound: float):

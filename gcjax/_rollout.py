@@ -1149,7 +1149,7 @@ def _kernel_forces(static, arrays):
     def contact_law(delta, bond, delta_max, curve):
         return contact_force(delta, delta_max, None, bond, law, curve=curve)
 
-    return _kernel.bond_forces("given" if law.smoothing else law.kind, arrays, contact_law)
+    return _kernel.bond_forces("smoothed" if law.smoothing else law.kind, arrays, contact_law, smoothing=law.smoothing)
 
 
 @functools.cache

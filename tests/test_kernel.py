@@ -137,8 +137,8 @@ def _assert_trees_close(a, b, tolerance, what):
                                        (SMOOTHED, jnp.float32)], ids=["plastic", "smoothed", "hertz", "smoothed-f32"])
 def test_kernel_reverse_passes_equal_the_jax_reference(law, dtype):
     """The kernel's bond pass (the law in C++, or the smoothed law in JAX between the kinematics and push passes:
-    bond forces, force sums and overlaps) and its kinematics pass, forward and reverse (``push_vjp``,
-    ``kinematics_vjp``), against jax.vjp of the
+    bond forces, force sums and overlaps) and its kinematics pass, forward and reverse (``push_vjp``, for the smoothed
+    law ``smoothed_push_vjp`` with the law's reverse pass in C++; ``kinematics_vjp``), against jax.vjp of the
     pure-JAX bond kinematics and law at random displacements, velocities and histories that reach every branch
     of the law: the cotangents of u, v, every bond parameter and the history. Tolerance relative to each array's
     largest entry: 1e-10 in float64 (different arithmetic for the same derivative), 1e-4 in float32."""
