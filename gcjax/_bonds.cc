@@ -220,10 +220,10 @@ struct Smoothed {
     }
     // the operands as local restrict pointers and ivdep (the lanes do not alias them): else g++ keeps the loop
     // scalar (its branches, and more alias checks than it versions a loop for)
-    const T *__restrict hertz = this->hertz, *__restrict delta_y = this->delta_y, *__restrict delta_p = this->delta_p,
-            *__restrict alpha = this->alpha, *__restrict beta = this->beta, *__restrict linear_scale = this->linear_scale,
-            *__restrict two_radius = this->two_radius, *__restrict c2 = this->c2, *__restrict delta_max = this->delta_max,
-            *__restrict k_un = this->k_un, *__restrict delta_r = this->delta_r;
+    const T *__restrict hertz = this->hertz, *__restrict delta_y = this->delta_y, *__restrict delta_p = this->delta_p;
+    const T *__restrict alpha = this->alpha, *__restrict beta = this->beta, *__restrict c2 = this->c2;
+    const T *__restrict linear_scale = this->linear_scale, *__restrict two_radius = this->two_radius;
+    const T *__restrict delta_max = this->delta_max, *__restrict k_un = this->k_un, *__restrict delta_r = this->delta_r;
     const T c = this->c, floor = this->floor;
 #pragma GCC ivdep
     for (int64_t k = 0; k < m; ++k) {
