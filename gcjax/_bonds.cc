@@ -1326,6 +1326,40 @@ void history_vjp(const Law<T>& law, int64_t e, T y1, T d1, T y0, T d0, bool star
   for (int k = 0; k < 22; ++k) out[k][e] = bar[k];
 }
 
+// history_vjp for the bonds begin..end whose history did not grow (their in-step peak not above delta_max): the
+// cotangents of the carried delta_max, F_max, curve and work pass through, the peak's goes to the samples of the
+// Hermite cubic at its fixed s, the law's parameters get none; in one straight-line loop g++ vectorises (the same
+// arithmetic as history_vjp there). grew[e - begin]: 1 where the history grew (its 22 entries left to history_vjp),
+// else 0. ``in`` and ``out``: grown_history_vjp's operands and results.
+template <bool kStarted, typename T>
+void carried_history_vjp(int64_t begin, int64_t end, const T* const* in, T h, T* const* out, T* __restrict grew) {
+  const T *__restrict y1 = in[0], *__restrict d1 = in[1], *__restrict y0 = in[2], *__restrict d0 = in[3];
+  const T *__restrict delta_max = in[6], *__restrict g_peak = in[23], *__restrict g_dmax = in[24];
+  const T *__restrict g_fmax = in[25], *__restrict g_k = in[26], *__restrict g_dr = in[27], *__restrict g_w = in[28];
+  T *__restrict o0 = out[0], *__restrict o1 = out[1], *__restrict o2 = out[2], *__restrict o3 = out[3];
+  T *__restrict o4 = out[4], *__restrict o5 = out[5], *__restrict o6 = out[6], *__restrict o7 = out[7];
+  T *__restrict o8 = out[8], *__restrict o9 = out[9];
+#pragma GCC ivdep
+  for (int64_t e = begin; e < end; ++e) {
+    const Peak<T> p = kStarted ? hermite_max(y0[e], d0[e], y1[e], d1[e], h) : Peak<T>{y1[e], T(0), false};
+    grew[e - begin] = p.value > delta_max[e] ? T(1) : T(0);
+    const T g = g_peak[e], s = p.s, s2 = s * s, s3 = s2 * s;
+    const bool interior = kStarted && p.interior, rising = y1[e] >= y0[e];
+    const T at_end = rising ? g : T(0), at_start = rising ? T(0) : g;
+    o0[e] = !kStarted ? g : interior ? g * (T(3) * s2 - T(2) * s3) : at_end;
+    o1[e] = interior ? g * h * (s3 - s2) : T(0);
+    o2[e] = interior ? g * (T(1) - T(3) * s2 + T(2) * s3) : kStarted ? at_start : T(0);
+    o3[e] = interior ? g * h * (s - T(2) * s2 + s3) : T(0);
+    o4[e] = interior ? g * (d0[e] * s - (T(2) * d0[e] + d1[e]) * s2 + (d0[e] + d1[e]) * s3) : T(0);
+    o5[e] = g_dmax[e];
+    o6[e] = g_fmax[e];
+    o7[e] = g_k[e];
+    o8[e] = g_dr[e];
+    o9[e] = g_w[e];
+  }
+  for (int k = 10; k < 22; ++k) std::fill(out[k] + begin, out[k] + end, T(0));
+}
+
 template <ffi::DataType DT>
 using Buf = ffi::Buffer<DT>;
 
@@ -1727,11 +1761,20 @@ ffi::Error grown_history_vjp(ffi::ThreadPool pool, ffi::RemainingArgs args, ffi:
                    T(half_width)};
   const bool first = started->typed_data()[0] != 0;
   const T h = in[5][0];
-  in_chunks(pool, args.get<Buf<DT>>(0)->dimensions()[0], [&](int64_t begin, int64_t end) {
-    for (int64_t e = begin; e < end; ++e) {
-      const T g[6] = {in[23][e], in[24][e], in[25][e], in[26][e], in[27][e], in[28][e]};
-      history_vjp(law, e, in[0][e], in[1][e], in[2][e], in[3][e], first, h, in[6][e], in[7][e], guard,
-                  with_dissipation, g, out);
+  in_chunks(pool, args.get<Buf<DT>>(0)->dimensions()[0], [&](int64_t first_bond, int64_t last_bond) {
+    for (int64_t begin = first_bond; begin < last_bond; begin += kChunk) {
+      const int64_t end = std::min(last_bond, begin + kChunk);
+      alignas(64) T grew[kChunk];
+      if (first)
+        carried_history_vjp<true>(begin, end, in, h, out, grew);
+      else
+        carried_history_vjp<false>(begin, end, in, h, out, grew);
+      for (int64_t e = begin; e < end; ++e) {
+        if (grew[e - begin] == T(0)) continue;
+        const T g[6] = {in[23][e], in[24][e], in[25][e], in[26][e], in[27][e], in[28][e]};
+        history_vjp(law, e, in[0][e], in[1][e], in[2][e], in[3][e], first, h, in[6][e], in[7][e], guard,
+                    with_dissipation, g, out);
+      }
     }
   }, kSplitHistoryVjpAbove);
   return ffi::Error::Success();
