@@ -408,10 +408,10 @@ def bond_forces(kind: str, geometry: dict, law, *, smoothing: float = 0.0):
     (``push_vjp``); F' = dF/d delta and the parameters' and history's cotangents from ``law``'s JAX reverse derivative
     for the exact laws, elementwise over the bonds; for the smoothed law the kernel's own (``smoothed_push_vjp``: the
     law's reverse pass for bar_F inside the same pass, vectorised). Measured on the 240-sphere crystal's gradient (gcjax
-    bench "gradients", 500 steps, ``"step"``, four processes alternating with the JAX reverse derivative, 2026-12-25):
-    0.328, 0.314 -> 0.295, 0.284 s (gradient / forward 4.00, 3.55 -> 3.22, 3.12); jax.profiler: 500 -> 340 thunks and
-    1200 -> 950 thread-us a step. (Session 24's scalar C++ law reverse pass, which g++ did not vectorise, was slower
-    than XLA's.)"""
+    bench "gradients", 500 steps, ``"step"``, 2026-12-25): in one process against the JAX reverse derivative, both
+    programs timed in turn, five rounds, the JAX one 1.07-1.43x (median 1.25x) the time, gradients equal to 1.8e-15;
+    jax.profiler: 500 -> 340 thunks and 1200 -> 950 thread-us a step. (Session 24's scalar C++ law reverse pass,
+    which g++ did not vectorise, was slower than XLA's.)"""
     _require()
     bonds = _Bonds(geometry)
 
