@@ -1660,19 +1660,26 @@ ffi::Error smoothed_law(ffi::ThreadPool pool, Buf<DT> delta, GCJAX_PLASTIC_PARAM
   return ffi::Error::Success();
 }
 
+// The data of results first..first + n - 1 of a handler bound with RemainingRets, each a buffer of DT, into out;
+// the error of the first that is not.
+template <ffi::DataType DT>
+ffi::Error results(ffi::RemainingRets& rets, size_t first, size_t n, ffi::NativeType<DT>** out) {
+  for (size_t k = 0; k < n; ++k) {
+    auto buffer = rets.get<Buf<DT>>(first + k);
+    if (!buffer.has_value()) return buffer.error();
+    out[k] = (*buffer)->typed_data();
+  }
+  return ffi::Error::Success();
+}
+
 // The smoothed law's reverse pass: for the cotangent of the forces (B,), those of delta and its 11 operands (B,).
 template <ffi::DataType DT>
 ffi::Error smoothed_law_vjp(ffi::ThreadPool pool, Buf<DT> delta, GCJAX_PLASTIC_PARAMETERS, Buf<DT> bar_force,
-                            ffi::ResultBuffer<DT> o0, ffi::ResultBuffer<DT> o1, ffi::ResultBuffer<DT> o2,
-                            ffi::ResultBuffer<DT> o3, ffi::ResultBuffer<DT> o4, ffi::ResultBuffer<DT> o5,
-                            ffi::ResultBuffer<DT> o6, ffi::ResultBuffer<DT> o7, ffi::ResultBuffer<DT> o8,
-                            ffi::ResultBuffer<DT> o9, ffi::ResultBuffer<DT> o10, ffi::ResultBuffer<DT> o11,
-                            double half_width, double floor) {
+                            ffi::RemainingRets rets, double half_width, double floor) {
   using T = ffi::NativeType<DT>;
   const auto law = smoothed<DT>(GCJAX_PLASTIC_ARGUMENTS, half_width, floor);
-  T* const out[12] = {o0->typed_data(), o1->typed_data(), o2->typed_data(), o3->typed_data(),
-                      o4->typed_data(), o5->typed_data(), o6->typed_data(), o7->typed_data(),
-                      o8->typed_data(), o9->typed_data(), o10->typed_data(), o11->typed_data()};
+  T* out[12];
+  if (auto error = results<DT>(rets, 0, 12, out); error.failure()) return error;
   const T *overlap = delta.typed_data(), *g = bar_force.typed_data();
   in_chunks(pool, delta.dimensions()[0], [&](int64_t first, int64_t last) {
     for (int64_t begin = first; begin < last; begin += kChunk) {
@@ -1692,20 +1699,17 @@ template <ffi::DataType DT>
 ffi::Error smoothed_push_vjp(ffi::ThreadPool pool, Buf<DT> u, Buf<ffi::S32> bond_i, Buf<ffi::S32> bond_j, Buf<DT> d0,
                              Buf<DT> d0_norm, Buf<DT> gap0, Buf<ffi::S32> table, Buf<DT> signs,
                              GCJAX_PLASTIC_PARAMETERS, Buf<DT> bar_force, Buf<DT> bar_bond_force, Buf<DT> bar_delta,
-                             ffi::ResultBuffer<DT> bar_u, ffi::ResultBuffer<DT> o0, ffi::ResultBuffer<DT> o1,
-                             ffi::ResultBuffer<DT> o2, ffi::ResultBuffer<DT> o3, ffi::ResultBuffer<DT> o4,
-                             ffi::ResultBuffer<DT> o5, ffi::ResultBuffer<DT> o6, ffi::ResultBuffer<DT> o7,
-                             ffi::ResultBuffer<DT> o8, ffi::ResultBuffer<DT> o9, ffi::ResultBuffer<DT> o10,
-                             double half_width, double floor) {
+                             ffi::RemainingRets rets, double half_width, double floor) {
   using T = ffi::NativeType<DT>;
-  T* const bar_law[11] = {o0->typed_data(), o1->typed_data(), o2->typed_data(), o3->typed_data(),
-                          o4->typed_data(), o5->typed_data(), o6->typed_data(), o7->typed_data(),
-                          o8->typed_data(), o9->typed_data(), o10->typed_data()};
+  T* bar_u[1];
+  T* bar_law[11];
+  if (auto error = results<DT>(rets, 0, 1, bar_u); error.failure()) return error;
+  if (auto error = results<DT>(rets, 1, 11, bar_law); error.failure()) return error;
   smoothed_push_vjp_pass(pool, u.dimensions()[0], bond_i.dimensions()[0], table.dimensions()[1], u.typed_data(),
                          bond_i.typed_data(), bond_j.typed_data(), d0.typed_data(), d0_norm.typed_data(),
                          gap0.typed_data(), table.typed_data(), signs.typed_data(),
                          smoothed<DT>(GCJAX_PLASTIC_ARGUMENTS, half_width, floor), bar_force.typed_data(),
-                         bar_bond_force.typed_data(), bar_delta.typed_data(), bar_u->typed_data(), bar_law);
+                         bar_bond_force.typed_data(), bar_delta.typed_data(), bar_u[0], bar_law);
   return ffi::Error::Success();
 }
 
@@ -1752,11 +1756,7 @@ ffi::Error grown_history_vjp(ffi::ThreadPool pool, ffi::RemainingArgs args, ffi:
   const auto started = args.get<ffi::Buffer<ffi::S32, 0>>(4);
   if (!started.has_value()) return started.error();
   T* out[22];
-  for (size_t k = 0; k < 22; ++k) {
-    auto buffer = rets.get<Buf<DT>>(k);
-    if (!buffer.has_value()) return buffer.error();
-    out[k] = (*buffer)->typed_data();
-  }
+  if (auto error = results<DT>(rets, 0, 22, out); error.failure()) return error;
   const Law<T> law{in[11], in[12], in[13], in[14], in[15], in[16], in[17], in[18], in[19], in[20], in[21], in[22],
                    T(half_width)};
   const bool first = started->typed_data()[0] != 0;
@@ -1926,9 +1926,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(plastic_law), plastic_law<GCJAX_DT>, 
 // delta, the 11 operands and the cotangent of the forces, returning 12 cotangents
 #define GCJAX_SMOOTHED_ATTRS .Attr<double>("half_width").Attr<double>("floor")
 #define GCJAX_SMOOTHED_LAW_VJP(DT) ffi::Ffi::Bind().Ctx<ffi::ThreadPool>().Arg<Buf<DT>>() GCJAX_PLASTIC_OPERANDS(DT) \
-    .Arg<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>() \
-    .Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>().Ret<Buf<DT>>() \
-    .Ret<Buf<DT>>().Ret<Buf<DT>>() GCJAX_SMOOTHED_ATTRS
+    .Arg<Buf<DT>>().RemainingRets() GCJAX_SMOOTHED_ATTRS
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(smoothed_law), smoothed_law<GCJAX_DT>,
                               GCJAX_PLASTIC_LAW(GCJAX_DT) GCJAX_SMOOTHED_ATTRS);
@@ -1937,11 +1935,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(smoothed_law_vjp), smoothed_law_vjp<G
 // the geometry, the 11 operands and the cotangents of the force sums, bond forces and overlaps; returns 12 (above)
 XLA_FFI_DEFINE_HANDLER_SYMBOL(GCJAX_SYMBOL(smoothed_push_vjp), smoothed_push_vjp<GCJAX_DT>,
                               GCJAX_GEOMETRY(GCJAX_DT) GCJAX_PLASTIC_OPERANDS(GCJAX_DT).Arg<Buf<GCJAX_DT>>()
-                                  .Arg<Buf<GCJAX_DT>>().Arg<Buf<GCJAX_DT>>().Ret<Buf<GCJAX_DT>>()
-                                  .Ret<Buf<GCJAX_DT>>().Ret<Buf<GCJAX_DT>>().Ret<Buf<GCJAX_DT>>()
-                                  .Ret<Buf<GCJAX_DT>>().Ret<Buf<GCJAX_DT>>().Ret<Buf<GCJAX_DT>>()
-                                  .Ret<Buf<GCJAX_DT>>().Ret<Buf<GCJAX_DT>>().Ret<Buf<GCJAX_DT>>()
-                                  .Ret<Buf<GCJAX_DT>>().Ret<Buf<GCJAX_DT>>() GCJAX_SMOOTHED_ATTRS);
+                                  .Arg<Buf<GCJAX_DT>>().Arg<Buf<GCJAX_DT>>().RemainingRets() GCJAX_SMOOTHED_ATTRS);
 
 // delta, rate, last delta, last rate (B,), started (s32[]), dt ([]), delta_max, force_max, k_un, delta_r, dissipated;
 // the law's 12 per-bond parameters; returns the in-step peak, the new five and the next step's last delta and rate
