@@ -412,6 +412,9 @@ def bond_forces(kind: str, geometry: dict, law, *, smoothing: float = 0.0):
     programs timed in turn, five rounds, the JAX one 1.07-1.43x (median 1.25x) the time, gradients equal to 1.8e-15;
     jax.profiler: 500 -> 340 thunks and 1200 -> 950 thread-us a step. (Session 24's scalar C++ law reverse pass,
     which g++ did not vectorise, was slower than XLA's.)"""
+    if (kind == "smoothed") != (smoothing > 0):
+        raise ValueError(f"bond_forces: got kind {kind!r} with smoothing {smoothing!r}; the smoothed law takes "
+                         "kind 'smoothed' and its blend width (> 0), 'hertz' and 'plastic' none")
     _require()
     bonds = _Bonds(geometry)
 

@@ -133,6 +133,13 @@ def _assert_trees_close(a, b, tolerance, what):
         np.testing.assert_allclose(x, y, rtol=0, atol=tolerance * (np.max(np.abs(y), initial=0.0) or 1.0), err_msg=what)
 
 
+def test_the_bond_pass_refuses_a_law_kind_without_its_blend_width():
+    """The smoothed law's bond pass needs its blend width (its reverse pass is the kernel's), the exact laws none."""
+    for kind, smoothing in (("smoothed", 0.0), ("plastic", 0.02), ("hertz", 0.02)):
+        with pytest.raises(ValueError, match=f"got kind '{kind}' with smoothing {smoothing}"):
+            _kernel.bond_forces(kind, {}, None, smoothing=smoothing)
+
+
 @pytest.mark.parametrize("law,dtype", [(PLASTIC, jnp.float64), (SMOOTHED, jnp.float64), (HERTZ, jnp.float64),
                                        (SMOOTHED, jnp.float32)], ids=["plastic", "smoothed", "hertz", "smoothed-f32"])
 def test_kernel_reverse_passes_equal_the_jax_reference(law, dtype):
