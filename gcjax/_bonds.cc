@@ -205,7 +205,7 @@ struct Smoothed {
   // (hertz, ..., delta_r); 0 where delta <= 0. Bond by bond the arithmetic of terms() and of
   // smoothed_loading_vjp() (the same sums in the same order), in one straight-line loop g++ vectorises (the
   // logarithms first, in a loop of their own, each only where the first blend's weight is not 0): until 2026-12-25
-  // a scalar loop that took ~3x XLA's vectorised law.
+  // a scalar loop, 35-50 us a stage for 1320 bonds where XLA's vectorised reverse derivative took ~22 (session 24).
   static constexpr int kOutputs = 13;
   void vjp_chunk(int64_t begin, int64_t m, const T* __restrict delta, const T* __restrict g,
                  T (&__restrict lanes)[kOutputs][kChunk]) const {
