@@ -827,55 +827,23 @@ struct Given {
 
 // The reverse pass of the bond pass for cotangents bar_force (N, 3) of the force sums and bar_bond_force (B,) of the
 // bond forces and bar_delta (B,) of the overlaps: per bond g = bar_force_j - bar_force_i, the cotangent of F,
-// bar_F = g.n + bar_bond_force (returned, for the law's parameters), and of d = d0 + u_j - u_i,
-// bar_d = (F / |d|) (g - (g.n) n) - (bar_F F'(delta) + bar_delta) n (delta = |d0| - gap0 - |d|, so
-// d delta / d d = -n), summed through the slot table like the pushes. F and F' = dF/d delta come from the law's
-// JAX reference.
-template <typename T>
-void push_vjp_pass(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, const T* u, const int32_t* bond_i,
+// bar_F = g.n + bar_bond_force, and of d = d0 + u_j - u_i, bar_d = (F / |d|) (g - (g.n) n) - (bar_F F'(delta) +
+// bar_delta) n (delta = |d0| - gap0 - |d|, so d delta / d d = -n), summed through the slot table like the pushes.
+// Per chunk of bonds the geometry, then ``law(begin, m, delta, bar_F, force, stretch)``, which gives each bond's F
+// and bar_F F' (push_vjp_pass: F and F' from the law's JAX reference; smoothed_push_vjp_pass: the smoothed law's
+// reverse pass in C++), then the rows.
+template <typename T, typename LawReverse>
+void bond_pass_vjp(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, const T* u, const int32_t* bond_i,
                    const int32_t* bond_j, const T* d0, const T* d0_norm, const T* gap0, const int32_t* table,
-                   const T* signs, const T* force, const T* slope, const T* bar_force, const T* bar_bond_force,
-                   const T* bar_delta, T* bar_u, T* bar_f) {
-  static thread_local std::vector<T> scratch;
-  T* __restrict rows = padded_rows(scratch, b);
-  in_chunks(pool, b, [&](int64_t begin, int64_t end) {
-    for (int64_t e = begin; e < end; ++e) {
-      const Separation<T> s = separation(e, u, bond_i, bond_j, d0, d0_norm, gap0);
-      const int64_t i = bond_i[e], j = bond_j[e];
-      const T nx = s.x / s.dist, ny = s.y / s.dist, nz = s.z / s.dist;
-      const T gx = bar_force[3 * j] - bar_force[3 * i], gy = bar_force[3 * j + 1] - bar_force[3 * i + 1],
-              gz = bar_force[3 * j + 2] - bar_force[3 * i + 2];
-      const T along = gx * nx + gy * ny + gz * nz;
-      const T bar = along + bar_bond_force[e];
-      const T bend = force[e] / s.dist, stretch = bar * slope[e] + bar_delta[e];
-      bar_f[e] = bar;
-      rows[3 * e] = bend * (gx - along * nx) - stretch * nx;
-      rows[3 * e + 1] = bend * (gy - along * ny) - stretch * ny;
-      rows[3 * e + 2] = bend * (gz - along * nz) - stretch * nz;
-    }
-  });
-  table_sum(pool, n, width, table, signs, rows, bar_u);
-}
-
-// push_vjp_pass with the smoothed law in C++ (``law``): per chunk of bonds the separations, normals and
-// bar_F = g.n + bar_bond_force, then the law's reverse pass for bar_F (Smoothed::vjp_chunk: F, F' bar_F and the
-// cotangents of its 11 operands, written to bar_law), then the rows (F / |d|) (g - (g.n) n) - (F' bar_F + bar_delta) n
-// summed through the slot table. One pass where the law's reverse
-// derivative in JAX ran as ~45 XLA passes an RK4 stage beside the kinematics and push_vjp calls.
-template <typename T>
-void smoothed_push_vjp_pass(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, const T* u,
-                            const int32_t* bond_i, const int32_t* bond_j, const T* d0, const T* d0_norm,
-                            const T* gap0, const int32_t* table, const T* signs, const Smoothed<T>& law,
-                            const T* bar_force, const T* bar_bond_force, const T* bar_delta, T* bar_u,
-                            T* const* bar_law) {
+                   const T* signs, const T* bar_force, const T* bar_bond_force, const T* bar_delta,
+                   const LawReverse& law, T* bar_u) {
   static thread_local std::vector<T> scratch;
   T* __restrict rows = padded_rows(scratch, b);
   in_chunks(pool, b, [&](int64_t first, int64_t last) {
     for (int64_t begin = first; begin < last; begin += kChunk) {
       const int64_t m = std::min(last - begin, kChunk);
       alignas(64) T delta[kChunk], dist[kChunk], nx[kChunk], ny[kChunk], nz[kChunk], gx[kChunk], gy[kChunk],
-          gz[kChunk], along[kChunk], bar[kChunk];
-      alignas(64) T lanes[Smoothed<T>::kOutputs][kChunk];
+          gz[kChunk], along[kChunk], bar[kChunk], force[kChunk], stretch[kChunk];
       for (int64_t k = 0; k < m; ++k) {
         const int64_t e = begin + k, i = bond_i[e], j = bond_j[e];
         const Separation<T> s = separation(e, u, bond_i, bond_j, d0, d0_norm, gap0);
@@ -890,18 +858,55 @@ void smoothed_push_vjp_pass(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t
         along[k] = gx[k] * nx[k] + gy[k] * ny[k] + gz[k] * nz[k];
         bar[k] = along[k] + bar_bond_force[e];
       }
-      law.vjp_chunk(begin, m, delta, bar, lanes);
+      law(begin, m, delta, bar, force, stretch);
       for (int64_t k = 0; k < m; ++k) {
-        const T bend = lanes[0][k] / dist[k], stretch = lanes[1][k] + bar_delta[begin + k];
+        const T bend = force[k] / dist[k], pull = stretch[k] + bar_delta[begin + k];
         T* r = rows + 3 * (begin + k);
-        r[0] = bend * (gx[k] - along[k] * nx[k]) - stretch * nx[k];
-        r[1] = bend * (gy[k] - along[k] * ny[k]) - stretch * ny[k];
-        r[2] = bend * (gz[k] - along[k] * nz[k]) - stretch * nz[k];
+        r[0] = bend * (gx[k] - along[k] * nx[k]) - pull * nx[k];
+        r[1] = bend * (gy[k] - along[k] * ny[k]) - pull * ny[k];
+        r[2] = bend * (gz[k] - along[k] * nz[k]) - pull * nz[k];
       }
-      for (int o = 0; o < 11; ++o) std::copy(lanes[o + 2], lanes[o + 2] + m, bar_law[o] + begin);
     }
   });
   table_sum(pool, n, width, table, signs, rows, bar_u);
+}
+
+// bond_pass_vjp with the forces F and slopes F' (B,) given (the law's JAX reference); bar_f: bar_F (B,), for the law's
+// parameters.
+template <typename T>
+void push_vjp_pass(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, const T* u, const int32_t* bond_i,
+                   const int32_t* bond_j, const T* d0, const T* d0_norm, const T* gap0, const int32_t* table,
+                   const T* signs, const T* force, const T* slope, const T* bar_force, const T* bar_bond_force,
+                   const T* bar_delta, T* bar_u, T* bar_f) {
+  const auto given = [&](int64_t begin, int64_t m, const T* delta, const T* bar, T* forces, T* stretch) {
+    for (int64_t k = 0; k < m; ++k) {
+      forces[k] = force[begin + k];
+      stretch[k] = bar[k] * slope[begin + k];
+      bar_f[begin + k] = bar[k];
+    }
+  };
+  bond_pass_vjp(pool, n, b, width, u, bond_i, bond_j, d0, d0_norm, gap0, table, signs, bar_force, bar_bond_force,
+                bar_delta, given, bar_u);
+}
+
+// bond_pass_vjp with the smoothed law in C++ (``law``): its reverse pass for bar_F (Smoothed::vjp_chunk: F, F' bar_F
+// and the cotangents of its 11 operands, written to bar_law) inside the pass, where the law's reverse derivative in
+// JAX ran as ~45 XLA passes an RK4 stage beside the kinematics and push_vjp calls.
+template <typename T>
+void smoothed_push_vjp_pass(ffi::ThreadPool& pool, int64_t n, int64_t b, int64_t width, const T* u,
+                            const int32_t* bond_i, const int32_t* bond_j, const T* d0, const T* d0_norm,
+                            const T* gap0, const int32_t* table, const T* signs, const Smoothed<T>& law,
+                            const T* bar_force, const T* bar_bond_force, const T* bar_delta, T* bar_u,
+                            T* const* bar_law) {
+  const auto smoothed = [&](int64_t begin, int64_t m, const T* delta, const T* bar, T* force, T* stretch) {
+    alignas(64) T lanes[Smoothed<T>::kOutputs][kChunk];
+    law.vjp_chunk(begin, m, delta, bar, lanes);
+    std::copy(lanes[0], lanes[0] + m, force);
+    std::copy(lanes[1], lanes[1] + m, stretch);
+    for (int o = 0; o < 11; ++o) std::copy(lanes[o + 2], lanes[o + 2] + m, bar_law[o] + begin);
+  };
+  bond_pass_vjp(pool, n, b, width, u, bond_i, bond_j, d0, d0_norm, gap0, table, signs, bar_force, bar_bond_force,
+                bar_delta, smoothed, bar_u);
 }
 
 // The reverse pass of the kinematics pass for cotangents bar_delta and bar_rate (B,) of the overlaps and the overlap
